@@ -1,0 +1,287 @@
+"""Decision and action layers, and the one ``step`` every face calls.
+
+* decision: each robot looks up the five weights of its context rule and combines
+  its rule vectors, ``dv = dt * gain * (a f1 + b f2 + c f3 + d f4 + e f5)``;
+* action: ``|dv| <= a_max * dt`` (acceleration limit), ``v <- v + dv``,
+  ``|v| <= v_max`` (speed limit), ``p <- p + v dt``; then deaths (obstacle contact
+  or inside an obstacle; two robots closer than ``collision_distance`` both die)
+  and arrivals (inside the target circle), then the per-step series.
+
+Only robots active before the step move, collide or arrive; dead and arrived
+robots stop (velocity zero) where they are.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from .geometry import ray_crosses, seg_nearest
+from .params import N_RULES, N_TERMS, SimConfig
+from .scenarios import Scenario
+from .sensing import Sensing, sense
+from .state import Series, SwarmState
+
+
+def rule_weights(weights: np.ndarray, context: np.ndarray) -> np.ndarray:
+    """The gather of the decision layer: ``(B, 20), (B, N) -> (B, N, 5)`` weights in use."""
+    table = weights.reshape(weights.shape[0], N_RULES, N_TERMS)
+    return np.take_along_axis(table, context[:, :, None], axis=1)
+
+
+def combine(w: np.ndarray, features: np.ndarray, config: SimConfig) -> np.ndarray:
+    """``dv = dt * gain * sum_k w_k f_k``: ``(..., 5), (..., 5, 2) -> (..., 2)``.
+
+    The sum is written term by term (not as a reduction) so the result of one robot
+    is bit-for-bit the same whatever batch it is computed in.
+    """
+    total = w[..., 0, None] * features[..., 0, :]
+    for k in range(1, N_TERMS):
+        total = total + w[..., k, None] * features[..., k, :]
+    return (config.dt * config.gain) * total
+
+
+def decide(weights: np.ndarray, sensing: Sensing, config: SimConfig) -> np.ndarray:
+    """Decision layer: ``(B, 20)`` weights and the sensing output -> ``(B, N, 2)`` velocity change."""
+    return combine(rule_weights(weights, sensing.context), sensing.features, config)
+
+
+@nb.njit(cache=True)
+def _record(b, k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
+            n_active, n_moving, n_alive, n_arrived):
+    """Series column ``k`` of batch member ``b`` from the current state."""
+    N = pos.shape[1]
+    cx = 0.0
+    cy = 0.0
+    n = 0
+    na = 0
+    nr = 0
+    ux = 0.0
+    uy = 0.0
+    nm = 0
+    for i in range(N):
+        if alive[b, i]:
+            na += 1
+        if arrived[b, i]:
+            nr += 1
+        if alive[b, i] and not arrived[b, i]:
+            n += 1
+            cx += pos[b, i, 0]
+            cy += pos[b, i, 1]
+            sp = math.sqrt(vel[b, i, 0] ** 2 + vel[b, i, 1] ** 2)
+            if sp > min_speed:
+                nm += 1
+                ux += vel[b, i, 0] / sp
+                uy += vel[b, i, 1] / sp
+    g = 0.0
+    delta = 0.0
+    dev2 = 0.0
+    if n > 0:
+        cx /= n
+        cy /= n
+        delta = math.atan2(uy, ux)
+        for i in range(N):
+            if alive[b, i] and not arrived[b, i]:
+                g += math.sqrt((pos[b, i, 0] - cx) ** 2 + (pos[b, i, 1] - cy) ** 2)
+                sp = math.sqrt(vel[b, i, 0] ** 2 + vel[b, i, 1] ** 2)
+                if sp > min_speed:
+                    dth = math.atan2(vel[b, i, 1], vel[b, i, 0]) - delta
+                    dth = (dth + math.pi) % (2.0 * math.pi) - math.pi  # wrap to [-pi, pi)
+                    dev2 += dth * dth
+        g /= n
+        if nm > 0:
+            dev2 /= nm
+    gamma[b, k] = g
+    heading[b, k] = delta
+    aniso[b, k] = dev2
+    n_active[b, k] = n
+    n_moving[b, k] = nm
+    n_alive[b, k] = na
+    n_arrived[b, k] = nr
+
+
+@nb.njit(parallel=True, cache=True)
+def _record_all(k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
+                n_active, n_moving, n_alive, n_arrived):
+    for b in nb.prange(pos.shape[0]):
+        _record(b, k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
+                n_active, n_moving, n_alive, n_arrived)
+
+
+@nb.njit(parallel=True, cache=True)
+def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
+                dt, a_max, v_max, collision_distance, robot_radius,
+                seg_a, seg_b, seg_poly, target, target_radius, min_speed, k,
+                gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
+    B, N = alive.shape
+    S = seg_a.shape[0]
+    dv_max = a_max * dt
+    cd2 = collision_distance * collision_distance
+    rr2 = robot_radius * robot_radius
+    tr2 = target_radius * target_radius
+    for b in nb.prange(B):
+        was_active = np.empty(N, dtype=np.bool_)
+        dies = np.zeros(N, dtype=np.bool_)
+        for i in range(N):
+            was_active[i] = alive[b, i] and not arrived[b, i]
+            if not was_active[i]:
+                continue
+            ddx = dv[b, i, 0]
+            ddy = dv[b, i, 1]
+            m = math.sqrt(ddx * ddx + ddy * ddy)
+            if m > dv_max:
+                ddx *= dv_max / m
+                ddy *= dv_max / m
+            vx = vel[b, i, 0] + ddx
+            vy = vel[b, i, 1] + ddy
+            sp = math.sqrt(vx * vx + vy * vy)
+            if sp > v_max:
+                vx *= v_max / sp
+                vy *= v_max / sp
+            vel[b, i, 0] = vx
+            vel[b, i, 1] = vy
+            pos[b, i, 0] += vx * dt
+            pos[b, i, 1] += vy * dt
+        # obstacle contact: too close to an edge, or inside a polygon (even-odd per polygon)
+        for i in range(N):
+            if not was_active[i]:
+                continue
+            px = pos[b, i, 0]
+            py = pos[b, i, 1]
+            parity = False
+            hit = False
+            for s_ in range(S):
+                ax = seg_a[s_, 0]
+                ay = seg_a[s_, 1]
+                bx = seg_b[s_, 0]
+                by = seg_b[s_, 1]
+                qx, qy = seg_nearest(px, py, ax, ay, bx, by)
+                if (px - qx) ** 2 + (py - qy) ** 2 < rr2:
+                    hit = True
+                    break
+                if ray_crosses(px, py, ax, ay, bx, by):
+                    parity = not parity
+                if s_ == S - 1 or seg_poly[s_ + 1] != seg_poly[s_]:
+                    if parity:
+                        hit = True
+                        break
+                    parity = False
+            if hit:
+                dies[i] = True
+        # robot-robot collisions among the robots that moved this step
+        if cd2 > 0.0:
+            for i in range(N):
+                if not was_active[i]:
+                    continue
+                for j in range(i + 1, N):
+                    if not was_active[j]:
+                        continue
+                    dx = pos[b, j, 0] - pos[b, i, 0]
+                    dy = pos[b, j, 1] - pos[b, i, 1]
+                    if dx * dx + dy * dy < cd2:
+                        dies[i] = True
+                        dies[j] = True
+        for i in range(N):
+            if not was_active[i]:
+                continue
+            if dies[i]:
+                alive[b, i] = False
+                death_time[b, i] = t_now
+                vel[b, i, 0] = 0.0
+                vel[b, i, 1] = 0.0
+            else:
+                dx = pos[b, i, 0] - target[0]
+                dy = pos[b, i, 1] - target[1]
+                if dx * dx + dy * dy <= tr2:
+                    arrived[b, i] = True
+                    arrival_time[b, i] = t_now
+                    vel[b, i, 0] = 0.0
+                    vel[b, i, 1] = 0.0
+        _record(b, k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
+                n_active, n_moving, n_alive, n_arrived)
+
+
+def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Check an externally supplied velocity change; name the first bad entry."""
+    arr = np.asarray(dv, dtype=np.float64)
+    if arr.shape != shape:
+        raise ValueError(f"velocity change must have shape {shape}, got {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        where = tuple(int(x) for x in np.argwhere(bad)[0])
+        raise ValueError(f"velocity change at index {where} is {arr[where]} (must be finite)")
+    return np.ascontiguousarray(arr)
+
+
+class Simulator:
+    """Steps a batch of episodes of one scenario; the engine behind every face.
+
+    Args:
+        scenario: the arena.
+        config: physical constants.
+        state: the initial batched state.
+        record_trajectory: keep every position (for traces and GIFs).
+    """
+
+    def __init__(self, scenario: Scenario, config: SimConfig, state: SwarmState,
+                 record_trajectory: bool = False):
+        self.scenario = scenario
+        self.config = config
+        self.state = state
+        self.series = Series.empty(state.batch_size, config.max_steps)
+        self.trajectory: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = \
+            [] if record_trajectory else None
+        self._sensing: Sensing | None = None
+        self._record(0)
+
+    def _record(self, k: int) -> None:
+        s, se = self.state, self.series
+        if k == 0:
+            _record_all(0, s.pos, s.vel, s.alive, s.arrived, self.config.heading_min_speed,
+                        se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
+                        se.n_alive, se.n_arrived)
+        se.length = k + 1
+        if self.trajectory is not None:
+            self.trajectory.append((s.pos.copy(), s.alive.copy(), s.arrived.copy()))
+
+    @property
+    def truncated(self) -> bool:
+        return self.state.steps >= self.config.max_steps
+
+    @property
+    def done(self) -> bool:
+        return bool(self.state.finished.all()) or self.truncated
+
+    def sensing(self) -> Sensing:
+        """Sensing-layer output for the current state (cached until the next step)."""
+        if self._sensing is None:
+            s = self.state
+            self._sensing = sense(s.pos, s.vel, s.active, self.scenario, self.config)
+        return self._sensing
+
+    def step(self, weights: np.ndarray | None = None, dv: np.ndarray | None = None) -> None:
+        """Advance every episode by ``dt``: with rule ``weights (B, 20)`` or a raw ``dv (B, N, 2)``."""
+        if (weights is None) == (dv is None):
+            raise ValueError("step needs exactly one of weights or dv")
+        if self.truncated:
+            raise RuntimeError(f"episode already truncated at {self.config.max_steps} steps")
+        if dv is None:
+            dv = decide(weights, self.sensing(), self.config)
+        s, c, sc, se = self.state, self.config, self.scenario, self.series
+        k = s.steps + 1
+        seg = sc.segments
+        _act_kernel(s.pos, s.vel, dv, s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
+                    c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
+                    seg.a, seg.b, seg.poly, sc.target, sc.target_radius, c.heading_min_speed, k,
+                    se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
+                    se.n_alive, se.n_arrived)
+        s.steps = k
+        self._sensing = None
+        self._record(k)
+
+    def run(self, weights: np.ndarray) -> None:
+        """Fly every episode to its end with per-episode rule weights ``(B, 20)``."""
+        while not self.done:
+            self.step(weights=weights)

@@ -1,0 +1,115 @@
+"""The fast path: many weight vectors x many seeds, simulated as one batch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from .dynamics import Simulator
+from .metrics import METRIC_NAMES, Fitness, episode_metrics
+from .params import SimConfig, validate_weights
+from .scenarios import Scenario, make_scenario
+from .state import Series, SwarmState
+
+
+def resolve_seeds(seeds: int | Iterable[int] | None) -> tuple[int, ...]:
+    """``None`` -> (0,); an int k -> (0, ..., k-1); else the given seeds (ints >= 0)."""
+    if seeds is None:
+        return (0,)
+    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
+        if seeds < 1:
+            raise ValueError(f"seeds as a count must be >= 1, got {seeds}")
+        return tuple(range(int(seeds)))
+    out = tuple(seeds)
+    if not out:
+        raise ValueError("seeds must not be empty")
+    for s in out:
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
+            raise ValueError(f"each seed must be an int >= 0, got {s!r}")
+    return tuple(int(s) for s in out)
+
+
+def spawn_batch(scenario: Scenario, n_agents: int, config: SimConfig, seeds: Sequence[int],
+                repeat: int = 1) -> SwarmState:
+    """Initial state for ``repeat`` x ``len(seeds)`` episodes; batch index = r * S + s.
+
+    Episode ``s`` of every repeat uses ``np.random.default_rng(seeds[s])``: common random
+    numbers, so all weight vectors meet the same start layouts.
+    """
+    layouts = [scenario.spawn(n_agents, config, np.random.default_rng(seed)) for seed in seeds]
+    pos = np.stack([p for p, _ in layouts])
+    vel = np.stack([v for _, v in layouts])
+    return SwarmState.initial(np.tile(pos, (repeat, 1, 1)), np.tile(vel, (repeat, 1, 1)))
+
+
+@dataclass
+class Evaluation:
+    """Result of :func:`evaluate` for ``P`` weight vectors and ``S`` seeds."""
+
+    metrics: dict[str, np.ndarray]  # name -> (P,) mean over seeds
+    per_seed: dict[str, np.ndarray]  # name -> (P, S)
+    seeds: tuple[int, ...]
+    n_agents: int
+    scenario: Scenario
+    config: SimConfig
+    series: Series | None = None  # batch index p * S + s, when return_series=True
+    trajectory: list | None = field(default=None, repr=False)  # per step (pos, alive, arrived)
+    final_state: SwarmState | None = field(default=None, repr=False)
+
+    @property
+    def fitness(self) -> np.ndarray:  # (P,)
+        return self.metrics["fitness"]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.metrics[name]
+
+    def row(self, p: int) -> dict[str, float]:
+        """Seed-averaged metrics of weight vector ``p`` as plain floats."""
+        return {k: float(v[p]) for k, v in self.metrics.items()}
+
+    def table(self) -> str:
+        """A small Markdown table of the paper's metrics, one line per weight vector."""
+        head = "| row | " + " | ".join(METRIC_NAMES) + " |"
+        rule = "|---" * (len(METRIC_NAMES) + 1) + "|"
+        lines = [head, rule]
+        for p in range(len(self.fitness)):
+            lines.append(f"| {p} | " + " | ".join(f"{self.metrics[k][p]:.4g}" for k in METRIC_NAMES) + " |")
+        return "\n".join(lines)
+
+
+def evaluate(weights: Any, *, scenario: str = "tunnel", n_agents: int = 20,
+             seeds: int | Iterable[int] | None = None, fitness: Fitness | None = None,
+             return_series: bool = False, record_trajectory: bool = False,
+             **config: Any) -> Evaluation:
+    """Fly every weight vector on every seed, as one batched simulation.
+
+    Args:
+        weights: one 20-vector or a ``(P, 20)`` array in ``[0, 1]`` (see ``params.WEIGHTS``).
+        scenario: registered scenario name (``flock_envs.scenarios.SCENARIOS``).
+        n_agents: robots per episode (>= 1).
+        seeds: start-layout seeds: an int k means ``range(k)``; default ``(0,)``. Every
+            weight vector meets the same layouts (common random numbers).
+        fitness: fitness object (default :class:`~flock_envs.metrics.ProductFitness`).
+        return_series: keep the per-step series (gamma_t, heading, counts) for plots.
+        record_trajectory: keep every step's positions (memory: T x P*S x N x 2 floats).
+        **config: any :class:`~flock_envs.params.SimConfig` field, e.g. ``time_limit``, ``dt``.
+
+    Returns:
+        An :class:`Evaluation`; ``result.fitness`` is the ``(P,)`` seed-mean fitness.
+    """
+    w = validate_weights(weights)
+    cfg = SimConfig.from_kwargs(**config)
+    seed_list = resolve_seeds(seeds)
+    sc = make_scenario(scenario, n_agents, cfg)
+    P, S = w.shape[0], len(seed_list)
+    state = spawn_batch(sc, n_agents, cfg, seed_list, repeat=P)
+    sim = Simulator(sc, cfg, state, record_trajectory=record_trajectory)
+    sim.run(np.repeat(w, S, axis=0))
+    per_episode = episode_metrics(sim.series, sim.state, cfg, fitness)
+    per_seed = {k: v.reshape(P, S) for k, v in per_episode.items()}
+    means = {k: v.mean(axis=1) for k, v in per_seed.items()}
+    return Evaluation(metrics=means, per_seed=per_seed, seeds=seed_list, n_agents=n_agents,
+                      scenario=sc, config=cfg, series=sim.series.view() if return_series else None,
+                      trajectory=sim.trajectory, final_state=sim.state)

@@ -1,0 +1,108 @@
+"""Polygons and segments: nearest points, distances and inside tests.
+
+Obstacles are simple polygons; a robot's distance to an obstacle is its distance to
+the nearest point of the polygon's boundary (its edges). The scalar functions are
+numba-compiled so the simulation kernels can call them; the batched numpy
+functions are the readable reference used by spawning, tests and the numpy
+reference of the sensing layer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Segments:
+    """All obstacle edges of a scenario, flattened for the kernels."""
+
+    a: np.ndarray  # (S, 2) float64 first end point
+    b: np.ndarray  # (S, 2) float64 second end point
+    poly: np.ndarray  # (S,) int64 index of the polygon the edge belongs to
+    n_polygons: int
+
+
+def as_polygon(vertices) -> np.ndarray:
+    """Validate a polygon given as ``(V, 2)`` vertices (V >= 3, finite)."""
+    poly = np.asarray(vertices, dtype=np.float64)
+    if poly.ndim != 2 or poly.shape[1] != 2 or poly.shape[0] < 3:
+        raise ValueError(f"a polygon needs shape (V>=3, 2), got {poly.shape}")
+    if not np.isfinite(poly).all():
+        raise ValueError("polygon vertices must be finite")
+    return poly
+
+
+def segments_of(polygons: list[np.ndarray]) -> Segments:
+    """Flatten polygons into edge arrays (edge k joins vertex k and k+1 mod V)."""
+    a, b, idx = [], [], []
+    for p, poly in enumerate(polygons):
+        a.append(poly)
+        b.append(np.roll(poly, -1, axis=0))
+        idx.append(np.full(len(poly), p, dtype=np.int64))
+    if not polygons:
+        empty = np.zeros((0, 2))
+        return Segments(empty, empty.copy(), np.zeros(0, dtype=np.int64), 0)
+    return Segments(np.concatenate(a), np.concatenate(b), np.concatenate(idx), len(polygons))
+
+
+# --- batched numpy reference --------------------------------------------------------
+
+def nearest_on_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Nearest point on each segment for each point: ``(M, 2), (S, 2), (S, 2) -> (M, S, 2)``."""
+    ab = b - a  # (S, 2)
+    ap = points[:, None, :] - a[None, :, :]  # (M, S, 2)
+    denom = np.einsum("sk,sk->s", ab, ab)
+    safe = np.where(denom > 0.0, denom, 1.0)
+    t = np.clip(np.einsum("msk,sk->ms", ap, ab) / safe, 0.0, 1.0)
+    t = np.where(denom > 0.0, t, 0.0)
+    return a[None, :, :] + t[..., None] * ab[None, :, :]
+
+
+def nearest_on_polygon(points: np.ndarray, polygon: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest boundary point of one polygon and its distance: ``(M, 2) -> (M, 2), (M,)``."""
+    near = nearest_on_segments(points, polygon, np.roll(polygon, -1, axis=0))
+    d = np.linalg.norm(near - points[:, None, :], axis=-1)
+    k = np.argmin(d, axis=1)
+    rows = np.arange(len(points))
+    return near[rows, k], d[rows, k]
+
+
+def inside_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Even-odd (ray casting) inside test: ``(M, 2) -> (M,) bool``. Boundary points may go either way."""
+    x, y = points[:, 0:1], points[:, 1:2]
+    ax, ay = polygon[:, 0], polygon[:, 1]
+    bx, by = np.roll(ax, -1), np.roll(ay, -1)
+    crosses = (ay > y) != (by > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xcross = ax + (y - ay) * (bx - ax) / (by - ay)
+    return (crosses & (x < xcross)).sum(axis=1) % 2 == 1
+
+
+# --- scalar numba versions used inside the kernels -----------------------------------
+
+@nb.njit(cache=True, inline="always")
+def seg_nearest(px, py, ax, ay, bx, by):
+    """Nearest point of segment ab to p (scalar)."""
+    abx = bx - ax
+    aby = by - ay
+    denom = abx * abx + aby * aby
+    t = 0.0
+    if denom > 0.0:
+        t = ((px - ax) * abx + (py - ay) * aby) / denom
+        if t < 0.0:
+            t = 0.0
+        elif t > 1.0:
+            t = 1.0
+    return ax + t * abx, ay + t * aby
+
+
+@nb.njit(cache=True, inline="always")
+def ray_crosses(px, py, ax, ay, bx, by):
+    """Does the ray from p towards +x cross segment ab (even-odd rule)?"""
+    if (ay > py) != (by > py):
+        xcross = ax + (py - ay) * (bx - ax) / (by - ay)
+        return px < xcross
+    return False

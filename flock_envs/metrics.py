@@ -1,0 +1,128 @@
+"""Order parameters and the fitness, read from the series the dynamics recorded.
+
+Per episode (smaller is better for all of them):
+
+* ``aggregation``  A = mean_t gamma_t, gamma_t the mean distance of the robots in the
+  flock to their centroid (eq. 4), over the steps with at least one robot in the flock;
+* ``uniformity``   U = mean_t (gamma_t - A)^2, the variance of gamma_t (eq. 3);
+* ``anisotropy``   Theta = mean_t mean_j wrap(theta_j - delta_t)^2 (eq. 5 and its text),
+  theta_j the heading of robot j, delta_t the circular mean heading of the flock,
+  wrap to [-pi, pi); robots without a heading (speed <= heading_min_speed) are left out;
+* ``average_time`` T = mean_j T_j^arrive over all robots, a robot that never arrives
+  (died or ran out of time) counting as ``time_limit``;
+* ``death_rate``   d = N_death / N_total;
+* ``fitness``      F, see :class:`ProductFitness`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Protocol
+
+import numpy as np
+
+from .params import SimConfig
+from .state import Series, SwarmState
+
+#: The paper's evaluation indices, in Table I's order.
+METRIC_NAMES: tuple[str, ...] = ("aggregation", "anisotropy", "average_time", "uniformity",
+                                 "death_rate", "fitness")
+
+
+class Fitness(Protocol):
+    """A swappable fitness: order parameters ``{name: (B,)}`` -> ``{factor name: (B,)}``.
+
+    The returned dict must hold ``"fitness"``; any other entries are its factors and
+    are reported next to it.
+    """
+
+    def __call__(self, m: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
+
+
+@dataclass(frozen=True)
+class ProductFitness:
+    """The paper's product fitness (eq. 2), made well-posed.
+
+    ``F = alpha * T * (1 + d) * (A + A0) * (U + U0) * (Theta + Theta0) * exp(kappa * m)``
+
+    with T the average time, d the death rate, A, U, Theta aggregation, uniformity and
+    anisotropy, and m = 1 - arrival rate the fraction of robots that never reached the
+    target. As printed, eq. (2) is degenerate: its uniformity term sum_t(gamma_t -
+    gamma_bar) is identically 0 and its death factor N_death / N_total zeroes F for
+    every swarm that loses nobody. We use the variance U (eq. 3) and 1 + d instead.
+    Two safeguards keep the product from rewarding failure: the floors A0, U0, Theta0
+    (a swarm that never moves has U = Theta = 0 and would otherwise score F = 0), and
+    the arrival factor exp(kappa * m), which makes a swarm that does not get there
+    worse than any swarm that does (kappa = 0 and zero floors give the bare product).
+
+    Args:
+        alpha: overall scale (the paper's alpha).
+        aggregation_floor: A0, metres.
+        uniformity_floor: U0, m^2.
+        anisotropy_floor: Theta0, rad^2.
+        kappa: weight of the non-arrival penalty.
+    """
+
+    alpha: float = 1.0
+    aggregation_floor: float = 0.1
+    uniformity_floor: float = 0.1
+    anisotropy_floor: float = 0.05
+    kappa: float = 10.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"ProductFitness.{f.name} must be a finite number >= 0, got {v!r}")
+
+    def __call__(self, m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        parts = {
+            "time_factor": m["average_time"],
+            "death_factor": 1.0 + m["death_rate"],
+            "aggregation_factor": m["aggregation"] + self.aggregation_floor,
+            "uniformity_factor": m["uniformity"] + self.uniformity_floor,
+            "anisotropy_factor": m["anisotropy"] + self.anisotropy_floor,
+            "arrival_factor": np.exp(self.kappa * (1.0 - m["arrival_rate"])),
+        }
+        fitness = np.full_like(m["average_time"], self.alpha, dtype=np.float64)
+        for value in parts.values():
+            fitness = fitness * value
+        return {"fitness": fitness, **parts}
+
+
+def order_parameters(series: Series, state: SwarmState, config: SimConfig) -> dict[str, np.ndarray]:
+    """Every order parameter of every batch member, ``{name: (B,)}``.
+
+    Also returns ``arrival_rate``, ``episode_steps`` and ``episode_time`` (s): the step
+    at which the last robot arrived or died, or the truncation step.
+    """
+    s = series.view()
+    in_flock = s.n_active > 0  # (B, T+1); once False it stays False
+    n_cols = in_flock.sum(axis=1)
+    cols = np.maximum(n_cols, 1)
+    aggregation = (s.gamma * in_flock).sum(axis=1) / cols
+    uniformity = (((s.gamma - aggregation[:, None]) ** 2) * in_flock).sum(axis=1) / cols
+    moving = in_flock & (s.n_moving > 0)
+    anisotropy = (s.anisotropy * moving).sum(axis=1) / np.maximum(moving.sum(axis=1), 1)
+    arrival = np.minimum(state.arrival_time, config.time_limit)
+    n_total = state.n_agents
+    episode_steps = np.where(n_cols < s.length, n_cols, s.length - 1).astype(np.int64)
+    return {
+        "aggregation": aggregation,
+        "anisotropy": anisotropy,
+        "average_time": arrival.mean(axis=1),
+        "uniformity": uniformity,
+        "death_rate": (~state.alive).sum(axis=1) / n_total,
+        "arrival_rate": state.arrived.sum(axis=1) / n_total,
+        "episode_steps": episode_steps,
+        "episode_time": episode_steps * config.dt,
+    }
+
+
+def episode_metrics(series: Series, state: SwarmState, config: SimConfig,
+                    fitness: Fitness | None = None) -> dict[str, np.ndarray]:
+    """Order parameters plus the fitness and its factors, ``{name: (B,)}``."""
+    m = order_parameters(series, state, config)
+    m.update((fitness or ProductFitness())(m))
+    return m

@@ -1,0 +1,212 @@
+"""Every tunable quantity, declared once.
+
+Two kinds of parameters live here:
+
+* the 20 rule weights of the generalised flocking model (4 context rules x 5 terms
+  of eq. (1)), declared in :data:`WEIGHTS`. The GA gene space, the Gymnasium Box
+  action space and the JSON rules format are all derived from that tuple;
+* the physical / simulation constants, declared as fields of the frozen
+  :class:`SimConfig` dataclass, each with its unit, bounds and meaning in the
+  field metadata. ``evaluate``, both environments and the CLI accept exactly these
+  keyword names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+#: The four context rules R1..R4 (see README, "Decision layer").
+RULES: tuple[str, ...] = ("free_flight", "obstacle_side", "confined", "near_target")
+#: The five terms of eq. (1), in the paper's order a, b, c, d, e.
+TERMS: tuple[str, ...] = ("repulsion", "alignment", "attraction", "obstacle_avoidance", "target")
+N_RULES = len(RULES)
+N_TERMS = len(TERMS)
+N_WEIGHTS = N_RULES * N_TERMS
+
+
+@dataclass(frozen=True)
+class Weight:
+    """One rule weight: the gene / action component at ``index``."""
+
+    name: str  # "<rule>.<term>", e.g. "confined.repulsion"
+    rule: str
+    term: str
+    index: int
+    low: float = 0.0
+    high: float = 1.0
+    unit: str = "1"
+
+
+#: The 20-weight layout: index = rule * 5 + term (rule-major).
+WEIGHTS: tuple[Weight, ...] = tuple(
+    Weight(name=f"{rule}.{term}", rule=rule, term=term, index=r * N_TERMS + t)
+    for r, rule in enumerate(RULES)
+    for t, term in enumerate(TERMS)
+)
+WEIGHT_NAMES: tuple[str, ...] = tuple(w.name for w in WEIGHTS)
+WEIGHT_LOW = np.array([w.low for w in WEIGHTS])
+WEIGHT_HIGH = np.array([w.high for w in WEIGHTS])
+
+
+def weight_bounds() -> list[tuple[float, float]]:
+    """``[(low, high)] * 20`` in gene order, for optimizers that want bounds as data."""
+    return [(w.low, w.high) for w in WEIGHTS]
+
+
+def validate_weights(weights: Any, *, name: str = "weights") -> np.ndarray:
+    """Return ``weights`` as a float64 ``(P, 20)`` array, or raise a clear error.
+
+    Accepts one 20-vector (returned as ``(1, 20)``) or a ``(P, 20)`` array.
+
+    Raises:
+        TypeError: not numeric.
+        ValueError: wrong shape, NaN/inf, or outside ``[low, high]``; the message names
+            the offending row, weight name and value.
+    """
+    try:
+        arr = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be numeric, got {type(weights).__name__}: {exc}") from None
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != N_WEIGHTS or arr.shape[0] < 1:
+        raise ValueError(
+            f"{name} must have shape ({N_WEIGHTS},) or (P, {N_WEIGHTS}) with P >= 1, "
+            f"got shape {np.shape(weights)}"
+        )
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        p, k = np.argwhere(bad)[0]
+        raise ValueError(f"{name}[{p}] {WEIGHT_NAMES[k]} is {arr[p, k]} (must be finite)")
+    out = (arr < WEIGHT_LOW) | (arr > WEIGHT_HIGH)
+    if out.any():
+        p, k = np.argwhere(out)[0]
+        raise ValueError(
+            f"{name}[{p}] {WEIGHT_NAMES[k]} = {arr[p, k]!r} is outside "
+            f"[{WEIGHTS[k].low}, {WEIGHTS[k].high}]"
+        )
+    return arr
+
+
+def weights_to_dict(vector: Any) -> dict[str, dict[str, float]]:
+    """``{rule: {term: weight}}`` for one 20-vector (the JSON rules layout)."""
+    vec = validate_weights(vector)[0]
+    return {rule: {term: float(vec[r * N_TERMS + t]) for t, term in enumerate(TERMS)}
+            for r, rule in enumerate(RULES)}
+
+
+def weights_from_dict(rules: Mapping[str, Mapping[str, float]]) -> np.ndarray:
+    """Inverse of :func:`weights_to_dict`; names every missing or unknown key."""
+    if not isinstance(rules, Mapping):
+        raise ValueError(f"rules must be a mapping {{rule: {{term: weight}}}}, got {type(rules).__name__}")
+    unknown = sorted(set(rules) - set(RULES))
+    missing = sorted(set(RULES) - set(rules))
+    if unknown or missing:
+        raise ValueError(f"rules: unknown rule(s) {unknown}, missing rule(s) {missing}; expected {list(RULES)}")
+    vec = np.empty(N_WEIGHTS)
+    for r, rule in enumerate(RULES):
+        terms = rules[rule]
+        if not isinstance(terms, Mapping):
+            raise ValueError(f"rules[{rule!r}] must be a mapping {{term: weight}}, got {terms!r}")
+        unknown = sorted(set(terms) - set(TERMS))
+        missing = sorted(set(TERMS) - set(terms))
+        if unknown or missing:
+            raise ValueError(f"rules[{rule!r}]: unknown term(s) {unknown}, missing term(s) {missing}")
+        for t, term in enumerate(TERMS):
+            value = terms[term]
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"rules[{rule!r}][{term!r}] must be a number, got {value!r}")
+            vec[r * N_TERMS + t] = float(value)
+    return validate_weights(vec, name="rules")[0]
+
+
+def _p(default: float, unit: str, low: float, high: float, doc: str, *, integer: bool = False):
+    return field(default=default, metadata={"unit": unit, "low": low, "high": high, "doc": doc,
+                                            "integer": integer})
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Physical and simulation constants (the one declaration of each).
+
+    Every field carries ``unit``, ``low``, ``high`` and ``doc`` metadata; construction
+    validates bounds and :meth:`from_kwargs` rejects unknown keys. Derived constants
+    (number of steps, squared radii) are properties, never re-typed.
+    """
+
+    dt: float = _p(0.2, "s", 1e-3, 1.0, "integration / control step")
+    time_limit: float = _p(200.0, "s", 1.0, 1e5, "episode truncation time")
+    v_max: float = _p(2.0, "m/s", 1e-3, 100.0, "speed limit")
+    a_max: float = _p(4.0, "m/s^2", 1e-3, 1000.0, "acceleration limit: |dv| <= a_max * dt per step")
+    gain: float = _p(5.0, "1/s", 1e-3, 1000.0,
+                     "rule gain: dv = dt * gain * sum_k w_k f_k before the acceleration limit")
+    r_repulsion: float = _p(2.0, "m", 0.0, 100.0, "R0: radius of the repulsion zone Z_rep")
+    r_alignment: float = _p(4.0, "m", 0.0, 100.0, "R1: outer radius of the alignment zone Z_ali")
+    r_attraction: float = _p(8.0, "m", 0.0, 100.0, "R2: outer radius of the attraction zone Z_att")
+    r_obstacle: float = _p(4.0, "m", 0.0, 100.0, "R3: obstacle detection radius Z_obs")
+    r_near_target: float = _p(15.0, "m", 0.0, 1000.0,
+                              "robots closer than this to the target centre use rule R4")
+    confined_angle: float = _p(120.0, "deg", 0.0, 180.0,
+                               "two obstacle directions at least this far apart mean 'confined' (R3)")
+    collision_distance: float = _p(0.4, "m", 0.0, 10.0, "two robots closer than this both die")
+    robot_radius: float = _p(0.2, "m", 0.0, 10.0, "a robot closer than this to an obstacle edge dies")
+    spawn_spacing: float = _p(1.0, "m", 0.0, 100.0, "minimum distance between spawned robots")
+    spawn_density: float = _p(0.25, "1/m^2", 1e-4, 10.0,
+                              "robots per square metre of start region (the region grows with N)")
+    initial_speed: float = _p(0.0, "m/s", 0.0, 100.0,
+                              "initial speed, in a random direction per robot")
+    heading_min_speed: float = _p(1e-6, "m/s", 0.0, 1.0,
+                                  "robots slower than this have no heading (ignored by anisotropy)")
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError(f"config {f.name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"config {f.name} = {value!r} must be finite")
+            low, high = f.metadata["low"], f.metadata["high"]
+            if not low <= value <= high:
+                raise ValueError(f"config {f.name} = {value!r} {f.metadata['unit']} is outside [{low}, {high}]")
+            object.__setattr__(self, f.name, float(value))
+        if not self.r_repulsion <= self.r_alignment <= self.r_attraction:
+            raise ValueError(
+                "zone radii must satisfy r_repulsion <= r_alignment <= r_attraction, got "
+                f"{self.r_repulsion}, {self.r_alignment}, {self.r_attraction}")
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> "SimConfig":
+        """Build from keyword names; an unknown key raises ``ValueError`` naming it."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(kwargs) - known)
+        if unknown:
+            raise ValueError(f"unknown config key(s) {unknown}; valid keys: {sorted(known)}")
+        return cls(**kwargs)
+
+    def replace(self, **kwargs: Any) -> "SimConfig":
+        return SimConfig.from_kwargs(**{**self.to_dict(), **kwargs})
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+    # Derived constants -------------------------------------------------------
+    @property
+    def max_steps(self) -> int:
+        """Number of steps until truncation."""
+        return int(math.ceil(self.time_limit / self.dt - 1e-9))
+
+    @property
+    def confined_cos(self) -> float:
+        return math.cos(math.radians(self.confined_angle))
+
+
+def config_table() -> list[dict[str, Any]]:
+    """Name, unit, bounds, default and meaning of every SimConfig field (for docs/CLI)."""
+    return [{"name": f.name, "unit": f.metadata["unit"], "low": f.metadata["low"],
+             "high": f.metadata["high"], "default": f.default, "doc": f.metadata["doc"]}
+            for f in dataclasses.fields(SimConfig)]

@@ -1,0 +1,139 @@
+"""Rule sets: the expert model BREAM, the shipped BRIAN rules, and the JSON rules format.
+
+A rules file is JSON::
+
+    {"format": "flock_envs.rules/1",
+     "name": "brian_n20",
+     "weights": {"free_flight": {"repulsion": 0.9, "alignment": ..., ...},
+                 "obstacle_side": {...}, "confined": {...}, "near_target": {...}},
+     "meta": {...}}   # free-form: command, seed, package version, fitness, ...
+
+Every rule and every term must be present, every weight a number in [0, 1].
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .params import N_RULES, validate_weights, weights_from_dict, weights_to_dict
+
+FORMAT = "flock_envs.rules/1"
+
+#: BREAM, the basic rule-based model: classic Reynolds flocking (separation, alignment,
+#: cohesion) plus obstacle avoidance and target seeking, with the same hand-chosen weights
+#: (a, b, c, d, e) = (1.0, 0.4, 0.05, 0.5, 0.15) in all four contexts. Chosen by hand as
+#: the best uniform weight set on a coarse grid (a in {0.5, 1}, b in {0.1, 0.4, 0.8},
+#: c in {0, 0.005, 0.02, 0.05}, d in {0.5, 1}, e in {0.05, 0.15, 0.3, 0.6}) with 20 robots.
+BREAM_TERMS = (1.0, 0.4, 0.05, 0.5, 0.15)
+BREAM: np.ndarray = np.tile(np.array(BREAM_TERMS), N_RULES)
+BREAM.setflags(write=False)
+
+
+class RulesFileError(ValueError):
+    """A rules file that cannot be read, names the file and the problem."""
+
+
+def rules_document(weights: Any, *, name: str, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON-ready rules document of one 20-vector."""
+    return {"format": FORMAT, "name": name, "weights": weights_to_dict(weights), "meta": dict(meta or {})}
+
+
+def save_rules(path: str | os.PathLike, weights: Any, *, name: str,
+               meta: dict[str, Any] | None = None) -> Path:
+    """Write a rules file atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(rules_document(weights, name=name, meta=meta), indent=2) + "\n"
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def parse_rules(doc: Any, *, source: str = "<rules>") -> tuple[np.ndarray, dict[str, Any]]:
+    """Validate a rules document; return ``(20-vector, meta)``."""
+    if not isinstance(doc, dict):
+        raise RulesFileError(f"{source}: a rules file must hold a JSON object, got {type(doc).__name__}")
+    if doc.get("format") != FORMAT:
+        raise RulesFileError(f"{source}: 'format' must be {FORMAT!r}, got {doc.get('format')!r}")
+    if "weights" not in doc:
+        raise RulesFileError(f"{source}: missing 'weights'")
+    try:
+        vec = weights_from_dict(doc["weights"])
+    except (TypeError, ValueError) as exc:
+        raise RulesFileError(f"{source}: {exc}") from None
+    meta = doc.get("meta", {})
+    if not isinstance(meta, dict):
+        raise RulesFileError(f"{source}: 'meta' must be an object, got {type(meta).__name__}")
+    return vec, {"name": doc.get("name", ""), **meta}
+
+
+def load_rules(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
+    """Read and validate a rules file; errors name the file and the problem."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise RulesFileError(f"{path}: cannot read rules file ({exc.strerror or exc})") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RulesFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return parse_rules(doc, source=str(path))
+
+
+def shipped_sizes() -> list[int]:
+    """Swarm sizes for which BRIAN rules ship with the package."""
+    sizes = []
+    for entry in resources.files("flock_envs").joinpath("rules").iterdir():
+        name = entry.name
+        if name.startswith("brian_n") and name.endswith(".json"):
+            sizes.append(int(name[len("brian_n"):-len(".json")]))
+    return sorted(sizes)
+
+
+def brian_rules(n_agents: int) -> tuple[np.ndarray, dict[str, Any]]:
+    """The shipped BRIAN rules for ``n_agents`` robots and their provenance."""
+    sizes = shipped_sizes()
+    if n_agents not in sizes:
+        raise ValueError(f"no shipped BRIAN rules for n_agents={n_agents}; shipped sizes: {sizes}")
+    res = resources.files("flock_envs").joinpath("rules", f"brian_n{n_agents}.json")
+    try:
+        doc = json.loads(res.read_text())
+    except json.JSONDecodeError as exc:
+        raise RulesFileError(f"{res}: not valid JSON ({exc.msg})") from None
+    return parse_rules(doc, source=str(res))
+
+
+def brian(n_agents: int = 20) -> np.ndarray:
+    """The shipped BRIAN 20-vector (GA-optimised) for 20, 60 or 100 robots."""
+    vec, _ = brian_rules(n_agents)
+    return vec
+
+
+def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np.ndarray, str]:
+    """``"bream"``, ``"brian"`` (for ``n_agents``), a rules-file path, or a 20-vector -> (vector, label)."""
+    if isinstance(spec, (str, os.PathLike)):
+        key = str(spec)
+        if key.lower() == "bream":
+            return BREAM.copy(), "BREAM"
+        if key.lower() == "brian":
+            return brian(n_agents), f"BRIAN (n={n_agents})"
+        vec, meta = load_rules(key)
+        return vec, meta.get("name") or Path(key).stem
+    return validate_weights(spec)[0], "custom"

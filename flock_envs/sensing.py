@@ -1,0 +1,299 @@
+"""Sensing layer: the five rule vectors of eq. (1) and the context of every robot.
+
+For robot i with neighbours j (active robots only, j != i), r_ij = |p_j - p_i|:
+
+* repulsion          f1 = sum_{r_ij < R0}       (R0 - r_ij) (p_i - p_j) / r_ij
+* alignment          f2 = mean_{R0 <= r_ij < R1} v_j / |v_j|      (0 if the zone is empty)
+* attraction         f3 = sum_{R1 <= r_ij < R2} (R2 - r_ij) (p_j - p_i) / r_ij
+* obstacle_avoidance f4 = sum_{obstacles k, r_ik < R3} (R3 - r_ik) (p_i - p_k) / r_ik,
+  p_k the nearest boundary point of obstacle k
+* target             f5 = (p_tar - p_i) / |p_tar - p_i|
+
+The zones are disjoint rings (Couzin-style), so a neighbour contributes to exactly
+one pattern-formation term. Degenerate geometry stays finite: coincident robots push
+apart along +-x (by index order), a robot exactly on an edge is pushed along the
+edge's outward normal, a neighbour without a heading contributes nothing to f2
+but still counts in N_ali.
+
+Context (the rule R1..R4 the robot applies): ``near_target`` if it is within
+``r_near_target`` of the target centre; else ``confined`` if the unit directions
+from the obstacle edges within R3 to the robot spread widely (their mean resultant
+length is at most cos(confined_angle / 2): exactly "two walls at least
+confined_angle apart" for two edges, e.g. in the tunnel or the C-pocket); else
+``obstacle_side`` if any obstacle is within R3; else ``free_flight``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from .geometry import nearest_on_segments, seg_nearest
+from .params import RULES, SimConfig
+from .scenarios import Scenario
+
+FREE_FLIGHT, OBSTACLE_SIDE, CONFINED, NEAR_TARGET = range(4)
+assert RULES[NEAR_TARGET] == "near_target" and RULES[CONFINED] == "confined"
+
+
+@dataclass
+class Sensing:
+    """Output of the sensing layer for a batch."""
+
+    features: np.ndarray  # (B, N, 5, 2) float64: the five rule vectors, in params.TERMS order
+    context: np.ndarray  # (B, N) int64: index into params.RULES (0 for inactive robots)
+
+    # Each rule's term as a named (B, N, 2) view, for inspection.
+    @property
+    def repulsion(self) -> np.ndarray:
+        return self.features[:, :, 0]
+
+    @property
+    def alignment(self) -> np.ndarray:
+        return self.features[:, :, 1]
+
+    @property
+    def attraction(self) -> np.ndarray:
+        return self.features[:, :, 2]
+
+    @property
+    def obstacle_avoidance(self) -> np.ndarray:
+        return self.features[:, :, 3]
+
+    @property
+    def target(self) -> np.ndarray:
+        return self.features[:, :, 4]
+
+    def terms(self) -> dict[str, np.ndarray]:
+        """``{term name: (B, N, 2)}``, like VMAS' ``info()``."""
+        from .params import TERMS
+        return {name: self.features[:, :, k] for k, name in enumerate(TERMS)}
+
+
+@nb.njit(parallel=True, cache=True, fastmath=False)
+def _sense_kernel(pos, vel, active, seg_a, seg_b, seg_poly, target,
+                  r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
+                  features, context):
+    B, N = active.shape
+    S = seg_a.shape[0]
+    r0sq = r0 * r0
+    r1sq = r1 * r1
+    r2sq = r2 * r2
+    r3sq = r3 * r3
+    for flat in nb.prange(B * N):
+        b = flat // N
+        i = flat - b * N
+        for k in range(5):
+            features[b, i, k, 0] = 0.0
+            features[b, i, k, 1] = 0.0
+        context[b, i] = 0
+        if not active[b, i]:
+            continue
+        px = pos[b, i, 0]
+        py = pos[b, i, 1]
+        repx = 0.0
+        repy = 0.0
+        alx = 0.0
+        aly = 0.0
+        n_ali = 0
+        atx = 0.0
+        aty = 0.0
+        for j in range(N):
+            if j == i or not active[b, j]:
+                continue
+            dx = pos[b, j, 0] - px
+            dy = pos[b, j, 1] - py
+            rsq = dx * dx + dy * dy
+            if rsq >= r2sq:
+                continue
+            if rsq < r0sq:
+                if rsq > 0.0:
+                    r = math.sqrt(rsq)
+                    s = (r0 - r) / r
+                    repx -= s * dx
+                    repy -= s * dy
+                else:  # coincident: push apart along x, by index order
+                    repx += r0 if i < j else -r0
+            elif rsq < r1sq:
+                n_ali += 1
+                vx = vel[b, j, 0]
+                vy = vel[b, j, 1]
+                sp = math.sqrt(vx * vx + vy * vy)
+                if sp > min_speed:
+                    alx += vx / sp
+                    aly += vy / sp
+            else:
+                r = math.sqrt(rsq)
+                s = (r2 - r) / r
+                atx += s * dx
+                aty += s * dy
+        if n_ali > 0:
+            alx /= n_ali
+            aly /= n_ali
+        # Obstacles: nearest boundary point per polygon (edges of a polygon are contiguous).
+        obx = 0.0
+        oby = 0.0
+        near_any = False
+        sumx = 0.0
+        sumy = 0.0
+        n_near = 0
+        best = np.inf
+        bqx = 0.0
+        bqy = 0.0
+        bnx = 0.0
+        bny = 0.0
+        for s_ in range(S):
+            ax = seg_a[s_, 0]
+            ay = seg_a[s_, 1]
+            bx = seg_b[s_, 0]
+            by = seg_b[s_, 1]
+            qx, qy = seg_nearest(px, py, ax, ay, bx, by)
+            ex = px - qx
+            ey = py - qy
+            dsq = ex * ex + ey * ey
+            # outward normal of a counter-clockwise edge, used when the robot is on it
+            lx = bx - ax
+            ly = by - ay
+            ln = math.sqrt(lx * lx + ly * ly)
+            if dsq < r3sq:
+                if dsq > 0.0:
+                    d = math.sqrt(dsq)
+                    sumx += ex / d
+                    sumy += ey / d
+                    n_near += 1
+                elif ln > 0.0:
+                    sumx += ly / ln
+                    sumy -= lx / ln
+                    n_near += 1
+            if dsq < best:
+                best = dsq
+                bqx = qx
+                bqy = qy
+                if ln > 0.0:
+                    bnx = ly / ln
+                    bny = -lx / ln
+                else:
+                    bnx = 0.0
+                    bny = 0.0
+            last = s_ == S - 1 or seg_poly[s_ + 1] != seg_poly[s_]
+            if last:
+                if best < r3sq:
+                    near_any = True
+                    if best > 0.0:
+                        d = math.sqrt(best)
+                        g = (r3 - d) / d
+                        obx += g * (px - bqx)
+                        oby += g * (py - bqy)
+                    else:
+                        obx += r3 * bnx
+                        oby += r3 * bny
+                best = np.inf
+        tx = target[0] - px
+        ty = target[1] - py
+        rt = math.sqrt(tx * tx + ty * ty)
+        if rt > 0.0:
+            tx /= rt
+            ty /= rt
+        else:
+            tx = 0.0
+            ty = 0.0
+        features[b, i, 0, 0] = repx
+        features[b, i, 0, 1] = repy
+        features[b, i, 1, 0] = alx
+        features[b, i, 1, 1] = aly
+        features[b, i, 2, 0] = atx
+        features[b, i, 2, 1] = aty
+        features[b, i, 3, 0] = obx
+        features[b, i, 3, 1] = oby
+        features[b, i, 4, 0] = tx
+        features[b, i, 4, 1] = ty
+        if rt < r_near_target:
+            context[b, i] = 3
+        elif n_near >= 2 and math.sqrt(sumx * sumx + sumy * sumy) <= cos_half_confined * n_near:
+            context[b, i] = 2
+        elif near_any:
+            context[b, i] = 1
+        else:
+            context[b, i] = 0
+
+
+def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,
+          config: SimConfig, out: Sensing | None = None) -> Sensing:
+    """Run the sensing layer on ``(B, N, 2)`` positions/velocities and a ``(B, N)`` active mask."""
+    B, N, _ = pos.shape
+    if out is None:
+        out = Sensing(np.empty((B, N, 5, 2)), np.empty((B, N), dtype=np.int64))
+    seg = scenario.segments
+    _sense_kernel(pos, vel, active, seg.a, seg.b, seg.poly, scenario.target,
+                  config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle,
+                  config.r_near_target, math.cos(math.radians(config.confined_angle) / 2.0),
+                  config.heading_min_speed, out.features, out.context)
+    return out
+
+
+def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,
+                    config: SimConfig) -> Sensing:
+    """Pure-numpy version of :func:`sense` (slow, readable; the kernel is tested against it)."""
+    B, N, _ = pos.shape
+    feats = np.zeros((B, N, 5, 2))
+    ctx = np.zeros((B, N), dtype=np.int64)
+    R0, R1, R2, R3 = config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle
+    seg = scenario.segments
+    for b in range(B):
+        idx = np.flatnonzero(active[b])
+        if len(idx) == 0:
+            continue
+        p, v = pos[b, idx], vel[b, idx]
+        diff = p[None, :, :] - p[:, None, :]  # diff[i, j] = p_j - p_i
+        r = np.linalg.norm(diff, axis=-1)
+        np.fill_diagonal(r, np.inf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            unit = np.where(r[..., None] > 0, diff / r[..., None], 0.0)
+        order = np.where(np.arange(len(idx))[:, None] < np.arange(len(idx))[None, :], 1.0, -1.0)
+        coincident = (r == 0.0)[..., None] * np.stack([-order, np.zeros_like(order)], -1)
+        rep = (r < R0)[..., None] * ((R0 - r)[..., None] * -unit - R0 * coincident)
+        in_ali = (r >= R0) & (r < R1)
+        speed = np.linalg.norm(v, axis=-1)
+        heading = np.where(speed[:, None] > config.heading_min_speed,
+                           v / np.where(speed > 0, speed, 1.0)[:, None], 0.0)
+        n_ali = in_ali.sum(axis=1)
+        ali = (in_ali[..., None] * heading[None, :, :]).sum(axis=1) / np.maximum(n_ali, 1)[:, None]
+        in_att = (r >= R1) & (r < R2)
+        att = (in_att[..., None] * (R2 - np.where(in_att, r, 0))[..., None] * unit).sum(axis=1)
+        feats[b, idx, 0] = rep.sum(axis=1)
+        feats[b, idx, 1] = ali
+        feats[b, idx, 2] = att
+        # obstacles
+        near = nearest_on_segments(p, seg.a, seg.b)  # (M, S, 2)
+        away = p[:, None, :] - near
+        dseg = np.linalg.norm(away, axis=-1)  # (M, S)
+        edge = seg.b - seg.a
+        normal = np.stack([edge[:, 1], -edge[:, 0]], -1) / np.linalg.norm(edge, axis=-1, keepdims=True)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dirs = np.where(dseg[..., None] > 0, away / dseg[..., None], normal[None])
+        close = dseg < R3
+        n_near = close.sum(axis=1)
+        resultant = np.linalg.norm((close[..., None] * dirs).sum(axis=1), axis=-1)
+        obs = np.zeros((len(idx), 2))
+        near_any = np.zeros(len(idx), dtype=bool)
+        for k in range(seg.n_polygons):
+            cols = np.flatnonzero(seg.poly == k)
+            best = cols[np.argmin(dseg[:, cols], axis=1)]
+            rows = np.arange(len(idx))
+            d = dseg[rows, best]
+            hit = d < R3
+            near_any |= hit
+            obs += hit[:, None] * (R3 - d)[:, None] * dirs[rows, best]
+        feats[b, idx, 3] = obs
+        to_t = scenario.target - p
+        rt = np.linalg.norm(to_t, axis=-1)
+        feats[b, idx, 4] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
+        c = np.where(near_any, OBSTACLE_SIDE, FREE_FLIGHT)
+        confined = (n_near >= 2) & (resultant <= math.cos(math.radians(config.confined_angle) / 2) * n_near)
+        c = np.where(confined, CONFINED, c)
+        c = np.where(rt < config.r_near_target, NEAR_TARGET, c)
+        ctx[b, idx] = c
+    return Sensing(feats, ctx)

@@ -1,0 +1,90 @@
+"""The batched swarm state and the per-step series that metrics read."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class SwarmState:
+    """``B`` independent episodes of ``N`` robots, stepped in lock-step.
+
+    A robot is *active* (in the flock: senses, is sensed, moves) while it is alive and
+    has not arrived. Dead and arrived robots keep their last position and stop.
+    """
+
+    pos: np.ndarray  # (B, N, 2) float64, metres
+    vel: np.ndarray  # (B, N, 2) float64, m/s
+    alive: np.ndarray  # (B, N) bool
+    arrived: np.ndarray  # (B, N) bool
+    death_time: np.ndarray  # (B, N) float64, s; inf while alive
+    arrival_time: np.ndarray  # (B, N) float64, s; inf until arrival
+    steps: int = 0  # steps taken so far (shared by the batch)
+
+    @property
+    def batch_size(self) -> int:
+        return self.pos.shape[0]
+
+    @property
+    def n_agents(self) -> int:
+        return self.pos.shape[1]
+
+    @property
+    def active(self) -> np.ndarray:  # (B, N) bool
+        return self.alive & ~self.arrived
+
+    @property
+    def finished(self) -> np.ndarray:  # (B,) bool: every robot arrived or died
+        return ~self.active.any(axis=1)
+
+    def copy(self) -> "SwarmState":
+        return SwarmState(self.pos.copy(), self.vel.copy(), self.alive.copy(), self.arrived.copy(),
+                          self.death_time.copy(), self.arrival_time.copy(), self.steps)
+
+    @classmethod
+    def initial(cls, pos: np.ndarray, vel: np.ndarray) -> "SwarmState":
+        """A fresh state from ``(B, N, 2)`` start positions and velocities."""
+        B, N, _ = pos.shape
+        return cls(pos=np.ascontiguousarray(pos, dtype=np.float64),
+                   vel=np.ascontiguousarray(vel, dtype=np.float64),
+                   alive=np.ones((B, N), dtype=bool), arrived=np.zeros((B, N), dtype=bool),
+                   death_time=np.full((B, N), np.inf), arrival_time=np.full((B, N), np.inf))
+
+
+@dataclass
+class Series:
+    """Per-step order-parameter series, column ``k`` = state after ``k`` steps.
+
+    Written by the dynamics kernel; the metrics only read it (they never recompute
+    physics). Columns past a batch member's end are left at their fill values.
+    """
+
+    gamma: np.ndarray  # (B, T+1) float64: mean distance of active robots to their centroid, m (eq. 4)
+    heading: np.ndarray  # (B, T+1) float64: flock heading delta_t, rad (circular mean)
+    anisotropy: np.ndarray  # (B, T+1) float64: mean squared wrapped heading deviation, rad^2
+    n_active: np.ndarray  # (B, T+1) int64: robots in the flock
+    n_moving: np.ndarray  # (B, T+1) int64: active robots with a heading (speed > heading_min_speed)
+    n_alive: np.ndarray  # (B, T+1) int64
+    n_arrived: np.ndarray  # (B, T+1) int64
+    length: int = 0  # columns written so far
+
+    @classmethod
+    def empty(cls, batch_size: int, max_steps: int) -> "Series":
+        shape = (batch_size, max_steps + 1)
+        return cls(gamma=np.zeros(shape), heading=np.zeros(shape), anisotropy=np.zeros(shape),
+                   n_active=np.zeros(shape, dtype=np.int64), n_moving=np.zeros(shape, dtype=np.int64),
+                   n_alive=np.zeros(shape, dtype=np.int64), n_arrived=np.zeros(shape, dtype=np.int64))
+
+    def view(self) -> "Series":
+        """The written columns only."""
+        k = self.length
+        return Series(self.gamma[:, :k], self.heading[:, :k], self.anisotropy[:, :k],
+                      self.n_active[:, :k], self.n_moving[:, :k], self.n_alive[:, :k],
+                      self.n_arrived[:, :k], k)
+
+    def select(self, rows) -> "Series":
+        """The series of some batch members (``rows`` indexes axis 0)."""
+        return Series(self.gamma[rows], self.heading[rows], self.anisotropy[rows], self.n_active[rows],
+                      self.n_moving[rows], self.n_alive[rows], self.n_arrived[rows], self.length)

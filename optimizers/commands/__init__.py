@@ -1,0 +1,1 @@
+"""Subcommands of ``gflock`` (one module each, see ``optimizers.cli``)."""
