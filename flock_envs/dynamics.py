@@ -113,10 +113,10 @@ def _record_all(k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
 @nb.njit(parallel=True, cache=True)
 def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
                 dt, a_max, v_max, collision_distance, robot_radius,
-                seg_a, seg_b, seg_poly, target, target_radius, min_speed, k,
+                seg_a, seg_b, start, bbox, target, target_radius, min_speed, k,
                 gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
     B, N = alive.shape
-    S = seg_a.shape[0]
+    n_poly = bbox.shape[0]
     dv_max = a_max * dt
     cd2 = collision_distance * collision_distance
     rr2 = robot_radius * robot_radius
@@ -144,32 +144,30 @@ def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
             vel[b, i, 1] = vy
             pos[b, i, 0] += vx * dt
             pos[b, i, 1] += vy * dt
-        # obstacle contact: too close to an edge, or inside a polygon (even-odd per polygon)
+        # obstacle contact: too close to an edge, or inside a polygon (even-odd per polygon);
+        # polygons whose bounding box is out of reach are skipped whole.
         for i in range(N):
             if not was_active[i]:
                 continue
             px = pos[b, i, 0]
             py = pos[b, i, 1]
-            parity = False
-            hit = False
-            for s_ in range(S):
-                ax = seg_a[s_, 0]
-                ay = seg_a[s_, 1]
-                bx = seg_b[s_, 0]
-                by = seg_b[s_, 1]
-                qx, qy = seg_nearest(px, py, ax, ay, bx, by)
-                if (px - qx) ** 2 + (py - qy) ** 2 < rr2:
-                    hit = True
-                    break
-                if ray_crosses(px, py, ax, ay, bx, by):
-                    parity = not parity
-                if s_ == S - 1 or seg_poly[s_ + 1] != seg_poly[s_]:
-                    if parity:
-                        hit = True
-                        break
-                    parity = False
-            if hit:
-                dies[i] = True
+            for p in range(n_poly):
+                if (px < bbox[p, 0] - robot_radius or px > bbox[p, 2] + robot_radius
+                        or py < bbox[p, 1] - robot_radius or py > bbox[p, 3] + robot_radius):
+                    continue
+                parity = False
+                for s_ in range(start[p], start[p + 1]):
+                    ax = seg_a[s_, 0]
+                    ay = seg_a[s_, 1]
+                    bx = seg_b[s_, 0]
+                    by = seg_b[s_, 1]
+                    qx, qy = seg_nearest(px, py, ax, ay, bx, by)
+                    if (px - qx) ** 2 + (py - qy) ** 2 < rr2:
+                        dies[i] = True
+                    if ray_crosses(px, py, ax, ay, bx, by):
+                        parity = not parity
+                if parity:
+                    dies[i] = True
         # robot-robot collisions among the robots that moved this step
         if cd2 > 0.0:
             for i in range(N):
@@ -211,7 +209,7 @@ def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     bad = ~np.isfinite(arr)
     if bad.any():
         where = tuple(int(x) for x in np.argwhere(bad)[0])
-        raise ValueError(f"velocity change at index {where} is {arr[where]} (must be finite)")
+        raise ValueError(f"velocity change at index {where} is {float(arr[where])} (must be finite)")
     return np.ascontiguousarray(arr)
 
 
@@ -274,7 +272,7 @@ class Simulator:
         seg = sc.segments
         _act_kernel(s.pos, s.vel, dv, s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
                     c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
-                    seg.a, seg.b, seg.poly, sc.target, sc.target_radius, c.heading_min_speed, k,
+                    seg.a, seg.b, seg.start, seg.bbox, sc.target, sc.target_radius, c.heading_min_speed, k,
                     se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
                     se.n_alive, se.n_arrived)
         s.steps = k

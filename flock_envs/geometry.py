@@ -23,6 +23,9 @@ class Segments:
     b: np.ndarray  # (S, 2) float64 second end point
     poly: np.ndarray  # (S,) int64 index of the polygon the edge belongs to
     n_polygons: int
+    start: np.ndarray  # (P+1,) int64: edges of polygon p are start[p]:start[p+1]
+    bbox: np.ndarray  # (P, 4) float64: xmin, ymin, xmax, ymax of each polygon
+    normal: np.ndarray  # (S, 2) float64: unit outward normal (counter-clockwise polygons)
 
 
 def as_polygon(vertices) -> np.ndarray:
@@ -44,8 +47,15 @@ def segments_of(polygons: list[np.ndarray]) -> Segments:
         idx.append(np.full(len(poly), p, dtype=np.int64))
     if not polygons:
         empty = np.zeros((0, 2))
-        return Segments(empty, empty.copy(), np.zeros(0, dtype=np.int64), 0)
-    return Segments(np.concatenate(a), np.concatenate(b), np.concatenate(idx), len(polygons))
+        return Segments(empty, empty.copy(), np.zeros(0, dtype=np.int64), 0,
+                        np.zeros(1, dtype=np.int64), np.zeros((0, 4)), empty.copy())
+    a_, b_ = np.concatenate(a), np.concatenate(b)
+    edge = b_ - a_
+    length = np.linalg.norm(edge, axis=1, keepdims=True)
+    normal = np.where(length > 0, np.stack([edge[:, 1], -edge[:, 0]], axis=1) / np.where(length > 0, length, 1), 0.0)
+    start = np.cumsum([0] + [len(p) for p in polygons]).astype(np.int64)
+    bbox = np.array([[p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()] for p in polygons])
+    return Segments(a_, b_, np.concatenate(idx), len(polygons), start, bbox, normal)
 
 
 # --- batched numpy reference --------------------------------------------------------

@@ -65,10 +65,10 @@ class ProductFitness:
     """
 
     alpha: float = 1.0
-    aggregation_floor: float = 0.1
+    aggregation_floor: float = 1.0
     uniformity_floor: float = 0.1
-    anisotropy_floor: float = 0.05
-    kappa: float = 10.0
+    anisotropy_floor: float = 0.1
+    kappa: float = 20.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -91,6 +91,16 @@ class ProductFitness:
         return {"fitness": fitness, **parts}
 
 
+def _rowsum(x: np.ndarray) -> np.ndarray:
+    """Row sums in strict left-to-right order.
+
+    numpy's pairwise ``sum`` rounds differently when trailing zero columns are present,
+    and a batch runs as long as its longest episode: a sequential sum makes every
+    episode's metrics identical whatever batch it was simulated in.
+    """
+    return np.cumsum(x, axis=1)[:, -1] if x.shape[1] else np.zeros(x.shape[0])
+
+
 def order_parameters(series: Series, state: SwarmState, config: SimConfig) -> dict[str, np.ndarray]:
     """Every order parameter of every batch member, ``{name: (B,)}``.
 
@@ -101,10 +111,10 @@ def order_parameters(series: Series, state: SwarmState, config: SimConfig) -> di
     in_flock = s.n_active > 0  # (B, T+1); once False it stays False
     n_cols = in_flock.sum(axis=1)
     cols = np.maximum(n_cols, 1)
-    aggregation = (s.gamma * in_flock).sum(axis=1) / cols
-    uniformity = (((s.gamma - aggregation[:, None]) ** 2) * in_flock).sum(axis=1) / cols
+    aggregation = _rowsum(s.gamma * in_flock) / cols
+    uniformity = _rowsum(((s.gamma - aggregation[:, None]) ** 2) * in_flock) / cols
     moving = in_flock & (s.n_moving > 0)
-    anisotropy = (s.anisotropy * moving).sum(axis=1) / np.maximum(moving.sum(axis=1), 1)
+    anisotropy = _rowsum(s.anisotropy * moving) / np.maximum(moving.sum(axis=1), 1)
     arrival = np.minimum(state.arrival_time, config.time_limit)
     n_total = state.n_agents
     episode_steps = np.where(n_cols < s.length, n_cols, s.length - 1).astype(np.int64)

@@ -82,12 +82,12 @@ def validate_weights(weights: Any, *, name: str = "weights") -> np.ndarray:
     bad = ~np.isfinite(arr)
     if bad.any():
         p, k = np.argwhere(bad)[0]
-        raise ValueError(f"{name}[{p}] {WEIGHT_NAMES[k]} is {arr[p, k]} (must be finite)")
+        raise ValueError(f"{name}[{p}] {WEIGHT_NAMES[k]} is {float(arr[p, k])} (must be finite)")
     out = (arr < WEIGHT_LOW) | (arr > WEIGHT_HIGH)
     if out.any():
         p, k = np.argwhere(out)[0]
         raise ValueError(
-            f"{name}[{p}] {WEIGHT_NAMES[k]} = {arr[p, k]!r} is outside "
+            f"{name}[{p}] {WEIGHT_NAMES[k]} = {float(arr[p, k])!r} is outside "
             f"[{WEIGHTS[k].low}, {WEIGHTS[k].high}]"
         )
     return arr

@@ -74,11 +74,11 @@ class Sensing:
 
 
 @nb.njit(parallel=True, cache=True, fastmath=False)
-def _sense_kernel(pos, vel, active, seg_a, seg_b, seg_poly, target,
+def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, start, bbox, target,
                   r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
                   features, context):
     B, N = active.shape
-    S = seg_a.shape[0]
+    n_poly = bbox.shape[0]
     r0sq = r0 * r0
     r1sq = r1 * r1
     r2sq = r2 * r2
@@ -133,64 +133,51 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, seg_poly, target,
         if n_ali > 0:
             alx /= n_ali
             aly /= n_ali
-        # Obstacles: nearest boundary point per polygon (edges of a polygon are contiguous).
+        # Obstacles: nearest boundary point per polygon; polygons whose bounding box is
+        # farther than R3 are skipped whole (most of them, most of the time).
         obx = 0.0
         oby = 0.0
         near_any = False
         sumx = 0.0
         sumy = 0.0
         n_near = 0
-        best = np.inf
-        bqx = 0.0
-        bqy = 0.0
-        bnx = 0.0
-        bny = 0.0
-        for s_ in range(S):
-            ax = seg_a[s_, 0]
-            ay = seg_a[s_, 1]
-            bx = seg_b[s_, 0]
-            by = seg_b[s_, 1]
-            qx, qy = seg_nearest(px, py, ax, ay, bx, by)
-            ex = px - qx
-            ey = py - qy
-            dsq = ex * ex + ey * ey
-            # outward normal of a counter-clockwise edge, used when the robot is on it
-            lx = bx - ax
-            ly = by - ay
-            ln = math.sqrt(lx * lx + ly * ly)
-            if dsq < r3sq:
-                if dsq > 0.0:
-                    d = math.sqrt(dsq)
-                    sumx += ex / d
-                    sumy += ey / d
+        for p in range(n_poly):
+            if (px < bbox[p, 0] - r3 or px > bbox[p, 2] + r3
+                    or py < bbox[p, 1] - r3 or py > bbox[p, 3] + r3):
+                continue
+            best = np.inf
+            bqx = 0.0
+            bqy = 0.0
+            bs = start[p]
+            for s_ in range(start[p], start[p + 1]):
+                qx, qy = seg_nearest(px, py, seg_a[s_, 0], seg_a[s_, 1], seg_b[s_, 0], seg_b[s_, 1])
+                ex = px - qx
+                ey = py - qy
+                dsq = ex * ex + ey * ey
+                if dsq < r3sq:
                     n_near += 1
-                elif ln > 0.0:
-                    sumx += ly / ln
-                    sumy -= lx / ln
-                    n_near += 1
-            if dsq < best:
-                best = dsq
-                bqx = qx
-                bqy = qy
-                if ln > 0.0:
-                    bnx = ly / ln
-                    bny = -lx / ln
+                    if dsq > 0.0:
+                        d = math.sqrt(dsq)
+                        sumx += ex / d
+                        sumy += ey / d
+                    else:  # on the edge: its outward normal is the direction
+                        sumx += normal[s_, 0]
+                        sumy += normal[s_, 1]
+                if dsq < best:
+                    best = dsq
+                    bqx = qx
+                    bqy = qy
+                    bs = s_
+            if best < r3sq:
+                near_any = True
+                if best > 0.0:
+                    d = math.sqrt(best)
+                    g = (r3 - d) / d
+                    obx += g * (px - bqx)
+                    oby += g * (py - bqy)
                 else:
-                    bnx = 0.0
-                    bny = 0.0
-            last = s_ == S - 1 or seg_poly[s_ + 1] != seg_poly[s_]
-            if last:
-                if best < r3sq:
-                    near_any = True
-                    if best > 0.0:
-                        d = math.sqrt(best)
-                        g = (r3 - d) / d
-                        obx += g * (px - bqx)
-                        oby += g * (py - bqy)
-                    else:
-                        obx += r3 * bnx
-                        oby += r3 * bny
-                best = np.inf
+                    obx += r3 * normal[bs, 0]
+                    oby += r3 * normal[bs, 1]
         tx = target[0] - px
         ty = target[1] - py
         rt = math.sqrt(tx * tx + ty * ty)
@@ -227,7 +214,7 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenar
     if out is None:
         out = Sensing(np.empty((B, N, 5, 2)), np.empty((B, N), dtype=np.int64))
     seg = scenario.segments
-    _sense_kernel(pos, vel, active, seg.a, seg.b, seg.poly, scenario.target,
+    _sense_kernel(pos, vel, active, seg.a, seg.b, seg.normal, seg.start, seg.bbox, scenario.target,
                   config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle,
                   config.r_near_target, math.cos(math.radians(config.confined_angle) / 2.0),
                   config.heading_min_speed, out.features, out.context)
@@ -254,7 +241,8 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenar
             unit = np.where(r[..., None] > 0, diff / r[..., None], 0.0)
         order = np.where(np.arange(len(idx))[:, None] < np.arange(len(idx))[None, :], 1.0, -1.0)
         coincident = (r == 0.0)[..., None] * np.stack([-order, np.zeros_like(order)], -1)
-        rep = (r < R0)[..., None] * ((R0 - r)[..., None] * -unit - R0 * coincident)
+        in_rep = r < R0
+        rep = np.where(in_rep[..., None], (R0 - np.where(in_rep, r, 0.0))[..., None] * -unit - R0 * coincident, 0.0)
         in_ali = (r >= R0) & (r < R1)
         speed = np.linalg.norm(v, axis=-1)
         heading = np.where(speed[:, None] > config.heading_min_speed,

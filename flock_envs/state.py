@@ -78,11 +78,12 @@ class Series:
                    n_alive=np.zeros(shape, dtype=np.int64), n_arrived=np.zeros(shape, dtype=np.int64))
 
     def view(self) -> "Series":
-        """The written columns only."""
+        """The written columns only, as contiguous copies (so row reductions do not depend on B)."""
         k = self.length
-        return Series(self.gamma[:, :k], self.heading[:, :k], self.anisotropy[:, :k],
-                      self.n_active[:, :k], self.n_moving[:, :k], self.n_alive[:, :k],
-                      self.n_arrived[:, :k], k)
+        c = np.ascontiguousarray
+        return Series(c(self.gamma[:, :k]), c(self.heading[:, :k]), c(self.anisotropy[:, :k]),
+                      c(self.n_active[:, :k]), c(self.n_moving[:, :k]), c(self.n_alive[:, :k]),
+                      c(self.n_arrived[:, :k]), k)
 
     def select(self, rows) -> "Series":
         """The series of some batch members (``rows`` indexes axis 0)."""

@@ -14,6 +14,11 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     """``--scenario``, ``--n-agents`` and one ``--<field>`` per :class:`SimConfig` field."""
     parser.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS), help="scenario name")
     parser.add_argument("--n-agents", type=int, default=20, help="robots per episode")
+    add_config_arguments(parser)
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """One ``--<field>`` per :class:`SimConfig` field (for commands that choose their own sizes)."""
     group = parser.add_argument_group("simulation constants (default: SimConfig)")
     for f in dataclasses.fields(SimConfig):
         meta = f.metadata

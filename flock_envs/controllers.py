@@ -1,0 +1,50 @@
+"""Controllers that drive the PettingZoo env robot by robot.
+
+A controller is a callable ``controller(env) -> {agent: dv}`` over the live agents of a
+:class:`flock_envs.envs.parallel_env.GFlockParallelEnv`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .dynamics import decide
+from .params import validate_weights
+
+
+class RuleController:
+    """The rule-based G-flocking controller: ``dv = dt * gain * sum_k w_k f_k``.
+
+    It reads the env's exact float64 sensing (:attr:`GFlockParallelEnv.sensing`) and
+    applies the weights of each robot's context rule with
+    :func:`flock_envs.dynamics.decide` (``rule_weights`` + ``combine``), the very
+    functions the fast path uses, so flying it through the env reproduces
+    :func:`flock_envs.evaluate` bit for bit.
+
+    Args:
+        weights: one 20-vector in ``[0, 1]`` (e.g. ``flock_envs.BREAM``).
+
+    Example:
+        >>> env = flock_envs.parallel_env(n_agents=8)
+        >>> obs, infos = env.reset(seed=0)
+        >>> ctrl = RuleController(flock_envs.BREAM)
+        >>> while env.agents:
+        ...     obs, rew, term, trunc, infos = env.step(ctrl(env))
+    """
+
+    def __init__(self, weights: Any):
+        w = validate_weights(weights)
+        if w.shape[0] != 1:
+            raise ValueError(f"RuleController takes one 20-vector, got {w.shape[0]} rows")
+        self.weights = w
+        self.weights.setflags(write=False)
+
+    def velocity_changes(self, env) -> np.ndarray:
+        """``(N, 2)`` float64 velocity change of every robot (zero for inactive ones)."""
+        return decide(self.weights, env.sensing, env.config)[0]
+
+    def __call__(self, env) -> dict[str, np.ndarray]:
+        dv = self.velocity_changes(env)
+        return {a: dv[env.robot_index(a)] for a in env.agents}

@@ -1,0 +1,56 @@
+"""``gflock reproduce``: the paper's Table I and Figs. 3-4 (see :mod:`optimizers.reproduce`)."""
+
+from __future__ import annotations
+
+import argparse
+
+from flock_envs.scenarios import SCENARIOS
+
+from .. import reproduce as rp
+from .common import add_config_arguments, sim_config
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "reproduce", help="Table I and Figs. 3-4: BREAM vs BRIAN at 20, 60, 100 robots",
+        description="Evaluate BREAM and BRIAN on held-out seeds at each swarm size; write table.md, "
+                    "table.csv, changes.csv, results.json, fig3_traces.png and fig4_uniformity.png.")
+    p.add_argument("--out", default="reproduction", help="output folder (default: %(default)s)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"a first look: {rp.QUICK_SEEDS} seeds (and a tiny GA budget with --optimize)")
+    p.add_argument("--sizes", type=int, nargs="+", default=list(rp.PAPER_SIZES), metavar="N",
+                   help="swarm sizes (default: %(default)s)")
+    p.add_argument("--seeds", type=int, default=None, metavar="K",
+                   help=f"number of held-out seeds, {rp.HELD_OUT_START}.. (default {rp.FULL_SEEDS}, "
+                        f"--quick {rp.QUICK_SEEDS})")
+    p.add_argument("--first-seed", type=int, default=rp.HELD_OUT_START,
+                   help="first held-out seed (default: %(default)s; keep it clear of the GA's seeds)")
+    p.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS), help="scenario name")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--brian-dir", default=None, metavar="DIR",
+                        help="BRIAN rules from DIR/brian_n<N>.json or DIR/n<N>/best_rules.json "
+                             "instead of the shipped ones")
+    source.add_argument("--optimize", action="store_true",
+                        help="run the GA for every size first (into OUT/n<N>) and use its best rules")
+    p.add_argument("--generations", type=int, default=None, help="GA generations (default 40, --quick 3)")
+    p.add_argument("--population", type=int, default=None, help="GA population (default 32, --quick 8)")
+    p.add_argument("--ga-seed", type=int, default=0, help="GA random seed (default: %(default)s)")
+    p.add_argument("--no-figures", action="store_true", help="skip Figs. 3 and 4")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_config_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    n_seeds = args.seeds if args.seeds is not None else (rp.QUICK_SEEDS if args.quick else rp.FULL_SEEDS)
+    generations = args.generations if args.generations is not None else (3 if args.quick else 40)
+    population = args.population if args.population is not None else (8 if args.quick else 32)
+    rep = rp.reproduce(args.out, sizes=args.sizes, seeds=rp.held_out_seeds(n_seeds, args.first_seed),
+                       scenario=args.scenario, brian_dir=args.brian_dir, optimize=args.optimize,
+                       generations=generations, population=population, ga_seed=args.ga_seed,
+                       figures=not args.no_figures, progress=not args.no_progress, **sim_config(args))
+    print(rp.report_markdown(rep))
+    print("### Table I (CSV)\n")
+    print(rep.files["table.csv"].read_text())
+    print(f"wrote {', '.join(str(p) for p in rep.files.values())} in {rep.seconds:.1f} s")
+    return 0

@@ -1,0 +1,131 @@
+"""``gflock simulate``: fly a rule set (or a learned policy), print its metrics, write a GIF.
+
+With no arguments: BREAM, 20 robots, the ``tunnel`` scenario, seed 0, ``simulate.gif``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flock_envs import METRIC_NAMES, SimConfig, evaluate
+from flock_envs.params import weights_to_dict
+from flock_envs.rulesets import resolve_rules
+
+from ..reproduce import draw_traces, markdown_table, sample_sd
+from .common import add_sim_arguments, sim_config
+
+#: Per-seed columns are printed up to this many seeds (mean and sd always).
+_MAX_SEED_COLUMNS = 6
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate", help="fly rules or a policy, print the metrics, write a GIF",
+        description="Fly a rule set (or a learned policy) on the given seeds, print every metric "
+                    "(mean, sd and per seed) and draw the first seed's episode as a GIF / PNG.")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--rules", default="bream",
+                      help="'bream', 'brian' (shipped rules for --n-agents) or a rules JSON file "
+                           "(default: %(default)s)")
+    what.add_argument("--policy", default=None, metavar="ZIP",
+                      help="a learned per-robot policy (.zip from gflock train_rl) instead of rules")
+    add_sim_arguments(p)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="start-layout seeds (default: 0)")
+    p.add_argument("--gif", default="simulate.gif", help="animation of the first seed (default: %(default)s)")
+    p.add_argument("--no-gif", action="store_true", help="do not write the GIF")
+    p.add_argument("--png", default=None, help="also write the final frame with every robot's trace")
+    p.add_argument("--json", default=None, help="also write the metrics (mean and per seed) as JSON")
+    p.add_argument("--max-frames", type=int, default=150,
+                   help="GIF frames at most; steps are subsampled evenly (default: %(default)s)")
+    p.add_argument("--fps", type=float, default=20.0, help="GIF frame rate (default: %(default)s)")
+    p.add_argument("--width", type=int, default=720, help="GIF width in pixels (default: %(default)s)")
+    p.add_argument("--trail", type=int, default=20, help="GIF trail length in steps (default: %(default)s)")
+    p.set_defaults(func=run)
+
+
+def metric_names(metrics: dict[str, Any]) -> list[str]:
+    """The paper's metrics first (Table I order), then the rest (arrival rate, episode time, factors)."""
+    return [*METRIC_NAMES, *(k for k in metrics if k not in METRIC_NAMES)]
+
+
+def metrics_table(per_seed: dict[str, np.ndarray], seeds: tuple[int, ...]) -> str:
+    """Markdown table of every metric of one evaluated row: mean, sd and each seed."""
+    show = len(seeds) <= _MAX_SEED_COLUMNS
+    header = ["metric", "mean", "sd"] + ([f"seed {s}" for s in seeds] if show else [])
+    rows = []
+    for name in metric_names(per_seed):
+        v = np.asarray(per_seed[name], dtype=np.float64)
+        rows.append([name, f"{v.mean():.4g}", f"{sample_sd(v):.2g}"] + ([f"{x:.4g}" for x in v] if show else []))
+    return markdown_table(header, rows)
+
+
+def _write_gif(ev, path: str, args: argparse.Namespace) -> str:
+    from flock_envs.envs.render import Renderer, write_gif
+
+    steps = len(ev.trajectory)
+    every = max(1, math.ceil(steps / args.max_frames))
+    frames = Renderer(ev.scenario, width=args.width, trail=args.trail).frames_from_trajectory(
+        ev.trajectory, b=0, every=every)
+    write_gif(frames, path, fps=args.fps)
+    return f"{len(frames)} frames, every {every} steps, {Path(path).stat().st_size / 1e6:.2f} MB"
+
+
+def _write_png(ev, path: str, label: str, seed: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only: never open a window
+    import matplotlib.pyplot as plt
+
+    xmin, ymin, xmax, ymax = ev.scenario.bounds
+    fig, ax = plt.subplots(figsize=(10, 10 * (ymax - ymin) / (xmax - xmin) + 0.6))
+    draw_traces(ax, ev.scenario, ev.trajectory, b=0,
+                title=f"{label}, {ev.trajectory[0][0].shape[1]} robots, seed {seed}")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.max_frames < 1:
+        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+    cfg = sim_config(args)
+    seeds = tuple(args.seeds)
+    gif = None if args.no_gif else args.gif
+    record = bool(gif or args.png)
+    weights = None
+    if args.policy is not None:
+        from ..rl import evaluate_policy  # lazy: needs the sb3 extra
+
+        ev = evaluate_policy(args.policy, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
+                             record_trajectory=record, **cfg)
+        label = f"policy {Path(args.policy).name}"
+        per_seed = {k: np.asarray(v).reshape(-1) for k, v in ev.per_seed.items()}
+    else:
+        weights, label = resolve_rules(args.rules, args.n_agents)
+        ev = evaluate(weights, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
+                      record_trajectory=record, **cfg)
+        per_seed = {k: v[0] for k, v in ev.per_seed.items()}
+    print(f"## {label}: {args.n_agents} robots, scenario {args.scenario!r}, seeds {list(seeds)}\n")
+    print(metrics_table(per_seed, seeds))
+    if gif:
+        print(f"\nwrote {gif} ({_write_gif(ev, gif, args)}; seed {seeds[0]})")
+    if args.png:
+        _write_png(ev, args.png, label, seeds[0])
+        print(f"wrote {args.png}")
+    if args.json:
+        doc = {"label": label, "scenario": args.scenario, "n_agents": args.n_agents, "seeds": list(seeds),
+               "config": SimConfig.from_kwargs(**cfg).to_dict(),
+               "weights": None if weights is None else weights_to_dict(weights),
+               "metrics": {k: float(v.mean()) for k, v in per_seed.items()},
+               "per_seed": {k: v.tolist() for k, v in per_seed.items()}}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,525 @@
+"""Reproduce the paper's Table I and Figs. 3-4: BREAM vs BRIAN at 20, 60 and 100 robots.
+
+For every swarm size both models fly the same held-out start layouts (seeds that no
+optimisation ever sees) in one batched :func:`flock_envs.evaluate` call. The outputs,
+all under one folder:
+
+* ``table.md``   Table I's layout (each metric, BREAM and BRIAN, mean +- sd over seeds),
+  followed by the relative change of each metric with a paired bootstrap CI and a
+  paired sign-flip test, and the paper's reported reductions beside ours;
+* ``table.csv``  the same Table I numbers, one row per swarm size;
+* ``changes.csv`` one row per (metric, size): means, relative change, CI, p-value, verdict;
+* ``results.json`` every per-seed value, the rules used and where they came from;
+* ``fig3_traces.png`` traces of both swarms over the map (2 x sizes panels);
+* ``fig4_uniformity.png`` gamma_t through time for each experiment, both models.
+
+BRIAN comes from the shipped rules (:func:`flock_envs.brian`), from a folder of rules
+files (``brian_dir``), or from fresh GA runs (``optimize=True``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from flock_envs import BREAM, METRIC_NAMES, Evaluation, brian, evaluate, load_rules
+from flock_envs.params import SimConfig, weights_to_dict
+
+MODELS: tuple[str, str] = ("BREAM", "BRIAN")
+#: Swarm sizes of Table I.
+PAPER_SIZES: tuple[int, ...] = (20, 60, 100)
+#: The relative change of each metric the paper reports for BRIAN vs BREAM (Sec. V), in %.
+PAPER_CHANGE_PCT: dict[str, float] = {"aggregation": -56.0, "anisotropy": -88.61, "average_time": -32.55,
+                                      "uniformity": -89.69, "death_rate": -100.0, "fitness": -99.92}
+#: First held-out seed: start layouts 1000, 1001, ... are never used in optimisation.
+HELD_OUT_START = 1000
+#: Held-out seeds of a full reproduction and of ``--quick``.
+FULL_SEEDS, QUICK_SEEDS = 20, 3
+#: Significance level of the paired test behind each verdict.
+ALPHA = 0.05
+#: Sign vectors are enumerated exactly up to this many seeds, sampled above it.
+_EXACT_SIGN_FLIP = 16
+
+
+def held_out_seeds(count: int, start: int = HELD_OUT_START) -> tuple[int, ...]:
+    """``count`` consecutive held-out start-layout seeds from ``start``."""
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"number of held-out seeds must be an int >= 1, got {count!r}")
+    return tuple(range(int(start), int(start) + int(count)))
+
+
+# ----------------------------------------------------------------------------- statistics
+@dataclass(frozen=True)
+class Comparison:
+    """BRIAN vs BREAM on one metric, paired over the seeds (smaller is better).
+
+    ``change`` is ``mean(BRIAN) / mean(BREAM) - 1`` (-0.56: BRIAN 56 % lower);
+    ``ci_low``/``ci_high`` its paired-bootstrap 95 % interval; ``p_value`` the two-sided
+    sign-flip test of the mean paired difference; ``verdict`` one of ``better``,
+    ``worse`` (significant at :data:`ALPHA`), ``better (n.s.)``, ``worse (n.s.)``, ``equal``.
+    """
+
+    bream_mean: float
+    bream_sd: float
+    brian_mean: float
+    brian_sd: float
+    change: float
+    ci_low: float
+    ci_high: float
+    p_value: float
+    verdict: str
+
+    @property
+    def improves(self) -> bool:
+        """BRIAN's seed mean is strictly lower than BREAM's."""
+        return self.brian_mean < self.bream_mean
+
+
+def sample_sd(x: np.ndarray) -> float:
+    """Sample standard deviation (ddof = 1); 0 for a single seed."""
+    return float(np.std(x, ddof=1)) if x.size > 1 else 0.0
+
+
+def _relative_change(bream_mean: np.ndarray, brian_mean: np.ndarray) -> np.ndarray:
+    """``brian / bream - 1``; 0 where both are 0, +inf where only BREAM is 0."""
+    bream_mean, brian_mean = np.asarray(bream_mean, float), np.asarray(brian_mean, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        change = brian_mean / bream_mean - 1.0
+    return np.where((bream_mean == 0) & (brian_mean == 0), 0.0, change)
+
+
+def sign_flip_p_value(diff: np.ndarray, rng: np.random.Generator, n_samples: int = 20_000) -> float:
+    """Two-sided paired sign-flip (permutation) test of ``mean(diff) == 0``.
+
+    Under the null each paired difference is as likely positive as negative. Up to
+    :data:`_EXACT_SIGN_FLIP` pairs every sign vector is enumerated (exact p-value); above
+    that ``n_samples`` random ones are drawn and the observed one is counted in.
+    """
+    diff = np.asarray(diff, dtype=np.float64)
+    observed = abs(diff.mean())
+    if observed == 0.0:
+        return 1.0
+    S = diff.size
+    if S <= _EXACT_SIGN_FLIP:
+        bits = (np.arange(2 ** S)[:, None] >> np.arange(S)[None, :]) & 1
+        means = np.abs((1 - 2 * bits) @ diff) / S
+        # A relative tolerance so the observed vector itself always counts despite rounding.
+        return float(np.mean(means >= observed * (1 - 1e-12)))
+    signs = rng.choice(np.array([-1.0, 1.0]), size=(n_samples, S))
+    means = np.abs(signs @ diff) / S
+    return float((1 + np.sum(means >= observed * (1 - 1e-12))) / (1 + n_samples))
+
+
+def paired_comparison(bream_values: Sequence[float], brian_values: Sequence[float], *,
+                      rng: np.random.Generator, n_boot: int = 4000, alpha: float = ALPHA) -> Comparison:
+    """Compare per-seed values of BREAM and BRIAN flown on the same seeds.
+
+    Args:
+        bream_values: ``(S,)`` BREAM's value on each seed.
+        brian_values: ``(S,)`` BRIAN's value on the same seeds.
+        rng: the generator of the bootstrap and of a sampled sign-flip test.
+        n_boot: bootstrap resamples of the seeds (pairs kept together).
+        alpha: significance level of the verdict.
+    """
+    a = np.asarray(bream_values, dtype=np.float64)
+    b = np.asarray(brian_values, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1 or a.size < 1:
+        raise ValueError(f"paired values need equal 1-D shapes, got {a.shape} and {b.shape}")
+    change = float(_relative_change(a.mean(), b.mean()))
+    idx = rng.integers(0, a.size, size=(n_boot, a.size))
+    boot = _relative_change(a[idx].mean(axis=1), b[idx].mean(axis=1))
+    boot = boot[np.isfinite(boot)]
+    ci_low, ci_high = (np.percentile(boot, [100 * alpha / 2, 100 * (1 - alpha / 2)]) if boot.size
+                       else (change, change))
+    diff = b - a
+    p = sign_flip_p_value(diff, rng)
+    if not diff.any():
+        verdict = "equal"
+    else:
+        verdict = "better" if diff.mean() < 0 else "worse"
+        if p >= alpha:
+            verdict += " (n.s.)"
+    return Comparison(bream_mean=float(a.mean()), bream_sd=sample_sd(a), brian_mean=float(b.mean()),
+                      brian_sd=sample_sd(b), change=change, ci_low=float(ci_low), ci_high=float(ci_high),
+                      p_value=p, verdict=verdict)
+
+
+# ----------------------------------------------------------------------------- experiments
+@dataclass
+class SizeResult:
+    """Both models at one swarm size."""
+
+    n_agents: int
+    weights: np.ndarray  # (2, 20): row 0 BREAM, row 1 BRIAN
+    brian_source: str
+    evaluation: Evaluation  # rows as ``weights``, all seeds, with the per-step series
+    traces: Evaluation  # the first seed again, with trajectories (for Fig. 3)
+    comparison: dict[str, Comparison]  # every metric of evaluation.per_seed
+
+    def per_seed(self, model: str, metric: str) -> np.ndarray:
+        return self.evaluation.per_seed[metric][MODELS.index(model)]
+
+
+@dataclass
+class Reproduction:
+    """The whole comparison plus the files written."""
+
+    results: list[SizeResult]
+    seeds: tuple[int, ...]
+    scenario: str
+    config: SimConfig
+    files: dict[str, Path]
+    seconds: float
+
+
+def brian_source_path(brian_dir: str | Path, n_agents: int) -> Path:
+    """The BRIAN rules file for ``n_agents`` in ``brian_dir``.
+
+    Accepts the shipped layout (``brian_n20.json``) and the layout of ``gflock optimize
+    --out DIR/n20`` (``n20/best_rules.json``).
+    """
+    folder = Path(brian_dir)
+    candidates = [folder / f"brian_n{n_agents}.json", folder / f"n{n_agents}" / "best_rules.json"]
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"no BRIAN rules for n_agents={n_agents} in {folder}: expected "
+                            + " or ".join(str(p) for p in candidates))
+
+
+def load_brian(sizes: Sequence[int], brian_dir: str | Path | None) -> dict[int, tuple[np.ndarray, str]]:
+    """BRIAN's 20-vector and its source for every size: shipped, or from ``brian_dir``."""
+    out = {}
+    for n in sizes:
+        if brian_dir is None:
+            out[n] = (brian(n), f"shipped flock_envs/rules/brian_n{n}.json")
+        else:
+            path = brian_source_path(brian_dir, n)
+            out[n] = (load_rules(path)[0], str(path))
+    return out
+
+
+def optimize_brian(sizes: Sequence[int], out_dir: str | Path, *, generations: int, population: int,
+                   seed: int, scenario: str, progress: bool = True,
+                   **config: Any) -> dict[int, tuple[np.ndarray, str]]:
+    """Run the G-flocking GA for each size (into ``out_dir/n<N>``) and return its best rules."""
+    from .ga import GAConfig, run_ga  # the GA is only needed in this mode
+
+    out = {}
+    for n in sizes:
+        run_dir = Path(out_dir) / f"n{n}"
+        result = run_ga(GAConfig(n_agents=n, generations=generations, population=population, seed=seed,
+                                 scenario=scenario, sim=dict(config)), run_dir, progress=progress)
+        out[n] = (np.asarray(result.best_weights, dtype=np.float64), f"GA run {result.out_dir}")
+    return out
+
+
+def compare_size(n_agents: int, brian_weights: np.ndarray, brian_source: str, seeds: Sequence[int], *,
+                 scenario: str, rng: np.random.Generator, **config: Any) -> SizeResult:
+    """Fly BREAM and BRIAN on the same seeds (one batch) and compare every metric."""
+    weights = np.stack([np.asarray(BREAM, dtype=np.float64), np.asarray(brian_weights, dtype=np.float64)])
+    ev = evaluate(weights, scenario=scenario, n_agents=n_agents, seeds=seeds, return_series=True, **config)
+    # Recording every step of every seed would cost T x 2S x N positions; the traces of
+    # Fig. 3 need one seed only, so that seed is flown again (same layout, same result).
+    traces = evaluate(weights, scenario=scenario, n_agents=n_agents, seeds=seeds[:1],
+                      record_trajectory=True, **config)
+    comparison = {name: paired_comparison(v[0], v[1], rng=rng) for name, v in ev.per_seed.items()}
+    return SizeResult(n_agents=n_agents, weights=weights, brian_source=brian_source, evaluation=ev,
+                      traces=traces, comparison=comparison)
+
+
+# ----------------------------------------------------------------------------- tables
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    """A GitHub Markdown table."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def _title(metric: str) -> str:
+    return metric.replace("_", " ").capitalize()
+
+
+def _pct(x: float) -> str:
+    """A relative change as a signed percentage; above +900 % as a factor (x10.0) to stay readable."""
+    if not math.isfinite(x):
+        return "+inf %"
+    return f"{100 * x:+.1f} %" if x < 9.0 else f"x{1 + x:.3g}"
+
+
+_MARK = {"better": "✓", "better (n.s.)": "(✓)", "worse": "✗", "worse (n.s.)": "(✗)", "equal": "="}
+
+
+def table_one(results: Sequence[SizeResult]) -> str:
+    """Table I's layout: one row per size, each metric as BREAM and BRIAN mean +- sd."""
+    header = ["Evaluation"] + [f"{_title(m)} {model}" for m in METRIC_NAMES for model in MODELS]
+    rows = []
+    for r in results:
+        cells = [f"Num-{r.n_agents}"]
+        for m in METRIC_NAMES:
+            c = r.comparison[m]
+            cells += [f"{c.bream_mean:.4g} ± {c.bream_sd:.2g}", f"{c.brian_mean:.4g} ± {c.brian_sd:.2g}"]
+        rows.append(cells)
+    return markdown_table(header, rows)
+
+
+def change_table(results: Sequence[SizeResult]) -> str:
+    """Relative change BRIAN vs BREAM per metric and size, with CI, test verdict and the paper's."""
+    header = ["Metric"] + [f"Num-{r.n_agents}" for r in results] + ["mean over sizes", "paper"]
+    rows = []
+    for m in METRIC_NAMES:
+        cells = [_title(m)]
+        for r in results:
+            c = r.comparison[m]
+            cells.append(f"{_pct(c.change)} [{_pct(c.ci_low)}, {_pct(c.ci_high)}] {_MARK[c.verdict]}")
+        cells += [_pct(float(np.mean([r.comparison[m].change for r in results]))),
+                  f"{PAPER_CHANGE_PCT[m]:+.1f} %"]
+        rows.append(cells)
+    return markdown_table(header, rows)
+
+
+def summary_lines(results: Sequence[SizeResult]) -> list[str]:
+    """Plain statements of where BRIAN does and does not improve on BREAM."""
+    lines = []
+    for m in METRIC_NAMES:
+        worse = [f"Num-{r.n_agents} ({r.comparison[m].verdict})" for r in results
+                 if not r.comparison[m].improves and r.comparison[m].verdict != "equal"]
+        equal = [f"Num-{r.n_agents}" for r in results if r.comparison[m].verdict == "equal"]
+        if worse:
+            lines.append(f"- {_title(m)}: BRIAN does NOT improve on BREAM at " + ", ".join(worse) + ".")
+        if equal:
+            lines.append(f"- {_title(m)}: BRIAN and BREAM are identical on every seed at " + ", ".join(equal) + ".")
+    if not lines:
+        lines.append("- BRIAN's seed mean is lower than BREAM's for every metric at every size.")
+    return lines
+
+
+def report_markdown(rep: Reproduction) -> str:
+    """The whole ``table.md``."""
+    seeds = rep.seeds
+    seed_text = f"{seeds[0]}..{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
+    parts = [
+        f"## Table I: BREAM vs BRIAN on the `{rep.scenario}` scenario",
+        "",
+        f"Mean ± sd (ddof = 1) over {len(seeds)} held-out seeds ({seed_text}); smaller is better.",
+        "",
+        table_one(rep.results),
+        "",
+        "### Relative change of BRIAN vs BREAM",
+        "",
+        "mean(BRIAN) / mean(BREAM) − 1 with its paired-bootstrap 95 % CI. ✓ / ✗: BRIAN better / worse, "
+        f"two-sided paired sign-flip test p < {ALPHA}; (✓) / (✗): not significant; =: identical.",
+        "",
+        change_table(rep.results),
+        "",
+        *summary_lines(rep.results),
+        "",
+        "BRIAN rules: " + "; ".join(f"n={r.n_agents}: {r.brian_source}" for r in rep.results),
+        "",
+    ]
+    return "\n".join(parts)
+
+
+def write_table_csv(results: Sequence[SizeResult], path: Path) -> None:
+    """Table I as CSV: one row per size, ``<metric>_<model>_mean`` / ``_sd`` columns."""
+    header = ["n_agents", "n_seeds"] + [f"{m}_{model}_{stat}" for m in METRIC_NAMES for model in MODELS
+                                        for stat in ("mean", "sd")]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for r in results:
+            row: list[Any] = [r.n_agents, len(r.evaluation.seeds)]
+            for m in METRIC_NAMES:
+                c = r.comparison[m]
+                row += [repr(c.bream_mean), repr(c.bream_sd), repr(c.brian_mean), repr(c.brian_sd)]
+            w.writerow(row)
+
+
+def write_changes_csv(results: Sequence[SizeResult], path: Path) -> None:
+    """One row per (metric, size) with every field of its :class:`Comparison`."""
+    fields = list(Comparison.__dataclass_fields__)
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["metric", "n_agents", *fields, "paper_change_pct"])
+        for m in METRIC_NAMES:
+            for r in results:
+                c = asdict(r.comparison[m])
+                w.writerow([m, r.n_agents, *(c[f] for f in fields), PAPER_CHANGE_PCT[m]])
+
+
+def results_document(rep: Reproduction) -> dict[str, Any]:
+    """Everything behind the table, JSON-ready."""
+    return {
+        "scenario": rep.scenario,
+        "seeds": list(rep.seeds),
+        "config": rep.config.to_dict(),
+        "seconds": rep.seconds,
+        "sizes": {
+            str(r.n_agents): {
+                "rules": {model: weights_to_dict(r.weights[i]) for i, model in enumerate(MODELS)},
+                "brian_source": r.brian_source,
+                "per_seed": {model: {k: v[i].tolist() for k, v in r.evaluation.per_seed.items()}
+                             for i, model in enumerate(MODELS)},
+                "comparison": {k: asdict(c) for k, c in r.comparison.items()},
+            } for r in rep.results},
+    }
+
+
+# ----------------------------------------------------------------------------- figures
+def draw_traces(ax, scenario, trajectory, b: int, title: str) -> None:
+    """Draw the map and the full trace of episode ``b`` of a recorded trajectory on ``ax``.
+
+    Obstacles grey, start region dashed, target green; each robot's path as a thin line;
+    final positions: arrived green dots, dead robots red crosses, still flying blue dots.
+    """
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Circle, Polygon, Rectangle
+
+    for poly in scenario.obstacles:
+        ax.add_patch(Polygon(poly, closed=True, facecolor="0.6", edgecolor="0.35", linewidth=0.5))
+    lo, hi = scenario.start_low, scenario.start_high
+    ax.add_patch(Rectangle(lo, *(hi - lo), fill=False, linestyle="--", edgecolor="tab:blue", linewidth=0.7))
+    ax.add_patch(Circle(scenario.target, scenario.target_radius, facecolor="#c8f0c8", edgecolor="tab:green"))
+    paths = np.stack([step[0][b] for step in trajectory], axis=1)  # (N, T, 2)
+    _, alive, arrived = trajectory[-1]
+    alive, arrived = alive[b], arrived[b]
+    ax.add_collection(LineCollection(paths, colors="tab:blue", linewidths=0.5, alpha=0.35))
+    end = paths[:, -1]
+    flying = alive & ~arrived
+    ax.scatter(*end[arrived].T, s=6, c="tab:green", label=f"arrived {int(arrived.sum())}", zorder=3)
+    ax.scatter(*end[~alive].T, s=14, c="tab:red", marker="x", linewidths=0.8,
+               label=f"dead {int((~alive).sum())}", zorder=3)
+    if flying.any():
+        ax.scatter(*end[flying].T, s=6, c="tab:blue", label=f"flying {int(flying.sum())}", zorder=3)
+    xmin, ymin, xmax, ymax = scenario.bounds
+    ax.set_xlim(xmin, xmax)
+    ax.set_ylim(ymin, ymax)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="lower right", fontsize=6, markerscale=1.5, framealpha=0.8)
+    ax.tick_params(labelsize=6)
+
+
+def plot_traces(results: Sequence[SizeResult], path: Path) -> None:
+    """Fig. 3: rows BREAM / BRIAN, one column per size, traces of the first held-out seed."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(results), figsize=(4.6 * len(results), 4.4), squeeze=False)
+    for j, r in enumerate(results):
+        seed = r.traces.seeds[0]
+        for i, model in enumerate(MODELS):
+            fit = r.traces.per_seed["fitness"][i, 0]
+            draw_traces(axes[i, j], r.traces.scenario, r.traces.trajectory, b=i,
+                        title=f"({chr(ord('a') + 2 * j + i)}) {model}, {r.n_agents} robots, "
+                              f"seed {seed}: F = {fit:.3g}")
+    fig.suptitle("Fig. 3: traces of BREAM and BRIAN swarms", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def plot_uniformity(results: Sequence[SizeResult], path: Path) -> None:
+    """Fig. 4: gamma_t (mean distance to the flock centroid) through time, both models.
+
+    Thin lines: each seed while its flock has robots in it; bold: the mean over the
+    seeds still flying at that time.
+    """
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(results), figsize=(4.6 * len(results), 3.2), squeeze=False, sharey=True)
+    colours = {"BREAM": "tab:red", "BRIAN": "tab:blue"}
+    for j, r in enumerate(results):
+        ax = axes[0, j]
+        series, S = r.evaluation.series, len(r.evaluation.seeds)
+        t = np.arange(series.length) * r.evaluation.config.dt
+        gamma = np.where(series.n_active > 0, series.gamma, np.nan)  # (2S, T+1), row p * S + s
+        for i, model in enumerate(MODELS):
+            g = gamma[i * S:(i + 1) * S]
+            ax.plot(t, g.T, color=colours[model], linewidth=0.4, alpha=0.25)
+            flying = np.isfinite(g).any(axis=0)
+            mean = np.full(t.shape, np.nan)
+            mean[flying] = np.nanmean(g[:, flying], axis=0)
+            u = r.evaluation.metrics["uniformity"][i]
+            ax.plot(t, mean, color=colours[model], linewidth=1.6, label=f"{model} (U = {u:.3g} m²)")
+        ax.set_title(f"{r.n_agents} robots", fontsize=9)
+        ax.set_xlabel("time (s)", fontsize=8)
+        ax.legend(fontsize=7)
+        ax.tick_params(labelsize=7)
+    axes[0, 0].set_ylabel("γ_t: mean distance to centroid (m)", fontsize=8)
+    fig.suptitle("Fig. 4: flock spread γ_t through time (uniformity U = its variance)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- driver
+def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds: Sequence[int] | None = None,
+              scenario: str = "tunnel", brian_dir: str | Path | None = None, optimize: bool = False,
+              generations: int = 40, population: int = 32, ga_seed: int = 0, figures: bool = True,
+              progress: bool = True, **config: Any) -> Reproduction:
+    """Evaluate BREAM and BRIAN at each size on held-out seeds and write Table I and the figures.
+
+    Args:
+        out_dir: folder for ``table.md``, ``table.csv``, ``changes.csv``, ``results.json``
+            and the figures (created if missing).
+        sizes: swarm sizes (Table I: 20, 60, 100).
+        seeds: held-out start-layout seeds (default: :data:`FULL_SEEDS` from :data:`HELD_OUT_START`).
+        scenario: scenario name.
+        brian_dir: take BRIAN from ``brian_n<N>.json`` or ``n<N>/best_rules.json`` in this
+            folder instead of the shipped rules.
+        optimize: run the GA for every size first (into ``out_dir/n<N>``) and use its best rules.
+        generations, population, ga_seed: the GA budget when ``optimize``.
+        figures: write Figs. 3 and 4.
+        progress: show tqdm progress bars.
+        **config: :class:`~flock_envs.params.SimConfig` keywords (``time_limit``, ``dt``, ...).
+
+    Returns:
+        The :class:`Reproduction` (results per size and the paths written).
+    """
+    from tqdm.auto import tqdm
+
+    start = time.perf_counter()
+    cfg = SimConfig.from_kwargs(**config)  # reject unknown keys before any work
+    sizes = tuple(sizes)
+    if not sizes:
+        raise ValueError("sizes must name at least one swarm size")
+    seeds = held_out_seeds(FULL_SEEDS) if seeds is None else tuple(seeds)
+    if optimize and brian_dir is not None:
+        raise ValueError("give either optimize=True or brian_dir, not both")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if optimize:
+        rules = optimize_brian(sizes, out, generations=generations, population=population, seed=ga_seed,
+                               scenario=scenario, progress=progress, **config)
+    else:
+        rules = load_brian(sizes, brian_dir)
+    rng = np.random.default_rng(0)  # the bootstrap / permutation draws, fixed for a reproducible table
+    results = []
+    bar = tqdm(sizes, desc="BREAM vs BRIAN", unit="size", disable=not progress)
+    for n in bar:
+        bar.set_postfix_str(f"n={n}")
+        results.append(compare_size(n, *rules[n], seeds, scenario=scenario, rng=rng, **config))
+        c = results[-1].comparison["fitness"]
+        bar.set_postfix_str(f"n={n} F BREAM {c.bream_mean:.3g} BRIAN {c.brian_mean:.3g}")
+    bar.close()
+    files = {"table.md": out / "table.md", "table.csv": out / "table.csv", "changes.csv": out / "changes.csv",
+             "results.json": out / "results.json"}
+    if figures:
+        files["fig3_traces.png"] = out / "fig3_traces.png"
+        files["fig4_uniformity.png"] = out / "fig4_uniformity.png"
+        plot_traces(results, files["fig3_traces.png"])
+        plot_uniformity(results, files["fig4_uniformity.png"])
+    rep = Reproduction(results=results, seeds=seeds, scenario=scenario, config=cfg, files=files,
+                       seconds=time.perf_counter() - start)
+    files["table.md"].write_text(report_markdown(rep))
+    write_table_csv(results, files["table.csv"])
+    write_changes_csv(results, files["changes.csv"])
+    files["results.json"].write_text(json.dumps(results_document(rep), indent=1) + "\n")
+    return rep

@@ -1,0 +1,296 @@
+"""The output of a tuning run, shared by every tuner (the GA, the SB3 tuners).
+
+A run directory holds::
+
+    best_rules.json   the best 20 weights, named by rule and term (flock_envs rules format),
+                      with provenance in "meta": command, seed, package version, config,
+                      best fitness, held-out fitness
+    history.jsonl     one JSON object per generation / iteration, appended and fsync'ed
+    report.md         best rules vs BREAM on the held-out seeds (mean +- sd per metric)
+
+plus each tuner's checkpoint files. Seeds: tuners draw their training seeds from
+:func:`training_seeds` (all >= :data:`TRAIN_SEED_LOW`), so the :data:`HELD_OUT_SEEDS`
+used by the report are never seen during optimisation.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+from tqdm.auto import tqdm
+
+import flock_envs
+from flock_envs import BREAM, METRIC_NAMES, evaluate
+from flock_envs.params import WEIGHT_NAMES, validate_weights
+from flock_envs.rulesets import load_rules, save_rules
+
+#: Start-layout seeds of the final comparison; never used while optimising.
+HELD_OUT_SEEDS: tuple[int, ...] = tuple(range(1000, 1010))
+#: Training seeds are drawn from [TRAIN_SEED_LOW, TRAIN_SEED_HIGH), disjoint from HELD_OUT_SEEDS.
+TRAIN_SEED_LOW = 10_000
+TRAIN_SEED_HIGH = 2**31 - 1
+
+BEST_RULES_FILE = "best_rules.json"
+HISTORY_FILE = "history.jsonl"
+REPORT_FILE = "report.md"
+
+
+def training_seeds(run_seed: int, generation: int, count: int) -> tuple[int, ...]:
+    """The ``count`` distinct start-layout seeds of one generation of run ``run_seed``.
+
+    Generation ``g`` uses child ``g`` of the run's ``SeedSequence(run_seed)`` (the
+    sequence ``SeedSequence(run_seed).spawn(g + 1)[g]`` would give): fresh seeds every
+    generation, yet a pure function of ``(run_seed, generation)``, so a resumed run
+    meets exactly the seeds the uninterrupted one met.
+    """
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    rng = np.random.default_rng(np.random.SeedSequence(run_seed, spawn_key=(generation,)))
+    draws = rng.choice(TRAIN_SEED_HIGH - TRAIN_SEED_LOW, size=count, replace=False)
+    return tuple(int(s) + TRAIN_SEED_LOW for s in draws)
+
+
+def command_line(argv: Sequence[str] | None = None) -> str:
+    """The command that is running, shell-quoted (``gflock ...`` under the CLI)."""
+    argv = list(sys.argv if argv is None else argv)
+    prog = Path(argv[0]).name if argv else "python"
+    return shlex.join([prog, *argv[1:]])
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file, fsync and rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_json(path: str | os.PathLike, *, what: str) -> dict[str, Any]:
+    """Read a JSON object; a missing, unreadable or malformed file -> ValueError naming it."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no {what} file") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: {what} is corrupt (not valid JSON: {exc})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: {what} must hold a JSON object, got {type(doc).__name__}")
+    return doc
+
+
+def to_jsonable(value: Any) -> Any:
+    """numpy scalars/arrays and tuples -> plain JSON types (recursively)."""
+    if isinstance(value, Mapping):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class History:
+    """An append-only JSONL log, one record per generation.
+
+    Each :meth:`append` writes one line and fsyncs it, so a killed run loses at most
+    the line being written; :meth:`read` drops such a torn last line.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    def append(self, record: Mapping[str, Any]) -> None:
+        line = json.dumps(to_jsonable(record), allow_nan=False) + "\n"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a") as fh:
+            fh.write(line)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    def read(self) -> list[dict[str, Any]]:
+        """All complete records; a malformed line other than a torn last one -> ValueError."""
+        if not self.path.exists():
+            return []
+        text = self.path.read_text()
+        lines = text.split("\n")
+        records = []
+        for number, line in enumerate(lines, start=1):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                torn = number == len(lines) and not text.endswith("\n")
+                if torn:  # the write a kill interrupted
+                    break
+                raise ValueError(f"{self.path}: line {number} is not valid JSON ({exc.msg})") from None
+        return records
+
+    def truncate(self, last_generation: int) -> list[dict[str, Any]]:
+        """Keep the records with ``generation <= last_generation`` (atomic rewrite).
+
+        A run killed between appending a generation's line and checkpointing it
+        wrote a line its checkpoint does not cover; the resumed run writes it again.
+        """
+        keep = [r for r in self.read() if r.get("generation", -1) <= last_generation]
+        atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in keep))
+        return keep
+
+
+def progress_bar(total: int, *, initial: int = 0, desc: str, enabled: bool = True) -> tqdm:
+    """The progress display every tuner uses; update it with :func:`progress_postfix`."""
+    return tqdm(total=total, initial=initial, desc=desc, unit="gen", disable=not enabled,
+                dynamic_ncols=True)
+
+
+def progress_postfix(bar: tqdm, generation: int, best: float, mean: float) -> None:
+    bar.set_postfix_str(f"gen={generation} best={best:.4g} mean={mean:.4g}", refresh=True)
+
+
+# --------------------------------------------------------------------------- comparison
+
+def held_out_comparison(weights: Mapping[str, Any], *, n_agents: int, scenario: str,
+                        config: Mapping[str, Any] | None = None,
+                        seeds: Iterable[int] = HELD_OUT_SEEDS) -> dict[str, dict[str, np.ndarray]]:
+    """Fly each labelled 20-vector on the held-out seeds, all in one batch.
+
+    Returns:
+        ``{label: {metric: (S,) per-seed values}}``.
+    """
+    labels = list(weights)
+    stack = np.vstack([validate_weights(weights[k], name=k) for k in labels])
+    ev = evaluate(stack, scenario=scenario, n_agents=n_agents, seeds=list(seeds), **dict(config or {}))
+    return {label: {k: v[i] for k, v in ev.per_seed.items()} for i, label in enumerate(labels)}
+
+
+def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseline: str,
+                     metrics: Sequence[str] = METRIC_NAMES) -> str:
+    """Markdown: one row per metric, ``mean ± sd`` per label, change vs ``baseline``."""
+    labels = list(per_seed)
+    others = [lb for lb in labels if lb != baseline]
+    head = "| metric | " + " | ".join(labels) + " | " + " | ".join(f"{lb} vs {baseline}" for lb in others) + " |"
+    lines = [head, "|---" * (1 + len(labels) + len(others)) + "|"]
+    for m in metrics:
+        cells = [f"{np.mean(per_seed[lb][m]):.4g} ± {np.std(per_seed[lb][m]):.2g}" for lb in labels]
+        base = float(np.mean(per_seed[baseline][m]))
+        changes = []
+        for lb in others:
+            value = float(np.mean(per_seed[lb][m]))
+            changes.append(f"{100.0 * (value - base) / abs(base):+.1f} %" if base != 0 else
+                           ("0 %" if value == 0 else "n/a (baseline 0)"))
+        lines.append(f"| {m} | " + " | ".join(cells) + " | " + " | ".join(changes) + " |")
+    return "\n".join(lines)
+
+
+def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int, scenario: str,
+                 config: Mapping[str, Any] | None, method: str, run_config: Mapping[str, Any] | None = None,
+                 best_fitness: float | None = None, command: str | None = None,
+                 seeds: Sequence[int] = HELD_OUT_SEEDS) -> dict[str, Any]:
+    """Compare the best rules with BREAM on held-out seeds; write ``report.md``.
+
+    Args:
+        out_dir: the run directory.
+        best_weights: the tuned 20-vector.
+        n_agents, scenario, config: the episode setting of the run (``config`` are
+            SimConfig keyword arguments).
+        method: tuner name shown in the report ("ga", "ars", ...).
+        run_config: the tuner's configuration, listed in the report.
+        best_fitness: the best training fitness (seed mean on training seeds).
+        command: the command line that produced the run.
+        seeds: held-out seeds (default :data:`HELD_OUT_SEEDS`).
+
+    Returns:
+        ``{"seeds", "fitness", "bream_fitness", "metrics", "bream_metrics"}`` (seed means).
+    """
+    label = f"best ({method})"
+    per_seed = held_out_comparison({"BREAM": BREAM, label: best_weights}, n_agents=n_agents,
+                                   scenario=scenario, config=config, seeds=seeds)
+    summary = {
+        "seeds": list(seeds),
+        "fitness": float(np.mean(per_seed[label]["fitness"])),
+        "bream_fitness": float(np.mean(per_seed["BREAM"]["fitness"])),
+        "metrics": {k: float(np.mean(v)) for k, v in per_seed[label].items()},
+        "bream_metrics": {k: float(np.mean(v)) for k, v in per_seed["BREAM"].items()},
+    }
+    vec = validate_weights(best_weights)[0]
+    verdict = "beats" if summary["fitness"] < summary["bream_fitness"] else "does NOT beat"
+    lines = [
+        f"# Tuning report ({method}, {scenario}, {n_agents} robots)",
+        "",
+        f"The best rules {verdict} BREAM on the {len(seeds)} held-out seeds "
+        f"{seeds[0]}..{seeds[-1]} (never used in optimisation): fitness "
+        f"{summary['fitness']:.4g} vs {summary['bream_fitness']:.4g} (smaller is better).",
+        "",
+    ]
+    if best_fitness is not None:
+        lines += [f"Best training fitness (mean over the last generation's seeds): {best_fitness:.4g}", ""]
+    lines += ["## Held-out metrics (mean ± sd over seeds)", "",
+              comparison_table(per_seed, baseline="BREAM",
+                               metrics=(*METRIC_NAMES, "arrival_rate")), "",
+              "## Best weights", "", "| weight | value |", "|---|---|"]
+    lines += [f"| {name} | {vec[i]:.6f} |" for i, name in enumerate(WEIGHT_NAMES)]
+    lines += ["", "## Setting", "", f"- scenario: {scenario}", f"- robots: {n_agents}",
+              f"- simulation config overrides: {json.dumps(dict(config or {}))}"]
+    if run_config is not None:
+        lines.append(f"- {method} config: `{json.dumps(to_jsonable(run_config))}`")
+    if command is not None:
+        lines.append(f"- command: `{command}`")
+    lines.append(f"- flock_envs {flock_envs.__version__}")
+    atomic_write_text(Path(out_dir) / REPORT_FILE, "\n".join(lines) + "\n")
+    return summary
+
+
+def write_best_rules(out_dir: str | os.PathLike, weights: Any, meta: Mapping[str, Any], *,
+                     name: str) -> Path:
+    """Write ``best_rules.json`` (atomic); ``meta`` gets the package version added."""
+    full = {"flock_envs_version": flock_envs.__version__, **to_jsonable(dict(meta))}
+    return save_rules(Path(out_dir) / BEST_RULES_FILE, weights, name=name, meta=full)
+
+
+@dataclass
+class RunResults:
+    """What :func:`load_results` reads back from a run directory."""
+
+    out_dir: Path
+    best_weights: np.ndarray  # (20,)
+    meta: dict[str, Any]
+    history: list[dict[str, Any]]
+    report: str | None
+
+    @property
+    def best_fitness(self) -> float | None:
+        return self.meta.get("best_fitness")
+
+
+def load_results(out_dir: str | os.PathLike) -> RunResults:
+    """Read a finished run: best rules (validated), history and report."""
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise FileNotFoundError(f"{out}: no such run directory")
+    vec, meta = load_rules(out / BEST_RULES_FILE)
+    report = out / REPORT_FILE
+    return RunResults(out_dir=out, best_weights=vec, meta=meta, history=History(out / HISTORY_FILE).read(),
+                      report=report.read_text() if report.exists() else None)

@@ -1,0 +1,67 @@
+"""Throughput of the batched simulator (agent-steps per second) and of ``evaluate``.
+
+Usage: python scripts/bench_sim.py [--quick]
+
+Each (N, B) cell steps B episodes of N robots flying BREAM from their start layout for a
+fixed number of steps (all robots active, so every step pays the full N^2 neighbour
+scan) after one warm-up step (which also triggers numba compilation). The last line
+reads ``agent_steps_per_s N=100 B=32: <number>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from flock_envs import BREAM, evaluate
+from flock_envs.dynamics import Simulator
+from flock_envs.evaluate import spawn_batch
+from flock_envs.params import SimConfig
+from flock_envs.scenarios import make_scenario
+
+
+def agent_steps_per_second(n_agents: int, batch: int, steps: int) -> float:
+    cfg = SimConfig()
+    sc = make_scenario("tunnel", n_agents, cfg)
+    sim = Simulator(sc, cfg, spawn_batch(sc, n_agents, cfg, list(range(batch))))
+    w = np.tile(BREAM, (batch, 1))
+    sim.step(weights=w)  # warm-up (compilation, caches)
+    start = time.perf_counter()
+    for _ in range(steps):
+        sim.step(weights=w)
+    elapsed = time.perf_counter() - start
+    return n_agents * batch * steps / elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer steps per cell")
+    args = parser.parse_args()
+    budget = 2e6 if args.quick else 2e7  # agent-steps per cell
+    print(f"{'N':>6} {'B':>5} {'agent-steps/s':>15}")
+    results = {}
+    for n in (20, 60, 100, 1000):
+        for b in (1, 32, 256):
+            steps = int(np.clip(budget / (n * b), 5, 500))
+            if n == 1000 and b == 256:
+                steps = 3 if args.quick else 5
+            rate = agent_steps_per_second(n, b, steps)
+            results[(n, b)] = rate
+            print(f"{n:>6} {b:>5} {rate:>15,.0f}")
+    start = time.perf_counter()
+    single = evaluate(BREAM, n_agents=100, seeds=[0])
+    print(f"one full 100-robot BREAM episode ({single['episode_time'][0]:.0f} s simulated, "
+          f"{int(single['episode_steps'][0])} steps): {time.perf_counter() - start:.3f} s wall")
+    rng = np.random.default_rng(0)
+    W = np.vstack([BREAM, rng.uniform(0, 1, (31, 20))])
+    start = time.perf_counter()
+    res = evaluate(W, n_agents=100, seeds=3)
+    print(f"evaluate 32 weight vectors x 3 seeds, N=100: {time.perf_counter() - start:.2f} s wall "
+          f"(mean episode {res['episode_time'].mean():.0f} s simulated)")
+    print(f"agent_steps_per_s N=100 B=32: {results[(100, 32)]:.0f}")
+
+
+if __name__ == "__main__":
+    main()

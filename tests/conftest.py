@@ -1,0 +1,31 @@
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+
+import numpy as np
+import pytest
+
+from flock_envs.geometry import as_polygon, segments_of
+from flock_envs.params import SimConfig
+from flock_envs.scenarios import Scenario
+
+
+def make_test_scenario(obstacles, target=(100.0, 0.0), target_radius=2.0):
+    """A hand-made arena: given polygons, target far away unless told otherwise."""
+    polys = tuple(as_polygon(p) for p in obstacles)
+    return Scenario(name="test", obstacles=polys, obstacle_kinds=tuple("test" for _ in polys),
+                    start_low=np.array([-5.0, -5.0]), start_high=np.array([5.0, 5.0]),
+                    target=np.array(target, dtype=float), target_radius=target_radius,
+                    bounds=(-20.0, -20.0, 120.0, 20.0), segments=segments_of(list(polys)))
+
+
+def rect(x0, y0, x1, y1):
+    return [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]
+
+
+@pytest.fixture
+def config():
+    # Round radii so the hand computations stay readable.
+    return SimConfig(r_repulsion=2.0, r_alignment=4.0, r_attraction=8.0, r_obstacle=4.0,
+                     r_near_target=15.0)

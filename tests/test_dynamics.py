@@ -1,0 +1,151 @@
+"""Action layer, deaths/arrivals, determinism, batching, bad input, no NaN."""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from conftest import make_test_scenario, rect
+from flock_envs import BREAM, evaluate
+from flock_envs.dynamics import Simulator, decide, validate_dv
+from flock_envs.params import SimConfig, validate_weights
+from flock_envs.scenarios import make_scenario
+from flock_envs.sensing import sense
+from flock_envs.state import SwarmState
+
+
+def _sim(pos, vel, scenario, config):
+    st_ = SwarmState.initial(np.asarray(pos, float)[None], np.asarray(vel, float)[None])
+    return Simulator(scenario, config, st_)
+
+
+def test_acceleration_and_speed_limits():
+    cfg = SimConfig(dt=0.5, a_max=2.0, v_max=1.5, collision_distance=0.0)
+    sim = _sim([[0, 0]], [[1.0, 0.0]], make_test_scenario([]), cfg)
+    sim.step(dv=np.array([[[100.0, 0.0]]]))
+    # |dv| clipped to a_max * dt = 1 -> v = 2, then the speed limit -> 1.5; p = 1.5 * 0.5
+    np.testing.assert_allclose(sim.state.vel[0, 0], [1.5, 0.0])
+    np.testing.assert_allclose(sim.state.pos[0, 0], [0.75, 0.0])
+    sim.step(dv=np.array([[[0.0, -0.3]]]))  # within the limit: applied as is
+    np.testing.assert_allclose(sim.state.vel[0, 0], [1.5, -0.3] / np.hypot(1.5, 0.3) * 1.5)
+
+
+def test_collision_obstacle_death_and_arrival():
+    cfg = SimConfig(dt=1.0, collision_distance=0.5, robot_radius=0.2, v_max=10, a_max=10)
+    sc = make_test_scenario([rect(10, -1, 12, 1)], target=(0.0, 20.0), target_radius=1.0)
+    pos = [[0, 0], [0.8, 0], [9.5, 0], [0, 18.5], [-5, -5]]
+    vel = [[0.2, 0], [-0.2, 0], [0.4, 0], [0, 1.0], [0, 0]]
+    sim = _sim(pos, vel, sc, cfg)
+    sim.step(dv=np.zeros((1, 5, 2)))
+    s = sim.state
+    # robots 0 and 1 end 0.4 apart (< 0.5): both die; robot 2 ends 0.1 from the block: dies;
+    # robot 3 ends 0.5 from the target centre (< 1): arrives; robot 4 stays put.
+    assert s.alive[0].tolist() == [False, False, False, True, True]
+    assert s.arrived[0].tolist() == [False, False, False, True, False]
+    np.testing.assert_allclose(s.death_time[0, :3], 1.0)
+    assert s.arrival_time[0, 3] == 1.0 and np.isinf(s.arrival_time[0, 4])
+    np.testing.assert_allclose(s.vel[0, :4], 0.0)  # dead and arrived robots stop
+    assert sim.series.n_active[0, 1] == 1 and sim.series.n_alive[0, 1] == 2
+    sim.step(dv=np.ones((1, 5, 2)))  # inactive robots no longer move
+    np.testing.assert_allclose(sim.state.pos[0, :4], s.pos[0, :4])
+
+
+def test_fast_robot_cannot_tunnel_into_an_obstacle():
+    cfg = SimConfig(dt=1.0, v_max=10, a_max=10, robot_radius=0.0, collision_distance=0.0)
+    sc = make_test_scenario([rect(10, -5, 20, 5)])
+    sim = _sim([[5, 0]], [[10.0, 0]], sc, cfg)
+    sim.step(dv=np.zeros((1, 1, 2)))  # lands at x=15, inside the block
+    assert not sim.state.alive[0, 0]
+
+
+def test_decide_uses_the_weights_of_each_robots_context():
+    cfg = SimConfig(dt=0.5, gain=2.0)
+    sc = make_scenario("tunnel", 2, cfg)
+    pos = np.array([[[0.0, 0.0], [45.0, 0.0]]])  # free flight; inside the tunnel (confined)
+    s = sense(pos, np.zeros_like(pos), np.ones((1, 2), bool), sc, cfg)
+    assert s.context[0].tolist() == [0, 2]
+    w = np.zeros((1, 20))
+    w[0, 4] = 1.0  # free_flight.target
+    w[0, 2 * 5 + 3] = 0.5  # confined.obstacle_avoidance
+    dv = decide(w, s, cfg)
+    np.testing.assert_allclose(dv[0, 0], 0.5 * 2.0 * s.target[0, 0])
+    np.testing.assert_allclose(dv[0, 1], 0.5 * 2.0 * 0.5 * s.obstacle_avoidance[0, 1])
+
+
+def test_same_seed_same_result_and_batch_equals_single_runs():
+    rng = np.random.default_rng(3)
+    W = np.vstack([BREAM, rng.uniform(0, 1, (2, 20))])
+    kw = dict(n_agents=12, seeds=[4, 9], time_limit=40)
+    batch = evaluate(W, **kw)
+    again = evaluate(W, **kw)
+    for name in batch.per_seed:
+        np.testing.assert_array_equal(batch.per_seed[name], again.per_seed[name])
+    for p in range(3):
+        single = evaluate(W[p], **kw)
+        for name in batch.per_seed:
+            np.testing.assert_array_equal(batch.per_seed[name][p], single.per_seed[name][0])
+    other = evaluate(W[0], n_agents=12, seeds=[5], time_limit=40)
+    assert other.fitness[0] != batch.per_seed["fitness"][0, 0]
+
+
+def test_seeds_give_min_spacing_and_layout():
+    cfg = SimConfig()
+    for n in (1, 20, 100, 1000):
+        sc = make_scenario("tunnel", n, cfg)
+        pos, vel = sc.spawn(n, cfg, np.random.default_rng(0))
+        assert pos.shape == (n, 2)
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1) + np.eye(n) * 1e9
+        assert d.min() >= cfg.spawn_spacing - 1e-12
+        assert (pos >= sc.start_low).all() and (pos <= sc.start_high).all()
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.full(20, np.nan), "nan"),
+    (np.ones(19), r"shape \(20,\)"),
+    (np.full(20, 1.5), "free_flight.repulsion = 1.5"),
+    (np.r_[np.zeros(19), -0.1], "near_target.target = -0.1"),
+    ("abc", "numeric"),
+])
+def test_bad_weights_are_named(bad, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        validate_weights(bad)
+    with pytest.raises((ValueError, TypeError), match=match):
+        evaluate(bad, n_agents=2, time_limit=1)
+
+
+def test_bad_config_and_scenario_are_named():
+    with pytest.raises(ValueError, match="unknown config key.*'speed'"):
+        evaluate(BREAM, n_agents=2, speed=3)
+    with pytest.raises(ValueError, match="unknown scenario 'maze'"):
+        evaluate(BREAM, scenario="maze")
+    with pytest.raises(ValueError, match="n_agents must be >= 1, got 0"):
+        evaluate(BREAM, n_agents=0)
+    with pytest.raises(ValueError, match="dt = -1"):
+        SimConfig(dt=-1)
+    with pytest.raises(ValueError, match="time_limit = nan"):
+        evaluate(BREAM, time_limit=float("nan"))
+    with pytest.raises(ValueError, match=r"index \(0, 1, 0\) is inf"):
+        validate_dv(np.array([[[0, 0], [np.inf, 0]]]), (1, 2, 2))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(weights=st.lists(st.floats(0, 1), min_size=20, max_size=20),
+       seed=st.integers(0, 2**31 - 1), coincide=st.booleans(), on_edge=st.booleans())
+def test_random_weights_and_layouts_never_give_nan(weights, seed, coincide, on_edge):
+    rng = np.random.default_rng(seed)
+    cfg = SimConfig()
+    sc = make_scenario("tunnel", 8, cfg)
+    pos = rng.uniform([25, -10], [65, 10], size=(1, 8, 2))
+    vel = rng.normal(size=(1, 8, 2)) * rng.integers(0, 2, size=(1, 8, 1))  # some zero velocities
+    if coincide:
+        pos[0, 1] = pos[0, 0]
+    if on_edge:
+        pos[0, 2] = [35.0, 5.0]  # exactly on the tunnel block's left edge
+    sim = Simulator(sc, cfg, SwarmState.initial(pos, vel))
+    w = np.asarray(weights)[None]
+    for _ in range(15):
+        sim.step(weights=w)
+        assert np.isfinite(sim.state.pos).all() and np.isfinite(sim.state.vel).all()
+        assert np.isfinite(sim.sensing().features).all()
+    se = sim.series.view()
+    assert np.isfinite(se.gamma).all() and np.isfinite(se.anisotropy).all()
