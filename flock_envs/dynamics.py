@@ -43,9 +43,32 @@ def combine(w: np.ndarray, features: np.ndarray, config: SimConfig) -> np.ndarra
     return (config.dt * config.gain) * total
 
 
+@nb.njit(parallel=True, cache=True)
+def _decide_kernel(weights, context, features, scale, out):
+    B, N = context.shape
+    for flat in nb.prange(B * N):
+        b = flat // N
+        i = flat - b * N
+        base = context[b, i] * 5
+        for c in range(2):
+            # same operation order as ``combine``: w0 f0 + w1 f1 + ... then * scale
+            total = weights[b, base] * features[b, i, 0, c]
+            for k in range(1, 5):
+                total = total + weights[b, base + k] * features[b, i, k, c]
+            out[b, i, c] = scale * total
+
+
 def decide(weights: np.ndarray, sensing: Sensing, config: SimConfig) -> np.ndarray:
-    """Decision layer: ``(B, 20)`` weights and the sensing output -> ``(B, N, 2)`` velocity change."""
-    return combine(rule_weights(weights, sensing.context), sensing.features, config)
+    """Decision layer: ``(B, 20)`` weights and the sensing output -> ``(B, N, 2)`` velocity change.
+
+    The compiled equivalent of ``combine(rule_weights(weights, context), features, config)``
+    (``tests/test_dynamics.py`` checks they agree bit for bit).
+    """
+    B, N = sensing.context.shape
+    out = np.empty((B, N, 2))
+    _decide_kernel(np.ascontiguousarray(weights, dtype=np.float64), sensing.context,
+                   sensing.features, config.dt * config.gain, out)
+    return out
 
 
 @nb.njit(cache=True)

@@ -28,10 +28,11 @@ FORMAT = "flock_envs.rules/1"
 
 #: BREAM, the basic rule-based model: classic Reynolds flocking (separation, alignment,
 #: cohesion) plus obstacle avoidance and target seeking, with the same hand-chosen weights
-#: (a, b, c, d, e) = (1.0, 0.4, 0.05, 0.5, 0.15) in all four contexts. Chosen by hand as
-#: the best uniform weight set on a coarse grid (a in {0.5, 1}, b in {0.1, 0.4, 0.8},
-#: c in {0, 0.005, 0.02, 0.05}, d in {0.5, 1}, e in {0.05, 0.15, 0.3, 0.6}) with 20 robots.
-BREAM_TERMS = (1.0, 0.4, 0.05, 0.5, 0.15)
+#: (a, b, c, d, e) = (1.0, 0.4, 0.005, 0.5, 0.15) in all four contexts: the best uniform
+#: weight set of a coarse grid (a in {0.5, 1}, b in {0.1, 0.4, 0.8}, c in {0, 0.005, 0.02,
+#: 0.05}, d in {0.5, 1}, e in {0.05, 0.15, 0.3, 0.6}) by the geometric mean fitness over
+#: 20, 60 and 100 robots, seeds 0-2 (``scripts/bream_grid.py`` reproduces it).
+BREAM_TERMS = (1.0, 0.4, 0.005, 0.5, 0.15)
 BREAM: np.ndarray = np.tile(np.array(BREAM_TERMS), N_RULES)
 BREAM.setflags(write=False)
 

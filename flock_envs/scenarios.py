@@ -70,8 +70,8 @@ def tunnel(n_agents: int, config: SimConfig) -> Scenario:
     """The paper's test scenery: tunnel, non-convex pocket, convex obstacle, target.
 
     Left to right (metres): the start region (its right edge at x = 25, growing to the
-    left with the swarm), a 6 m wide, 25 m long tunnel (x 35-60) through a wall that
-    spans the arena, a C-shaped obstacle (x 80-92, |y| <= 10) whose 8 m deep pocket
+    left with the swarm), a tunnel through a wall that spans the arena: a funnel from a
+    24 m wide mouth at x = 35 narrowing to a 6 m wide, 15 m long corridor (x 45-60), a C-shaped obstacle (x 80-92, |y| <= 10) whose 8 m deep pocket
     opens towards the incoming swarm, a convex hexagon of radius 7 centred at
     (112, 0), and the circular target of radius 6 centred at (140, 0).
     """
@@ -95,8 +95,9 @@ def tunnel(n_agents: int, config: SimConfig) -> Scenario:
         _rect(x_left - t, half_h, x_right + t, half_h + t),  # top wall
         _rect(x_left - t, -half_h, x_left, half_h),  # left wall
         _rect(x_right, -half_h, x_right + t, half_h),  # right wall
-        _rect(35.0, -half_h, 60.0, -gap),  # tunnel, lower block
-        _rect(35.0, gap, 60.0, half_h),  # tunnel, upper block
+        # tunnel: a funnel (x 35-45, mouth 24 m wide) narrowing into the 6 m corridor (x 45-60)
+        as_polygon([[35.0, -half_h], [60.0, -half_h], [60.0, -gap], [45.0, -gap], [35.0, -12.0]]),
+        as_polygon([[35.0, 12.0], [45.0, gap], [60.0, gap], [60.0, half_h], [35.0, half_h]]),
         as_polygon([[80.0, -3.0], [92.0, -3.0], [92.0, 17.0], [80.0, 17.0], [80.0, 13.0],
                     [88.0, 13.0], [88.0, 1.0], [80.0, 1.0]]),  # C-shape, pocket opens to -x
         as_polygon([[112.0 + 7.0 * math.cos(a), 7.0 * math.sin(a)]

@@ -27,8 +27,11 @@ Example (CMA-ES; see ``scripts/tune_cma.py`` for the full script)::
 
 from __future__ import annotations
 
+import argparse
+import time
 from dataclasses import dataclass
-from typing import Any, Iterable
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -36,8 +39,44 @@ from flock_envs import BREAM, WEIGHT_NAMES, SimConfig, evaluate, make_scenario, 
 from flock_envs.evaluate import Evaluation, resolve_seeds
 from flock_envs.metrics import Fitness
 
+from . import results
+from .commands.common import add_sim_arguments, sim_config
 from .evaluators import check_int
 from .results import training_seeds
+
+
+def generation_record(generation: int, fitness: np.ndarray, metrics: Mapping[str, np.ndarray],
+                      weights: np.ndarray, seeds: Sequence[int], *, episodes: int, best_so_far: float,
+                      wall_s: float, elapsed_s: float) -> dict[str, Any]:
+    """One ``history.jsonl`` line in the GA's layout, for a batch of ``P`` candidates.
+
+    ``best_*`` describe the batch's best candidate (as in the GA); ``episodes`` (spent
+    so far) and ``best_so_far_fitness`` add what a convergence plot needs.
+
+    Args:
+        generation: batch index (0-based).
+        fitness: ``(P,)`` fitness of the batch's candidates.
+        metrics: ``{name: (P,)}`` their metrics.
+        weights: ``(P, 20)`` the candidates.
+        seeds: the layout seeds flown.
+        episodes, best_so_far, wall_s, elapsed_s: run totals.
+    """
+    fitness = np.asarray(fitness, dtype=np.float64)
+    best = int(np.argmin(fitness))
+    return results.to_jsonable({
+        "generation": int(generation),
+        "best_fitness": float(fitness[best]),
+        "mean_fitness": float(fitness.mean()),
+        "median_fitness": float(np.median(fitness)),
+        "worst_fitness": float(fitness.max()),
+        "best_metrics": {k: float(np.asarray(v)[best]) for k, v in metrics.items()},
+        "best_weights": np.asarray(weights, dtype=np.float64)[best],
+        "eval_seeds": [int(x) for x in seeds],
+        "episodes": int(episodes),
+        "best_so_far_fitness": float(best_so_far),
+        "wall_s": float(wall_s),
+        "elapsed_s": float(elapsed_s),
+    })
 
 
 @dataclass(frozen=True)
@@ -83,6 +122,7 @@ class BatchObjective:
         clip: clip candidates into the bounds before flying them (for optimizers whose
             samples may step a rounding error outside ``[0, 1]``); otherwise an
             out-of-range candidate raises ``ValueError`` naming it.
+        history: append one GA-layout line per call (see :func:`generation_record`).
         **config: any :class:`flock_envs.SimConfig` field, e.g. ``time_limit=60``.
 
     Attributes:
@@ -95,8 +135,8 @@ class BatchObjective:
 
     def __init__(self, *, scenario: str = "tunnel", n_agents: int = 20, seeds_per_call: int = 1,
                  seeds: int | Iterable[int] | None = None, seed: int = 0,
-                 fitness: Fitness | None = None,
-                 clip: bool = True, **config: Any):
+                 fitness: Fitness | None = None, clip: bool = True,
+                 history: results.History | None = None, **config: Any):
         check_int("seeds_per_call", seeds_per_call, 1)
         space = search_space()
         self.names, self.lower, self.upper, self.x0 = space.names, space.lower, space.upper, space.x0
@@ -115,6 +155,8 @@ class BatchObjective:
         self.best_weights: np.ndarray | None = None
         self.last: Evaluation | None = None
         self.trace: list[tuple[int, float]] = []
+        self.history = history
+        self._t0 = self._clock = time.perf_counter()
         # Fail now, not at the first call, on a bad scenario / n_agents / config key.
         make_scenario(scenario, n_agents, SimConfig.from_kwargs(**self.config))
 
@@ -139,8 +181,131 @@ class BatchObjective:
             self.best_weights = X[p].copy()
         self.trace.append((self.episodes, self.best_fitness))
         self.last = ev
+        if self.history is not None:
+            now = time.perf_counter()
+            self.history.append(generation_record(
+                self.calls - 1, ev.fitness, ev.metrics, X, ev.seeds, episodes=self.episodes,
+                best_so_far=self.best_fitness, wall_s=now - self._clock, elapsed_s=now - self._t0))
+            self._clock = now
         return ev
 
     def __call__(self, candidates: Any) -> np.ndarray:
         """Mean fitness ``(P,)`` of ``candidates (P, 20)`` (or one 20-vector -> ``(1,)``)."""
         return self.evaluation(candidates).fitness.copy()
+
+
+# --------------------------------------------------------------------------- script helpers
+# The scripts in scripts/ (CMA-ES, Optuna, a plain Gymnasium loop) share their flags,
+# their progress display and their outputs through these few functions.
+
+def add_script_arguments(parser: argparse.ArgumentParser, *, population: int = 16) -> None:
+    """Budget, output and episode flags: ``--budget --population --eval-seeds --seed --out
+    --no-progress`` plus ``--scenario --n-agents`` and one ``--<field>`` per SimConfig field
+    (``--time-limit`` ...)."""
+    parser.add_argument("--budget", type=int, default=480,
+                        help="episodes to spend (candidates x layouts each); default %(default)s")
+    parser.add_argument("--population", type=int, default=population,
+                        help="candidates per ask/tell batch; default %(default)s")
+    parser.add_argument("--eval-seeds", type=int, default=1,
+                        help="start layouts per candidate (common to a batch); default %(default)s")
+    parser.add_argument("--seed", type=int, default=0, help="optimizer and layout seed; default %(default)s")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="write best_rules.json, history.jsonl and report.md (held-out vs BREAM) here")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_sim_arguments(parser)
+
+
+def batches(args: argparse.Namespace) -> int:
+    """Ask/tell batches the budget pays for: ``budget // (population x eval_seeds)`` (>= 1)."""
+    check_int("--population", args.population, 1)
+    check_int("--eval-seeds", args.eval_seeds, 1)
+    per_batch = args.population * args.eval_seeds
+    if check_int("--budget", args.budget, 1) < per_batch:
+        raise ValueError(f"--budget {args.budget} is less than one batch "
+                         f"(--population {args.population} x --eval-seeds {args.eval_seeds} = {per_batch})")
+    return args.budget // per_batch
+
+
+def history_for(args: argparse.Namespace) -> results.History | None:
+    """A fresh ``history.jsonl`` in ``--out`` (an old one is replaced), or None without ``--out``."""
+    if args.out is None:
+        return None
+    path = Path(args.out) / results.HISTORY_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists():
+        path.unlink()
+    return results.History(path)
+
+
+def objective_from_args(args: argparse.Namespace) -> BatchObjective:
+    """The :class:`BatchObjective` the flags describe (history in ``--out`` when given)."""
+    return BatchObjective(scenario=args.scenario, n_agents=args.n_agents, seeds_per_call=args.eval_seeds,
+                          seed=args.seed, history=history_for(args), **sim_config(args))
+
+
+def run_ask_tell(objective: BatchObjective, ask: Callable[[], Any], tell: Callable[[Any, np.ndarray], Any],
+                 *, generations: int, desc: str, progress: bool = True,
+                 stop: Callable[[], bool] = lambda: False) -> None:
+    """The ask/tell loop: ``generations`` times ``X = ask(); tell(X, objective(X))``.
+
+    Args:
+        objective: the batch objective (counts episodes, keeps the best).
+        ask: returns a ``(P, 20)`` batch of candidates.
+        tell: receives the batch and its ``(P,)`` fitness.
+        generations: batches to run; ``stop()`` returning True ends the loop early.
+        desc, progress: the tqdm bar (generation, best and mean fitness).
+    """
+    with results.progress_bar(generations, desc=desc, enabled=progress) as bar:
+        for g in range(generations):
+            if stop():
+                break
+            X = np.asarray(ask(), dtype=np.float64)
+            f = objective(X)
+            tell(X, f)
+            bar.update(1)
+            results.progress_postfix(bar, g, objective.best_fitness, float(np.mean(f)))
+
+
+def write_outputs(out_dir: str | Path, best_weights: Any, best_fitness: float, *, method: str, seed: int,
+                  n_agents: int, scenario: str, config: Mapping[str, Any], run_config: Mapping[str, Any],
+                  command: str, report: bool = True,
+                  extra_meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """``report.md`` (best vs BREAM on the held-out seeds) and ``best_rules.json`` of a run.
+
+    Returns:
+        The held-out summary of :func:`optimizers.results.write_report` (empty when
+        ``report`` is False).
+    """
+    held: dict[str, Any] = {}
+    if report:
+        held = results.write_report(out_dir, best_weights, n_agents=n_agents, scenario=scenario,
+                                    config=config, method=method, run_config=run_config,
+                                    best_fitness=best_fitness, command=command)
+    meta = {"method": method, "command": command, "seed": seed, "scenario": scenario, "n_agents": n_agents,
+            "config": dict(config), "run_config": dict(run_config), "best_fitness": best_fitness,
+            **dict(extra_meta or {})}
+    if held:
+        meta["held_out"] = {k: held[k] for k in ("seeds", "fitness", "bream_fitness")}
+    results.write_best_rules(out_dir, best_weights, meta, name=f"{method}_n{n_agents}")
+    return held
+
+
+def finish(args: argparse.Namespace, best_weights: Any, best_fitness: float, *, method: str,
+           episodes: int, run_config: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Print the best fitness; with ``--out`` write ``best_rules.json`` and ``report.md``.
+
+    Returns:
+        The held-out summary (empty without ``--out``).
+    """
+    print(f"{method}: best fitness {best_fitness:.6g} after {episodes} episodes (training layouts)")
+    if args.out is None:
+        return {}
+    run_config = {"method": method, "budget": args.budget, "population": args.population,
+                  "eval_seeds": args.eval_seeds, "seed": args.seed, "episodes": episodes,
+                  **dict(run_config or {})}
+    held = write_outputs(args.out, best_weights, best_fitness, method=method, seed=args.seed,
+                         n_agents=args.n_agents, scenario=args.scenario, config=sim_config(args),
+                         run_config=run_config, command=results.command_line())
+    print(f"held-out fitness {held['fitness']:.6g} vs BREAM {held['bream_fitness']:.6g}; "
+          f"wrote {Path(args.out) / results.BEST_RULES_FILE}")
+    return held

@@ -20,6 +20,7 @@ files (``brian_dir``), or from fresh GA runs (``optimize=True``).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import time
@@ -32,24 +33,29 @@ import numpy as np
 from flock_envs import BREAM, METRIC_NAMES, Evaluation, brian, evaluate, load_rules
 from flock_envs.params import SimConfig, weights_to_dict
 
+from .results import (BEST_RULES_FILE, HELD_OUT_SEEDS, TRAIN_SEED_LOW, atomic_write_text, read_json,
+                      to_jsonable)
+
 MODELS: tuple[str, str] = ("BREAM", "BRIAN")
 #: Swarm sizes of Table I.
 PAPER_SIZES: tuple[int, ...] = (20, 60, 100)
 #: The relative change of each metric the paper reports for BRIAN vs BREAM (Sec. V), in %.
 PAPER_CHANGE_PCT: dict[str, float] = {"aggregation": -56.0, "anisotropy": -88.61, "average_time": -32.55,
                                       "uniformity": -89.69, "death_rate": -100.0, "fitness": -99.92}
-#: First held-out seed: start layouts 1000, 1001, ... are never used in optimisation.
-HELD_OUT_START = 1000
-#: Held-out seeds of a full reproduction and of ``--quick``.
-FULL_SEEDS, QUICK_SEEDS = 20, 3
+#: Number of held-out seeds of a full reproduction (``results.HELD_OUT_SEEDS``) and of ``--quick``.
+FULL_SEEDS, QUICK_SEEDS = len(HELD_OUT_SEEDS), 3
 #: Significance level of the paired test behind each verdict.
 ALPHA = 0.05
 #: Sign vectors are enumerated exactly up to this many seeds, sampled above it.
 _EXACT_SIGN_FLIP = 16
 
 
-def held_out_seeds(count: int, start: int = HELD_OUT_START) -> tuple[int, ...]:
-    """``count`` consecutive held-out start-layout seeds from ``start``."""
+def held_out_seeds(count: int = FULL_SEEDS, start: int = HELD_OUT_SEEDS[0]) -> tuple[int, ...]:
+    """``count`` consecutive start-layout seeds from ``start``; the defaults give ``results.HELD_OUT_SEEDS``.
+
+    Tuners draw their seeds from ``[results.TRAIN_SEED_LOW, ...)``, so layouts below that
+    are never seen during optimisation (:func:`reproduce` checks it).
+    """
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ValueError(f"number of held-out seeds must be an int >= 1, got {count!r}")
     return tuple(range(int(start), int(start) + int(count)))
@@ -63,7 +69,8 @@ class Comparison:
     ``change`` is ``mean(BRIAN) / mean(BREAM) - 1`` (-0.56: BRIAN 56 % lower);
     ``ci_low``/``ci_high`` its paired-bootstrap 95 % interval; ``p_value`` the two-sided
     sign-flip test of the mean paired difference; ``verdict`` one of ``better``,
-    ``worse`` (significant at :data:`ALPHA`), ``better (n.s.)``, ``worse (n.s.)``, ``equal``.
+    ``worse`` (significant at :data:`ALPHA`), ``better, n.s.``, ``worse, n.s.``, ``equal``
+    (the same seed mean).
     """
 
     bream_mean: float
@@ -140,12 +147,12 @@ def paired_comparison(bream_values: Sequence[float], brian_values: Sequence[floa
                        else (change, change))
     diff = b - a
     p = sign_flip_p_value(diff, rng)
-    if not diff.any():
+    if diff.mean() == 0:
         verdict = "equal"
     else:
         verdict = "better" if diff.mean() < 0 else "worse"
         if p >= alpha:
-            verdict += " (n.s.)"
+            verdict += ", n.s."
     return Comparison(bream_mean=float(a.mean()), bream_sd=sample_sd(a), brian_mean=float(b.mean()),
                       brian_sd=sample_sd(b), change=change, ci_low=float(ci_low), ci_high=float(ci_high),
                       p_value=p, verdict=verdict)
@@ -162,9 +169,6 @@ class SizeResult:
     evaluation: Evaluation  # rows as ``weights``, all seeds, with the per-step series
     traces: Evaluation  # the first seed again, with trajectories (for Fig. 3)
     comparison: dict[str, Comparison]  # every metric of evaluation.per_seed
-
-    def per_seed(self, model: str, metric: str) -> np.ndarray:
-        return self.evaluation.per_seed[metric][MODELS.index(model)]
 
 
 @dataclass
@@ -186,7 +190,7 @@ def brian_source_path(brian_dir: str | Path, n_agents: int) -> Path:
     --out DIR/n20`` (``n20/best_rules.json``).
     """
     folder = Path(brian_dir)
-    candidates = [folder / f"brian_n{n_agents}.json", folder / f"n{n_agents}" / "best_rules.json"]
+    candidates = [folder / f"brian_n{n_agents}.json", folder / f"n{n_agents}" / BEST_RULES_FILE]
     for path in candidates:
         if path.is_file():
             return path
@@ -209,14 +213,29 @@ def load_brian(sizes: Sequence[int], brian_dir: str | Path | None) -> dict[int, 
 def optimize_brian(sizes: Sequence[int], out_dir: str | Path, *, generations: int, population: int,
                    seed: int, scenario: str, progress: bool = True,
                    **config: Any) -> dict[int, tuple[np.ndarray, str]]:
-    """Run the G-flocking GA for each size (into ``out_dir/n<N>``) and return its best rules."""
-    from .ga import GAConfig, run_ga  # the GA is only needed in this mode
+    """Run the G-flocking GA for each size (into ``out_dir/n<N>``) and return its best rules.
+
+    A run already in ``out_dir/n<N>`` with the same GA config is resumed (a finished one
+    is only re-finalised), so a killed reproduction picks up where it stopped; one with
+    another config is an error rather than silently reused.
+    """
+    from .ga import RUN_FILE, GAConfig, resume_ga, run_ga  # the GA is only needed in this mode
 
     out = {}
     for n in sizes:
+        ga_config = GAConfig(n_agents=n, scenario=scenario, generations=generations, population=population,
+                             parents_mating=max(2, population // 2), seed=seed, sim=dict(config))
         run_dir = Path(out_dir) / f"n{n}"
-        result = run_ga(GAConfig(n_agents=n, generations=generations, population=population, seed=seed,
-                                 scenario=scenario, sim=dict(config)), run_dir, progress=progress)
+        if (run_dir / RUN_FILE).exists():
+            stored = read_json(run_dir / RUN_FILE, what="run description").get("config") or {}
+            wanted = ga_config.to_dict()
+            differ = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
+            if differ:
+                raise ValueError(f"{run_dir} holds a GA run with another config (key: run's, asked): "
+                                 f"{differ}; choose another --out or remove it")
+            result = resume_ga(run_dir, progress=progress)
+        else:
+            result = run_ga(ga_config, run_dir, progress=progress)
         out[n] = (np.asarray(result.best_weights, dtype=np.float64), f"GA run {result.out_dir}")
     return out
 
@@ -254,7 +273,7 @@ def _pct(x: float) -> str:
     return f"{100 * x:+.1f} %" if x < 9.0 else f"x{1 + x:.3g}"
 
 
-_MARK = {"better": "✓", "better (n.s.)": "(✓)", "worse": "✗", "worse (n.s.)": "(✗)", "equal": "="}
+_MARK = {"better": "✓", "better, n.s.": "(✓)", "worse": "✗", "worse, n.s.": "(✗)", "equal": "="}
 
 
 def table_one(results: Sequence[SizeResult]) -> str:
@@ -295,7 +314,7 @@ def summary_lines(results: Sequence[SizeResult]) -> list[str]:
         if worse:
             lines.append(f"- {_title(m)}: BRIAN does NOT improve on BREAM at " + ", ".join(worse) + ".")
         if equal:
-            lines.append(f"- {_title(m)}: BRIAN and BREAM are identical on every seed at " + ", ".join(equal) + ".")
+            lines.append(f"- {_title(m)}: BRIAN and BREAM have the same seed mean at " + ", ".join(equal) + ".")
     if not lines:
         lines.append("- BRIAN's seed mean is lower than BREAM's for every metric at every size.")
     return lines
@@ -315,7 +334,7 @@ def report_markdown(rep: Reproduction) -> str:
         "### Relative change of BRIAN vs BREAM",
         "",
         "mean(BRIAN) / mean(BREAM) − 1 with its paired-bootstrap 95 % CI. ✓ / ✗: BRIAN better / worse, "
-        f"two-sided paired sign-flip test p < {ALPHA}; (✓) / (✗): not significant; =: identical.",
+        f"two-sided paired sign-flip test p < {ALPHA}; (✓) / (✗): not significant; =: same mean.",
         "",
         change_table(rep.results),
         "",
@@ -327,31 +346,35 @@ def report_markdown(rep: Reproduction) -> str:
     return "\n".join(parts)
 
 
-def write_table_csv(results: Sequence[SizeResult], path: Path) -> None:
+def _csv_text(rows: Sequence[Sequence[Any]]) -> str:
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows(rows)
+    return buf.getvalue()
+
+
+def table_csv(results: Sequence[SizeResult]) -> str:
     """Table I as CSV: one row per size, ``<metric>_<model>_mean`` / ``_sd`` columns."""
     header = ["n_agents", "n_seeds"] + [f"{m}_{model}_{stat}" for m in METRIC_NAMES for model in MODELS
                                         for stat in ("mean", "sd")]
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(header)
-        for r in results:
-            row: list[Any] = [r.n_agents, len(r.evaluation.seeds)]
-            for m in METRIC_NAMES:
-                c = r.comparison[m]
-                row += [repr(c.bream_mean), repr(c.bream_sd), repr(c.brian_mean), repr(c.brian_sd)]
-            w.writerow(row)
+    rows: list[list[Any]] = [header]
+    for r in results:
+        row: list[Any] = [r.n_agents, len(r.evaluation.seeds)]
+        for m in METRIC_NAMES:
+            c = r.comparison[m]
+            row += [repr(c.bream_mean), repr(c.bream_sd), repr(c.brian_mean), repr(c.brian_sd)]
+        rows.append(row)
+    return _csv_text(rows)
 
 
-def write_changes_csv(results: Sequence[SizeResult], path: Path) -> None:
+def changes_csv(results: Sequence[SizeResult]) -> str:
     """One row per (metric, size) with every field of its :class:`Comparison`."""
     fields = list(Comparison.__dataclass_fields__)
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["metric", "n_agents", *fields, "paper_change_pct"])
-        for m in METRIC_NAMES:
-            for r in results:
-                c = asdict(r.comparison[m])
-                w.writerow([m, r.n_agents, *(c[f] for f in fields), PAPER_CHANGE_PCT[m]])
+    rows: list[list[Any]] = [["metric", "n_agents", *fields, "paper_change_pct"]]
+    for m in METRIC_NAMES:
+        for r in results:
+            c = asdict(r.comparison[m])
+            rows.append([m, r.n_agents, *(c[f] for f in fields), PAPER_CHANGE_PCT[m]])
+    return _csv_text(rows)
 
 
 def results_document(rep: Reproduction) -> dict[str, Any]:
@@ -365,7 +388,7 @@ def results_document(rep: Reproduction) -> dict[str, Any]:
             str(r.n_agents): {
                 "rules": {model: weights_to_dict(r.weights[i]) for i, model in enumerate(MODELS)},
                 "brian_source": r.brian_source,
-                "per_seed": {model: {k: v[i].tolist() for k, v in r.evaluation.per_seed.items()}
+                "per_seed": {model: {k: v[i] for k, v in r.evaluation.per_seed.items()}
                              for i, model in enumerate(MODELS)},
                 "comparison": {k: asdict(c) for k, c in r.comparison.items()},
             } for r in rep.results},
@@ -470,7 +493,7 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
         out_dir: folder for ``table.md``, ``table.csv``, ``changes.csv``, ``results.json``
             and the figures (created if missing).
         sizes: swarm sizes (Table I: 20, 60, 100).
-        seeds: held-out start-layout seeds (default: :data:`FULL_SEEDS` from :data:`HELD_OUT_START`).
+        seeds: held-out start-layout seeds (default: ``results.HELD_OUT_SEEDS``).
         scenario: scenario name.
         brian_dir: take BRIAN from ``brian_n<N>.json`` or ``n<N>/best_rules.json`` in this
             folder instead of the shipped rules.
@@ -490,7 +513,11 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
     sizes = tuple(sizes)
     if not sizes:
         raise ValueError("sizes must name at least one swarm size")
-    seeds = held_out_seeds(FULL_SEEDS) if seeds is None else tuple(seeds)
+    seeds = HELD_OUT_SEEDS if seeds is None else tuple(seeds)
+    trained_on = [s for s in seeds if s >= TRAIN_SEED_LOW]
+    if trained_on:
+        raise ValueError(f"held-out seeds must be below {TRAIN_SEED_LOW} (tuners train on the seeds above), "
+                         f"got {trained_on[:5]}")
     if optimize and brian_dir is not None:
         raise ValueError("give either optimize=True or brian_dir, not both")
     out = Path(out_dir)
@@ -518,8 +545,8 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
         plot_uniformity(results, files["fig4_uniformity.png"])
     rep = Reproduction(results=results, seeds=seeds, scenario=scenario, config=cfg, files=files,
                        seconds=time.perf_counter() - start)
-    files["table.md"].write_text(report_markdown(rep))
-    write_table_csv(results, files["table.csv"])
-    write_changes_csv(results, files["changes.csv"])
-    files["results.json"].write_text(json.dumps(results_document(rep), indent=1) + "\n")
+    atomic_write_text(files["table.md"], report_markdown(rep))
+    atomic_write_text(files["table.csv"], table_csv(results))
+    atomic_write_text(files["changes.csv"], changes_csv(results))
+    atomic_write_text(files["results.json"], json.dumps(to_jsonable(results_document(rep)), indent=1) + "\n")
     return rep

@@ -58,11 +58,10 @@ def training_seeds(run_seed: int, generation: int, count: int) -> tuple[int, ...
     return tuple(int(s) + TRAIN_SEED_LOW for s in draws)
 
 
-def command_line(argv: Sequence[str] | None = None) -> str:
-    """The command that is running, shell-quoted (``gflock ...`` under the CLI)."""
+def command_line(argv: Sequence[str] | None = None, *, prog: str | None = None) -> str:
+    """The command that is running, shell-quoted; ``prog`` replaces ``argv[0]``'s name."""
     argv = list(sys.argv if argv is None else argv)
-    prog = Path(argv[0]).name if argv else "python"
-    return shlex.join([prog, *argv[1:]])
+    return shlex.join([prog or (Path(argv[0]).name if argv else "python"), *argv[1:]])
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
@@ -75,6 +74,7 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; outputs are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -186,6 +186,11 @@ def held_out_comparison(weights: Mapping[str, Any], *, n_agents: int, scenario: 
     return {label: {k: v[i] for k, v in ev.per_seed.items()} for i, label in enumerate(labels)}
 
 
+def _sd(values: np.ndarray) -> float:
+    """Sample standard deviation over seeds (0 for a single seed)."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+
 def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseline: str,
                      metrics: Sequence[str] = METRIC_NAMES) -> str:
     """Markdown: one row per metric, ``mean ± sd`` per label, change vs ``baseline``."""
@@ -194,7 +199,7 @@ def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseli
     head = "| metric | " + " | ".join(labels) + " | " + " | ".join(f"{lb} vs {baseline}" for lb in others) + " |"
     lines = [head, "|---" * (1 + len(labels) + len(others)) + "|"]
     for m in metrics:
-        cells = [f"{np.mean(per_seed[lb][m]):.4g} ± {np.std(per_seed[lb][m]):.2g}" for lb in labels]
+        cells = [f"{np.mean(per_seed[lb][m]):.4g} ± {_sd(per_seed[lb][m]):.2g}" for lb in labels]
         base = float(np.mean(per_seed[baseline][m]))
         changes = []
         for lb in others:
@@ -236,7 +241,7 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
         "bream_metrics": {k: float(np.mean(v)) for k, v in per_seed["BREAM"].items()},
     }
     vec = validate_weights(best_weights)[0]
-    verdict = "beats" if summary["fitness"] < summary["bream_fitness"] else "does NOT beat"
+    verdict = "beat" if summary["fitness"] < summary["bream_fitness"] else "do NOT beat"
     lines = [
         f"# Tuning report ({method}, {scenario}, {n_agents} robots)",
         "",

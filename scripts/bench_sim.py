@@ -3,8 +3,8 @@
 Usage: python scripts/bench_sim.py [--quick]
 
 Each (N, B) cell steps B episodes of N robots flying BREAM from their start layout for a
-fixed number of steps (all robots active, so every step pays the full N^2 neighbour
-scan) after one warm-up step (which also triggers numba compilation). The last line
+fixed number of steps after one warm-up step (which also triggers numba compilation);
+only robots still in the flock (alive, not arrived) count as agent-steps. The last line
 reads ``agent_steps_per_s N=100 B=32: <number>``.
 """
 
@@ -32,7 +32,9 @@ def agent_steps_per_second(n_agents: int, batch: int, steps: int) -> float:
     for _ in range(steps):
         sim.step(weights=w)
     elapsed = time.perf_counter() - start
-    return n_agents * batch * steps / elapsed
+    # count only robots that were active (in the flock) at the start of each timed step
+    active = sim.series.n_active[:, 1:1 + steps].sum()
+    return float(active) / elapsed
 
 
 def main() -> None:

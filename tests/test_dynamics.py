@@ -72,6 +72,17 @@ def test_decide_uses_the_weights_of_each_robots_context():
     np.testing.assert_allclose(dv[0, 1], 0.5 * 2.0 * 0.5 * s.obstacle_avoidance[0, 1])
 
 
+def test_compiled_decision_equals_numpy_combine():
+    from flock_envs.dynamics import combine, rule_weights
+    cfg = SimConfig()
+    sc = make_scenario("tunnel", 30, cfg)
+    rng = np.random.default_rng(0)
+    pos = rng.uniform([20, -10], [100, 10], size=(4, 30, 2))
+    s = sense(pos, rng.normal(size=pos.shape), np.ones((4, 30), bool), sc, cfg)
+    w = rng.uniform(0, 1, (4, 20))
+    np.testing.assert_array_equal(decide(w, s, cfg), combine(rule_weights(w, s.context), s.features, cfg))
+
+
 def test_same_seed_same_result_and_batch_equals_single_runs():
     rng = np.random.default_rng(3)
     W = np.vstack([BREAM, rng.uniform(0, 1, (2, 20))])

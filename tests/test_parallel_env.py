@@ -60,7 +60,8 @@ def test_render():
     later = env.render()
     assert first.shape == later.shape and first.shape[1] == 300 and first.dtype == np.uint8
     assert not np.array_equal(first, later)  # robots (and their trails) moved
-    assert GFlockParallelEnv(**SMALL).render() is None  # no render_mode: warning, no frame
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert GFlockParallelEnv(**SMALL).render() is None  # no render_mode: warning, no frame
 
 
 @pytest.mark.parametrize("cfg", [FINISHING, TRUNCATED], ids=["finishing", "truncated"])

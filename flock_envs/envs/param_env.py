@@ -35,6 +35,7 @@ RENDER_FPS = 20
 #: Start-layout seeds are drawn from the env's ``np_random`` in ``[0, LAYOUT_SEED_HIGH)``.
 LAYOUT_SEED_HIGH = 2**31 - 1
 
+
 def _config_feature(field: str, scale: float, meaning: str):
     """An observation entry ``config.<field> / scale``, bounded by the field's declared upper bound."""
     high = SimConfig.__dataclass_fields__[field].metadata["high"] / scale
@@ -102,7 +103,6 @@ class ParamEpisodes:
         self.action_space = spaces.Box(WEIGHT_LOW.astype(np.float32), WEIGHT_HIGH.astype(np.float32),
                                        shape=(N_WEIGHTS,), dtype=np.float32)
         self.trajectory: list | None = None  # of the last flown batch, when rendering
-        self.last_seeds: tuple[int, ...] | None = None
         self._renderer: Renderer | None = None
         self._viewer: HumanViewer | None = None
 
@@ -124,7 +124,6 @@ class ParamEpisodes:
         sim = Simulator(self.scenario, self.config, state, record_trajectory=self.render_mode is not None)
         sim.run(weights)
         self.trajectory = sim.trajectory
-        self.last_seeds = tuple(seeds)
         return episode_metrics(sim.series, sim.state, self.config, self.fitness)
 
     def rewards(self, metrics: dict[str, np.ndarray]) -> np.ndarray:
@@ -159,10 +158,19 @@ class ParamEpisodes:
             return self.renderer.frame(state.pos[0], state.alive[0], state.arrived[0])
         return self.renderer.frame_at(self.trajectory, -1, k)
 
-    def show(self, frame: np.ndarray) -> None:
-        if self._viewer is None:
-            self._viewer = HumanViewer(title=f"flock_envs {self.scenario.name}", fps=RENDER_FPS)
-        self._viewer.show(frame)
+    def render(self, pending_seeds: Sequence[int | None]) -> tuple[np.ndarray, ...] | None:
+        """What ``render()`` returns for ``len(pending_seeds)`` sub-envs: a tuple of frames in
+        ``"rgb_array"`` mode; ``None`` in ``"human"`` mode (sub-env 0 is shown) and without a mode."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' "
+                            "or 'human' when making the env")
+            return None
+        if self.render_mode == "human":
+            if self._viewer is None:
+                self._viewer = HumanViewer(title=f"flock_envs {self.scenario.name}", fps=RENDER_FPS)
+            self._viewer.show(self.frame(0, pending_seeds[0]))
+            return None
+        return tuple(self.frame(k, seed) for k, seed in enumerate(pending_seeds))
 
     def close(self) -> None:
         if self._viewer is not None:
@@ -226,7 +234,7 @@ class GFlockParamEnv(gym.Env):
     Random start positions in the start region (minimum spacing ``spawn_spacing``) and
     velocities of ``initial_speed`` in random directions, from a layout seed drawn from
     the env's ``np_random`` at ``reset`` (returned as ``info["layout_seed"]``), so
-    ``reset(seed=s)`` makes the episodes reproducible.
+    ``reset(seed=s)`` makes the episodes reproducible. ``options`` is ignored.
 
     ## Episode End
 
@@ -266,15 +274,8 @@ class GFlockParamEnv(gym.Env):
         return self.core.observation.copy(), reward, True, False, info
 
     def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' "
-                            "or 'human' to gym.make")
-            return None
-        frame = self.core.frame(0, self._layout_seed)
-        if self.render_mode == "human":
-            self.core.show(frame)
-            return None
-        return frame
+        frames = self.core.render([self._layout_seed])
+        return None if frames is None else frames[0]
 
     def close(self):
         self.core.close()
@@ -306,7 +307,8 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
     ## Starting State
 
     As in :class:`GFlockParamEnv`, one generator per sub-env; ``reset(seed=s)`` seeds
-    sub-env ``i`` with ``s + i``, ``reset(seed=[s_0, ...])`` with ``s_i``.
+    sub-env ``i`` with ``s + i``, ``reset(seed=[s_0, ...])`` with ``s_i`` (a ``None``
+    entry keeps that sub-env's generator). ``options`` is ignored.
 
     ## Episode End
 
@@ -356,9 +358,11 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed as a list must have num_envs={self.num_envs} entries, got {len(seeds)}")
         super().reset(seed=seeds[0])
-        if self._rngs is None or seed is not None:
-            # An unseeded sub-env gets fresh entropy; seeded ones match GFlockParamEnv.reset(seed=s_i).
-            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        # As GFlockParamEnv.reset(seed=s_i) per sub-env: a seed makes a new generator, no seed
+        # keeps the current one (fresh entropy the first time).
+        old = self._rngs or [None] * self.num_envs
+        self._rngs = [seeding.np_random(s)[0] if s is not None or rng is None else rng
+                      for s, rng in zip(seeds, old)]
         self._layout_seeds = [draw_layout_seed(rng) for rng in self._rngs]
         self.core.trajectory = None
         if self.render_mode == "human":
@@ -389,16 +393,7 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
                 np.zeros(self.num_envs, dtype=bool), infos)
 
     def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' "
-                            "or 'human' to gym.make_vec")
-            return None
-        if self._layout_seeds is None:
-            raise RuntimeError("nothing to render: call reset() first")
-        if self.render_mode == "human":
-            self.core.show(self.core.frame(0, self._layout_seeds[0]))
-            return None
-        return tuple(self.core.frame(i, self._layout_seeds[i]) for i in range(self.num_envs))
+        return self.core.render(self._layout_seeds or [None] * self.num_envs)
 
     def close_extras(self, **kwargs: Any) -> None:
         self.core.close()

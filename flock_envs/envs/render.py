@@ -36,6 +36,12 @@ _TRAIL_COLOURS = (ROBOT_COLOURS + TRAIL_TINT * (255.0 - ROBOT_COLOURS)).astype(n
 _MAX_SEGMENT_SAMPLES = 64
 
 
+def _check_int(name: str, value: object, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    return int(value)
+
+
 def _disk_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
     """Integer pixel offsets (dy, dx) of a filled disc of ``radius`` pixels."""
     r = np.arange(-radius, radius + 1)
@@ -56,15 +62,11 @@ class Renderer:
     """
 
     def __init__(self, scenario: Scenario, width: int = 720, trail: int = 20, dot_radius: int = 2):
-        if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 16:
-            raise ValueError(f"width must be an int >= 16 pixels, got {width!r}")
-        if isinstance(trail, bool) or not isinstance(trail, (int, np.integer)) or trail < 0:
-            raise ValueError(f"trail must be an int >= 0, got {trail!r}")
-        if isinstance(dot_radius, bool) or not isinstance(dot_radius, (int, np.integer)) or dot_radius < 0:
-            raise ValueError(f"dot_radius must be an int >= 0, got {dot_radius!r}")
+        self.width = _check_int("width (pixels)", width, 16)
+        trail = _check_int("trail", trail, 0)
+        dot_radius = _check_int("dot_radius", dot_radius, 0)
         self.scenario = scenario
         xmin, ymin, xmax, ymax = scenario.bounds
-        self.width = int(width)
         self.scale = self.width / (xmax - xmin)  # pixels per metre
         self.height = max(16, int(round((ymax - ymin) * self.scale)))
         self.trail = int(trail)
@@ -170,7 +172,7 @@ class Renderer:
             raise ValueError(f"step k={k} is outside the trajectory of {T} steps")
         k %= T
         batch = trajectory[0][0].shape[0]
-        if isinstance(b, bool) or not isinstance(b, (int, np.integer)) or not 0 <= b < batch:
+        if isinstance(b, bool) or not isinstance(b, (int, np.integer)) or not 0 <= b < batch:  # names b=...
             raise ValueError(f"batch index b={b!r} is outside [0, {batch})")
         pos, alive, arrived = trajectory[k]
         past = [trajectory[j][0][b] for j in range(max(0, k - self.trail), k)]
@@ -188,9 +190,7 @@ class Renderer:
         Returns:
             A list of ``(H, W, 3)`` uint8 frames.
         """
-        if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
-            raise ValueError(f"every must be an int >= 1, got {every!r}")
-        steps = list(range(0, len(trajectory), int(every)))
+        steps = list(range(0, len(trajectory), _check_int("every", every, 1)))
         if steps and steps[-1] != len(trajectory) - 1:
             steps.append(len(trajectory) - 1)
         if not steps:

@@ -15,15 +15,16 @@ def register(subparsers) -> None:
         "reproduce", help="Table I and Figs. 3-4: BREAM vs BRIAN at 20, 60, 100 robots",
         description="Evaluate BREAM and BRIAN on held-out seeds at each swarm size; write table.md, "
                     "table.csv, changes.csv, results.json, fig3_traces.png and fig4_uniformity.png.")
-    p.add_argument("--out", default="reproduction", help="output folder (default: %(default)s)")
+    p.add_argument("--out", default=None,
+                   help="output folder (default: runs/reproduce, --quick runs/reproduce-quick)")
     p.add_argument("--quick", action="store_true",
                    help=f"a first look: {rp.QUICK_SEEDS} seeds (and a tiny GA budget with --optimize)")
     p.add_argument("--sizes", type=int, nargs="+", default=list(rp.PAPER_SIZES), metavar="N",
                    help="swarm sizes (default: %(default)s)")
     p.add_argument("--seeds", type=int, default=None, metavar="K",
-                   help=f"number of held-out seeds, {rp.HELD_OUT_START}.. (default {rp.FULL_SEEDS}, "
+                   help=f"number of held-out seeds from --first-seed (default {rp.FULL_SEEDS}, "
                         f"--quick {rp.QUICK_SEEDS})")
-    p.add_argument("--first-seed", type=int, default=rp.HELD_OUT_START,
+    p.add_argument("--first-seed", type=int, default=rp.HELD_OUT_SEEDS[0],
                    help="first held-out seed (default: %(default)s; keep it clear of the GA's seeds)")
     p.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS), help="scenario name")
     source = p.add_mutually_exclusive_group()
@@ -45,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     n_seeds = args.seeds if args.seeds is not None else (rp.QUICK_SEEDS if args.quick else rp.FULL_SEEDS)
     generations = args.generations if args.generations is not None else (3 if args.quick else 40)
     population = args.population if args.population is not None else (8 if args.quick else 32)
-    rep = rp.reproduce(args.out, sizes=args.sizes, seeds=rp.held_out_seeds(n_seeds, args.first_seed),
+    out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
+    rep = rp.reproduce(out, sizes=args.sizes, seeds=rp.held_out_seeds(n_seeds, args.first_seed),
                        scenario=args.scenario, brian_dir=args.brian_dir, optimize=args.optimize,
                        generations=generations, population=population, ga_seed=args.ga_seed,
                        figures=not args.no_figures, progress=not args.no_progress, **sim_config(args))

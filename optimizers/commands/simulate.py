@@ -68,8 +68,8 @@ def metrics_table(per_seed: dict[str, np.ndarray], seeds: tuple[int, ...]) -> st
 def _write_gif(ev, path: str, args: argparse.Namespace) -> str:
     from flock_envs.envs.render import Renderer, write_gif
 
-    steps = len(ev.trajectory)
-    every = max(1, math.ceil(steps / args.max_frames))
+    # Frames 0, every, 2 * every, ... plus the last step: at most max_frames in all.
+    every = max(1, math.ceil((len(ev.trajectory) - 1) / (args.max_frames - 1)))
     frames = Renderer(ev.scenario, width=args.width, trail=args.trail).frames_from_trajectory(
         ev.trajectory, b=0, every=every)
     write_gif(frames, path, fps=args.fps)
@@ -93,8 +93,8 @@ def _write_png(ev, path: str, label: str, seed: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.max_frames < 1:
-        raise ValueError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if args.max_frames < 2:
+        raise ValueError(f"--max-frames must be >= 2 (first and last step), got {args.max_frames}")
     cfg = sim_config(args)
     seeds = tuple(args.seeds)
     gif = None if args.no_gif else args.gif

@@ -1,0 +1,498 @@
+"""G-flocking: the genetic algorithm that tunes the 20 rule weights (paper, Algorithm 1).
+
+Built on PyGAD: its parent selection, crossover, mutation, elitism and ``save``/``load``
+do the work; this module supplies the population, the fitness, the bookkeeping
+(history, checkpoints, progress) and resume.
+
+Choices worth knowing:
+
+* **Objective.** The GA minimises the episode fitness ``F`` (smaller is better) averaged
+  over ``eval_seeds`` episodes. PyGAD maximises, so it sees ``-log(F)``: monotone, so
+  the order of individuals is unchanged, and it turns a fitness spanning six decades
+  (1e2 for a good swarm, 1e6 for one that never arrives) into a well-scaled number.
+  ``F`` itself is what the history, the progress bar and the results report.
+* **Common random numbers.** All individuals of generation ``g`` fly the same start
+  layouts, the seeds :func:`optimizers.results.training_seeds` ``(seed, g, K)``: fresh
+  every generation, but a pure function of ``(seed, g)``, so a resumed run meets the
+  same seeds. They are drawn from ``[10000, 2**31)``, disjoint from the held-out seeds
+  1000..1009 of the report.
+* **No stale fitness.** PyGAD 3.9's ``cal_pop_fitness`` reuses the previous
+  generation's fitness for rows equal to a kept elite (``keep_elitism``), to a selected
+  parent (``keep_parents != 0``, which also catches offspring that crossover and
+  mutation left unchanged) or to a saved solution (``save_solutions`` /
+  ``save_best_solutions``). Those scores were measured on the previous generation's
+  seeds, so a lucky score would ride along with an elite for ever.
+  :class:`GFlockGA` overrides ``cal_pop_fitness`` to re-evaluate every row each
+  generation on that generation's seeds (elites cost ``keep_elitism`` extra episodes
+  per seed, a few percent). The only reuse is right after :func:`resume_ga` loads a
+  checkpoint, whose stored fitness was measured on the current generation's seeds.
+* **The result** is the best individual of the final generation, where every
+  individual, elites included, was scored on the same seeds.
+* **Checkpoints.** After each generation (generation 0 = the initial population) a
+  history line is appended and fsync'ed, then the GA is saved with PyGAD's ``save``
+  to ``checkpoint_gNNNN.pkl`` (temporary file, fsync, rename) and the sidecar
+  ``checkpoint.json`` (generation, file name, sha256, config, seeds) is replaced
+  atomically; renaming the sidecar commits the checkpoint. The RNG state that matters
+  for resume (PyGAD's ``numpy`` ``RandomState`` and ``random.Random``) lives inside the
+  pickle; the initial population (``np.random.default_rng(seed)``) and the evaluation
+  seeds are pure functions of the seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import pygad
+
+import flock_envs
+from flock_envs import BREAM
+from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig
+
+from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, check_int, make_evaluator
+from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar,
+                      progress_postfix, read_json, to_jsonable, training_seeds, write_best_rules,
+                      write_report)
+
+#: PyGAD operators that make sense for a real-valued 20-gene chromosome.
+CROSSOVER_TYPES = ("single_point", "two_points", "uniform", "scattered")
+SELECTION_TYPES = ("tournament", "sss", "rank", "rws", "sus", "random")
+
+RUN_FILE = "run.json"
+CHECKPOINT_FILE = "checkpoint.json"
+CHECKPOINT_FORMAT = "optimizers.ga.checkpoint/1"
+RUN_FORMAT = "optimizers.ga.run/1"
+
+# PyGAD logs every exception it re-raises with a traceback; the caller reports errors.
+_PYGAD_LOGGER = logging.getLogger("optimizers.ga.pygad")
+_PYGAD_LOGGER.addHandler(logging.NullHandler())
+_PYGAD_LOGGER.propagate = False
+
+
+@dataclass(frozen=True)
+class GAConfig:
+    """Every setting of a G-flocking run (paper's symbols in brackets).
+
+    Attributes:
+        n_agents: robots per episode.
+        scenario: scenario name (``flock_envs.SCENARIOS``).
+        generations: generations to evolve [M]; the initial population is generation 0.
+        population: individuals per generation [N_p]; one is BREAM, the rest random.
+        parents_mating: parents selected to breed each generation [N_s].
+        mutation_rate: per-gene mutation probability [r] (PyGAD ``mutation_probability``,
+            random mutation: a mutated gene is redrawn within its bounds).
+        crossover_type: PyGAD crossover operator (:data:`CROSSOVER_TYPES`).
+        selection_type: PyGAD parent selection (:data:`SELECTION_TYPES`).
+        tournament_size: contestants per tournament (PyGAD ``K_tournament``).
+        keep_elitism: best individuals copied unchanged into the next generation
+            (re-evaluated there on the new seeds).
+        eval_seeds: episodes per individual and generation [K], common to all individuals.
+        seed: seed of the run: initial population, evaluation seeds, PyGAD's operators.
+        workers: processes evaluating a generation (1 = in this process).
+        sim: :class:`flock_envs.SimConfig` keyword overrides (e.g. ``time_limit``).
+    """
+
+    n_agents: int = 20
+    scenario: str = "tunnel"
+    generations: int = 40
+    population: int = 32
+    parents_mating: int = 16
+    mutation_rate: float = 0.1
+    crossover_type: str = "uniform"
+    selection_type: str = "tournament"
+    tournament_size: int = 3
+    keep_elitism: int = 2
+    eval_seeds: int = 3
+    seed: int = 0
+    workers: int = 1
+    sim: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_int("generations", self.generations, 1)
+        check_int("population", self.population, 2)
+        check_int("parents_mating", self.parents_mating, 2)
+        check_int("tournament_size", self.tournament_size, 1)
+        check_int("keep_elitism", self.keep_elitism, 0)
+        check_int("eval_seeds", self.eval_seeds, 1)
+        if check_int("seed", self.seed, 0) >= 2**32:  # PyGAD's random_seed limit
+            raise ValueError(f"seed must be < 2**32, got {self.seed}")
+        if self.parents_mating > self.population:
+            raise ValueError(f"parents_mating = {self.parents_mating} exceeds population = {self.population}")
+        if self.keep_elitism >= self.population:
+            raise ValueError(f"keep_elitism = {self.keep_elitism} must be < population = {self.population}")
+        if self.tournament_size > self.population:
+            raise ValueError(f"tournament_size = {self.tournament_size} exceeds population = {self.population}")
+        rate = self.mutation_rate
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 <= rate <= 1.0:
+            raise ValueError(f"mutation_rate must be a probability in [0, 1], got {rate!r}")
+        if self.crossover_type not in CROSSOVER_TYPES:
+            raise ValueError(f"unknown crossover_type {self.crossover_type!r}; choose from {list(CROSSOVER_TYPES)}")
+        if self.selection_type not in SELECTION_TYPES:
+            raise ValueError(f"unknown selection_type {self.selection_type!r}; choose from {list(SELECTION_TYPES)}")
+        check_int("workers", self.workers, 1)
+        if not isinstance(self.sim, Mapping):
+            raise TypeError(f"sim must be a mapping of SimConfig keyword arguments, got {self.sim!r}")
+        self.episode  # noqa: B018 -- EpisodeSpec validates scenario, n_agents and the SimConfig
+        object.__setattr__(self, "mutation_rate", float(rate))
+        # As SimConfig stores them (floats), so equal settings give equal configs and JSON.
+        sim = SimConfig.from_kwargs(**self.sim)
+        object.__setattr__(self, "sim", {k: getattr(sim, k) for k in self.sim})
+
+    @property
+    def episode(self) -> EpisodeSpec:
+        return EpisodeSpec(scenario=self.scenario, n_agents=self.n_agents, config=self.sim)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "GAConfig":
+        """Build from a mapping; unknown keys raise ``ValueError`` naming them."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown GA config key(s) {unknown}; valid keys: {sorted(known)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_jsonable(dataclasses.asdict(self))
+
+
+@dataclass
+class GAResult:
+    """Outcome of :func:`run_ga` / :func:`resume_ga`."""
+
+    best_weights: np.ndarray  # (20,), best individual of the final generation
+    best_fitness: float  # its seed-mean F on the final generation's seeds
+    history: list[dict[str, Any]]  # one record per generation, 0..M
+    out_dir: Path
+    held_out: dict[str, Any]  # best vs BREAM on the held-out seeds (see results.write_report)
+
+
+# --------------------------------------------------------------------------- PyGAD glue
+
+def to_pygad_fitness(fitness: np.ndarray) -> np.ndarray:
+    """Episode fitness F (> 0, minimised) -> the value PyGAD maximises, ``-log F``."""
+    f = np.asarray(fitness, dtype=np.float64)
+    if not np.all(np.isfinite(f)) or np.any(f < 0):
+        bad = int(np.argmax(~np.isfinite(f) | (f < 0)))
+        raise ValueError(f"episode fitness of individual {bad} is {f[bad]!r}; expected a finite value >= 0")
+    return -np.log(np.maximum(f, np.finfo(np.float64).tiny))
+
+
+def fitness_func(ga: "GFlockGA", solutions: np.ndarray, indices: Any) -> np.ndarray:
+    """PyGAD batch fitness: the whole generation in one evaluation (module level: pickled by name)."""
+    return _context(ga).evaluate(ga, np.atleast_2d(solutions))
+
+
+def _on_fitness(ga: "GFlockGA", fitness: np.ndarray) -> None:
+    # on_generation is not called for the initial population; record it here.
+    if ga.generations_completed == 0:
+        _context(ga).record(ga)
+
+
+def _on_generation(ga: "GFlockGA") -> None:
+    _context(ga).record(ga)
+
+
+def _context(ga: "GFlockGA") -> "_Run":
+    ctx = getattr(ga, "_gflock", None)
+    if ctx is None:
+        raise RuntimeError("this GA has no run attached; run it through optimizers.ga.run_ga / resume_ga")
+    return ctx
+
+
+class GFlockGA(pygad.GA):
+    """``pygad.GA`` that re-evaluates every individual each generation (see module doc)."""
+
+    def cal_pop_fitness(self) -> np.ndarray:
+        if getattr(self, "_gflock_restored", False):
+            # Just loaded: this population's fitness was measured on its own seeds.
+            self._gflock_restored = False
+            return np.array(self.last_generation_fitness, dtype=np.float64)
+        return np.array(self._evaluate_fitness(self.population, list(range(len(self.population)))),
+                        dtype=np.float64)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()
+        state.pop("_gflock", None)  # the run context: evaluator, progress bar, files
+        state.pop("_gflock_restored", None)
+        return state
+
+
+def initial_population(config: GAConfig) -> np.ndarray:
+    """BREAM followed by ``population - 1`` uniform random rule sets (Algorithm 1's P(0))."""
+    rng = np.random.default_rng(config.seed)
+    rand = rng.uniform(WEIGHT_LOW, WEIGHT_HIGH, size=(config.population - 1, len(WEIGHTS)))
+    return np.vstack([BREAM, rand])
+
+
+def build_ga(config: GAConfig) -> GFlockGA:
+    """The PyGAD instance of a fresh run (gene space from ``flock_envs.params.WEIGHTS``)."""
+    return GFlockGA(
+        num_generations=config.generations,
+        num_parents_mating=config.parents_mating,
+        fitness_func=fitness_func,
+        fitness_batch_size=config.population,
+        initial_population=initial_population(config),
+        gene_type=float,
+        gene_space=[{"low": w.low, "high": w.high} for w in WEIGHTS],
+        parent_selection_type=config.selection_type,
+        K_tournament=config.tournament_size,
+        keep_elitism=config.keep_elitism,
+        crossover_type=config.crossover_type,
+        mutation_type="random",
+        mutation_probability=config.mutation_rate,
+        on_fitness=_on_fitness,
+        on_generation=_on_generation,
+        save_solutions=False,
+        save_best_solutions=False,
+        random_seed=config.seed,
+        logger=_PYGAD_LOGGER,
+    )
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def save_checkpoint(ga: GFlockGA, out_dir: Path, config: GAConfig, seeds: tuple[int, ...]) -> Path:
+    """PyGAD ``save`` to a temporary file, fsync, rename; then commit the sidecar."""
+    g = int(ga.generations_completed)
+    name = f"checkpoint_g{g:04d}.pkl"
+    tmp_base = out_dir / f".{name}.tmp"
+    ga.save(str(tmp_base))  # PyGAD appends ".pkl"
+    tmp = Path(f"{tmp_base}.pkl")
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    final = out_dir / name
+    os.replace(tmp, final)
+    sidecar = {
+        "format": CHECKPOINT_FORMAT,
+        "generation": g,
+        "generations": config.generations,
+        "checkpoint": name,
+        "sha256": _sha256(final),
+        "eval_seeds": list(seeds),
+        "rng": {"initial_population": f"np.random.default_rng({config.seed})",
+                "eval_seeds": f"SeedSequence({config.seed}, spawn_key=(generation,))",
+                "pygad": "RandomState and random.Random states inside the pickle"},
+        "config": config.to_dict(),
+        "pygad_version": pygad.__version__,
+        "flock_envs_version": flock_envs.__version__,
+    }
+    atomic_write_text(out_dir / CHECKPOINT_FILE, json.dumps(sidecar, indent=2) + "\n")
+    for old in out_dir.glob("checkpoint_g*.pkl"):
+        if old.name != name:
+            old.unlink()
+    return final
+
+
+def load_checkpoint(out_dir: str | os.PathLike) -> tuple[GFlockGA, dict[str, Any]]:
+    """The GA and sidecar of a run's last checkpoint; any damage -> ValueError naming the file."""
+    out = Path(out_dir)
+    side_path = out / CHECKPOINT_FILE
+    side = read_json(side_path, what="checkpoint sidecar")
+    if side.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{side_path}: 'format' must be {CHECKPOINT_FORMAT!r}, got {side.get('format')!r}")
+    for key in ("generation", "checkpoint", "sha256", "config"):
+        if key not in side:
+            raise ValueError(f"{side_path}: checkpoint sidecar is missing {key!r}")
+    path = out / str(side["checkpoint"])
+    if path.parent != out or not path.name.endswith(".pkl"):
+        raise ValueError(f"{side_path}: bad checkpoint file name {side['checkpoint']!r}")
+    if not path.is_file():
+        raise ValueError(f"{path}: checkpoint file named by {side_path} is missing")
+    if _sha256(path) != side["sha256"]:
+        raise ValueError(f"{path}: checkpoint is corrupt or truncated (its sha256 does not match {side_path})")
+    try:
+        ga = pygad.load(str(path)[: -len(".pkl")])
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # pygad.load raises a bare BaseException on unpickling errors
+        raise ValueError(f"{path}: cannot load the PyGAD checkpoint ({exc})") from None
+    if not isinstance(ga, GFlockGA) or int(ga.generations_completed) != side["generation"]:
+        raise ValueError(f"{path}: not the G-flocking GA of generation {side['generation']} that {side_path} names")
+    return ga, side
+
+
+# --------------------------------------------------------------------------- the run
+
+class _Run:
+    """What a running GA needs besides PyGAD's state: never pickled."""
+
+    def __init__(self, config: GAConfig, out_dir: Path, evaluator: InProcessEvaluator, bar: Any,
+                 recorded_through: int):
+        self.config = config
+        self.out_dir = out_dir
+        self.evaluator = evaluator
+        self.bar = bar
+        self.history = History(out_dir / HISTORY_FILE)
+        self.recorded_through = recorded_through
+        self.last: tuple[int, BatchResult] | None = None
+        self.clock = time.perf_counter()
+        self.started = self.clock
+
+    def evaluate(self, ga: GFlockGA, solutions: np.ndarray) -> np.ndarray:
+        g = int(ga.generations_completed)
+        seeds = training_seeds(self.config.seed, g, self.config.eval_seeds)
+        result = self.evaluator(solutions, seeds)
+        self.last = (g, result)
+        return to_pygad_fitness(result.fitness)
+
+    def record(self, ga: GFlockGA) -> None:
+        """History line, then checkpoint, then progress, for the generation just evaluated."""
+        g = int(ga.generations_completed)
+        if g <= self.recorded_through:  # resumed: this generation is already on disk
+            return
+        if self.last is None or self.last[0] != g or len(self.last[1].fitness) != len(ga.population):
+            raise RuntimeError(f"generation {g} was not evaluated as one batch")
+        result = self.last[1]
+        fitness = result.fitness
+        best = int(np.argmax(ga.last_generation_fitness))  # PyGAD's best_solution() choice
+        now = time.perf_counter()
+        record = {
+            "generation": g,
+            "best_fitness": float(fitness[best]),
+            "mean_fitness": float(np.mean(fitness)),
+            "median_fitness": float(np.median(fitness)),
+            "worst_fitness": float(np.max(fitness)),
+            "best_metrics": {k: float(v[best]) for k, v in result.metrics.items()},
+            "best_weights": [float(x) for x in ga.population[best]],
+            "eval_seeds": list(result.seeds),
+            "wall_s": now - self.clock,
+            "elapsed_s": now - self.started,
+        }
+        self.clock = now
+        self.history.append(record)
+        save_checkpoint(ga, self.out_dir, self.config, result.seeds)
+        self.recorded_through = g
+        if g > 0:
+            self.bar.update(1)
+        progress_postfix(self.bar, g, record["best_fitness"], record["mean_fitness"])
+
+
+def _drive(ga: GFlockGA, config: GAConfig, out: Path, *, recorded_through: int, run_info: dict[str, Any],
+           progress: bool) -> GAResult:
+    owed = config.generations - max(recorded_through, 0)
+    ga.num_generations = owed  # PyGAD's run() after load runs num_generations *more*
+    with make_evaluator(config.episode, config.workers) as evaluator, \
+            progress_bar(config.generations, initial=max(recorded_through, 0),
+                         desc=f"GA {config.scenario} n={config.n_agents}", enabled=progress) as bar:
+        ga._gflock = _Run(config, out, evaluator, bar, recorded_through)
+        try:
+            if recorded_through < 0 or owed > 0:
+                ga.run()
+        finally:
+            ga._gflock = None
+    return _finalize(config, out, run_info)
+
+
+def _finalize(config: GAConfig, out: Path, run_info: dict[str, Any]) -> GAResult:
+    history = History(out / HISTORY_FILE).read()
+    if len(history) != config.generations + 1 or history[-1]["generation"] != config.generations:
+        raise RuntimeError(f"{out / HISTORY_FILE}: expected generations 0..{config.generations}, "
+                           f"found {[r.get('generation') for r in history]}")
+    last = history[-1]
+    best = np.array(last["best_weights"])
+    held_out = write_report(out, best, n_agents=config.n_agents, scenario=config.scenario,
+                            config=config.sim, method="ga", run_config=config.to_dict(),
+                            best_fitness=last["best_fitness"], command=run_info["command"])
+    meta = {
+        "method": "ga",
+        "command": run_info["command"],
+        **({"resumed_with": run_info["resumed_with"]} if run_info.get("resumed_with") else {}),
+        "seed": config.seed,
+        "n_agents": config.n_agents,
+        "scenario": config.scenario,
+        "config": config.to_dict(),
+        "pygad_version": pygad.__version__,
+        "generations_completed": last["generation"],
+        "best_fitness": last["best_fitness"],
+        "best_fitness_seeds": last["eval_seeds"],
+        "best_metrics": last["best_metrics"],
+        "held_out": {k: held_out[k] for k in ("seeds", "fitness", "bream_fitness")},
+    }
+    name = f"brian_n{config.n_agents}" if config.scenario == "tunnel" else f"brian_{config.scenario}_n{config.n_agents}"
+    write_best_rules(out, best, meta, name=name)
+    return GAResult(best_weights=best, best_fitness=float(last["best_fitness"]), history=history,
+                    out_dir=out, held_out=held_out)
+
+
+def run_ga(config: GAConfig, out_dir: str | os.PathLike, *, progress: bool = True,
+           command: str | None = None) -> GAResult:
+    """Run G-flocking from scratch, writing everything into ``out_dir``.
+
+    Args:
+        config: the run's settings.
+        out_dir: output directory (created; must not hold a run already).
+        progress: show the tqdm progress bar.
+        command: command line recorded in the outputs (default: this process's argv).
+
+    Returns:
+        The best rules of the final generation, their fitness and the history.
+
+    Raises:
+        ValueError: ``out_dir`` already holds a run (resume it or pick another one).
+    """
+    if not isinstance(config, GAConfig):
+        raise TypeError(f"config must be a GAConfig, got {type(config).__name__}")
+    out = Path(out_dir)
+    for name in (RUN_FILE, CHECKPOINT_FILE, HISTORY_FILE):
+        if (out / name).exists():
+            raise ValueError(f"{out} already holds a run ({name}); resume it with "
+                             f"`gflock optimize --resume {out}` or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    run_info = {"format": RUN_FORMAT, "command": command or command_line(), "config": config.to_dict(),
+                "flock_envs_version": flock_envs.__version__, "pygad_version": pygad.__version__}
+    atomic_write_text(out / RUN_FILE, json.dumps(run_info, indent=2) + "\n")
+    return _drive(build_ga(config), config, out, recorded_through=-1, run_info=run_info, progress=progress)
+
+
+def resume_ga(out_dir: str | os.PathLike, *, progress: bool = True, command: str | None = None) -> GAResult:
+    """Continue a killed run from its last checkpoint, running only the generations still owed.
+
+    A run killed before its first checkpoint starts over (same seed, same result); a
+    finished run is only re-finalised (report and best rules rewritten).
+
+    Raises:
+        FileNotFoundError: ``out_dir`` holds no run.
+        ValueError: a damaged run description, sidecar or checkpoint (the message names the file).
+    """
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise FileNotFoundError(f"{out}: no such run directory")
+    run_path = out / RUN_FILE
+    run_info = read_json(run_path, what="run description")
+    if run_info.get("format") != RUN_FORMAT or not isinstance(run_info.get("config"), dict):
+        raise ValueError(f"{run_path}: not a G-flocking GA run description")
+    try:
+        config = GAConfig.from_dict(run_info["config"])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{run_path}: bad config ({exc})") from None
+    run_info["resumed_with"] = command or command_line()
+    history = History(out / HISTORY_FILE)
+    if not (out / CHECKPOINT_FILE).exists():
+        history.truncate(-1)
+        return _drive(build_ga(config), config, out, recorded_through=-1, run_info=run_info, progress=progress)
+    ga, side = load_checkpoint(out)
+    if side["config"] != config.to_dict():
+        raise ValueError(f"{out / CHECKPOINT_FILE}: config differs from {run_path}")
+    generation = int(side["generation"])
+    if len(history.truncate(generation)) != generation + 1:
+        raise ValueError(f"{history.path}: does not hold generations 0..{generation} of checkpoint "
+                         f"{side['checkpoint']}")
+    ga._gflock_restored = True
+    return _drive(ga, config, out, recorded_through=generation, run_info=run_info, progress=progress)
+
+
+__all__ = ["CROSSOVER_TYPES", "SELECTION_TYPES", "GAConfig", "GAResult", "GFlockGA", "build_ga",
+           "fitness_func", "initial_population", "load_checkpoint", "resume_ga", "run_ga",
+           "save_checkpoint", "to_pygad_fitness"]

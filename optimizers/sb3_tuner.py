@@ -1,0 +1,332 @@
+"""Stable-Baselines3 as an alternative tuner of the 20 rule weights (extra ``sb3``).
+
+The tuners work on the Gymnasium parameter-episode env (``GFlock-Tunnel-v0``): one
+step flies one whole swarm episode with the action as rule weights and returns
+``-log F`` (``reward_mode="neg_log"``: ``F`` spans decades, its log is RL-sized). The
+action is rescaled from the agents' ``[-1, 1]`` to the weights' ``[0, 1]`` by
+:class:`gymnasium.wrappers.RescaleAction`.
+
+Methods (budget unit: episodes, as for the GA):
+
+* ``"ars"`` (default, sb3-contrib): Augmented Random Search with a linear policy. The
+  observation is constant and its first entry is a 1.0 bias, so the linear policy is
+  a direct search over the action: ``generations`` iterations of ``population`` =
+  ``2 * n_delta`` candidates (each flown on one episode); the update uses the best
+  ``n_top = n_delta / 2`` directions. The search starts at BREAM (the GA's initial
+  population also contains BREAM).
+* ``"ppo"``, ``"sac"`` (stable-baselines3): ``generations x population`` episodes; PPO
+  updates after every ``population`` episodes, SAC after every episode (off-policy,
+  the first ``population`` episodes are uniformly random).
+
+Every flown episode's weights and fitness reach :class:`BestWeightsCallback` (an SB3
+``BaseCallback``) through the env ``info``; it keeps the best weights seen, appends one
+history line per ``population`` episodes and drives the tqdm bar. A run writes the
+GA's outputs (``best_rules.json``, ``history.jsonl``, ``report.md``, see
+:mod:`optimizers.results`) plus the trained SB3 model (``model.zip``).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import RescaleAction
+
+import flock_envs
+from flock_envs import ENV_IDS
+from flock_envs.params import SimConfig, validate_weights
+
+from . import results
+from .evaluators import check_int
+from .external import generation_record, write_outputs
+
+METHODS = ("ars", "ppo", "sac")
+INSTALL_HINT = 'pip install "flock-envs[sb3]"'
+MODEL_FILE = "model.zip"
+
+
+def require_sb3() -> tuple[Any, Any]:
+    """``(stable_baselines3, sb3_contrib)``, or an ImportError that says how to install them."""
+    try:
+        import sb3_contrib
+        import stable_baselines3
+    except ImportError as exc:
+        raise ImportError(f"the SB3 tuners need stable-baselines3 and sb3-contrib ({exc}); "
+                          f"install them with: {INSTALL_HINT}") from exc
+    return stable_baselines3, sb3_contrib
+
+
+class WeightsInInfo(gym.Wrapper):
+    """Adds the weights an episode was flown with to its ``info`` (``info["weights"]``).
+
+    It sits inside :class:`~gymnasium.wrappers.RescaleAction`, so it sees the actions
+    in ``[0, 1]`` as the simulator flies them; a callback then has every episode's
+    weights and fitness side by side without undoing the rescaling.
+    """
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info = dict(info)
+        info["weights"] = np.asarray(action, dtype=np.float64).copy()
+        return obs, reward, terminated, truncated, info
+
+
+def make_tuning_env(*, scenario: str = "tunnel", n_agents: int = 20,
+                    config: Mapping[str, Any] | None = None) -> gym.Env:
+    """The param env as the SB3 tuners see it: ``-log F`` rewards, actions in ``[-1, 1]``."""
+    if scenario not in ENV_IDS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose from {sorted(ENV_IDS)}")
+    env = gym.make(ENV_IDS[scenario], n_agents=n_agents, reward_mode="neg_log", **dict(config or {}))
+    return RescaleAction(WeightsInInfo(env), -1.0, 1.0)
+
+
+@dataclass
+class SB3Result:
+    """Outcome of :func:`run_sb3` (the same files as a GA run, in ``out_dir``)."""
+
+    method: str
+    best_weights: np.ndarray  # (20,)
+    best_fitness: float  # fitness of the best episode seen (on its training layout)
+    history: list[dict[str, Any]]
+    episodes: int
+    out_dir: Path
+    held_out: dict[str, Any] = field(default_factory=dict)  # write_report's summary
+    model_path: Path | None = None
+
+
+@functools.lru_cache(maxsize=None)
+def _sb3_classes() -> tuple[type, type]:
+    """The SB3-dependent classes, built on first use so that importing this module
+    never needs the ``sb3`` extra."""
+    require_sb3()
+    from sb3_contrib import ARS
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class BestWeightsCallback(BaseCallback):
+        """Records every finished episode (weights + fitness from ``infos``).
+
+        Keeps the best weights seen, and after every ``population`` episodes (one
+        generation / iteration) appends a history line and updates the progress bar.
+
+        Args:
+            population: episodes per generation.
+            generations: generations of the run (the progress bar's total).
+            history: where to append the per-generation lines (or None).
+            desc: progress-bar label; progress: show the bar.
+        """
+
+        def __init__(self, population: int, generations: int, history: results.History | None = None,
+                     desc: str = "sb3", progress: bool = True):
+            super().__init__(verbose=0)
+            self.population = population
+            self.generations = generations
+            self.history = history
+            self.desc = desc
+            self.progress = progress
+            self.best_fitness = math.inf
+            self.best_weights: np.ndarray | None = None
+            self.best_info: dict[str, Any] = {}
+            self.records: list[dict[str, Any]] = []
+            self.episodes = 0
+            self._generation: list[dict[str, Any]] = []
+            self._bar = None
+            self._t0 = self._clock = time.perf_counter()
+
+        def _on_training_start(self) -> None:
+            self._bar = results.progress_bar(self.generations, desc=self.desc, enabled=self.progress)
+            self._t0 = self._clock = time.perf_counter()
+
+        def _on_step(self) -> bool:
+            for info in self.locals.get("infos", ()):
+                if "weights" in info and "fitness" in info:
+                    self._episode(info)
+            return True
+
+        def _episode(self, info: Mapping[str, Any]) -> None:
+            self.episodes += 1
+            episode = {"fitness": float(info["fitness"]),
+                       "weights": np.asarray(info["weights"], dtype=np.float64).copy(),
+                       # The env's metrics are its scalar entries (SB3 adds arrays and dicts).
+                       "metrics": {k: float(v) for k, v in info.items()
+                                   if isinstance(v, (float, int, np.number)) and not isinstance(v, bool)
+                                   and k != "layout_seed"},
+                       "layout_seed": int(info["layout_seed"])}
+            self._generation.append(episode)
+            if episode["fitness"] < self.best_fitness:
+                self.best_fitness = episode["fitness"]
+                self.best_weights = episode["weights"]
+                self.best_info = episode["metrics"]
+            if len(self._generation) == self.population:
+                self._end_generation()
+
+        def _end_generation(self) -> None:
+            """One history line, in the GA's layout (best = this generation's best episode)."""
+            episodes, self._generation = self._generation, []
+            now = time.perf_counter()
+            record = generation_record(
+                len(self.records), np.array([e["fitness"] for e in episodes]),
+                {k: np.array([e["metrics"][k] for e in episodes]) for k in episodes[0]["metrics"]},
+                np.stack([e["weights"] for e in episodes]), [e["layout_seed"] for e in episodes],
+                episodes=self.episodes, best_so_far=self.best_fitness, wall_s=now - self._clock,
+                elapsed_s=now - self._t0)
+            self._clock = now
+            self.records.append(record)
+            if self.history is not None:
+                self.history.append(record)
+            if self._bar is not None:
+                self._bar.update(1)
+                results.progress_postfix(self._bar, record["generation"], self.best_fitness,
+                                         record["mean_fitness"])
+
+        def _on_training_end(self) -> None:
+            if self._bar is not None:
+                self._bar.close()
+
+    class EpisodeARS(ARS):
+        """ARS whose per-step callback sees the ``infos`` of the evaluated episode.
+
+        ``ARS`` evaluates candidates with SB3's ``evaluate_policy`` and discards its
+        locals before calling ``callback.on_step()``; this hands the callback the info
+        of sub-env ``i`` (the one ``evaluate_policy`` reports on) as ``locals["infos"]``.
+        """
+
+        def _trigger_callback(self, _locals, _globals, callback, n_envs):
+            i = _locals["i"]
+            callback.update_locals({"infos": [_locals["infos"][i]], "dones": [_locals["dones"][i]]})
+            super()._trigger_callback(_locals, _globals, callback, n_envs)
+
+    return BestWeightsCallback, EpisodeARS
+
+
+def best_weights_callback(population: int, generations: int, **kwargs: Any):
+    """A :class:`BestWeightsCallback` (SB3 ``BaseCallback``); see its docstring."""
+    return _sb3_classes()[0](population, generations, **kwargs)
+
+
+def _ars_start(model: Any, env: gym.Env, x0: np.ndarray) -> None:
+    """Point ARS's linear policy at the rule set ``x0``: action(obs) = x0 for the
+    constant observation, through the bias entry (obs[0] = 1) alone."""
+    space = env.action_space  # [-1, 1]^20, what the policy outputs
+    inner = env.unwrapped.action_space  # [0, 1]^20, the weights
+    a0 = space.low + (space.high - space.low) * (x0 - inner.low) / (inner.high - inner.low)
+    obs_dim = env.observation_space.shape[0]
+    linear = np.zeros((a0.size, obs_dim), dtype=np.float32)  # torch Linear layout (out, in)
+    linear[:, 0] = a0
+    import torch as th
+
+    model.weights = th.as_tensor(linear.ravel(), device=model.device)
+    model.policy.load_from_vector(model.weights.cpu())
+
+
+def _model(method: str, env: gym.Env, *, population: int, generations: int, seed: int,
+           hyperparams: Mapping[str, Any]) -> Any:
+    """The SB3 model of ``method`` with its budget-shaped defaults (``hyperparams`` override)."""
+    sb3, _ = require_sb3()
+    if method == "ars":
+        if population % 2:
+            raise ValueError(f"method 'ars' needs an even population (2 x n_delta candidates), "
+                             f"got population={population}")
+        n_delta = population // 2
+        kwargs = dict(n_delta=n_delta, n_top=max(1, n_delta // 2), learning_rate=0.05, delta_std=0.05)
+        kwargs.update(hyperparams)
+        if kwargs.get("n_eval_episodes", 1) != 1:
+            raise ValueError(f"method 'ars' flies one episode per candidate, got n_eval_episodes="
+                             f"{kwargs['n_eval_episodes']}")
+        return _sb3_classes()[1]("LinearPolicy", env, seed=seed, **kwargs)
+    if method == "ppo":
+        if population < 2:
+            raise ValueError(f"method 'ppo' needs population >= 2 (episodes per update), got {population}")
+        kwargs = dict(n_steps=population, batch_size=population, n_epochs=10, gamma=0.0, gae_lambda=1.0,
+                      ent_coef=0.0, learning_rate=3e-4, policy_kwargs={"log_std_init": -1.0})
+        kwargs.update(hyperparams)
+        return sb3.PPO("MlpPolicy", env, seed=seed, **kwargs)
+    total = generations * population
+    kwargs = dict(learning_starts=min(population, total - 1), buffer_size=max(total, 1), batch_size=64,
+                  gamma=0.0, train_freq=1, gradient_steps=1)
+    kwargs.update(hyperparams)
+    return sb3.SAC("MlpPolicy", env, seed=seed, **kwargs)
+
+
+def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32, seed: int = 0,
+            out_dir: str | Path, n_agents: int = 20, scenario: str = "tunnel",
+            config: Mapping[str, Any] | None = None, progress: bool = True,
+            hyperparams: Mapping[str, Any] | None = None, report: bool = True,
+            command: str | None = None) -> SB3Result:
+    """Tune the 20 rule weights with ARS, PPO or SAC on the parameter-episode env.
+
+    Args:
+        method: ``"ars"`` (default), ``"ppo"`` or ``"sac"``.
+        generations: ARS iterations / PPO updates; the budget is
+            ``generations x population`` episodes for every method.
+        population: episodes per generation (ARS: candidates per iteration, even).
+        seed: random seed of the SB3 model and of the env's layouts.
+        out_dir: run directory for ``best_rules.json``, ``history.jsonl``, ``report.md``
+            and ``model.zip`` (an existing ``history.jsonl`` there is replaced).
+        n_agents: robots per episode.
+        scenario: ``"tunnel"`` or ``"open"``.
+        config: :class:`flock_envs.SimConfig` keyword arguments (e.g. ``{"time_limit": 60}``).
+        progress: show the tqdm bar (generation, best and mean fitness).
+        hyperparams: keyword arguments for the SB3 constructor, overriding the defaults
+            (e.g. ``{"delta_std": 0.1}`` for ARS).
+        report: fly the best rules and BREAM on :data:`optimizers.results.HELD_OUT_SEEDS`
+            and write ``report.md`` (the held-out fitness also goes into the rules meta).
+        command: the command line recorded in the outputs (default: ``sys.argv``).
+
+    Returns:
+        An :class:`SB3Result`.
+
+    Raises:
+        ImportError: stable-baselines3 / sb3-contrib missing (says how to install).
+        ValueError: unknown method / scenario / config key, or a bad budget.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown SB3 method {method!r}; choose from {list(METHODS)}")
+    check_int("generations", generations, 1)
+    check_int("population", population, 1)
+    check_int("seed", seed, 0)
+    check_int("n_agents", n_agents, 1)
+    config = dict(config or {})
+    SimConfig.from_kwargs(**config)  # unknown keys fail before anything is built
+    require_sb3()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    history_path = out / results.HISTORY_FILE
+    if history_path.exists():
+        history_path.unlink()  # a fresh run, not an append to an old one
+    history = results.History(history_path)
+
+    env = make_tuning_env(scenario=scenario, n_agents=n_agents, config=config)
+    hyperparams = dict(hyperparams or {})
+    model = _model(method, env, population=population, generations=generations, seed=seed,
+                   hyperparams=hyperparams)
+    if method == "ars":
+        _ars_start(model, env, np.asarray(flock_envs.BREAM, dtype=np.float64))
+    callback = best_weights_callback(population, generations, history=history,
+                                     desc=f"{method} n={n_agents}", progress=progress)
+    model.learn(total_timesteps=generations * population, callback=callback)
+    env.close()
+    if callback.best_weights is None:
+        raise RuntimeError(f"{method}: no episode was recorded (callback saw no infos)")
+    best = validate_weights(callback.best_weights)[0]
+    model_path = out / MODEL_FILE
+    tmp = out / f".{MODEL_FILE}.tmp.zip"  # SB3 writes the zip; rename it into place
+    model.save(tmp)
+    os.replace(tmp, model_path)
+
+    command = command or results.command_line()
+    run_config = {"method": method, "generations": generations, "population": population, "seed": seed,
+                  "episodes": callback.episodes, "hyperparams": hyperparams,
+                  "model": type(model).__name__}
+    held_out = write_outputs(out, best, callback.best_fitness, method=method, seed=seed, n_agents=n_agents,
+                             scenario=scenario, config=config, run_config=run_config, command=command,
+                             report=report, extra_meta={"best_metrics": callback.best_info})
+    return SB3Result(method=method, best_weights=best, best_fitness=callback.best_fitness,
+                     history=list(callback.records), episodes=callback.episodes, out_dir=out,
+                     held_out=held_out, model_path=model_path)

@@ -1,0 +1,261 @@
+"""The G-flocking GA: end to end on a tiny budget, kill/resume, outputs and their errors."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import flock_envs
+from flock_envs import BREAM, evaluate
+from flock_envs.params import WEIGHT_NAMES
+from flock_envs.rulesets import RulesFileError, load_rules
+from optimizers import ga as ga_module
+from optimizers.commands import optimize
+from optimizers.evaluators import EpisodeSpec, InProcessEvaluator, PoolEvaluator
+from optimizers.ga import GAConfig, build_ga, load_checkpoint, resume_ga, run_ga, to_pygad_fitness
+from optimizers.results import HELD_OUT_SEEDS, TRAIN_SEED_LOW, History, load_results, write_best_rules
+
+TINY = dict(n_agents=5, generations=2, population=5, parents_mating=2, eval_seeds=2, sim={"time_limit": 20.0})
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ga") / "tiny"
+    return run_ga(GAConfig(**TINY), out, progress=False, command="test tiny run")
+
+
+def copy_run(result, tmp_path) -> Path:
+    return Path(shutil.copytree(result.out_dir, tmp_path / "copy"))
+
+
+def test_initial_population_holds_bream_and_seeded_random_rules():
+    cfg = GAConfig(**TINY)
+    pop = build_ga(cfg).population
+    assert pop.shape == (5, 20)
+    np.testing.assert_array_equal(pop[0], BREAM)
+    assert np.all((pop >= 0) & (pop <= 1))
+    assert len({tuple(row) for row in pop}) == 5
+    np.testing.assert_array_equal(build_ga(cfg).population, pop)  # same seed, same P(0)
+    other = build_ga(GAConfig(**{**TINY, "seed": 1})).population
+    np.testing.assert_array_equal(other[0], BREAM)
+    assert not np.array_equal(other[1:], pop[1:])
+
+
+def test_config_rejects_unknown_keys_and_bad_values():
+    with pytest.raises(ValueError, match="populaton"):
+        GAConfig.from_dict({"populaton": 8})
+    with pytest.raises(ValueError, match="time_limt"):
+        GAConfig(sim={"time_limt": 20})
+    with pytest.raises(ValueError, match="keep_elitism = 5"):
+        GAConfig(population=5, parents_mating=2, keep_elitism=5)
+    with pytest.raises(ValueError, match="mutation_rate"):
+        GAConfig(mutation_rate=1.5)
+    with pytest.raises(ValueError, match="crossover_type 'blend'"):
+        GAConfig(crossover_type="blend")
+    cfg = GAConfig(**TINY)
+    assert GAConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_tiny_run_end_to_end(tiny_run):
+    out = tiny_run.out_dir
+    for name in ("best_rules.json", "history.jsonl", "report.md", "run.json", "checkpoint.json"):
+        assert (out / name).is_file(), name
+    hist = tiny_run.history
+    assert [r["generation"] for r in hist] == [0, 1, 2]
+    seen = set()
+    for r in hist:
+        assert r["best_fitness"] <= r["mean_fitness"] <= r["worst_fitness"]
+        assert set(flock_envs.METRIC_NAMES) <= set(r["best_metrics"])
+        assert len(r["eval_seeds"]) == 2 and min(r["eval_seeds"]) >= TRAIN_SEED_LOW
+        seen.update(r["eval_seeds"])
+    assert len(seen) == 6 and not seen & set(HELD_OUT_SEEDS)  # fresh seeds, never the held-out ones
+    # The recorded best is honest: flying it again on its generation's seeds gives its score.
+    last = hist[-1]
+    np.testing.assert_array_equal(tiny_run.best_weights, last["best_weights"])
+    again = evaluate(tiny_run.best_weights, n_agents=5, seeds=last["eval_seeds"], time_limit=20.0)
+    assert again.fitness[0] == pytest.approx(tiny_run.best_fitness, rel=1e-12)
+    # The report compares with BREAM on the held-out seeds.
+    report = (out / "report.md").read_text()
+    assert "BREAM" in report and "1000..1009" in report
+    held = evaluate(np.vstack([BREAM, tiny_run.best_weights]), n_agents=5, seeds=HELD_OUT_SEEDS, time_limit=20.0)
+    assert tiny_run.held_out["bream_fitness"] == pytest.approx(held.fitness[0], rel=1e-12)
+    assert tiny_run.held_out["fitness"] == pytest.approx(held.fitness[1], rel=1e-12)
+
+
+def test_every_individual_is_rescored_on_the_generation_seeds(tiny_run, tmp_path):
+    # PyGAD would reuse the elites' fitness from the previous generation's seeds; ours may not.
+    ga, side = load_checkpoint(tiny_run.out_dir)
+    assert ga.generations_completed == 2 and ga.keep_elitism == 2
+    fresh = evaluate(ga.population, n_agents=5, seeds=side["eval_seeds"], time_limit=20.0)
+    np.testing.assert_allclose(ga.last_generation_fitness, to_pygad_fitness(fresh.fitness), rtol=1e-12)
+
+
+def test_best_rules_round_trip_with_provenance(tiny_run, tmp_path):
+    vec, meta = load_rules(tiny_run.out_dir / "best_rules.json")
+    np.testing.assert_array_equal(vec, tiny_run.best_weights)
+    doc = json.loads((tiny_run.out_dir / "best_rules.json").read_text())
+    assert sorted(f"{r}.{t}" for r, terms in doc["weights"].items() for t in terms) == sorted(WEIGHT_NAMES)
+    assert meta["command"] == "test tiny run" and meta["seed"] == 0
+    assert meta["flock_envs_version"] == flock_envs.__version__
+    assert meta["config"] == GAConfig(**TINY).to_dict()
+    assert meta["best_fitness"] == tiny_run.best_fitness
+    loaded = load_results(tiny_run.out_dir)
+    np.testing.assert_array_equal(loaded.best_weights, vec)
+    assert loaded.history == tiny_run.history
+    path = write_best_rules(tmp_path, vec, {"seed": 7}, name="again")
+    vec2, meta2 = load_rules(path)
+    np.testing.assert_array_equal(vec2, vec)
+    assert meta2["seed"] == 7 and meta2["name"] == "again"
+
+
+def test_malformed_and_out_of_range_rules_files(tiny_run, tmp_path):
+    doc = json.loads((tiny_run.out_dir / "best_rules.json").read_text())
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "flock_envs.rules/1", "weights": ')
+    with pytest.raises(RulesFileError, match="bad.json.*not valid JSON"):
+        load_rules(bad)
+    doc["weights"]["confined"]["target"] = 1.5
+    bad.write_text(json.dumps(doc))
+    with pytest.raises(RulesFileError, match=r"confined\.target = 1\.5 is outside"):
+        load_rules(bad)
+    del doc["weights"]["near_target"]
+    bad.write_text(json.dumps(doc))
+    with pytest.raises(RulesFileError, match="missing rule.*near_target"):
+        load_results(_with_rules(tmp_path, doc))
+
+
+def _with_rules(tmp_path: Path, doc: dict) -> Path:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "best_rules.json").write_text(json.dumps(doc))
+    return run
+
+
+def test_out_of_range_gene_is_a_clear_error(tmp_path, monkeypatch):
+    def bad_population(config):
+        pop = np.vstack([BREAM] * config.population)
+        pop[1, 3] = 1.5
+        return pop
+
+    monkeypatch.setattr(ga_module, "initial_population", bad_population)
+    with pytest.raises(ValueError, match=r"population\[1\] free_flight\.obstacle_avoidance = 1\.5 is outside"):
+        run_ga(GAConfig(**TINY), tmp_path / "run", progress=False)
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tiny_run, tmp_path):
+    run = copy_run(tiny_run, tmp_path)
+    pkl = run / json.loads((run / "checkpoint.json").read_text())["checkpoint"]
+    data = pkl.read_bytes()
+    pkl.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match=f"{pkl.name}: checkpoint is corrupt or truncated"):
+        resume_ga(run, progress=False)
+    # Damaged pickle whose hash was updated as well: PyGAD's load fails, the file is named.
+    pkl.write_bytes(b"not a pickle")
+    side = json.loads((run / "checkpoint.json").read_text())
+    side["sha256"] = ga_module._sha256(pkl)
+    (run / "checkpoint.json").write_text(json.dumps(side))
+    with pytest.raises(ValueError, match=f"{pkl.name}: cannot load the PyGAD checkpoint"):
+        resume_ga(run, progress=False)
+    (run / "checkpoint.json").write_text('{"format": ')
+    with pytest.raises(ValueError, match="checkpoint.json: checkpoint sidecar is corrupt"):
+        resume_ga(run, progress=False)
+
+
+def test_out_dir_holding_a_run_is_refused(tiny_run):
+    with pytest.raises(ValueError, match="already holds a run"):
+        run_ga(GAConfig(**TINY), tiny_run.out_dir, progress=False)
+
+
+def test_history_drops_a_torn_last_line_and_truncates(tmp_path):
+    hist = History(tmp_path / "h.jsonl")
+    for g in range(3):
+        hist.append({"generation": g, "best_fitness": float(g)})
+    with open(hist.path, "a") as fh:
+        fh.write('{"generation": 3, "best')  # a write cut short by a kill
+    assert [r["generation"] for r in hist.read()] == [0, 1, 2]
+    assert [r["generation"] for r in hist.truncate(1)] == [0, 1]
+    assert hist.path.read_text().count("\n") == 2
+    hist.path.write_text('{"generation": 0}\nxx\n{"generation": 1}\n')
+    with pytest.raises(ValueError, match="line 2 is not valid JSON"):
+        hist.read()
+
+
+def test_pool_evaluator_matches_in_process():
+    spec = EpisodeSpec(n_agents=5, config={"time_limit": 10.0})
+    weights = np.vstack([BREAM, np.random.default_rng(0).random((2, 20))])
+    with InProcessEvaluator(spec) as one, PoolEvaluator(spec, workers=2) as pool:
+        a, b = one(weights, (11, 12)), pool(weights, (11, 12))
+    assert a.metrics.keys() == b.metrics.keys()
+    for k in a.metrics:
+        np.testing.assert_array_equal(a.per_seed[k], b.per_seed[k])
+
+
+def _parse(argv):
+    parser = argparse.ArgumentParser(prog="gflock")
+    optimize.register(parser.add_subparsers(dest="command"))
+    return parser.parse_args(argv)
+
+
+def test_cli_refuses_flags_it_would_ignore(tiny_run):
+    args = _parse(["optimize", "--resume", str(tiny_run.out_dir), "--population", "8"])
+    with pytest.raises(ValueError, match="drop --population"):
+        args.func(args)
+    args = _parse(["optimize", "--method", "ppo", "--out", "x", "--eval-seeds", "2"])
+    with pytest.raises(ValueError, match="--eval-seeds only apply to --method ga"):
+        args.func(args)
+    with pytest.raises(SystemExit):
+        _parse(["optimize", "--out", "x", "--resume", "y"])
+
+
+def _gflock(*argv: str) -> list[str]:
+    return [sys.executable, "-m", "optimizers.cli", "optimize", *argv]
+
+
+def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
+    flags = ["--n-agents", "10", "--generations", "8", "--population", "6", "--parents-mating", "3",
+             "--eval-seeds", "2", "--time-limit", "40", "--seed", "3", "--no-progress"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    killed = tmp_path / "killed"
+    history = killed / "history.jsonl"
+    proc = subprocess.Popen(_gflock(*flags, "--out", str(killed)), cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if history.exists() and history.read_text().count("\n") >= 2:  # generations 0 and 1 are done
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
+    assert json.loads((killed / "checkpoint.json").read_text())["generation"] < 8
+    assert not (killed / "best_rules.json").exists()
+
+    done = subprocess.run(_gflock("--resume", str(killed), "--no-progress"), cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "best fitness" in done.stdout and str(killed) in done.stdout
+
+    reference = run_ga(GAConfig(n_agents=10, generations=8, population=6, parents_mating=3, eval_seeds=2,
+                                seed=3, sim={"time_limit": 40}), tmp_path / "reference", progress=False)
+    resumed = load_results(killed)
+    np.testing.assert_array_equal(resumed.best_weights, reference.best_weights)
+    assert resumed.meta["best_fitness"] == reference.best_fitness
+    assert resumed.meta["held_out"]["fitness"] == reference.held_out["fitness"]
+    assert "resumed_with" in resumed.meta
+
+    def comparable(records):
+        return [{k: v for k, v in r.items() if k not in ("wall_s", "elapsed_s")} for r in records]
+
+    assert [r["generation"] for r in resumed.history] == list(range(9))
+    assert comparable(resumed.history) == comparable(reference.history)
