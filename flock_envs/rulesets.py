@@ -58,6 +58,7 @@ def save_rules(path: str | os.PathLike, weights: Any, *, name: str,
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a rules file is meant to be shared
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -93,7 +93,10 @@ class PoolEvaluator(InProcessEvaluator):
     """Split each population over ``workers`` processes (one batched call per worker).
 
     Workers are started with ``spawn`` (safe next to numba's and tqdm's threads) once,
-    and reused for every generation; :meth:`close` shuts them down.
+    and reused for every generation; :meth:`close` shuts them down. As with any
+    ``spawn`` pool, a script that uses it must guard its entry point with
+    ``if __name__ == "__main__":`` (the ``gflock`` CLI does). On a machine whose cores
+    one process already keeps busy (the numba kernels are parallel) it brings nothing.
     """
 
     def __init__(self, spec: EpisodeSpec, workers: int):

@@ -96,7 +96,8 @@ class GAConfig:
             (re-evaluated there on the new seeds).
         eval_seeds: episodes per individual and generation [K], common to all individuals.
         seed: seed of the run: initial population, evaluation seeds, PyGAD's operators.
-        workers: processes evaluating a generation (1 = in this process).
+        workers: processes evaluating a generation (1 = in this process; > 1 uses a
+            ``spawn`` pool, see :class:`optimizers.evaluators.PoolEvaluator`).
         sim: :class:`flock_envs.SimConfig` keyword overrides (e.g. ``time_limit``).
     """
 

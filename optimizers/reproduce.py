@@ -44,6 +44,8 @@ PAPER_CHANGE_PCT: dict[str, float] = {"aggregation": -56.0, "anisotropy": -88.61
                                       "uniformity": -89.69, "death_rate": -100.0, "fitness": -99.92}
 #: Number of held-out seeds of a full reproduction (``results.HELD_OUT_SEEDS``) and of ``--quick``.
 FULL_SEEDS, QUICK_SEEDS = len(HELD_OUT_SEEDS), 3
+#: The GA budget of ``--quick --optimize`` (a first look, not a result).
+QUICK_GA = {"generations": 3, "population": 8}
 #: Significance level of the paired test behind each verdict.
 ALPHA = 0.05
 #: Sign vectors are enumerated exactly up to this many seeds, sampled above it.
@@ -203,28 +205,36 @@ def load_brian(sizes: Sequence[int], brian_dir: str | Path | None) -> dict[int, 
     out = {}
     for n in sizes:
         if brian_dir is None:
-            out[n] = (brian(n), f"shipped flock_envs/rules/brian_n{n}.json")
+            try:
+                out[n] = (brian(n), f"shipped flock_envs/rules/brian_n{n}.json")
+            except ValueError as exc:
+                raise ValueError(f"{exc}; take BRIAN from a folder (brian_dir=, --brian-dir DIR) or "
+                                 "from fresh GA runs (optimize=True, --optimize)") from None
         else:
             path = brian_source_path(brian_dir, n)
             out[n] = (load_rules(path)[0], str(path))
     return out
 
 
-def optimize_brian(sizes: Sequence[int], out_dir: str | Path, *, generations: int, population: int,
-                   seed: int, scenario: str, progress: bool = True,
-                   **config: Any) -> dict[int, tuple[np.ndarray, str]]:
+def optimize_brian(sizes: Sequence[int], out_dir: str | Path, *, generations: int | None = None,
+                   population: int | None = None, seed: int = 0, scenario: str = "tunnel",
+                   progress: bool = True, **config: Any) -> dict[int, tuple[np.ndarray, str]]:
     """Run the G-flocking GA for each size (into ``out_dir/n<N>``) and return its best rules.
 
+    ``generations`` / ``population`` default to :class:`~optimizers.ga.GAConfig`'s; a
+    given population breeds from half of it (the GA's own default ratio, 16 of 32).
     A run already in ``out_dir/n<N>`` with the same GA config is resumed (a finished one
     is only re-finalised), so a killed reproduction picks up where it stopped; one with
     another config is an error rather than silently reused.
     """
     from .ga import RUN_FILE, GAConfig, resume_ga, run_ga  # the GA is only needed in this mode
 
+    budget: dict[str, Any] = {} if generations is None else {"generations": generations}
+    if population is not None:
+        budget.update(population=population, parents_mating=max(2, population // 2))
     out = {}
     for n in sizes:
-        ga_config = GAConfig(n_agents=n, scenario=scenario, generations=generations, population=population,
-                             parents_mating=max(2, population // 2), seed=seed, sim=dict(config))
+        ga_config = GAConfig(n_agents=n, scenario=scenario, seed=seed, sim=dict(config), **budget)
         run_dir = Path(out_dir) / f"n{n}"
         if (run_dir / RUN_FILE).exists():
             stored = read_json(run_dir / RUN_FILE, what="run description").get("config") or {}
@@ -485,7 +495,8 @@ def plot_uniformity(results: Sequence[SizeResult], path: Path) -> None:
 # ----------------------------------------------------------------------------- driver
 def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds: Sequence[int] | None = None,
               scenario: str = "tunnel", brian_dir: str | Path | None = None, optimize: bool = False,
-              generations: int = 40, population: int = 32, ga_seed: int = 0, figures: bool = True,
+              generations: int | None = None, population: int | None = None, ga_seed: int = 0,
+              figures: bool = True,
               progress: bool = True, **config: Any) -> Reproduction:
     """Evaluate BREAM and BRIAN at each size on held-out seeds and write Table I and the figures.
 
@@ -498,7 +509,7 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
         brian_dir: take BRIAN from ``brian_n<N>.json`` or ``n<N>/best_rules.json`` in this
             folder instead of the shipped rules.
         optimize: run the GA for every size first (into ``out_dir/n<N>``) and use its best rules.
-        generations, population, ga_seed: the GA budget when ``optimize``.
+        generations, population, ga_seed: the GA budget when ``optimize`` (default: GAConfig's).
         figures: write Figs. 3 and 4.
         progress: show tqdm progress bars.
         **config: :class:`~flock_envs.params.SimConfig` keywords (``time_limit``, ``dt``, ...).

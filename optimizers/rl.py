@@ -41,6 +41,7 @@ fixed physical scales (:func:`policy_observations`) and outputs ``a`` in ``[-1, 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import time
@@ -50,7 +51,10 @@ from typing import Any, Iterable
 
 import numpy as np
 
+import numba
+
 try:
+    import torch as th
     from gymnasium import spaces
     from stable_baselines3 import PPO
     from stable_baselines3.common.buffers import RolloutBuffer
@@ -63,7 +67,7 @@ except ImportError as exc:  # the sb3 extra is optional
 
 from flock_envs import __version__
 from flock_envs.dynamics import Simulator, validate_dv
-from flock_envs.envs.parallel_env import (OBS_SIZE, OBS_SLICES, RewardConfig, observation_space,
+from flock_envs.envs.parallel_env import (OBS_SIZE, OBS_SLICES, RewardConfig, robot_observation_space,
                                           robot_observations, target_distance)
 from flock_envs.evaluate import Evaluation, resolve_seeds, spawn_batch
 from flock_envs.metrics import METRIC_NAMES, Fitness, episode_metrics
@@ -93,7 +97,7 @@ def policy_observations(sensing: Sensing, state: SwarmState, config: SimConfig) 
 
 
 def policy_observation_space(config: SimConfig) -> spaces.Box:
-    base = observation_space(config)
+    base = robot_observation_space(config)
     scale = obs_scale(config)
     return spaces.Box(base.low * scale, base.high * scale, dtype=np.float32)
 
@@ -333,6 +337,24 @@ class AtomicCheckpointCallback(BaseCallback):
         return True
 
 
+@contextlib.contextmanager
+def single_threaded():
+    """Run numba kernels and torch on one thread each, restoring both afterwards.
+
+    An RL step simulates a few swarms (~100 robots) and then runs a small network: thread
+    hand-offs cost more than they save, and numba's and torch's pools compete for the same
+    cores -- on a busy 2-core machine a parallel kernel call was seen to take 100x longer.
+    """
+    nb_threads, th_threads = numba.get_num_threads(), th.get_num_threads()
+    numba.set_num_threads(1)
+    th.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(nb_threads)
+        th.set_num_threads(th_threads)
+
+
 # Saving, loading, training ---------------------------------------------------------
 def save_policy(model: PPO, path: str | os.PathLike, meta: dict[str, Any]) -> Path:
     """Save ``model`` with ``meta`` (attribute ``gflock_meta``) to ``path`` atomically."""
@@ -429,7 +451,8 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
         callbacks = [SwarmProgressCallback(env.n_agents, progress)]
         if checkpoint_every:
             callbacks.append(AtomicCheckpointCallback(ckpt, checkpoint_every, meta))
-        model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=fresh)
+        with single_threaded():
+            model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=fresh)
     meta["real_transitions"] = env.real_transitions
     save_policy(model, out_path, meta)
     if ckpt.exists():
@@ -462,12 +485,13 @@ def evaluate_policy(policy: str | os.PathLike | PPO, *, scenario: str = "tunnel"
     sc = make_scenario(scenario, n_agents, cfg)
     sim = Simulator(sc, cfg, spawn_batch(sc, n_agents, cfg, seed_list), record_trajectory=record_trajectory)
     dv = np.zeros((len(seed_list), n_agents, 2))
-    while not sim.done:
-        active = sim.state.active
-        obs = policy_observations(sim.sensing(), sim.state, cfg)[active]
-        dv.fill(0.0)
-        dv[active] = action_to_dv(model.predict(obs, deterministic=deterministic)[0], cfg)
-        sim.step(dv=dv)
+    with single_threaded():
+        while not sim.done:
+            active = sim.state.active
+            obs = policy_observations(sim.sensing(), sim.state, cfg)[active]
+            dv.fill(0.0)
+            dv[active] = action_to_dv(model.predict(obs, deterministic=deterministic)[0], cfg)
+            sim.step(dv=dv)
     per_episode = episode_metrics(sim.series, sim.state, cfg, fitness)
     per_seed = {k: v[None, :] for k, v in per_episode.items()}  # one row: the policy
     return Evaluation(metrics={k: v.mean(axis=1) for k, v in per_seed.items()}, per_seed=per_seed,

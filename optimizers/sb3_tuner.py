@@ -84,7 +84,8 @@ def make_tuning_env(*, scenario: str = "tunnel", n_agents: int = 20,
     if scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {scenario!r}; choose from {sorted(ENV_IDS)}")
     env = gym.make(ENV_IDS[scenario], n_agents=n_agents, reward_mode="neg_log", **dict(config or {}))
-    return RescaleAction(WeightsInInfo(env), -1.0, 1.0)
+    # float32 bounds, as the env's Box (float64 ones make Gymnasium warn about a lossy cast)
+    return RescaleAction(WeightsInInfo(env), np.float32(-1.0), np.float32(1.0))
 
 
 @dataclass
@@ -112,20 +113,25 @@ def _sb3_classes() -> tuple[type, type]:
     class BestWeightsCallback(BaseCallback):
         """Records every finished episode (weights + fitness from ``infos``).
 
-        Keeps the best weights seen, and after every ``population`` episodes (one
-        generation / iteration) appends a history line and updates the progress bar.
+        A candidate is ``episodes_per_candidate`` consecutive episodes flown with the
+        same weights (ARS's ``n_eval_episodes``); its fitness is their mean. Keeps the
+        best candidate seen, and after every ``population`` candidates (one generation
+        / iteration) appends a history line and updates the progress bar.
 
         Args:
-            population: episodes per generation.
+            population: candidates per generation.
             generations: generations of the run (the progress bar's total).
             history: where to append the per-generation lines (or None).
             desc: progress-bar label; progress: show the bar.
+            episodes_per_candidate: episodes flown per candidate (K).
         """
 
         def __init__(self, population: int, generations: int, history: results.History | None = None,
-                     desc: str = "sb3", progress: bool = True):
+                     desc: str = "sb3", progress: bool = True, episodes_per_candidate: int = 1):
             super().__init__(verbose=0)
             self.population = population
+            self.episodes_per_candidate = episodes_per_candidate
+            self._candidate: list[dict[str, Any]] = []
             self.generations = generations
             self.history = history
             self.desc = desc
@@ -151,18 +157,29 @@ def _sb3_classes() -> tuple[type, type]:
 
         def _episode(self, info: Mapping[str, Any]) -> None:
             self.episodes += 1
-            episode = {"fitness": float(info["fitness"]),
-                       "weights": np.asarray(info["weights"], dtype=np.float64).copy(),
-                       # The env's metrics are its scalar entries (SB3 adds arrays and dicts).
-                       "metrics": {k: float(v) for k, v in info.items()
-                                   if isinstance(v, (float, int, np.number)) and not isinstance(v, bool)
-                                   and k != "layout_seed"},
-                       "layout_seed": int(info["layout_seed"])}
-            self._generation.append(episode)
-            if episode["fitness"] < self.best_fitness:
-                self.best_fitness = episode["fitness"]
-                self.best_weights = episode["weights"]
-                self.best_info = episode["metrics"]
+            self._candidate.append({
+                "fitness": float(info["fitness"]),
+                "weights": np.asarray(info["weights"], dtype=np.float64).copy(),
+                # The env's metrics are its scalar entries (SB3 adds arrays, dicts and flags).
+                "metrics": {k: float(v) for k, v in info.items()
+                            if isinstance(v, (float, int, np.number)) and not isinstance(v, bool)
+                            and k != "layout_seed"},
+                "layout_seed": int(info["layout_seed"])})
+            if len(self._candidate) < self.episodes_per_candidate:
+                return
+            flown, self._candidate = self._candidate, []
+            weights = flown[0]["weights"]
+            if any(not np.array_equal(e["weights"], weights) for e in flown):
+                raise RuntimeError(f"expected {len(flown)} consecutive episodes of one candidate, "
+                                   "got different weights")
+            candidate = {"fitness": float(np.mean([e["fitness"] for e in flown])), "weights": weights,
+                         "metrics": {k: float(np.mean([e["metrics"][k] for e in flown])) for k in flown[0]["metrics"]},
+                         "layout_seeds": [e["layout_seed"] for e in flown]}
+            self._generation.append(candidate)
+            if candidate["fitness"] < self.best_fitness:
+                self.best_fitness = candidate["fitness"]
+                self.best_weights = weights
+                self.best_info = candidate["metrics"]
             if len(self._generation) == self.population:
                 self._end_generation()
 
@@ -173,7 +190,7 @@ def _sb3_classes() -> tuple[type, type]:
             record = generation_record(
                 len(self.records), np.array([e["fitness"] for e in episodes]),
                 {k: np.array([e["metrics"][k] for e in episodes]) for k in episodes[0]["metrics"]},
-                np.stack([e["weights"] for e in episodes]), [e["layout_seed"] for e in episodes],
+                np.stack([e["weights"] for e in episodes]), [s for e in episodes for s in e["layout_seeds"]],
                 episodes=self.episodes, best_so_far=self.best_fitness, wall_s=now - self._clock,
                 elapsed_s=now - self._t0)
             self._clock = now
@@ -226,7 +243,7 @@ def _ars_start(model: Any, env: gym.Env, x0: np.ndarray) -> None:
 
 
 def _model(method: str, env: gym.Env, *, population: int, generations: int, seed: int,
-           hyperparams: Mapping[str, Any]) -> Any:
+           eval_episodes: int, hyperparams: Mapping[str, Any]) -> Any:
     """The SB3 model of ``method`` with its budget-shaped defaults (``hyperparams`` override)."""
     sb3, _ = require_sb3()
     if method == "ars":
@@ -234,11 +251,9 @@ def _model(method: str, env: gym.Env, *, population: int, generations: int, seed
             raise ValueError(f"method 'ars' needs an even population (2 x n_delta candidates), "
                              f"got population={population}")
         n_delta = population // 2
-        kwargs = dict(n_delta=n_delta, n_top=max(1, n_delta // 2), learning_rate=0.05, delta_std=0.05)
+        kwargs = dict(n_delta=n_delta, n_top=max(1, n_delta // 2), learning_rate=0.05, delta_std=0.05,
+                      n_eval_episodes=eval_episodes)
         kwargs.update(hyperparams)
-        if kwargs.get("n_eval_episodes", 1) != 1:
-            raise ValueError(f"method 'ars' flies one episode per candidate, got n_eval_episodes="
-                             f"{kwargs['n_eval_episodes']}")
         return _sb3_classes()[1]("LinearPolicy", env, seed=seed, **kwargs)
     if method == "ppo":
         if population < 2:
@@ -257,15 +272,15 @@ def _model(method: str, env: gym.Env, *, population: int, generations: int, seed
 def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32, seed: int = 0,
             out_dir: str | Path, n_agents: int = 20, scenario: str = "tunnel",
             config: Mapping[str, Any] | None = None, progress: bool = True,
-            hyperparams: Mapping[str, Any] | None = None, report: bool = True,
-            command: str | None = None) -> SB3Result:
+            eval_episodes: int = 1, hyperparams: Mapping[str, Any] | None = None,
+            report: bool = True, command: str | None = None) -> SB3Result:
     """Tune the 20 rule weights with ARS, PPO or SAC on the parameter-episode env.
 
     Args:
         method: ``"ars"`` (default), ``"ppo"`` or ``"sac"``.
         generations: ARS iterations / PPO updates; the budget is
-            ``generations x population`` episodes for every method.
-        population: episodes per generation (ARS: candidates per iteration, even).
+            ``generations x population x eval_episodes`` episodes.
+        population: candidates per generation (ARS: per iteration, even; PPO/SAC: episodes).
         seed: random seed of the SB3 model and of the env's layouts.
         out_dir: run directory for ``best_rules.json``, ``history.jsonl``, ``report.md``
             and ``model.zip`` (an existing ``history.jsonl`` there is replaced).
@@ -273,6 +288,8 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
         scenario: ``"tunnel"`` or ``"open"``.
         config: :class:`flock_envs.SimConfig` keyword arguments (e.g. ``{"time_limit": 60}``).
         progress: show the tqdm bar (generation, best and mean fitness).
+        eval_episodes: ARS only: episodes (fresh layouts) per candidate, its fitness
+            being their mean (ARS's ``n_eval_episodes``); PPO/SAC fly one per action.
         hyperparams: keyword arguments for the SB3 constructor, overriding the defaults
             (e.g. ``{"delta_std": 0.1}`` for ARS).
         report: fly the best rules and BREAM on :data:`optimizers.results.HELD_OUT_SEEDS`
@@ -292,6 +309,9 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
     check_int("population", population, 1)
     check_int("seed", seed, 0)
     check_int("n_agents", n_agents, 1)
+    if check_int("eval_episodes", eval_episodes, 1) != 1 and method != "ars":
+        raise ValueError(f"eval_episodes={eval_episodes}: only ARS evaluates a candidate on several "
+                         f"episodes; {method} flies one episode per action")
     config = dict(config or {})
     SimConfig.from_kwargs(**config)  # unknown keys fail before anything is built
     require_sb3()
@@ -305,12 +325,14 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
     env = make_tuning_env(scenario=scenario, n_agents=n_agents, config=config)
     hyperparams = dict(hyperparams or {})
     model = _model(method, env, population=population, generations=generations, seed=seed,
-                   hyperparams=hyperparams)
+                   eval_episodes=eval_episodes, hyperparams=hyperparams)
     if method == "ars":
         _ars_start(model, env, np.asarray(flock_envs.BREAM, dtype=np.float64))
+    episodes_per_candidate = model.n_eval_episodes if method == "ars" else 1  # hyperparams may set it
     callback = best_weights_callback(population, generations, history=history,
-                                     desc=f"{method} n={n_agents}", progress=progress)
-    model.learn(total_timesteps=generations * population, callback=callback)
+                                     desc=f"{method} n={n_agents}", progress=progress,
+                                     episodes_per_candidate=episodes_per_candidate)
+    model.learn(total_timesteps=generations * population * episodes_per_candidate, callback=callback)
     env.close()
     if callback.best_weights is None:
         raise RuntimeError(f"{method}: no episode was recorded (callback saw no infos)")
@@ -322,7 +344,7 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
 
     command = command or results.command_line()
     run_config = {"method": method, "generations": generations, "population": population, "seed": seed,
-                  "episodes": callback.episodes, "hyperparams": hyperparams,
+                  "eval_episodes": episodes_per_candidate, "episodes": callback.episodes, "hyperparams": hyperparams,
                   "model": type(model).__name__}
     held_out = write_outputs(out, best, callback.best_fitness, method=method, seed=seed, n_agents=n_agents,
                              scenario=scenario, config=config, run_config=run_config, command=command,

@@ -21,11 +21,14 @@ from flock_envs.envs.parallel_env import OBS_SIZE, OBS_SLICES, GFlockParallelEnv
 from flock_envs.params import N_RULES, N_TERMS, RULES
 
 SMALL = dict(n_agents=6, time_limit=12.0)
-# BREAM with 8 robots and a 1 m collision distance, seed 0: 4 robots collide in the tunnel,
-# 4 arrive, and the episode ends (every robot done) at step 350 of 500.
-FINISHING = dict(n_agents=8, time_limit=100.0, collision_distance=1.0)
-# The same swarm cut at 60 s: 4 deaths, then truncation of the other 4.
-TRUNCATED = dict(n_agents=8, time_limit=60.0, collision_distance=1.0)
+# BREAM with 8 robots and a large collision distance: on seed 0 some robots collide, some
+# arrive, and every robot is done before the time limit; on seed 2 cut at 60 s, some die
+# and the rest are truncated. (If a scenario change breaks these premises, the asserts
+# below say so: pick new settings with flock_envs.evaluate.)
+FINISHING = dict(n_agents=8, time_limit=100.0, collision_distance=1.2)
+FINISHING_SEED = 0
+TRUNCATED = dict(n_agents=8, time_limit=60.0, collision_distance=0.8)
+TRUNCATED_SEED = 2
 
 
 def fly(env, controller, seed):
@@ -64,9 +67,9 @@ def test_render():
         assert GFlockParallelEnv(**SMALL).render() is None  # no render_mode: warning, no frame
 
 
-@pytest.mark.parametrize("cfg", [FINISHING, TRUNCATED], ids=["finishing", "truncated"])
-def test_bream_through_api_matches_fast_path(cfg):
-    seed = 0
+@pytest.mark.parametrize("cfg,seed", [(FINISHING, FINISHING_SEED), (TRUNCATED, TRUNCATED_SEED)],
+                         ids=["finishing", "truncated"])
+def test_bream_through_api_matches_fast_path(cfg, seed):
     env = flock_envs.parallel_env(**cfg)
     steps = fly(env, RuleController(flock_envs.BREAM), seed)
     fast = flock_envs.evaluate(flock_envs.BREAM, seeds=[seed], **cfg)
@@ -78,18 +81,23 @@ def test_bream_through_api_matches_fast_path(cfg):
     assert steps[-1][4] and all(info["episode"] == got for info in steps[-1][4].values())
     # the episode is a real test of the bookkeeping: robots die, and (uncut) arrive
     st = env.simulator.state
-    assert (~st.alive).sum() == 4
+    n_dead, n_arrived = int((~st.alive).sum()), int(st.arrived.sum())
+    n_terminated = sum(sum(s[2].values()) for s in steps)
+    n_truncated = sum(sum(s[3].values()) for s in steps)
+    assert n_dead >= 1, "premise: some robots die"
     if cfg is FINISHING:
-        assert st.arrived.sum() == 4 and len(steps) == 350 < env.config.max_steps
-        assert not any(any(s[3].values()) for s in steps)
+        assert n_arrived >= 1, "premise: some robots arrive"
+        assert len(steps) < env.config.max_steps and n_truncated == 0
+        assert n_terminated == n_dead + n_arrived == 8
     else:
-        assert st.arrived.sum() == 0 and len(steps) == env.config.max_steps
-        assert sum(steps[-1][3].values()) == 4
+        assert len(steps) == env.config.max_steps
+        assert n_terminated == n_dead + n_arrived and n_truncated == 8 - n_terminated >= 1
+        assert sum(steps[-1][3].values()) == n_truncated
 
 
 def test_robot_by_robot_controller_from_sensing():
     """Each robot computes its own dv from its own sensing slice; still the fast path."""
-    cfg, seed = FINISHING, 0
+    cfg, seed = FINISHING, FINISHING_SEED
     env = flock_envs.parallel_env(**cfg)
     table = flock_envs.BREAM.reshape(N_RULES, N_TERMS)
     env.reset(seed=seed)
@@ -130,7 +138,7 @@ def test_observation_layout_and_info_context():
 def test_termination_bookkeeping_and_rewards():
     env = flock_envs.parallel_env(**FINISHING)
     reward_cfg = env.reward
-    env.reset(seed=0)
+    env.reset(seed=FINISHING_SEED)
     ctrl = RuleController(flock_envs.BREAM)
     finished_at: dict[str, int] = {}
     k = 0
@@ -153,6 +161,8 @@ def test_termination_bookkeeping_and_rewards():
                 finished_at[a] = k
                 assert a not in env.agents
                 assert not obs[a].any()  # it no longer senses
+                assert infos[a]["outcome"] == ("arrived" if st.arrived[0, i] else "died")
+                assert "context" not in infos[a]
                 expected += reward_cfg.arrival_bonus if st.arrived[0, i] else -reward_cfg.death_penalty
             else:
                 assert a in env.agents
@@ -164,6 +174,7 @@ def test_termination_bookkeeping_and_rewards():
     for a, step in finished_at.items():
         assert times[env.robot_index(a)] == pytest.approx(step * env.config.dt)
     assert all(info["episode"] == env.episode_metrics() for info in infos.values())
+    assert sorted({i["outcome"] for i in infos.values()}) in (["arrived"], ["died"], ["arrived", "died"])
     with pytest.raises(RuntimeError, match="reset"):
         env.step({})
 

@@ -72,10 +72,11 @@ def test_adapter_bookkeeping_on_hand_made_episode():
                     assert is_placeholder(obs[slot]) and not info
     # rewards: progress (m) towards the target plus the bonus / penalty of the ending step
     rew = np.array([s[1] for s in steps])  # (10 steps, 10 slots)
-    np.testing.assert_allclose(rew[:4, 0], [0.3, 0.3, 0.3, 10.3], rtol=1e-5)
-    np.testing.assert_allclose(rew[:3, 2], [0.3, 0.3, -9.7], rtol=1e-5)
-    np.testing.assert_allclose(rew[:3, 3], [-0.3, -0.3, -10.3], rtol=1e-5)
-    assert rew[4, 1] < -10 < rew[3, 1] < 0  # climbing away from the target, dying at step 5
+    bonus, penalty = env.reward.arrival_bonus, env.reward.death_penalty
+    np.testing.assert_allclose(rew[:4, 0], [0.3, 0.3, 0.3, 0.3 + bonus], rtol=1e-5)
+    np.testing.assert_allclose(rew[:3, 2], [0.3, 0.3, 0.3 - penalty], rtol=1e-5)
+    np.testing.assert_allclose(rew[:3, 3], [-0.3, -0.3, -0.3 - penalty], rtol=1e-5)
+    assert rew[4, 1] < -penalty < rew[3, 1] < 0  # climbing away from the target, dying at step 5
     assert not rew[:, 4].any() and not rew[:, 5:].any()  # hovering robots
     # one episode record per swarm, in its robot-0 slot, after the last step
     last_infos = steps[-1][3]
@@ -167,7 +168,8 @@ def test_resume_from_checkpoint(tmp_path):
     first = train_ppo(timesteps=48, **kw)
     os.replace(first, tmp_path / "p.ckpt.zip")  # pretend the run stopped after 48 steps
     out = train_ppo(timesteps=96, resume=True, **kw)
-    assert load_policy(out).num_timesteps == 96
+    resumed = load_policy(out)
+    assert resumed.num_timesteps == 96 and resumed.rollout_buffer_class is MaskedRolloutBuffer
     os.replace(out, tmp_path / "p.ckpt.zip")
     with pytest.raises(ValueError, match="n_agents"):
         train_ppo(timesteps=96, resume=True, **{**kw, "n_agents": 4})

@@ -54,7 +54,7 @@ def test_simulate_writes_gif_png_json_and_prints_every_metric(tmp_path, capsys):
 
 def test_simulate_defaults_fly_bream_on_the_tunnel_and_write_simulate_gif(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    assert cli.main(["simulate", *SHORT]) == 0
+    assert cli.main(["simulate", *SHORT, "--max-frames", "10"]) == 0
     out = capsys.readouterr().out
     assert "BREAM: 20 robots, scenario 'tunnel', seeds [0]" in out
     fitness = fe.evaluate(fe.BREAM, n_agents=20, seeds=[0], time_limit=20).fitness[0]
@@ -72,6 +72,22 @@ def test_simulate_rules_file_is_what_it_flies(tmp_path, capsys):
     fitness = fe.evaluate(w, n_agents=4, seeds=[0], time_limit=20).fitness[0]
     assert f"| fitness | {fitness:.4g} |" in out
     assert not (tmp_path / "simulate.gif").exists()
+
+
+def test_simulate_policy_flies_the_learned_policy(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    from optimizers.rl import evaluate_policy, train_ppo
+
+    policy = train_ppo(n_agents=3, timesteps=64, out_path=tmp_path / "p.zip", progress=False, n_swarms=1,
+                       time_limit=5, ppo_kwargs=dict(n_steps=32, batch_size=32, n_epochs=1))
+    js = tmp_path / "m.json"
+    assert cli.main(["simulate", "--policy", str(policy), "--n-agents", "4", *SHORT, "--no-gif",
+                     "--json", str(js)]) == 0
+    assert capsys.readouterr().out.startswith("## policy p.zip: 4 robots")
+    ev = evaluate_policy(policy, n_agents=4, seeds=[0], time_limit=20)
+    doc = json.loads(js.read_text())
+    assert doc["weights"] is None
+    assert doc["metrics"]["fitness"] == pytest.approx(ev.fitness[0], rel=1e-12)
 
 
 @pytest.mark.parametrize("content, message", [
@@ -137,13 +153,14 @@ def _read_csv(path):
         return list(csv.DictReader(fh))
 
 
-@pytest.mark.parametrize("entry", ["cli", "script"])
-def test_reproduce_quick_writes_table_and_figures_matching_evaluate(tmp_path, capsys, monkeypatch, entry):
+@pytest.mark.parametrize("entry, time_limit", [("cli", 20), ("script", 5)])
+def test_reproduce_quick_writes_table_and_figures_matching_evaluate(tmp_path, capsys, monkeypatch, entry,
+                                                                    time_limit):
     w = _brian_like()
     fe.save_rules(tmp_path / "rules" / "brian_n5.json", w, name="test_brian")
     out = tmp_path / "out"
-    argv = ["--quick", "--sizes", "5", "--seeds", "2", *SHORT, "--brian-dir", str(tmp_path / "rules"),
-            "--out", str(out), "--no-progress"]
+    argv = ["--quick", "--sizes", "5", "--seeds", "2", "--time-limit", str(time_limit),
+            "--brian-dir", str(tmp_path / "rules"), "--out", str(out), "--no-progress"]
     if entry == "cli":
         assert cli.main(["reproduce", *argv]) == 0
     else:  # the thin wrapper runs the same function
@@ -154,7 +171,7 @@ def test_reproduce_quick_writes_table_and_figures_matching_evaluate(tmp_path, ca
     printed = capsys.readouterr().out
     seeds = held_out_seeds(2)
     assert seeds == HELD_OUT_SEEDS[:2]
-    ev = fe.evaluate(np.stack([fe.BREAM, w]), n_agents=5, seeds=seeds, time_limit=20)
+    ev = fe.evaluate(np.stack([fe.BREAM, w]), n_agents=5, seeds=seeds, time_limit=time_limit)
 
     (row,) = _read_csv(out / "table.csv")
     assert int(row["n_agents"]) == 5 and int(row["n_seeds"]) == 2

@@ -55,7 +55,7 @@ def robot_observations(sensing: Sensing, state: SwarmState) -> np.ndarray:
     return obs
 
 
-def observation_space(config: SimConfig) -> spaces.Box:
+def robot_observation_space(config: SimConfig) -> spaces.Box:
     """The Box of one robot's observation (bounds follow :data:`OBS_SLICES`)."""
     low = np.full(OBS_SIZE, -np.inf, dtype=np.float32)
     high = np.full(OBS_SIZE, np.inf, dtype=np.float32)
@@ -131,6 +131,8 @@ class GFlockParallelEnv(ParallelEnv):
     each, its velocity (x, y), and the one-hot context (free_flight, obstacle_side,
     confined, near_target). It does not depend on the swarm size. A robot that just
     died or arrived gets an all-zero final observation (it no longer senses).
+    ``infos[robot]`` holds ``"context"`` (its rule's name) while it flies and
+    ``"outcome"`` (``"died"`` or ``"arrived"``) on its termination step.
     The exact float64 sensing of the current state is :attr:`sensing`.
 
     ## Rewards
@@ -187,7 +189,7 @@ class GFlockParallelEnv(ParallelEnv):
         self.possible_agents = [f"robot_{i}" for i in range(self.n_robots)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        obs_space = observation_space(self.config)
+        obs_space = robot_observation_space(self.config)
         dv_max = self.config.a_max * self.config.dt
         # One space object per robot: PettingZoo seeds each robot's space separately.
         self._obs_spaces = {a: spaces.Box(obs_space.low, obs_space.high, dtype=np.float32)
@@ -283,8 +285,15 @@ class GFlockParallelEnv(ParallelEnv):
         return {a: o[self._index[a]] for a in self.agents}
 
     def _infos(self, agents: list[str]) -> dict[str, dict[str, Any]]:
-        ctx = self.sensing.context[0]
-        return {a: {"context": RULES[ctx[self._index[a]]]} for a in agents}
+        """``{"context": rule name}`` for robots in the flock, ``{"outcome": "died" | "arrived"}`` for the others."""
+        s = self._sim.state
+        ctx, active, arrived = self.sensing.context[0], s.active[0], s.arrived[0]
+        infos = {}
+        for a in agents:
+            i = self._index[a]
+            infos[a] = {"context": RULES[ctx[i]]} if active[i] else \
+                {"outcome": "arrived" if arrived[i] else "died"}
+        return infos
 
     def _dv(self, actions: Mapping[str, Any]) -> np.ndarray:
         """Validate the action dict and scatter it into a ``(1, N, 2)`` float64 array."""

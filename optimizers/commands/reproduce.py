@@ -7,6 +7,7 @@ import argparse
 from flock_envs.scenarios import SCENARIOS
 
 from .. import reproduce as rp
+from ..ga import GAConfig
 from .common import add_config_arguments, sim_config
 
 
@@ -33,8 +34,10 @@ def register(subparsers) -> None:
                              "instead of the shipped ones")
     source.add_argument("--optimize", action="store_true",
                         help="run the GA for every size first (into OUT/n<N>) and use its best rules")
-    p.add_argument("--generations", type=int, default=None, help="GA generations (default 40, --quick 3)")
-    p.add_argument("--population", type=int, default=None, help="GA population (default 32, --quick 8)")
+    for name in ("generations", "population"):
+        p.add_argument(f"--{name}", type=int, default=None,
+                       help=f"GA {name} (default {GAConfig.__dataclass_fields__[name].default}, "
+                            f"--quick {rp.QUICK_GA[name]})")
     p.add_argument("--ga-seed", type=int, default=0, help="GA random seed (default: %(default)s)")
     p.add_argument("--no-figures", action="store_true", help="skip Figs. 3 and 4")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -44,8 +47,9 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     n_seeds = args.seeds if args.seeds is not None else (rp.QUICK_SEEDS if args.quick else rp.FULL_SEEDS)
-    generations = args.generations if args.generations is not None else (3 if args.quick else 40)
-    population = args.population if args.population is not None else (8 if args.quick else 32)
+    quick_ga = rp.QUICK_GA if args.quick else {}
+    generations = args.generations if args.generations is not None else quick_ga.get("generations")
+    population = args.population if args.population is not None else quick_ga.get("population")
     out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
     rep = rp.reproduce(out, sizes=args.sizes, seeds=rp.held_out_seeds(n_seeds, args.first_seed),
                        scenario=args.scenario, brian_dir=args.brian_dir, optimize=args.optimize,

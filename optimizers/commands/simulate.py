@@ -13,11 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from flock_envs import METRIC_NAMES, SimConfig, evaluate
+from flock_envs import METRIC_NAMES, evaluate
 from flock_envs.params import weights_to_dict
 from flock_envs.rulesets import resolve_rules
 
 from ..reproduce import draw_traces, markdown_table, sample_sd
+from ..results import atomic_write_text, to_jsonable
 from .common import add_sim_arguments, sim_config
 
 #: Per-seed columns are printed up to this many seeds (mean and sd always).
@@ -77,10 +78,7 @@ def _write_gif(ev, path: str, args: argparse.Namespace) -> str:
 
 
 def _write_png(ev, path: str, label: str, seed: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")  # files only: never open a window
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: only --png needs matplotlib
 
     xmin, ymin, xmax, ymax = ev.scenario.bounds
     fig, ax = plt.subplots(figsize=(10, 10 * (ymax - ymin) / (xmax - xmin) + 0.6))
@@ -106,12 +104,11 @@ def run(args: argparse.Namespace) -> int:
         ev = evaluate_policy(args.policy, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
                              record_trajectory=record, **cfg)
         label = f"policy {Path(args.policy).name}"
-        per_seed = {k: np.asarray(v).reshape(-1) for k, v in ev.per_seed.items()}
     else:
         weights, label = resolve_rules(args.rules, args.n_agents)
         ev = evaluate(weights, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
                       record_trajectory=record, **cfg)
-        per_seed = {k: v[0] for k, v in ev.per_seed.items()}
+    per_seed = {k: v[0] for k, v in ev.per_seed.items()}  # one row: the rules or the policy
     print(f"## {label}: {args.n_agents} robots, scenario {args.scenario!r}, seeds {list(seeds)}\n")
     print(metrics_table(per_seed, seeds))
     if gif:
@@ -121,11 +118,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.png}")
     if args.json:
         doc = {"label": label, "scenario": args.scenario, "n_agents": args.n_agents, "seeds": list(seeds),
-               "config": SimConfig.from_kwargs(**cfg).to_dict(),
-               "weights": None if weights is None else weights_to_dict(weights),
-               "metrics": {k: float(v.mean()) for k, v in per_seed.items()},
-               "per_seed": {k: v.tolist() for k, v in per_seed.items()}}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+               "config": ev.config.to_dict(), "weights": None if weights is None else weights_to_dict(weights),
+               "metrics": ev.row(0), "per_seed": per_seed}
+        atomic_write_text(args.json, json.dumps(to_jsonable(doc), indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0

@@ -1,0 +1,315 @@
+"""A fair comparison of tuners: GA vs ARS vs random search vs CMA-ES at equal episode budgets.
+
+Needs the ``sb3`` extra for ARS (``pip install "flock-envs[sb3]"``) and ``cma`` for CMA-ES
+(``pip install cma``; without it the CMA-ES rows are left out).
+
+Usage::
+
+    python scripts/compare_optimizers.py --budget 320 --population 16 --n-agents 20 --seeds 0 1 2 \\
+        --workers 2 --out runs/compare                        # the real run (~10 min on 2 cores)
+    python scripts/compare_optimizers.py --budget 8 --population 4 --n-agents 5 --time-limit 15 \\
+        --seeds 0 --out /tmp/compare                          # a tiny try
+    ... --policy runs/ppo/policy.zip                          # add the PPO policy's row
+
+Every method spends the same number of episodes (one episode = one swarm flight on
+one start layout), ``population x eval_seeds`` per generation, and scores a candidate
+by its mean fitness over ``--eval-seeds`` fresh training layouts:
+
+* ``ga``: the G-flocking GA (``optimizers.ga``), ``budget / (population x eval_seeds) - 1``
+  generations after the initial population (which holds BREAM);
+* ``ars``: Augmented Random Search (``optimizers.sb3_tuner``, from BREAM),
+  ``budget / (population x eval_seeds)`` iterations of ``population`` candidates;
+* ``random``: uniform random search (``scripts/tune_gym_loop.py --algo random``, first
+  candidate BREAM);
+* ``cma``: CMA-ES from BREAM (``scripts/tune_cma.py``).
+
+The GA, random search and CMA-ES fly all candidates of a generation on the same
+layouts (common random numbers); ARS, stepping the Gymnasium env, draws fresh layouts
+per episode.
+
+Each method runs once per optimizer seed. Its answer after ``b`` episodes is what the
+method itself would return had it stopped there: for the GA the best individual of
+the last generation within ``b`` (all individuals of a generation meet the same
+layout), for the others the best candidate seen within ``b``. Every answer, and BREAM,
+is flown on the held-out seeds ``optimizers.results.HELD_OUT_SEEDS`` (never used in
+training) in one batch. Outputs in ``--out``: ``compare.md`` (the tables), ``compare.json``
+(all numbers), ``convergence.png`` (training best-so-far vs episodes, and held-out
+fitness vs budget) and each run's directory under ``runs/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import json
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import numpy as np
+
+from flock_envs import BREAM
+from optimizers.commands.common import add_sim_arguments, sim_config
+from optimizers.evaluators import _init_worker, check_int
+from optimizers.results import HELD_OUT_SEEDS, History, atomic_write_text, held_out_comparison
+
+METHODS = ("ga", "ars", "random", "cma")
+LABELS = {"ga": "GA (PyGAD)", "ars": "ARS (sb3-contrib)", "random": "random search", "cma": "CMA-ES",
+          "bream": "BREAM (expert)", "ppo": "PPO policy"}
+SCRIPTS = Path(__file__).resolve().parent
+
+
+def _script(name: str) -> Any:
+    """A sibling script as a module (scripts/ is not a package)."""
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _flags(setting: dict[str, Any]) -> list[str]:
+    """``--scenario``, ``--n-agents`` and the SimConfig flags of the episode setting."""
+    out = ["--scenario", setting["scenario"], "--n-agents", str(setting["n_agents"])]
+    for key, value in setting["config"].items():
+        out += [f"--{key.replace('_', '-')}", repr(value)]
+    return out
+
+
+def run_one(method: str, seed: int, setting: dict[str, Any], run_dir: str) -> dict[str, Any]:
+    """One tuning run; returns its history (read back from ``run_dir/history.jsonl``)."""
+    budget, population, k = setting["budget"], setting["population"], setting["eval_seeds"]
+    generations = budget // (population * k)
+    start = time.perf_counter()
+    if method == "ga":
+        from optimizers.ga import GAConfig, run_ga
+
+        config = GAConfig(n_agents=setting["n_agents"], scenario=setting["scenario"],
+                          generations=generations - 1, population=population,
+                          parents_mating=max(2, population // 2), eval_seeds=k, seed=seed,
+                          sim=setting["config"])
+        run_ga(config, run_dir, progress=False)
+    elif method == "ars":
+        from optimizers.sb3_tuner import run_sb3
+
+        run_sb3(method="ars", generations=generations, population=population, seed=seed,
+                eval_episodes=k, out_dir=run_dir, n_agents=setting["n_agents"], scenario=setting["scenario"],
+                config=setting["config"], progress=False)
+    else:
+        common = ["--budget", str(budget), "--population", str(population), "--eval-seeds", str(k),
+                  "--seed", str(seed),
+                  "--out", run_dir, "--no-progress", *_flags(setting)]
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        with open(Path(run_dir) / "log.txt", "w") as log, contextlib.redirect_stdout(log):
+            if method == "random":
+                rc = _script("tune_gym_loop").main(["--algo", "random", *common])
+            else:
+                rc = _script("tune_cma").main(common)
+        if rc != 0:
+            raise RuntimeError(f"{method} seed {seed} failed with exit code {rc}")
+    records = History(Path(run_dir) / "history.jsonl").read()
+    for r in records:  # the GA's lines do not count episodes: P x K per generation, from generation 0
+        r.setdefault("episodes", (r["generation"] + 1) * population * len(r["eval_seeds"]))
+    return {"method": method, "seed": seed, "records": records, "wall_s": time.perf_counter() - start}
+
+
+def answer(method: str, records: list[dict[str, Any]], budget: int) -> tuple[np.ndarray, float] | None:
+    """The method's answer after ``budget`` episodes: (weights, its training fitness)."""
+    done = [r for r in records if r["episodes"] <= budget]
+    if not done:
+        return None
+    pick = done[-1] if method == "ga" else min(done, key=lambda r: r["best_fitness"])
+    return np.array(pick["best_weights"]), float(pick["best_fitness"])
+
+
+def best_so_far(records: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """Training convergence curve: episodes and the running minimum of each batch's best."""
+    episodes = np.array([r["episodes"] for r in records])
+    return episodes, np.minimum.accumulate([r["best_fitness"] for r in records])
+
+
+def mean_sd(values: Any) -> str:
+    v = np.asarray(values, dtype=np.float64)
+    return f"{v.mean():.4g} ± {v.std():.2g}" if len(v) > 1 else f"{v.mean():.4g}"
+
+
+def tables(summary: dict[str, Any]) -> str:
+    """The Markdown tables of a comparison summary."""
+    budgets, seeds = summary["budgets"], summary["seeds"]
+    final = budgets[-1]
+    s = summary["setting"]
+    lines = [f"# Tuner comparison ({s['scenario']}, {s['n_agents']} robots, {final} episodes, "
+             f"optimizer seeds {seeds})", "",
+             f"Held-out fitness: mean over the {len(summary['held_out_seeds'])} held-out layouts "
+             f"{summary['held_out_seeds'][0]}..{summary['held_out_seeds'][-1]}; ± is the sd over "
+             f"optimizer seeds. Smaller is better.", "",
+             "## At the full budget", "",
+             "| method | episodes | held-out fitness | best seed | arrival rate | death rate | "
+             "average time (s) | training fitness | wall time (s) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for row in summary["rows"]:
+        h = row["held_out"][str(final)] if "budget" not in row else row["held_out"]
+        fit = [x["fitness"] for x in h]
+        lines.append(
+            f"| {LABELS[row['method']]} | {row.get('episodes', final)} | {mean_sd(fit)} | {min(fit):.4g} | "
+            f"{mean_sd([x['arrival_rate'] for x in h])} | {mean_sd([x['death_rate'] for x in h])} | "
+            f"{mean_sd([x['average_time'] for x in h])} | "
+            f"{mean_sd(row['training'][str(final)]) if 'training' in row else '-'} | "
+            f"{mean_sd(row['wall_s']) if 'wall_s' in row else '-'} |")
+    lines += ["", "## Held-out fitness by budget (episodes)", "",
+              "| method | " + " | ".join(str(b) for b in budgets) + " |",
+              "|---" * (len(budgets) + 1) + "|"]
+    for row in summary["rows"]:
+        if "budget" in row:
+            continue
+        cells = [mean_sd([x["fitness"] for x in row["held_out"][str(b)]]) for b in budgets]
+        lines.append(f"| {LABELS[row['method']]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(summary: dict[str, Any], runs: list[dict[str, Any]], path: Path) -> None:
+    """Training best-so-far vs episodes (left) and held-out fitness vs budget (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_train, ax_held) = plt.subplots(1, 2, figsize=(11, 4.2))
+    budgets = np.array(summary["budgets"])
+    for k, method in enumerate(m for m in METHODS if any(r["method"] == m for r in runs)):
+        color = f"C{k}"
+        for i, run in enumerate(r for r in runs if r["method"] == method):
+            x, y = best_so_far(run["records"])
+            ax_train.step(x, y, where="post", color=color, alpha=0.8, label=LABELS[method] if i == 0 else None)
+        row = next(r for r in summary["rows"] if r["method"] == method)
+        held = np.array([[x["fitness"] for x in row["held_out"][str(b)]] for b in budgets])
+        ax_held.errorbar(budgets, held.mean(axis=1), yerr=held.std(axis=1), color=color, marker="o",
+                         capsize=3, label=LABELS[method])
+    for row, style in ((r, "--" if r["method"] == "bream" else ":") for r in summary["rows"] if "budget" in r):
+        ax_held.axhline(np.mean([x["fitness"] for x in row["held_out"]]), color="k", ls=style,
+                        label=LABELS[row["method"]])
+    ax_train.set(xlabel="episodes", ylabel="best training fitness so far", yscale="log",
+                 title="convergence (one line per optimizer seed)")
+    ax_held.set(xlabel="budget (episodes)", ylabel="held-out fitness of the answer", yscale="log",
+                title="held-out fitness (mean ± sd over seeds)")
+    ax_train.legend(fontsize=8)
+    ax_held.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--budget", type=int, default=320, help="episodes per run; default %(default)s")
+    parser.add_argument("--population", type=int, default=16,
+                        help="candidates per generation / iteration / batch (even, for ARS); default %(default)s")
+    parser.add_argument("--eval-seeds", type=int, default=1,
+                        help="training layouts per candidate (K); default %(default)s")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="optimizer seeds; default 0 1 2")
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument("--checkpoints", type=float, nargs="+", default=[0.25, 0.5, 1.0],
+                        help="budget fractions at which the answers are evaluated; default 0.25 0.5 1")
+    parser.add_argument("--policy", type=Path, help="a PPO policy (gflock train-rl) to put in the table")
+    parser.add_argument("--workers", type=int, default=1, help="runs in parallel (processes); default 1")
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    add_sim_arguments(parser)
+    args = parser.parse_args(argv)
+
+    check_int("--population", args.population, 4)
+    check_int("--workers", args.workers, 1)
+    per_generation = args.population * check_int("--eval-seeds", args.eval_seeds, 1)
+    if args.population % 2:
+        parser.error(f"--population must be even (ARS flies 2 x n_delta candidates), got {args.population}")
+    if check_int("--budget", args.budget, 1) % per_generation or args.budget < 2 * per_generation:
+        parser.error(f"--budget {args.budget} must be a multiple of --population x --eval-seeds = "
+                     f"{per_generation}, at least two generations (the GA's initial one and one more)")
+    if any(not 0 < c <= 1 for c in args.checkpoints):
+        parser.error(f"--checkpoints must lie in (0, 1], got {args.checkpoints}")
+    methods = list(args.methods)
+    if "cma" in methods and importlib.util.find_spec("cma") is None:
+        print("cma is not installed (pip install cma): leaving CMA-ES out", file=sys.stderr)
+        methods.remove("cma")
+    # Budgets on the generation grid; the GA needs two generations (initial + one).
+    budgets = sorted({max(2, round(c * args.budget / per_generation)) * per_generation
+                      for c in args.checkpoints})
+    setting = {"budget": args.budget, "population": args.population, "eval_seeds": args.eval_seeds,
+               "n_agents": args.n_agents,
+               "scenario": args.scenario, "config": sim_config(args)}
+    out = args.out
+    jobs = [(m, s, setting, str(out / "runs" / f"{m}_seed{s}")) for m in methods for s in args.seeds]
+    for *_, run_dir in jobs:
+        if Path(run_dir).exists():
+            parser.error(f"{run_dir} exists; choose a fresh --out")
+
+    start = time.perf_counter()
+    if args.workers == 1:
+        runs = [run_one(*job) for job in jobs]
+    else:
+        threads = max(1, (os.cpu_count() or 1) // args.workers)
+        with ProcessPoolExecutor(max_workers=args.workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_init_worker, initargs=(threads,)) as pool:
+            runs = list(pool.map(run_one, *zip(*jobs)))
+        for job, run in zip(jobs, runs):
+            print(f"{job[0]} seed {job[1]}: {run['wall_s']:.0f} s", file=sys.stderr)
+
+    # Every answer at every budget, plus BREAM, on the held-out seeds in one batch.
+    candidates: dict[str, np.ndarray] = {"bream": np.array(BREAM)}
+    training: dict[tuple[str, int], float] = {}
+    for run in runs:
+        for b in budgets:
+            picked = answer(run["method"], run["records"], b)
+            if picked is None:
+                raise RuntimeError(f"{run['method']} seed {run['seed']} recorded nothing within {b} episodes")
+            candidates[f"{run['method']}|{run['seed']}|{b}"] = picked[0]
+            training[(run["method"], run["seed"], b)] = picked[1]
+    # An answer that did not change between budgets is flown once.
+    unique: dict[bytes, str] = {}
+    for label, w in candidates.items():
+        unique.setdefault(w.tobytes(), label)
+    flown = held_out_comparison({label: candidates[label] for label in unique.values()},
+                                n_agents=args.n_agents, scenario=args.scenario, config=setting["config"])
+    per_seed = {label: flown[unique[w.tobytes()]] for label, w in candidates.items()}
+
+    def held(label: str) -> dict[str, float]:
+        return {k: float(np.mean(v)) for k, v in per_seed[label].items()}
+
+    rows = [{"method": "bream", "budget": 0, "episodes": 0, "held_out": [held("bream")]}]
+    for m in methods:
+        mine = [r for r in runs if r["method"] == m]
+        rows.append({"method": m,
+                     "held_out": {str(b): [held(f"{m}|{r['seed']}|{b}") for r in mine] for b in budgets},
+                     "training": {str(b): [training[(m, r["seed"], b)] for r in mine] for b in budgets},
+                     "wall_s": [r["wall_s"] for r in mine]})
+    if args.policy is not None:
+        from optimizers.rl import evaluate_policy
+
+        ev = evaluate_policy(args.policy, scenario=args.scenario, n_agents=args.n_agents,
+                             seeds=list(HELD_OUT_SEEDS), **setting["config"])
+        rows.append({"method": "ppo", "budget": 0, "episodes": "trained separately",
+                     "policy": str(args.policy), "held_out": [ev.row(0)]})
+    summary = {"setting": setting, "seeds": list(args.seeds), "budgets": budgets, "methods": methods,
+               "held_out_seeds": list(HELD_OUT_SEEDS), "rows": rows,
+               "wall_s": time.perf_counter() - start, "command": " ".join(sys.argv)}
+    out.mkdir(parents=True, exist_ok=True)
+    text = tables(summary)
+    atomic_write_text(out / "compare.md", text)
+    atomic_write_text(out / "compare.json", json.dumps(summary, indent=2) + "\n")
+    plot(summary, runs, out / "convergence.png")
+    print(text)
+    print(f"wrote {out / 'compare.md'}, {out / 'compare.json'}, {out / 'convergence.png'} "
+          f"({summary['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
