@@ -236,6 +236,16 @@ def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+#: Batches with fewer robots than this run the kernels on one thread: below it, waking
+#: numba's worker threads costs more than it saves (and a busy machine makes it worse).
+SERIAL_BELOW = 512
+_MAX_THREADS = nb.config.NUMBA_NUM_THREADS
+
+
+def _use_threads(n_robots: int) -> None:
+    nb.set_num_threads(1 if n_robots < SERIAL_BELOW else _MAX_THREADS)
+
+
 class Simulator:
     """Steps a batch of episodes of one scenario; the engine behind every face.
 
@@ -279,6 +289,7 @@ class Simulator:
         """Sensing-layer output for the current state (cached until the next step)."""
         if self._sensing is None:
             s = self.state
+            _use_threads(s.batch_size * s.n_agents)
             self._sensing = sense(s.pos, s.vel, s.active, self.scenario, self.config)
         return self._sensing
 
@@ -288,9 +299,10 @@ class Simulator:
             raise ValueError("step needs exactly one of weights or dv")
         if self.truncated:
             raise RuntimeError(f"episode already truncated at {self.config.max_steps} steps")
+        s, c, sc, se = self.state, self.config, self.scenario, self.series
+        _use_threads(s.batch_size * s.n_agents)
         if dv is None:
             dv = decide(weights, self.sensing(), self.config)
-        s, c, sc, se = self.state, self.config, self.scenario, self.series
         k = s.steps + 1
         seg = sc.segments
         _act_kernel(s.pos, s.vel, dv, s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,

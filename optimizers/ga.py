@@ -26,8 +26,12 @@ Choices worth knowing:
   generation on that generation's seeds (elites cost ``keep_elitism`` extra episodes
   per seed, a few percent). The only reuse is right after :func:`resume_ga` loads a
   checkpoint, whose stored fitness was measured on the current generation's seeds.
-* **The result** is the best individual of the final generation, where every
-  individual, elites included, was scored on the same seeds.
+* **The result.** Picking the best of 32 individuals on ``K`` = 3 episodes flatters the
+  winner (winner's curse). So the champions of every generation (the history's
+  ``best_weights``, at most ``generations + 1`` distinct rule sets) are flown once more
+  on ``final_seeds`` fresh training seeds (``training_seeds(seed, generations + 1, ...)``,
+  still disjoint from the held-out seeds) and the lowest mean fitness wins. With
+  ``final_seeds = 0`` the result is the best individual of the final generation.
 * **Checkpoints.** After each generation (generation 0 = the initial population) a
   history line is appended and fsync'ed, then the GA is saved with PyGAD's ``save``
   to ``checkpoint_gNNNN.pkl`` (temporary file, fsync, rename) and the sidecar
@@ -95,6 +99,8 @@ class GAConfig:
         keep_elitism: best individuals copied unchanged into the next generation
             (re-evaluated there on the new seeds).
         eval_seeds: episodes per individual and generation [K], common to all individuals.
+        final_seeds: episodes on which the generation champions are compared at the end
+            (0: take the final generation's best as it is).
         seed: seed of the run: initial population, evaluation seeds, PyGAD's operators.
         workers: processes evaluating a generation (1 = in this process; > 1 uses a
             ``spawn`` pool, see :class:`optimizers.evaluators.PoolEvaluator`).
@@ -112,6 +118,7 @@ class GAConfig:
     tournament_size: int = 3
     keep_elitism: int = 2
     eval_seeds: int = 3
+    final_seeds: int = 10
     seed: int = 0
     workers: int = 1
     sim: Mapping[str, Any] = field(default_factory=dict)
@@ -123,6 +130,7 @@ class GAConfig:
         check_int("tournament_size", self.tournament_size, 1)
         check_int("keep_elitism", self.keep_elitism, 0)
         check_int("eval_seeds", self.eval_seeds, 1)
+        check_int("final_seeds", self.final_seeds, 0)
         if check_int("seed", self.seed, 0) >= 2**32:  # PyGAD's random_seed limit
             raise ValueError(f"seed must be < 2**32, got {self.seed}")
         if self.parents_mating > self.population:
@@ -402,10 +410,10 @@ def _finalize(config: GAConfig, out: Path, run_info: dict[str, Any]) -> GAResult
         raise RuntimeError(f"{out / HISTORY_FILE}: expected generations 0..{config.generations}, "
                            f"found {[r.get('generation') for r in history]}")
     last = history[-1]
-    best = np.array(last["best_weights"])
+    best, best_fitness, selection = select_champion(config, history)
     held_out = write_report(out, best, n_agents=config.n_agents, scenario=config.scenario,
                             config=config.sim, method="ga", run_config=config.to_dict(),
-                            best_fitness=last["best_fitness"], command=run_info["command"])
+                            best_fitness=best_fitness, command=run_info["command"])
     meta = {
         "method": "ga",
         "command": run_info["command"],
@@ -416,15 +424,39 @@ def _finalize(config: GAConfig, out: Path, run_info: dict[str, Any]) -> GAResult
         "config": config.to_dict(),
         "pygad_version": pygad.__version__,
         "generations_completed": last["generation"],
-        "best_fitness": last["best_fitness"],
-        "best_fitness_seeds": last["eval_seeds"],
-        "best_metrics": last["best_metrics"],
+        "best_fitness": best_fitness,
+        "selection": selection,
         "held_out": {k: held_out[k] for k in ("seeds", "fitness", "bream_fitness")},
     }
     name = f"brian_n{config.n_agents}" if config.scenario == "tunnel" else f"brian_{config.scenario}_n{config.n_agents}"
     write_best_rules(out, best, meta, name=name)
-    return GAResult(best_weights=best, best_fitness=float(last["best_fitness"]), history=history,
+    return GAResult(best_weights=best, best_fitness=best_fitness, history=history,
                     out_dir=out, held_out=held_out)
+
+
+def select_champion(config: GAConfig, history: list[dict[str, Any]]) -> tuple[np.ndarray, float, dict[str, Any]]:
+    """The run's result: the generation champion with the lowest mean F on fresh seeds.
+
+    Returns ``(weights, fitness, selection record)``; see the module docstring.
+    """
+    last = history[-1]
+    if config.final_seeds == 0:
+        return (np.array(last["best_weights"]), float(last["best_fitness"]),
+                {"rule": "best of the final generation", "seeds": last["eval_seeds"],
+                 "generation": last["generation"]})
+    champions: dict[tuple[float, ...], int] = {}
+    for record in history:  # first generation in which each distinct champion appeared
+        champions.setdefault(tuple(record["best_weights"]), record["generation"])
+    weights = np.array(list(champions))
+    seeds = training_seeds(config.seed, config.generations + 1, config.final_seeds)
+    result = flock_envs.evaluate(weights, scenario=config.scenario, n_agents=config.n_agents,
+                                 seeds=seeds, **config.sim)
+    k = int(np.argmin(result.fitness))
+    return weights[k], float(result.fitness[k]), {
+        "rule": "generation champion with the lowest mean fitness on fresh training seeds",
+        "seeds": list(seeds), "candidates": len(weights),
+        "generation": int(list(champions.values())[k]),
+        "metrics": result.row(k)}
 
 
 def run_ga(config: GAConfig, out_dir: str | os.PathLike, *, progress: bool = True,

@@ -27,6 +27,7 @@ GA's outputs (``best_rules.json``, ``history.jsonl``, ``report.md``, see
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
@@ -222,6 +223,25 @@ def _sb3_classes() -> tuple[type, type]:
     return BestWeightsCallback, EpisodeARS
 
 
+@contextlib.contextmanager
+def single_threaded_kernels():
+    """Run the simulator's numba kernels on one thread inside the block (restored after).
+
+    An SB3 tuner flies one episode per env step (a batch of one swarm), too little
+    work to split over threads: the hand-offs cost more than they save, badly so on a
+    busy machine (measured on 2 cores: 8 s instead of 70 s for 16 episodes of 20
+    robots). Results do not depend on the thread count.
+    """
+    import numba
+
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)
+
+
 def best_weights_callback(population: int, generations: int, **kwargs: Any):
     """A :class:`BestWeightsCallback` (SB3 ``BaseCallback``); see its docstring."""
     return _sb3_classes()[0](population, generations, **kwargs)
@@ -332,7 +352,8 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
     callback = best_weights_callback(population, generations, history=history,
                                      desc=f"{method} n={n_agents}", progress=progress,
                                      episodes_per_candidate=episodes_per_candidate)
-    model.learn(total_timesteps=generations * population * episodes_per_candidate, callback=callback)
+    with single_threaded_kernels():
+        model.learn(total_timesteps=generations * population * episodes_per_candidate, callback=callback)
     env.close()
     if callback.best_weights is None:
         raise RuntimeError(f"{method}: no episode was recorded (callback saw no infos)")

@@ -25,7 +25,8 @@ from optimizers.evaluators import EpisodeSpec, InProcessEvaluator, PoolEvaluator
 from optimizers.ga import GAConfig, build_ga, load_checkpoint, resume_ga, run_ga, to_pygad_fitness
 from optimizers.results import HELD_OUT_SEEDS, TRAIN_SEED_LOW, History, load_results, write_best_rules
 
-TINY = dict(n_agents=5, generations=2, population=5, parents_mating=2, eval_seeds=2, sim={"time_limit": 20.0})
+TINY = dict(n_agents=5, generations=2, population=5, parents_mating=2, eval_seeds=2, final_seeds=3,
+            sim={"time_limit": 20.0})
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -80,11 +81,17 @@ def test_tiny_run_end_to_end(tiny_run):
         assert len(r["eval_seeds"]) == 2 and min(r["eval_seeds"]) >= TRAIN_SEED_LOW
         seen.update(r["eval_seeds"])
     assert len(seen) == 6 and not seen & set(HELD_OUT_SEEDS)  # fresh seeds, never the held-out ones
-    # The recorded best is honest: flying it again on its generation's seeds gives its score.
+    # The recorded best of each generation is honest: flying it again on its seeds gives its score.
     last = hist[-1]
-    np.testing.assert_array_equal(tiny_run.best_weights, last["best_weights"])
-    again = evaluate(tiny_run.best_weights, n_agents=5, seeds=last["eval_seeds"], time_limit=20.0)
-    assert again.fitness[0] == pytest.approx(tiny_run.best_fitness, rel=1e-12)
+    again = evaluate(last["best_weights"], n_agents=5, seeds=last["eval_seeds"], time_limit=20.0)
+    assert again.fitness[0] == pytest.approx(last["best_fitness"], rel=1e-12)
+    # The result is the generation champion with the lowest mean F on the final seeds.
+    sel = json.loads((out / "best_rules.json").read_text())["meta"]["selection"]
+    assert len(sel["seeds"]) == 3 and not set(sel["seeds"]) & (seen | set(HELD_OUT_SEEDS))
+    champions = np.unique([r["best_weights"] for r in hist], axis=0)
+    final = evaluate(champions, n_agents=5, seeds=sel["seeds"], time_limit=20.0)
+    assert tiny_run.best_fitness == pytest.approx(final.fitness.min(), rel=1e-12)
+    np.testing.assert_array_equal(tiny_run.best_weights, champions[np.argmin(final.fitness)])
     # The report compares with BREAM on the held-out seeds.
     report = (out / "report.md").read_text()
     assert "BREAM" in report and "1000..1009" in report

@@ -25,7 +25,7 @@ _DEFAULTS = {f.name: f.default for f in dataclasses.fields(GAConfig) if f.name !
 _BUDGET = ("generations", "population", "seed")
 #: GAConfig fields with their own flag that only the GA uses.
 _GA_ONLY = ("parents_mating", "mutation_rate", "crossover_type", "selection_type", "tournament_size",
-            "keep_elitism", "eval_seeds", "workers")
+            "keep_elitism", "eval_seeds", "final_seeds", "workers")
 
 
 def register(subparsers) -> None:
@@ -44,6 +44,9 @@ def register(subparsers) -> None:
     budget.add_argument("--seed", type=int, help=f"random seed of the run (default {_DEFAULTS['seed']})")
     ga = p.add_argument_group("GA")
     ga.add_argument("--eval-seeds", type=int, help=f"episodes per individual K (default {_DEFAULTS['eval_seeds']})")
+    ga.add_argument("--final-seeds", type=int,
+                    help=f"episodes on which the generation champions are compared at the end, 0 = off "
+                         f"(default {_DEFAULTS['final_seeds']})")
     ga.add_argument("--parents-mating", type=int, help=f"parents mating N_s (default {_DEFAULTS['parents_mating']})")
     ga.add_argument("--mutation-rate", type=float, help=f"per-gene mutation probability r (default {_DEFAULTS['mutation_rate']})")
     ga.add_argument("--crossover-type", choices=CROSSOVER_TYPES, help=f"default {_DEFAULTS['crossover_type']}")
