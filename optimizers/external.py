@@ -105,11 +105,10 @@ class BatchObjective:
 
     Each call flies every candidate on the same ``K`` start layouts (common random
     numbers, so candidates of one batch are compared fairly) and returns the mean
-    fitness over those layouts. By default the ``K`` layout seeds are drawn afresh for
-    every call from the objective's own generator, so that no candidate is tuned to a
+    fitness over those layouts. By default every call meets ``K`` fresh layouts (call
+    ``c`` flies the GA's training seeds of generation ``c``, disjoint from
+    :data:`optimizers.results.HELD_OUT_SEEDS`), so that no candidate is tuned to a
     fixed set of layouts; pass ``seeds`` to use the same layouts for every call instead.
-    Drawn seeds are the GA's training seeds, disjoint from
-    :data:`optimizers.results.HELD_OUT_SEEDS`.
 
     Args:
         scenario: scenario name (``flock_envs.SCENARIOS``).

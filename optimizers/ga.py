@@ -67,7 +67,8 @@ from .results import (HISTORY_FILE, History, atomic_write_text, command_line, pr
                       write_report)
 
 #: PyGAD operators that make sense for a real-valued 20-gene chromosome.
-CROSSOVER_TYPES = ("single_point", "two_points", "uniform", "scattered")
+CROSSOVER_TYPES = ("single_point", "two_points", "uniform", "scattered", "sbx")
+MUTATION_TYPES = ("polynomial", "random")
 SELECTION_TYPES = ("tournament", "sss", "rank", "rws", "sus", "random")
 
 RUN_FILE = "run.json"
@@ -91,8 +92,13 @@ class GAConfig:
         generations: generations to evolve [M]; the initial population is generation 0.
         population: individuals per generation [N_p]; one is BREAM, the rest random.
         parents_mating: parents selected to breed each generation [N_s].
-        mutation_rate: per-gene mutation probability [r] (PyGAD ``mutation_probability``,
-            random mutation: a mutated gene is redrawn within its bounds).
+        mutation_rate: per-gene mutation probability [r] (PyGAD ``mutation_probability``).
+        mutation_type: ``"polynomial"`` (default: PyGAD's bounded polynomial mutation, a
+            small step near the parent's value, size set by ``mutation_eta``) or
+            ``"random"`` (the gene is redrawn anywhere within its bounds). Near a good rule
+            set most big jumps are fatal (an attraction weight of 0.5 instead of 0.005
+            collapses the swarm), so local steps search far better.
+        mutation_eta: distribution index of the polynomial mutation (larger = smaller steps).
         crossover_type: PyGAD crossover operator (:data:`CROSSOVER_TYPES`).
         selection_type: PyGAD parent selection (:data:`SELECTION_TYPES`).
         tournament_size: contestants per tournament (PyGAD ``K_tournament``).
@@ -113,6 +119,8 @@ class GAConfig:
     population: int = 32
     parents_mating: int = 16
     mutation_rate: float = 0.1
+    mutation_type: str = "polynomial"
+    mutation_eta: float = 20.0
     crossover_type: str = "uniform"
     selection_type: str = "tournament"
     tournament_size: int = 3
@@ -142,6 +150,12 @@ class GAConfig:
         rate = self.mutation_rate
         if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 <= rate <= 1.0:
             raise ValueError(f"mutation_rate must be a probability in [0, 1], got {rate!r}")
+        if self.mutation_type not in MUTATION_TYPES:
+            raise ValueError(f"unknown mutation_type {self.mutation_type!r}; choose from {list(MUTATION_TYPES)}")
+        eta = self.mutation_eta
+        if isinstance(eta, bool) or not isinstance(eta, (int, float)) or not 0.0 < eta < 1e6:
+            raise ValueError(f"mutation_eta must be a number > 0, got {eta!r}")
+        object.__setattr__(self, "mutation_eta", float(eta))
         if self.crossover_type not in CROSSOVER_TYPES:
             raise ValueError(f"unknown crossover_type {self.crossover_type!r}; choose from {list(CROSSOVER_TYPES)}")
         if self.selection_type not in SELECTION_TYPES:
@@ -255,8 +269,9 @@ def build_ga(config: GAConfig) -> GFlockGA:
         K_tournament=config.tournament_size,
         keep_elitism=config.keep_elitism,
         crossover_type=config.crossover_type,
-        mutation_type="random",
+        mutation_type=config.mutation_type,
         mutation_probability=config.mutation_rate,
+        polynomial_mutation_eta=config.mutation_eta,
         on_fitness=_on_fitness,
         on_generation=_on_generation,
         save_solutions=False,

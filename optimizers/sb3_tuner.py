@@ -11,12 +11,17 @@ Methods (budget unit: episodes, as for the GA):
 * ``"ars"`` (default, sb3-contrib): Augmented Random Search with a linear policy. The
   observation is constant and its first entry is a 1.0 bias, so the linear policy is
   a direct search over the action: ``generations`` iterations of ``population`` =
-  ``2 * n_delta`` candidates (each flown on one episode); the update uses the best
-  ``n_top = n_delta / 2`` directions. The search starts at BREAM (the GA's initial
-  population also contains BREAM).
+  ``2 * n_delta`` candidates (each flown on ``eval_episodes`` episodes); the update
+  uses the best ``n_top = n_delta / 2`` directions. Noise ``delta_std`` and
+  ``learning_rate`` default to :data:`ARS_ACTION_STEP` in action units (divided by
+  the observation norm, since the policy is ``a = W o``). The search starts at BREAM
+  (the GA's initial population also contains BREAM).
 * ``"ppo"``, ``"sac"`` (stable-baselines3): ``generations x population`` episodes; PPO
-  updates after every ``population`` episodes, SAC after every episode (off-policy,
-  the first ``population`` episodes are uniformly random).
+  updates after every ``population`` episodes (``gamma=0``: each episode is one
+  bandit step; initial action noise ``log_std_init=-1``), SAC after every episode
+  (off-policy, the first ``population`` episodes are uniformly random). Their
+  policies start near the centre of the box (all weights about 0.5), not at BREAM.
+
 
 Every flown episode's weights and fitness reach :class:`BestWeightsCallback` (an SB3
 ``BaseCallback``) through the env ``info``; it keeps the best weights seen, appends one
@@ -27,7 +32,6 @@ GA's outputs (``best_rules.json``, ``history.jsonl``, ``report.md``, see
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 import os
@@ -51,6 +55,9 @@ from .external import generation_record, write_outputs
 METHODS = ("ars", "ppo", "sac")
 INSTALL_HINT = 'pip install "flock-envs[sb3]"'
 MODEL_FILE = "model.zip"
+#: ARS exploration noise and step size, in action units (the action spans [-1, 1], so
+#: 0.1 is 0.05 in weight units); converted to parameter units by the observation norm.
+ARS_ACTION_STEP = 0.1
 
 
 def require_sb3() -> tuple[Any, Any]:
@@ -223,25 +230,6 @@ def _sb3_classes() -> tuple[type, type]:
     return BestWeightsCallback, EpisodeARS
 
 
-@contextlib.contextmanager
-def single_threaded_kernels():
-    """Run the simulator's numba kernels on one thread inside the block (restored after).
-
-    An SB3 tuner flies one episode per env step (a batch of one swarm), too little
-    work to split over threads: the hand-offs cost more than they save, badly so on a
-    busy machine (measured on 2 cores: 8 s instead of 70 s for 16 episodes of 20
-    robots). Results do not depend on the thread count.
-    """
-    import numba
-
-    old = numba.get_num_threads()
-    numba.set_num_threads(1)
-    try:
-        yield
-    finally:
-        numba.set_num_threads(old)
-
-
 def best_weights_callback(population: int, generations: int, **kwargs: Any):
     """A :class:`BestWeightsCallback` (SB3 ``BaseCallback``); see its docstring."""
     return _sb3_classes()[0](population, generations, **kwargs)
@@ -271,8 +259,13 @@ def _model(method: str, env: gym.Env, *, population: int, generations: int, seed
             raise ValueError(f"method 'ars' needs an even population (2 x n_delta candidates), "
                              f"got population={population}")
         n_delta = population // 2
-        kwargs = dict(n_delta=n_delta, n_top=max(1, n_delta // 2), learning_rate=0.05, delta_std=0.05,
-                      n_eval_episodes=eval_episodes)
+        # The policy acts as a = W o on the constant observation o, so a parameter
+        # perturbation or step of size s moves each action coordinate by about s * |o|:
+        # divide by |o| to get ARS_ACTION_STEP in action units ([-1, 1]) whatever the task.
+        obs, _ = env.reset(seed=seed)
+        scale = float(np.linalg.norm(obs))
+        kwargs = dict(n_delta=n_delta, n_top=max(1, n_delta // 2), learning_rate=ARS_ACTION_STEP / scale,
+                      delta_std=ARS_ACTION_STEP / scale, n_eval_episodes=eval_episodes)
         kwargs.update(hyperparams)
         return _sb3_classes()[1]("LinearPolicy", env, seed=seed, **kwargs)
     if method == "ppo":
@@ -352,8 +345,7 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
     callback = best_weights_callback(population, generations, history=history,
                                      desc=f"{method} n={n_agents}", progress=progress,
                                      episodes_per_candidate=episodes_per_candidate)
-    with single_threaded_kernels():
-        model.learn(total_timesteps=generations * population * episodes_per_candidate, callback=callback)
+    model.learn(total_timesteps=generations * population * episodes_per_candidate, callback=callback)
     env.close()
     if callback.best_weights is None:
         raise RuntimeError(f"{method}: no episode was recorded (callback saw no infos)")

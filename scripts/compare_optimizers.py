@@ -27,11 +27,14 @@ The GA, random search and CMA-ES fly all candidates of a generation on the same
 layouts (common random numbers); ARS, stepping the Gymnasium env, draws fresh layouts
 per episode.
 
-Each method runs once per optimizer seed. Its answer after ``b`` episodes is what the
-method itself would return had it stopped there: for the GA the best individual of
-the last generation within ``b`` (all individuals of a generation meet the same
-layout), for the others the best candidate seen within ``b``. Every answer, and BREAM,
-is flown on the held-out seeds ``optimizers.results.HELD_OUT_SEEDS`` (never used in
+Each method runs once per optimizer seed. Picking the best of many candidates scored
+on one or two layouts flatters the winner, so every method gets the GA's final
+selection: the champions of its generations (each generation's best candidate) within
+``b`` episodes are flown on ``--final-seeds`` fresh training layouts (10 by default,
+the same for every method; these episodes are reported, not charged to the budget)
+and the lowest mean wins. ``--final-seeds 0`` takes each method's unaided answer
+instead: the GA's best of its last generation, the others' best candidate seen.
+Every answer, and BREAM, is flown on the held-out seeds ``optimizers.results.HELD_OUT_SEEDS`` (never used in
 training) in one batch. Outputs in ``--out``: ``compare.md`` (the tables), ``compare.json``
 (all numbers), ``convergence.png`` (training best-so-far vs episodes, and held-out
 fitness vs budget) and each run's directory under ``runs/``.
@@ -55,10 +58,10 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import numpy as np
 
-from flock_envs import BREAM
+from flock_envs import BREAM, evaluate
 from optimizers.commands.common import add_sim_arguments, sim_config
-from optimizers.evaluators import _init_worker, check_int
-from optimizers.results import HELD_OUT_SEEDS, History, atomic_write_text, held_out_comparison
+from optimizers.evaluators import check_int
+from optimizers.results import HELD_OUT_SEEDS, History, atomic_write_text, held_out_comparison, training_seeds
 
 METHODS = ("ga", "ars", "random", "cma")
 LABELS = {"ga": "GA (PyGAD)", "ars": "ARS (sb3-contrib)", "random": "random search", "cma": "CMA-ES",
@@ -93,6 +96,7 @@ def run_one(method: str, seed: int, setting: dict[str, Any], run_dir: str) -> di
         config = GAConfig(n_agents=setting["n_agents"], scenario=setting["scenario"],
                           generations=generations - 1, population=population,
                           parents_mating=max(2, population // 2), eval_seeds=k, seed=seed,
+                          final_seeds=setting["final_seeds"],
                           sim=setting["config"])
         run_ga(config, run_dir, progress=False)
     elif method == "ars":
@@ -116,22 +120,67 @@ def run_one(method: str, seed: int, setting: dict[str, Any], run_dir: str) -> di
     records = History(Path(run_dir) / "history.jsonl").read()
     for r in records:  # the GA's lines do not count episodes: P x K per generation, from generation 0
         r.setdefault("episodes", (r["generation"] + 1) * population * len(r["eval_seeds"]))
-    return {"method": method, "seed": seed, "records": records, "wall_s": time.perf_counter() - start}
+    wall = time.perf_counter() - start  # the tuning run itself, without the selection below
+    return {"method": method, "seed": seed, "records": records, "champions": champions(records, setting, seed),
+            "wall_s": wall}
 
 
-def answer(method: str, records: list[dict[str, Any]], budget: int) -> tuple[np.ndarray, float] | None:
-    """The method's answer after ``budget`` episodes: (weights, its training fitness)."""
-    done = [r for r in records if r["episodes"] <= budget]
+def champions(records: list[dict[str, Any]], setting: dict[str, Any], seed: int) -> list[dict[str, Any]]:
+    """Each distinct generation champion, when it first appeared and its selection fitness.
+
+    With ``final_seeds = F > 0`` every champion is flown once more on ``F`` fresh training
+    layouts, ``training_seeds(seed, G, F)`` for a run of ``G`` generations (the GA's own
+    final selection, :func:`optimizers.ga.select_champion`, uses the same seeds), and
+    that mean fitness is its selection fitness; with ``F = 0`` it is the champion's
+    training fitness.
+    """
+    first: dict[tuple[float, ...], dict[str, Any]] = {}
+    for r in records:
+        first.setdefault(tuple(r["best_weights"]), {"episodes": r["episodes"], "generation": r["generation"],
+                                                    "training_fitness": r["best_fitness"]})
+    weights = np.array(list(first))
+    out = [{"weights": w, **info} for w, info in zip(weights, first.values())]
+    if setting["final_seeds"]:
+        generations = setting["budget"] // (setting["population"] * setting["eval_seeds"])
+        ev = evaluate(weights, scenario=setting["scenario"], n_agents=setting["n_agents"],
+                      seeds=training_seeds(seed, generations, setting["final_seeds"]), **setting["config"])
+        for c, f in zip(out, ev.fitness):
+            c["selection_fitness"] = float(f)
+    return out
+
+
+def answer(method: str, run: dict[str, Any], budget: int, final_seeds: int) -> tuple[np.ndarray, float] | None:
+    """The method's answer after ``budget`` episodes: (weights, its training or selection fitness).
+
+    With ``final_seeds > 0``: the champion (of the generations within ``budget``) with the
+    lowest selection fitness, for every method. With 0: what each method returns
+    unaided: the GA the best of its last generation, the others the best candidate seen.
+    """
+    done = [c for c in run["champions"] if c["episodes"] <= budget]
     if not done:
         return None
-    pick = done[-1] if method == "ga" else min(done, key=lambda r: r["best_fitness"])
-    return np.array(pick["best_weights"]), float(pick["best_fitness"])
+    if final_seeds:
+        pick = min(done, key=lambda c: c["selection_fitness"])
+        return pick["weights"], pick["selection_fitness"]
+    if method == "ga":
+        last = [r for r in run["records"] if r["episodes"] <= budget][-1]
+        return np.array(last["best_weights"]), float(last["best_fitness"])
+    pick = min(done, key=lambda c: c["training_fitness"])
+    return pick["weights"], pick["training_fitness"]
 
 
 def best_so_far(records: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
     """Training convergence curve: episodes and the running minimum of each batch's best."""
     episodes = np.array([r["episodes"] for r in records])
     return episodes, np.minimum.accumulate([r["best_fitness"] for r in records])
+
+
+def layout_summary(per_layout: dict[str, np.ndarray]) -> dict[str, float]:
+    """Means over the held-out layouts (the tuners' objective), plus the median fitness:
+    one layout where robots fail to arrive can dominate a mean of F."""
+    out = {k: float(np.mean(v)) for k, v in per_layout.items()}
+    out["median_fitness"] = float(np.median(per_layout["fitness"]))
+    return out
 
 
 def mean_sd(values: Any) -> str:
@@ -147,18 +196,22 @@ def tables(summary: dict[str, Any]) -> str:
     lines = [f"# Tuner comparison ({s['scenario']}, {s['n_agents']} robots, {final} episodes, "
              f"optimizer seeds {seeds})", "",
              f"Held-out fitness: mean over the {len(summary['held_out_seeds'])} held-out layouts "
-             f"{summary['held_out_seeds'][0]}..{summary['held_out_seeds'][-1]}; ± is the sd over "
-             f"optimizer seeds. Smaller is better.", "",
+             f"{summary['held_out_seeds'][0]}..{summary['held_out_seeds'][-1]} (never used in training); "
+             f"± is the sd over optimizer seeds; 'best seed' is the best optimizer seed; 'held-out "
+             f"median' the median over the layouts; selection fitness is the answer's mean on the "
+             f"{s['final_seeds']} fresh training layouts of the final selection (training fitness "
+             f"if 0). Smaller is better. Candidates scored on {s['eval_seeds']} layout(s) "
+             f"each, {s['population']} per generation.", "",
              "## At the full budget", "",
-             "| method | episodes | held-out fitness | best seed | arrival rate | death rate | "
-             "average time (s) | training fitness | wall time (s) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| method | episodes | held-out fitness | best seed | held-out median | arrival rate | "
+             "death rate | average time (s) | selection fitness | wall time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for row in summary["rows"]:
         h = row["held_out"][str(final)] if "budget" not in row else row["held_out"]
         fit = [x["fitness"] for x in h]
         lines.append(
             f"| {LABELS[row['method']]} | {row.get('episodes', final)} | {mean_sd(fit)} | {min(fit):.4g} | "
-            f"{mean_sd([x['arrival_rate'] for x in h])} | {mean_sd([x['death_rate'] for x in h])} | "
+            f"{mean_sd([x['median_fitness'] for x in h])} | {mean_sd([x['arrival_rate'] for x in h])} | {mean_sd([x['death_rate'] for x in h])} | "
             f"{mean_sd([x['average_time'] for x in h])} | "
             f"{mean_sd(row['training'][str(final)]) if 'training' in row else '-'} | "
             f"{mean_sd(row['wall_s']) if 'wall_s' in row else '-'} |")
@@ -215,6 +268,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="candidates per generation / iteration / batch (even, for ARS); default %(default)s")
     parser.add_argument("--eval-seeds", type=int, default=1,
                         help="training layouts per candidate (K); default %(default)s")
+    parser.add_argument("--final-seeds", type=int, default=10,
+                        help="fresh layouts on which each run's generation champions are compared to pick "
+                             "its answer (the GA's final selection, for every method); 0 = each method's "
+                             "own answer; default %(default)s")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="optimizer seeds; default 0 1 2")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     parser.add_argument("--checkpoints", type=float, nargs="+", default=[0.25, 0.5, 1.0],
@@ -242,7 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     # Budgets on the generation grid; the GA needs two generations (initial + one).
     budgets = sorted({max(2, round(c * args.budget / per_generation)) * per_generation
                       for c in args.checkpoints})
+    check_int("--final-seeds", args.final_seeds, 0)
     setting = {"budget": args.budget, "population": args.population, "eval_seeds": args.eval_seeds,
+               "final_seeds": args.final_seeds,
                "n_agents": args.n_agents,
                "scenario": args.scenario, "config": sim_config(args)}
     out = args.out
@@ -255,10 +314,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers == 1:
         runs = [run_one(*job) for job in jobs]
     else:
-        threads = max(1, (os.cpu_count() or 1) // args.workers)
-        with ProcessPoolExecutor(max_workers=args.workers, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_init_worker, initargs=(threads,)) as pool:
-            runs = list(pool.map(run_one, *zip(*jobs)))
+        # Each worker gets its share of the cores: numba reads NUMBA_NUM_THREADS when a
+        # spawned worker imports it (the simulator's thread cap), so set it around the pool.
+        threads = str(max(1, (os.cpu_count() or 1) // args.workers))
+        saved = os.environ.get("NUMBA_NUM_THREADS")
+        os.environ["NUMBA_NUM_THREADS"] = threads
+        try:
+            with ProcessPoolExecutor(max_workers=args.workers,
+                                     mp_context=multiprocessing.get_context("spawn")) as pool:
+                runs = list(pool.map(run_one, *zip(*jobs)))
+        finally:
+            if saved is None:
+                os.environ.pop("NUMBA_NUM_THREADS")
+            else:
+                os.environ["NUMBA_NUM_THREADS"] = saved
         for job, run in zip(jobs, runs):
             print(f"{job[0]} seed {job[1]}: {run['wall_s']:.0f} s", file=sys.stderr)
 
@@ -267,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     training: dict[tuple[str, int], float] = {}
     for run in runs:
         for b in budgets:
-            picked = answer(run["method"], run["records"], b)
+            picked = answer(run["method"], run, b, args.final_seeds)
             if picked is None:
                 raise RuntimeError(f"{run['method']} seed {run['seed']} recorded nothing within {b} episodes")
             candidates[f"{run['method']}|{run['seed']}|{b}"] = picked[0]
@@ -281,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     per_seed = {label: flown[unique[w.tobytes()]] for label, w in candidates.items()}
 
     def held(label: str) -> dict[str, float]:
-        return {k: float(np.mean(v)) for k, v in per_seed[label].items()}
+        return layout_summary(per_seed[label])
 
     rows = [{"method": "bream", "budget": 0, "episodes": 0, "held_out": [held("bream")]}]
     for m in methods:
@@ -296,7 +365,8 @@ def main(argv: list[str] | None = None) -> int:
         ev = evaluate_policy(args.policy, scenario=args.scenario, n_agents=args.n_agents,
                              seeds=list(HELD_OUT_SEEDS), **setting["config"])
         rows.append({"method": "ppo", "budget": 0, "episodes": "trained separately",
-                     "policy": str(args.policy), "held_out": [ev.row(0)]})
+                     "policy": str(args.policy),
+                     "held_out": [layout_summary({k: v[0] for k, v in ev.per_seed.items()})]})
     summary = {"setting": setting, "seeds": list(args.seeds), "budgets": budgets, "methods": methods,
                "held_out_seeds": list(HELD_OUT_SEEDS), "rows": rows,
                "wall_s": time.perf_counter() - start, "command": " ".join(sys.argv)}

@@ -213,3 +213,11 @@ def test_missing_sb3_gives_install_hint():
             "try:\n    import optimizers.rl\nexcept ImportError as e:\n    print(e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert 'pip install "flock-envs[sb3]"' in out
+
+
+def test_training_is_reproducible(tmp_path):
+    kw = dict(n_agents=3, timesteps=96, seed=3, n_swarms=1, time_limit=2.0, progress=False,
+              ppo_kwargs=dict(n_steps=16, batch_size=24, n_epochs=2))
+    a = load_policy(train_ppo(out_path=tmp_path / "a.zip", **kw)).policy.state_dict()
+    b = load_policy(train_ppo(out_path=tmp_path / "b.zip", **kw)).policy.state_dict()
+    assert all(th.equal(a[k], b[k]) for k in a)

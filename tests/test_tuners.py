@@ -94,6 +94,19 @@ def test_ars_starts_at_bream_through_the_bias_entry(tmp_path):
     assert not (tmp_path / "report.md").exists()
 
 
+def test_ars_candidate_fitness_is_the_mean_over_its_episodes(tmp_path):
+    res = run_sb3(method="ars", generations=1, population=2, eval_episodes=2, seed=2, out_dir=tmp_path,
+                  n_agents=5, config=TINY, progress=False, report=False)
+    (record,) = res.history
+    assert res.episodes == record["episodes"] == 4 and len(record["eval_seeds"]) == 4
+    seeds = record["eval_seeds"]  # candidate 0 flew the first two, candidate 1 the last two
+    ev = evaluate(np.tile(res.best_weights, (4, 1)), n_agents=5, seeds=seeds, **TINY)
+    per_episode = np.diag(ev.per_seed["fitness"])
+    assert np.isclose(res.best_fitness, [per_episode[:2].mean(), per_episode[2:].mean()], rtol=1e-9).any()
+    with pytest.raises(ValueError, match="eval_episodes=2"):
+        run_sb3(method="ppo", generations=1, population=4, eval_episodes=2, out_dir=tmp_path)
+
+
 def test_sb3_bad_input_and_missing_extra(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="'cmaes'"):
         run_sb3(method="cmaes", generations=1, population=4, out_dir=tmp_path)
@@ -181,7 +194,7 @@ def test_scripts_say_what_to_install(monkeypatch, capsys):
 
 
 def test_gym_loop_script_vector_and_single_env_agree(tmp_path):
-    common = ["--budget", "12", "--population", "4", "--seed", "2", *TINY_FLAGS]
+    common = ["--budget", "24", "--population", "4", "--eval-seeds", "2", "--seed", "2", *TINY_FLAGS]
     # The real command line once (subprocess), the single-env face in-process.
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "tune_gym_loop.py"), *common,
                            "--out", str(tmp_path / "vec")], capture_output=True, text=True, timeout=120)
@@ -190,7 +203,7 @@ def test_gym_loop_script_vector_and_single_env_agree(tmp_path):
     assert script("tune_gym_loop").main([*common, "--single", "--out", str(tmp_path / "one")]) == 0
     vec_h = History(tmp_path / "vec" / "history.jsonl").read()
     one_h = History(tmp_path / "one" / "history.jsonl").read()
-    assert len(vec_h) == 3
+    assert len(vec_h) == 3 and all(len(r["eval_seeds"]) == 2 for r in vec_h)
     for a, b in zip(vec_h, one_h):
         assert a["best_weights"] == b["best_weights"] and a["best_fitness"] == pytest.approx(b["best_fitness"])
     v, _ = load_rules(tmp_path / "vec" / "best_rules.json")
@@ -211,7 +224,7 @@ def test_compare_optimizers_tiny(tmp_path, capsys):
                        time_limit=4.0, progress=False, ppo_kwargs=dict(n_steps=16, batch_size=40, n_epochs=1))
     out = tmp_path / "cmp"
     assert script("compare_optimizers").main(
-        ["--budget", "12", "--population", "4", "--seeds", "0", "--checkpoints", "0.5", "1",
+        ["--budget", "12", "--population", "4", "--seeds", "0", "--checkpoints", "0.5", "1", "--final-seeds", "2",
          "--policy", str(policy), "--out", str(out), "--n-agents", "5", "--time-limit", "15"]) == 0
     text = (out / "compare.md").read_text()
     assert text in capsys.readouterr().out
@@ -221,9 +234,23 @@ def test_compare_optimizers_tiny(tmp_path, capsys):
     assert summary["budgets"] == [8, 12]  # half the budget, on the generation grid, and all of it
     with Image.open(out / "convergence.png") as img:
         assert img.format == "PNG" and img.size[0] > 400
-    # The answer at the full budget is what each run itself returned (its best_rules.json).
-    cands = {r["method"]: r for r in summary["rows"]}
-    for method in ("ga", "ars", "random", "cma"):
-        vec, _ = load_rules(out / "runs" / f"{method}_seed0" / "best_rules.json")
-        held = evaluate(vec, n_agents=5, seeds=list(HELD_OUT_SEEDS), **TINY).fitness[0]
-        assert cands[method]["held_out"]["12"][0]["fitness"] == pytest.approx(held)
+    rows = {r["method"]: r for r in summary["rows"]}
+    # The GA's own final selection and the comparison's (applied to every method) agree.
+    vec, meta = load_rules(out / "runs" / "ga_seed0" / "best_rules.json")
+    assert rows["ga"]["held_out"]["12"][0]["fitness"] == pytest.approx(meta["held_out"]["fitness"])
+    assert rows["ga"]["training"]["12"][0] == pytest.approx(meta["best_fitness"])
+    for method in ("ars", "random", "cma"):  # the answer is one of the run's generation champions
+        champs = [r["best_weights"] for r in History(out / "runs" / f"{method}_seed0" / "history.jsonl").read()]
+        held = evaluate(np.array(champs), n_agents=5, seeds=list(HELD_OUT_SEEDS), **TINY).fitness
+        assert np.isclose(held, rows[method]["held_out"]["12"][0]["fitness"]).any()
+
+
+def test_compare_unaided_answers_are_the_runs_results(tmp_path):
+    out = tmp_path / "cmp"
+    assert script("compare_optimizers").main(
+        ["--budget", "8", "--population", "4", "--seeds", "1", "--final-seeds", "0", "--methods", "ga", "ars",
+         "--out", str(out), "--n-agents", "5", "--time-limit", "15"]) == 0
+    rows = {r["method"]: r for r in json.loads((out / "compare.json").read_text())["rows"]}
+    for method in ("ga", "ars"):
+        vec, meta = load_rules(out / "runs" / f"{method}_seed1" / "best_rules.json")
+        assert rows[method]["held_out"]["8"][0]["fitness"] == pytest.approx(meta["held_out"]["fitness"])

@@ -83,6 +83,11 @@ class RewardConfig:
     per step), ``died`` / ``arrived`` 1 on the step it dies / arrives. Robots that
     already left the flock get no reward (they are no longer agents).
 
+    The defaults make a death cost about half the start-to-target progress (~115 m in
+    ``tunnel``). With 10 / 10 instead, shared-policy PPO (3M steps, 20 robots) learned
+    to rush and lost 37 % of its robots (most in the non-convex pocket); with 50 / 50
+    all robots arrived on held-out layouts for each of 3 training seeds.
+
     Args:
         progress: reward per metre of approach to the target.
         death_penalty: subtracted once when the robot dies (obstacle or collision).
@@ -90,8 +95,8 @@ class RewardConfig:
     """
 
     progress: float = 1.0
-    death_penalty: float = 10.0
-    arrival_bonus: float = 10.0
+    death_penalty: float = 50.0
+    arrival_bonus: float = 50.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -137,7 +142,7 @@ class GFlockParallelEnv(ParallelEnv):
 
     ## Rewards
     Per robot, see :class:`RewardConfig`: progress towards the target (metres), a
-    death penalty and an arrival bonus (defaults 1 per m, -10, +10).
+    death penalty and an arrival bonus (defaults 1 per m, -50, +50).
 
     ## Starting State
     Random positions in the start region with minimum spacing, initial speed

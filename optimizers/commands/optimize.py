@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..ga import CROSSOVER_TYPES, SELECTION_TYPES, GAConfig, resume_ga, run_ga
+from ..ga import CROSSOVER_TYPES, MUTATION_TYPES, SELECTION_TYPES, GAConfig, resume_ga, run_ga
 from ..results import BEST_RULES_FILE, HISTORY_FILE, REPORT_FILE, command_line, load_results
 from .common import add_sim_arguments, sim_config
 
@@ -24,7 +24,7 @@ _DEFAULTS = {f.name: f.default for f in dataclasses.fields(GAConfig) if f.name !
 #: Budget flags every method takes (SB3: iterations x candidates, or episodes = product).
 _BUDGET = ("generations", "population", "seed")
 #: GAConfig fields with their own flag that only the GA uses.
-_GA_ONLY = ("parents_mating", "mutation_rate", "crossover_type", "selection_type", "tournament_size",
+_GA_ONLY = ("parents_mating", "mutation_rate", "mutation_type", "mutation_eta", "crossover_type", "selection_type", "tournament_size",
             "keep_elitism", "eval_seeds", "final_seeds", "workers")
 
 
@@ -49,6 +49,9 @@ def register(subparsers) -> None:
                          f"(default {_DEFAULTS['final_seeds']})")
     ga.add_argument("--parents-mating", type=int, help=f"parents mating N_s (default {_DEFAULTS['parents_mating']})")
     ga.add_argument("--mutation-rate", type=float, help=f"per-gene mutation probability r (default {_DEFAULTS['mutation_rate']})")
+    ga.add_argument("--mutation-type", choices=MUTATION_TYPES, help=f"default {_DEFAULTS['mutation_type']}")
+    ga.add_argument("--mutation-eta", type=float,
+                    help=f"polynomial mutation index, larger = smaller steps (default {_DEFAULTS['mutation_eta']})")
     ga.add_argument("--crossover-type", choices=CROSSOVER_TYPES, help=f"default {_DEFAULTS['crossover_type']}")
     ga.add_argument("--selection-type", choices=SELECTION_TYPES, help=f"default {_DEFAULTS['selection_type']}")
     ga.add_argument("--tournament-size", type=int, help=f"default {_DEFAULTS['tournament_size']}")
