@@ -58,6 +58,17 @@ class Evaluation:
     trajectory: list | None = field(default=None, repr=False)  # per step (pos, alive, arrived)
     final_state: SwarmState | None = field(default=None, repr=False)
 
+    @classmethod
+    def from_simulator(cls, sim: Simulator, n_rows: int, seeds: tuple[int, ...], *,
+                       fitness: Fitness | None = None, return_series: bool = False) -> "Evaluation":
+        """Metrics of a finished :class:`Simulator` whose batch index is ``row * S + seed``."""
+        per_episode = episode_metrics(sim.series, sim.state, sim.config, fitness)
+        per_seed = {k: v.reshape(n_rows, len(seeds)) for k, v in per_episode.items()}
+        return cls(metrics={k: v.mean(axis=1) for k, v in per_seed.items()}, per_seed=per_seed,
+                   seeds=tuple(seeds), n_agents=sim.state.n_agents, scenario=sim.scenario,
+                   config=sim.config, series=sim.series.view() if return_series else None,
+                   trajectory=sim.trajectory, final_state=sim.state)
+
     @property
     def fitness(self) -> np.ndarray:  # (P,)
         return self.metrics["fitness"]
@@ -107,9 +118,4 @@ def evaluate(weights: Any, *, scenario: str = "tunnel", n_agents: int = 20,
     state = spawn_batch(sc, n_agents, cfg, seed_list, repeat=P)
     sim = Simulator(sc, cfg, state, record_trajectory=record_trajectory)
     sim.run(np.repeat(w, S, axis=0))
-    per_episode = episode_metrics(sim.series, sim.state, cfg, fitness)
-    per_seed = {k: v.reshape(P, S) for k, v in per_episode.items()}
-    means = {k: v.mean(axis=1) for k, v in per_seed.items()}
-    return Evaluation(metrics=means, per_seed=per_seed, seeds=seed_list, n_agents=n_agents,
-                      scenario=sc, config=cfg, series=sim.series.view() if return_series else None,
-                      trajectory=sim.trajectory, final_state=sim.state)
+    return Evaluation.from_simulator(sim, P, seed_list, fitness=fitness, return_series=return_series)

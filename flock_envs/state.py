@@ -47,8 +47,9 @@ class SwarmState:
     def initial(cls, pos: np.ndarray, vel: np.ndarray) -> "SwarmState":
         """A fresh state from ``(B, N, 2)`` start positions and velocities."""
         B, N, _ = pos.shape
-        return cls(pos=np.ascontiguousarray(pos, dtype=np.float64),
-                   vel=np.ascontiguousarray(vel, dtype=np.float64),
+        # copies: the simulator moves robots in place and must not touch the caller's arrays
+        return cls(pos=np.array(pos, dtype=np.float64, order="C"),
+                   vel=np.array(vel, dtype=np.float64, order="C"),
                    alive=np.ones((B, N), dtype=bool), arrived=np.zeros((B, N), dtype=bool),
                    death_time=np.full((B, N), np.inf), arrival_time=np.full((B, N), np.inf))
 

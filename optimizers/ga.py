@@ -255,6 +255,21 @@ def initial_population(config: GAConfig) -> np.ndarray:
     return np.vstack([BREAM, rand])
 
 
+def _gene_bounds(mutation_type: str) -> dict[str, Any]:
+    """How PyGAD learns the gene bounds (from ``flock_envs.params.WEIGHTS``).
+
+    PyGAD 3.9 turns random mutation into redrawing within ``gene_space`` when one is
+    given, and its polynomial mutation silently changes nothing when a ``gene_space``
+    is given (it takes its bounds from ``init_range_low/high`` instead). So the
+    polynomial mutation gets the bounds as the init range, the random one as gene space.
+    """
+    if mutation_type == "random":
+        return {"gene_space": [{"low": w.low, "high": w.high} for w in WEIGHTS]}
+    if len(set(WEIGHT_LOW)) != 1 or len(set(WEIGHT_HIGH)) != 1:
+        raise NotImplementedError("polynomial mutation needs the same bounds for every weight")
+    return {"init_range_low": float(WEIGHT_LOW[0]), "init_range_high": float(WEIGHT_HIGH[0])}
+
+
 def build_ga(config: GAConfig) -> GFlockGA:
     """The PyGAD instance of a fresh run (gene space from ``flock_envs.params.WEIGHTS``)."""
     return GFlockGA(
@@ -264,7 +279,7 @@ def build_ga(config: GAConfig) -> GFlockGA:
         fitness_batch_size=config.population,
         initial_population=initial_population(config),
         gene_type=float,
-        gene_space=[{"low": w.low, "high": w.high} for w in WEIGHTS],
+        **_gene_bounds(config.mutation_type),
         parent_selection_type=config.selection_type,
         K_tournament=config.tournament_size,
         keep_elitism=config.keep_elitism,

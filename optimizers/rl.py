@@ -492,9 +492,4 @@ def evaluate_policy(policy: str | os.PathLike | PPO, *, scenario: str = "tunnel"
             dv.fill(0.0)
             dv[active] = action_to_dv(model.predict(obs, deterministic=deterministic)[0], cfg)
             sim.step(dv=dv)
-    per_episode = episode_metrics(sim.series, sim.state, cfg, fitness)
-    per_seed = {k: v[None, :] for k, v in per_episode.items()}  # one row: the policy
-    return Evaluation(metrics={k: v.mean(axis=1) for k, v in per_seed.items()}, per_seed=per_seed,
-                      seeds=seed_list, n_agents=n_agents, scenario=sc, config=cfg,
-                      series=sim.series.view() if return_series else None,
-                      trajectory=sim.trajectory, final_state=sim.state)
+    return Evaluation.from_simulator(sim, 1, seed_list, fitness=fitness, return_series=return_series)

@@ -266,3 +266,16 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
 
     assert [r["generation"] for r in resumed.history] == list(range(9))
     assert comparable(resumed.history) == comparable(reference.history)
+
+
+@pytest.mark.parametrize("mutation_type", ["polynomial", "random"])
+def test_mutation_really_perturbs_within_bounds(mutation_type):
+    # PyGAD 3.9's polynomial mutation is a silent no-op when a gene_space is given: guard it.
+    from optimizers.ga import build_ga
+    ga = build_ga(GAConfig(**{**TINY, "mutation_type": mutation_type, "mutation_rate": 0.3}))
+    mutated = ga.mutation(np.tile(BREAM, (16, 1)))
+    changed = np.abs(mutated - BREAM) > 1e-12
+    assert changed.mean() > 0.1
+    assert mutated.min() >= 0.0 and mutated.max() <= 1.0
+    if mutation_type == "polynomial":  # local steps, not redraws
+        assert np.median(np.abs(mutated - BREAM)[changed]) < 0.1
