@@ -5,10 +5,11 @@ Needs the ``sb3`` extra for ARS (``pip install "flock-envs[sb3]"``) and ``cma`` 
 
 Usage::
 
-    python scripts/compare_optimizers.py --budget 320 --population 16 --n-agents 20 --seeds 0 1 2 \\
-        --workers 2 --out runs/compare                        # the real run (~10 min on 2 cores)
-    python scripts/compare_optimizers.py --budget 8 --population 4 --n-agents 5 --time-limit 15 \\
-        --seeds 0 --out /tmp/compare                          # a tiny try
+    python scripts/compare_optimizers.py --workers 2 --out runs/compare
+        # the real run (the defaults: --budget 3840 --population 32 --eval-seeds 3 --n-agents 20
+        # --seeds 0 1 2, the GA's default budget; about 7 min on 2 cores)
+    python scripts/compare_optimizers.py --budget 8 --population 4 --eval-seeds 1 --n-agents 5 \\
+        --time-limit 15 --seeds 0 --out /tmp/compare          # a tiny try
     ... --policy runs/ppo/policy.zip                          # add the PPO policy's row
 
 Every method spends the same number of episodes (one episode = one swarm flight on
@@ -48,9 +49,9 @@ import importlib.util
 import json
 import multiprocessing
 import os
+import signal
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -185,7 +186,10 @@ def layout_summary(per_layout: dict[str, np.ndarray]) -> dict[str, float]:
 
 def mean_sd(values: Any) -> str:
     v = np.asarray(values, dtype=np.float64)
-    return f"{v.mean():.4g} ± {v.std():.2g}" if len(v) > 1 else f"{v.mean():.4g}"
+    if len(v) == 1:
+        return f"{v.mean():.4g}"
+    sd = v.std() if v.std() > 1e-9 * abs(v.mean()) else 0.0  # equal values: no rounding-noise spread
+    return f"{v.mean():.4g} ± {sd:.2g}"
 
 
 def tables(summary: dict[str, Any]) -> str:
@@ -241,16 +245,18 @@ def plot(summary: dict[str, Any], runs: list[dict[str, Any]], path: Path) -> Non
             x, y = best_so_far(run["records"])
             ax_train.step(x, y, where="post", color=color, alpha=0.8, label=LABELS[method] if i == 0 else None)
         row = next(r for r in summary["rows"] if r["method"] == method)
-        held = np.array([[x["fitness"] for x in row["held_out"][str(b)]] for b in budgets])
-        ax_held.errorbar(budgets, held.mean(axis=1), yerr=held.std(axis=1), color=color, marker="o",
-                         capsize=3, label=LABELS[method])
+        held = np.array([[x["fitness"] for x in row["held_out"][str(b)]] for b in budgets])  # (budgets, seeds)
+        mid = np.median(held, axis=1)
+        # On a log axis a mean ± sd bar of a fitness spanning decades goes below zero: median, min-max.
+        ax_held.errorbar(budgets, mid, yerr=[mid - held.min(axis=1), held.max(axis=1) - mid], color=color,
+                         marker="o", capsize=3, label=LABELS[method])
     for row, style in ((r, "--" if r["method"] == "bream" else ":") for r in summary["rows"] if "budget" in r):
         ax_held.axhline(np.mean([x["fitness"] for x in row["held_out"]]), color="k", ls=style,
                         label=LABELS[row["method"]])
     ax_train.set(xlabel="episodes", ylabel="best training fitness so far", yscale="log",
                  title="convergence (one line per optimizer seed)")
     ax_held.set(xlabel="budget (episodes)", ylabel="held-out fitness of the answer", yscale="log",
-                title="held-out fitness (mean ± sd over seeds)")
+                title="held-out fitness (median and range over seeds)")
     ax_train.legend(fontsize=8)
     ax_held.legend(fontsize=8)
     fig.tight_layout()
@@ -263,10 +269,10 @@ def plot(summary: dict[str, Any], runs: list[dict[str, Any]], path: Path) -> Non
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--budget", type=int, default=320, help="episodes per run; default %(default)s")
-    parser.add_argument("--population", type=int, default=16,
+    parser.add_argument("--budget", type=int, default=3840, help="episodes per run; default %(default)s")
+    parser.add_argument("--population", type=int, default=32,
                         help="candidates per generation / iteration / batch (even, for ARS); default %(default)s")
-    parser.add_argument("--eval-seeds", type=int, default=1,
+    parser.add_argument("--eval-seeds", type=int, default=3,
                         help="training layouts per candidate (K); default %(default)s")
     parser.add_argument("--final-seeds", type=int, default=10,
                         help="fresh layouts on which each run's generation champions are compared to pick "
@@ -315,15 +321,19 @@ def main(argv: list[str] | None = None) -> int:
         runs = [run_one(*job) for job in jobs]
     else:
         # Each worker gets its share of the cores: numba reads NUMBA_NUM_THREADS when a
-        # spawned worker imports it (the simulator's thread cap), so set it around the pool.
-        threads = str(max(1, (os.cpu_count() or 1) // args.workers))
+        # spawned worker imports it (the simulator's thread cap); this process has read it.
         saved = os.environ.get("NUMBA_NUM_THREADS")
-        os.environ["NUMBA_NUM_THREADS"] = threads
+        os.environ["NUMBA_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // args.workers))
+        # `kill` (SIGTERM) unwinds like Ctrl-C, so that leaving the pool's block
+        # terminates the workers instead of leaving them running on their own.
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
         try:
-            with ProcessPoolExecutor(max_workers=args.workers,
-                                     mp_context=multiprocessing.get_context("spawn")) as pool:
-                runs = list(pool.map(run_one, *zip(*jobs)))
+            with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+                runs = pool.starmap(run_one, jobs, chunksize=1)
+                pool.close()  # let the workers exit on their own (leaving the block terminates them)
+                pool.join()
         finally:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
             if saved is None:
                 os.environ.pop("NUMBA_NUM_THREADS")
             else:

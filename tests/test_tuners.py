@@ -224,7 +224,7 @@ def test_compare_optimizers_tiny(tmp_path, capsys):
                        time_limit=4.0, progress=False, ppo_kwargs=dict(n_steps=16, batch_size=40, n_epochs=1))
     out = tmp_path / "cmp"
     assert script("compare_optimizers").main(
-        ["--budget", "12", "--population", "4", "--seeds", "0", "--checkpoints", "0.5", "1", "--final-seeds", "2",
+        ["--budget", "12", "--population", "4", "--eval-seeds", "1", "--seeds", "0", "--checkpoints", "0.5", "1", "--final-seeds", "2",
          "--policy", str(policy), "--out", str(out), "--n-agents", "5", "--time-limit", "15"]) == 0
     text = (out / "compare.md").read_text()
     assert text in capsys.readouterr().out
@@ -248,7 +248,7 @@ def test_compare_optimizers_tiny(tmp_path, capsys):
 def test_compare_unaided_answers_are_the_runs_results(tmp_path):
     out = tmp_path / "cmp"
     assert script("compare_optimizers").main(
-        ["--budget", "8", "--population", "4", "--seeds", "1", "--final-seeds", "0", "--methods", "ga", "ars",
+        ["--budget", "8", "--population", "4", "--eval-seeds", "1", "--seeds", "1", "--final-seeds", "0", "--methods", "ga", "ars",
          "--out", str(out), "--n-agents", "5", "--time-limit", "15"]) == 0
     rows = {r["method"]: r for r in json.loads((out / "compare.json").read_text())["rows"]}
     for method in ("ga", "ars"):

@@ -1,0 +1,82 @@
+"""BREAM, the shipped BRIAN rules and the rules JSON format."""
+
+import json
+
+import numpy as np
+import pytest
+
+import flock_envs
+from flock_envs import BREAM, brian, evaluate, load_rules, save_rules
+from flock_envs.rulesets import RulesFileError, brian_rules, resolve_rules, shipped_sizes
+
+
+def test_bream_is_one_rule_set_in_every_context():
+    assert BREAM.shape == (20,)
+    np.testing.assert_array_equal(BREAM.reshape(4, 5), np.tile(BREAM[:5], (4, 1)))
+    with pytest.raises(ValueError):
+        BREAM[0] = 0.5  # read-only: nobody edits the expert rules by accident
+
+
+def test_shipped_brian_sizes_and_provenance():
+    assert shipped_sizes() == [20, 60, 100]
+    for n in shipped_sizes():
+        vec, meta = brian_rules(n)
+        assert vec.shape == (20,) and (vec >= 0).all() and (vec <= 1).all()
+        assert meta["n_agents"] == n and meta["seed"] == 0 and meta["method"] == "ga"
+        assert meta["command"].startswith("gflock ") and meta["flock_envs_version"] == flock_envs.__version__
+        assert not np.array_equal(vec, BREAM)
+    with pytest.raises(ValueError, match=r"n_agents=30; shipped sizes: \[20, 60, 100\]"):
+        brian(30)
+
+
+@pytest.mark.parametrize("n", [20, 60, 100])
+def test_shipped_rules_still_score_what_they_scored(n):
+    # Guards against stale rules: a change to the physics or the fitness that the shipped
+    # BRIAN was not re-optimised for shows up as a different held-out fitness.
+    vec, meta = brian_rules(n)
+    held = meta["held_out"]
+    res = evaluate(np.vstack([BREAM, vec]), n_agents=n, seeds=held["seeds"])
+    assert res.fitness[0] == pytest.approx(held["bream_fitness"], rel=1e-9)
+    assert res.fitness[1] == pytest.approx(held["fitness"], rel=1e-9)
+    assert res.fitness[1] < res.fitness[0]
+
+
+def test_rules_file_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    vec = rng.uniform(0, 1, 20)
+    path = save_rules(tmp_path / "r.json", vec, name="mine", meta={"note": "x"})
+    back, meta = load_rules(path)
+    np.testing.assert_array_equal(back, vec)
+    assert meta == {"name": "mine", "note": "x"}
+    doc = json.loads(path.read_text())
+    assert doc["weights"]["confined"]["target"] == vec[14]
+    assert resolve_rules(path)[1] == "mine" and resolve_rules("bream")[1] == "BREAM"
+    assert (path.stat().st_mode & 0o777) == 0o644
+
+
+@pytest.mark.parametrize("text, match", [
+    ("{not json", "not valid JSON"),
+    ("[1, 2]", "must hold a JSON object"),
+    ('{"format": "other", "weights": {}}', "'format' must be"),
+    ("MISSING_TERM", r"missing term\(s\) \['target'\]"),
+    ("OUT_OF_RANGE", r"confined.repulsion = 1.5 is outside \[0.0, 1.0\]"),
+])
+def test_malformed_rules_files_are_named(tmp_path, text, match):
+    good = json.loads(save_rules(tmp_path / "good.json", BREAM, name="b").read_text())
+    if text == "MISSING_TERM":
+        del good["weights"]["near_target"]["target"]
+        text = json.dumps(good)
+    elif text == "OUT_OF_RANGE":
+        good["weights"]["confined"]["repulsion"] = 1.5
+        text = json.dumps(good)
+    bad = tmp_path / "bad.json"
+    bad.write_text(text)
+    with pytest.raises(RulesFileError, match=match) as info:
+        load_rules(bad)
+    assert str(bad) in str(info.value)
+    with pytest.raises(RulesFileError, match="cannot read"):
+        load_rules(tmp_path / "absent.json")
+
+
+def test_package_exports():
+    assert flock_envs.brian is brian and callable(flock_envs.parallel_env)
