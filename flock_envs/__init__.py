@@ -16,7 +16,7 @@ from .scenarios import SCENARIOS, make_scenario
 __version__ = "0.1.0"
 
 __all__ = [
-    "BREAM", "METRIC_NAMES", "RULES", "SCENARIOS", "TERMS", "WEIGHTS", "WEIGHT_NAMES",
+    "BREAM", "ENV_IDS", "METRIC_NAMES", "RULES", "SCENARIOS", "TERMS", "WEIGHTS", "WEIGHT_NAMES",
     "Evaluation", "ProductFitness", "SimConfig", "brian", "evaluate", "load_rules",
     "make_scenario", "parallel_env", "save_rules", "weight_bounds",
 ]

@@ -133,6 +133,27 @@ def _record_all(k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
                 n_active, n_moving, n_alive, n_arrived)
 
 
+@nb.njit(cache=True, fastmath=True)
+def _collisions(cx, cy, m, cd2):
+    """``hit[a] > 0`` iff robot ``a`` of the first ``m`` is closer than sqrt(cd2) to another.
+
+    Branch-free (float flags, max-reductions) so that LLVM vectorises the inner loop.
+    """
+    hit = np.zeros(m)
+    for a in range(m):
+        xa = cx[a]
+        ya = cy[a]
+        any_hit = 0.0
+        for c in range(a + 1, m):
+            dx = cx[c] - xa
+            dy = cy[c] - ya
+            close = 1.0 if dx * dx + dy * dy < cd2 else 0.0
+            hit[c] = max(hit[c], close)
+            any_hit = max(any_hit, close)
+        hit[a] = max(hit[a], any_hit)
+    return hit
+
+
 @nb.njit(parallel=True, cache=True)
 def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
                 dt, a_max, v_max, collision_distance, robot_radius,
@@ -147,6 +168,9 @@ def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
     for b in nb.prange(B):
         was_active = np.empty(N, dtype=np.bool_)
         dies = np.zeros(N, dtype=np.bool_)
+        cid = np.empty(N, dtype=np.int64)
+        cx = np.empty(N)
+        cy = np.empty(N)
         for i in range(N):
             was_active[i] = alive[b, i] and not arrived[b, i]
             if not was_active[i]:
@@ -191,19 +215,20 @@ def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
                         parity = not parity
                 if parity:
                     dies[i] = True
-        # robot-robot collisions among the robots that moved this step
+        # robot-robot collisions among the robots that moved this step (compacted, so
+        # the inner loop runs over contiguous memory without branches)
         if cd2 > 0.0:
+            m = 0
             for i in range(N):
-                if not was_active[i]:
-                    continue
-                for j in range(i + 1, N):
-                    if not was_active[j]:
-                        continue
-                    dx = pos[b, j, 0] - pos[b, i, 0]
-                    dy = pos[b, j, 1] - pos[b, i, 1]
-                    if dx * dx + dy * dy < cd2:
-                        dies[i] = True
-                        dies[j] = True
+                if was_active[i]:
+                    cid[m] = i
+                    cx[m] = pos[b, i, 0]
+                    cy[m] = pos[b, i, 1]
+                    m += 1
+            hit = _collisions(cx, cy, m, cd2)
+            for a in range(m):
+                if hit[a] > 0.0:
+                    dies[cid[a]] = True
         for i in range(N):
             if not was_active[i]:
                 continue

@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .fileio import atomic_write_text
 from .params import N_RULES, validate_weights, weights_from_dict, weights_to_dict
 
 FORMAT = "flock_envs.rules/1"
@@ -49,22 +49,8 @@ def rules_document(weights: Any, *, name: str, meta: dict[str, Any] | None = Non
 def save_rules(path: str | os.PathLike, weights: Any, *, name: str,
                meta: dict[str, Any] | None = None) -> Path:
     """Write a rules file atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(rules_document(weights, name=name, meta=meta), indent=2) + "\n"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a rules file is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write_text(path, text)
 
 
 def parse_rules(doc: Any, *, source: str = "<rules>") -> tuple[np.ndarray, dict[str, Any]]:

@@ -73,16 +73,89 @@ class Sensing:
         return {name: self.features[:, :, k] for k, name in enumerate(TERMS)}
 
 
-@nb.njit(parallel=True, cache=True, fastmath=False)
+@nb.njit(cache=True, fastmath={"reassoc", "nsz", "arcp", "contract"})
+def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
+    """Repulsion, alignment (sum and count) and attraction of robot i at (px, py).
+
+    Branch-free over the neighbours, with the zones as 0/1 factors, so that LLVM
+    vectorises the loop (fastmath here only: reassociated sums). That changes
+    rounding, not determinism: a robot's terms depend on its episode only, never on
+    the batch around it. (R - r)/r is written R/r - 1 with one reciprocal square root.
+    """
+    r0sq = r0 * r0
+    r1sq = r1 * r1
+    r2sq = r2 * r2
+    repx = 0.0
+    repy = 0.0
+    alx = 0.0
+    aly = 0.0
+    n_alif = 0.0
+    atx = 0.0
+    aty = 0.0
+    for m in range(nn):
+        dx = bx_[m] - px
+        dy = by_[m] - py
+        rsq = dx * dx + dy * dy
+        other = id_[m] != i
+        w_rep = 1.0 if (rsq < r0sq) & other else 0.0
+        w_ali = 1.0 if (rsq >= r0sq) & (rsq < r1sq) & other else 0.0
+        w_att = 1.0 if (rsq >= r1sq) & (rsq < r2sq) & other else 0.0
+        inv = 1.0 / math.sqrt(max(rsq, 1e-300))  # finite even for coincident robots
+        s_rep = (r0 * inv - 1.0) * w_rep
+        s_att = (r2 * inv - 1.0) * w_att
+        repx -= s_rep * dx
+        repy -= s_rep * dy
+        alx += hx_[m] * w_ali
+        aly += hy_[m] * w_ali
+        n_alif += w_ali
+        atx += s_att * dx
+        aty += s_att * dy
+    for m in range(nn):  # coincident robots (rare): push apart along x, by index order
+        if bx_[m] == px and by_[m] == py and id_[m] != i:
+            repx += r0 if i < id_[m] else -r0
+    return repx, repy, alx, aly, int(n_alif), atx, aty
+
+
+@nb.njit(parallel=True, cache=True)
 def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, start, bbox, target,
                   r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
                   features, context):
     B, N = active.shape
     n_poly = bbox.shape[0]
-    r0sq = r0 * r0
-    r1sq = r1 * r1
-    r2sq = r2 * r2
     r3sq = r3 * r3
+    # Pass 1: the active robots of each episode, compacted into contiguous rows sorted by
+    # x (so a robot only scans the window |x_j - x_i| < R2, found by binary search), with
+    # their unit headings computed once instead of once per neighbour pair.
+    cx = np.empty((B, N))
+    cy = np.empty((B, N))
+    hx = np.empty((B, N))
+    hy = np.empty((B, N))
+    cid = np.empty((B, N), dtype=np.int64)
+    n_act = np.zeros(B, dtype=np.int64)
+    for b in nb.prange(B):
+        keys = np.empty(N)
+        for j in range(N):
+            keys[j] = pos[b, j, 0] if active[b, j] else np.inf
+        order = np.argsort(keys, kind="mergesort")  # stable: ties by index; inactive last
+        m = 0
+        for j in order:
+            if not active[b, j]:
+                break
+            cx[b, m] = pos[b, j, 0]
+            cy[b, m] = pos[b, j, 1]
+            vx = vel[b, j, 0]
+            vy = vel[b, j, 1]
+            sp = math.sqrt(vx * vx + vy * vy)
+            if sp > min_speed:
+                hx[b, m] = vx / sp
+                hy[b, m] = vy / sp
+            else:  # no heading: counts in N_ali, adds nothing
+                hx[b, m] = 0.0
+                hy[b, m] = 0.0
+            cid[b, m] = j
+            m += 1
+        n_act[b] = m
+    # Pass 2: every robot against the active robots of its episode.
     for flat in nb.prange(B * N):
         b = flat // N
         i = flat - b * N
@@ -94,42 +167,11 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, start, bbox, target,
             continue
         px = pos[b, i, 0]
         py = pos[b, i, 1]
-        repx = 0.0
-        repy = 0.0
-        alx = 0.0
-        aly = 0.0
-        n_ali = 0
-        atx = 0.0
-        aty = 0.0
-        for j in range(N):
-            if j == i or not active[b, j]:
-                continue
-            dx = pos[b, j, 0] - px
-            dy = pos[b, j, 1] - py
-            rsq = dx * dx + dy * dy
-            if rsq >= r2sq:
-                continue
-            if rsq < r0sq:
-                if rsq > 0.0:
-                    r = math.sqrt(rsq)
-                    s = (r0 - r) / r
-                    repx -= s * dx
-                    repy -= s * dy
-                else:  # coincident: push apart along x, by index order
-                    repx += r0 if i < j else -r0
-            elif rsq < r1sq:
-                n_ali += 1
-                vx = vel[b, j, 0]
-                vy = vel[b, j, 1]
-                sp = math.sqrt(vx * vx + vy * vy)
-                if sp > min_speed:
-                    alx += vx / sp
-                    aly += vy / sp
-            else:
-                r = math.sqrt(rsq)
-                s = (r2 - r) / r
-                atx += s * dx
-                aty += s * dy
+        xs = cx[b, :n_act[b]]
+        lo = np.searchsorted(xs, px - r2, side="left")
+        hi = np.searchsorted(xs, px + r2, side="right")
+        repx, repy, alx, aly, n_ali, atx, aty = _pair_terms(
+            cx[b, lo:hi], cy[b, lo:hi], hx[b, lo:hi], hy[b, lo:hi], cid[b, lo:hi], hi - lo, i, px, py, r0, r1, r2)
         if n_ali > 0:
             alx /= n_ali
             aly /= n_ali

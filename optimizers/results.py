@@ -19,7 +19,6 @@ import json
 import os
 import shlex
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -28,6 +27,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import flock_envs
+from flock_envs.fileio import atomic_write_text  # noqa: F401 -- re-exported for the tuners
 from flock_envs import BREAM, METRIC_NAMES, evaluate
 from flock_envs.params import WEIGHT_NAMES, validate_weights
 from flock_envs.rulesets import load_rules, save_rules
@@ -64,23 +64,6 @@ def command_line(argv: Sequence[str] | None = None, *, prog: str | None = None) 
     return shlex.join([prog or (Path(argv[0]).name if argv else "python"), *argv[1:]])
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file, fsync and rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; outputs are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
 
 
 def read_json(path: str | os.PathLike, *, what: str) -> dict[str, Any]:

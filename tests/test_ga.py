@@ -218,8 +218,8 @@ def test_cli_refuses_flags_it_would_ignore(tiny_run):
     args = _parse(["optimize", "--resume", str(tiny_run.out_dir), "--population", "8"])
     with pytest.raises(ValueError, match="drop --population"):
         args.func(args)
-    args = _parse(["optimize", "--method", "ppo", "--out", "x", "--eval-seeds", "2"])
-    with pytest.raises(ValueError, match="--eval-seeds only apply to --method ga"):
+    args = _parse(["optimize", "--method", "ppo", "--out", "x", "--keep-elitism", "2"])
+    with pytest.raises(ValueError, match="--keep-elitism only apply to --method ga"):
         args.func(args)
     with pytest.raises(SystemExit):
         _parse(["optimize", "--out", "x", "--resume", "y"])

@@ -12,12 +12,12 @@ colour.
 from __future__ import annotations
 
 import os
-import tempfile
 from typing import Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw
 
+from ..fileio import atomic_write
 from ..scenarios import Scenario
 
 BACKGROUND = (255, 255, 255)
@@ -220,23 +220,10 @@ def write_gif(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: float 
         if np.shape(f) != shape:
             raise ValueError(f"frame {i} has shape {np.shape(f)}, expected {shape}")
     images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".gif", dir=folder)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the GIF ordinary permissions
-    try:
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                       duration=max(1, int(round(1000.0 / fps))), loop=0, optimize=True)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+    duration = max(1, int(round(1000.0 / fps)))
+    atomic_write(path, lambda tmp: images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                                                  duration=duration, loop=0, optimize=True))
+    return os.fspath(path)
 
 
 #: Backends that cannot open a window; :class:`HumanViewer` only draws off-screen there.

@@ -88,14 +88,16 @@ def run(args: argparse.Namespace) -> int:
         config = GAConfig(**_settings(args, (*_BUDGET, *_GA_ONLY, "scenario", "n_agents")), sim=sim_config(args))
         out = run_ga(config, args.out, progress=progress, command=command).out_dir
     else:
-        ga_only = [f"--{n.replace('_', '-')}" for n in _GA_ONLY if getattr(args, n) is not None]
+        # --eval-seeds is shared: episodes per candidate (SB3: run_sb3's eval_episodes)
+        ga_only = [f"--{n.replace('_', '-')}" for n in _GA_ONLY if n != "eval_seeds" and getattr(args, n) is not None]
         if ga_only:
             raise ValueError(f"{' '.join(ga_only)} only apply to --method ga")
         try:
             from ..sb3_tuner import run_sb3  # lazy: Stable-Baselines3 is an optional extra
 
+            episodes = {} if args.eval_seeds is None else {"eval_episodes": args.eval_seeds}
             run_sb3(method=args.method, out_dir=args.out, config=sim_config(args), progress=progress,
-                    command=command, **_settings(args, (*_BUDGET, "scenario", "n_agents")))
+                    command=command, **episodes, **_settings(args, (*_BUDGET, "scenario", "n_agents")))
         except ImportError as exc:
             # One line, not a traceback: the sb3 extra is missing (the message says how to install it).
             raise ValueError(f"--method {args.method}: {exc}") from None
