@@ -24,7 +24,8 @@ def register(subparsers) -> None:
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="STEPS",
                    help="save <out>.ckpt.zip every STEPS timesteps")
     p.add_argument("--resume", action="store_true", help="continue from <out>.ckpt.zip if present")
-    p.add_argument("--eval-seeds", type=int, default=3, help="held-out layouts (seeds 0..K-1) to score; 0 skips")
+    p.add_argument("--eval-seeds", type=int, default=3,
+                   help="held-out layouts to score (the first K of seeds 1000..1009); 0 skips")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     group = p.add_argument_group("reward shaping (default: RewardConfig)")
     for f in dataclasses.fields(RewardConfig):
@@ -48,11 +49,16 @@ def run(args: argparse.Namespace) -> int:
                      checkpoint_every=args.checkpoint_every, resume=args.resume, **config)
     print(f"policy written to {path}")
     if args.eval_seeds > 0:
-        common = dict(scenario=args.scenario, n_agents=args.n_agents, seeds=args.eval_seeds, **config)
+        from ..results import HELD_OUT_SEEDS
+
+        if args.eval_seeds > len(HELD_OUT_SEEDS):
+            raise ValueError(f"--eval-seeds at most {len(HELD_OUT_SEEDS)}, got {args.eval_seeds}")
+        seeds = HELD_OUT_SEEDS[:args.eval_seeds]
+        common = dict(scenario=args.scenario, n_agents=args.n_agents, seeds=seeds, **config)
         rows = [(f"PPO ({path.name})", evaluate_policy(path, **common)),
                 ("BREAM", flock_envs.evaluate(flock_envs.BREAM, **common))]
         names = flock_envs.METRIC_NAMES
-        print(f"\nheld-out metrics, {args.n_agents} robots, seeds 0..{args.eval_seeds - 1} (smaller is better):")
+        print(f"\nheld-out metrics, {args.n_agents} robots, seeds {seeds[0]}..{seeds[-1]} (smaller is better):")
         print("| rules | " + " | ".join(names) + " |")
         print("|---" * (len(names) + 1) + "|")
         for label, ev in rows:
