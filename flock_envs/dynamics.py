@@ -133,24 +133,29 @@ def _record_all(k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
                 n_active, n_moving, n_alive, n_arrived)
 
 
-@nb.njit(cache=True, fastmath=True)
+@nb.njit(cache=True)
 def _collisions(cx, cy, m, cd2):
     """``hit[a] > 0`` iff robot ``a`` of the first ``m`` is closer than sqrt(cd2) to another.
 
-    Branch-free (float flags, max-reductions) so that LLVM vectorises the inner loop.
+    Sweep and prune: sorted by x, robot a only meets the robots whose x lies within the
+    collision distance to its right, a handful instead of all m.
     """
     hit = np.zeros(m)
-    for a in range(m):
+    order = np.argsort(cx[:m])
+    cd = math.sqrt(cd2)
+    for ia in range(m):
+        a = order[ia]
         xa = cx[a]
         ya = cy[a]
-        any_hit = 0.0
-        for c in range(a + 1, m):
+        for ic in range(ia + 1, m):
+            c = order[ic]
             dx = cx[c] - xa
+            if dx >= cd:
+                break
             dy = cy[c] - ya
-            close = 1.0 if dx * dx + dy * dy < cd2 else 0.0
-            hit[c] = max(hit[c], close)
-            any_hit = max(any_hit, close)
-        hit[a] = max(hit[a], any_hit)
+            if dx * dx + dy * dy < cd2:
+                hit[a] = 1.0
+                hit[c] = 1.0
     return hit
 
 
