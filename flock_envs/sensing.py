@@ -73,14 +73,21 @@ class Sensing:
         return {name: self.features[:, :, k] for k, name in enumerate(TERMS)}
 
 
-@nb.njit(cache=True, fastmath={"reassoc", "nsz", "arcp", "contract"})
+#: Floating-point licence of the sensing kernel: reassociation (so LLVM vectorises the
+#: neighbour sums), no signed zeros, reciprocals, contraction (FMA). Not nnan/ninf.
+FASTMATH = {"reassoc", "nsz", "arcp", "contract"}
+
+
+@nb.njit(cache=True, fastmath=FASTMATH, inline="always")
 def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
     """Repulsion, alignment (sum and count) and attraction of robot i at (px, py).
 
     Branch-free over the neighbours, with the zones as 0/1 factors, so that LLVM
-    vectorises the loop (fastmath here only: reassociated sums). That changes
-    rounding, not determinism: a robot's terms depend on its episode only, never on
-    the batch around it. (R - r)/r is written R/r - 1 with one reciprocal square root.
+    vectorises the loop (reassociated sums). Inlined into the kernel at numba level and
+    compiled with the kernel's own flags as one unit: the same machine code whether
+    freshly compiled or loaded from numba's cache (a separately compiled fastmath
+    callee was not), and a robot's terms depend on its episode only, never on the
+    batch around it. (R - r)/r is written R/r - 1 with one reciprocal square root.
     """
     r0sq = r0 * r0
     r1sq = r1 * r1
@@ -116,7 +123,7 @@ def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
     return repx, repy, alx, aly, int(n_alif), atx, aty
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, start, bbox, target,
                   r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
                   features, context):

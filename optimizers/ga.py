@@ -126,7 +126,7 @@ class GAConfig:
     tournament_size: int = 3
     keep_elitism: int = 2
     eval_seeds: int = 3
-    final_seeds: int = 10
+    final_seeds: int = 30
     seed: int = 0
     workers: int = 1
     sim: Mapping[str, Any] = field(default_factory=dict)

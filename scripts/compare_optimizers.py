@@ -31,7 +31,7 @@ per episode.
 Each method runs once per optimizer seed. Picking the best of many candidates scored
 on one or two layouts flatters the winner, so every method gets the GA's final
 selection: the champions of its generations (each generation's best candidate) within
-``b`` episodes are flown on ``--final-seeds`` fresh training layouts (10 by default,
+``b`` episodes are flown on ``--final-seeds`` fresh training layouts (the GA's default,
 the same for every method; these episodes are reported, not charged to the budget)
 and the lowest mean wins. ``--final-seeds 0`` takes each method's unaided answer
 instead: the GA's best of its last generation, the others' best candidate seen.
@@ -62,6 +62,7 @@ import numpy as np
 from flock_envs import BREAM, evaluate
 from optimizers.commands.common import add_sim_arguments, sim_config
 from optimizers.evaluators import check_int
+from optimizers.ga import GAConfig
 from optimizers.results import HELD_OUT_SEEDS, History, atomic_write_text, held_out_comparison, training_seeds
 
 METHODS = ("ga", "ars", "random", "cma")
@@ -92,7 +93,7 @@ def run_one(method: str, seed: int, setting: dict[str, Any], run_dir: str) -> di
     generations = budget // (population * k)
     start = time.perf_counter()
     if method == "ga":
-        from optimizers.ga import GAConfig, run_ga
+        from optimizers.ga import run_ga
 
         config = GAConfig(n_agents=setting["n_agents"], scenario=setting["scenario"],
                           generations=generations - 1, population=population,
@@ -274,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="candidates per generation / iteration / batch (even, for ARS); default %(default)s")
     parser.add_argument("--eval-seeds", type=int, default=3,
                         help="training layouts per candidate (K); default %(default)s")
-    parser.add_argument("--final-seeds", type=int, default=10,
+    parser.add_argument("--final-seeds", type=int, default=GAConfig().final_seeds,
                         help="fresh layouts on which each run's generation champions are compared to pick "
                              "its answer (the GA's final selection, for every method); 0 = each method's "
                              "own answer; default %(default)s")

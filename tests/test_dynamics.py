@@ -160,3 +160,15 @@ def test_random_weights_and_layouts_never_give_nan(weights, seed, coincide, on_e
         assert np.isfinite(sim.sensing().features).all()
     se = sim.series.view()
     assert np.isfinite(se.gamma).all() and np.isfinite(se.anisotropy).all()
+
+
+def test_fresh_compilation_gives_the_cached_result(tmp_path):
+    # numba's cache must not change results: a separately compiled fastmath callee once did.
+    import subprocess
+    import sys
+    code = ("import flock_envs; r = flock_envs.evaluate(flock_envs.BREAM, n_agents=12, seeds=[3], "
+            "time_limit=60); print(repr(float(r.fitness[0])))")
+    env = {**__import__("os").environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    fresh = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    here = evaluate(BREAM, n_agents=12, seeds=[3], time_limit=60)
+    assert float(fresh.stdout.strip()) == float(here.fitness[0])

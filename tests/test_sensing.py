@@ -80,7 +80,7 @@ def test_concave_corner_is_not_confined(config):
     assert s.context[0, 0] == OBSTACLE_SIDE
     # The edges y=1 and x=1 tie at d=1.5; the polygon's nearest point is the first edge's,
     # (2.5, 1): (R3 - 1.5) * (0, 1).
-    np.testing.assert_allclose(s.obstacle_avoidance[0, 0], [0.0, 2.5])
+    np.testing.assert_allclose(s.obstacle_avoidance[0, 0], [0.0, 2.5], atol=1e-12)
 
 
 def test_degenerate_layouts_stay_finite(config):
