@@ -117,9 +117,8 @@ def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
         n_alif += w_ali
         atx += s_att * dx
         aty += s_att * dy
-    for m in range(nn):  # coincident robots (rare): push apart along x, by index order
-        if bx_[m] == px and by_[m] == py and id_[m] != i:
-            repx += r0 if i < id_[m] else -r0
+        # coincident robots (rare): push apart along x, by index order
+        repx += (r0 if i < id_[m] else -r0) if (rsq == 0.0) & other else 0.0
     return repx, repy, alx, aly, int(n_alif), atx, aty
 
 
