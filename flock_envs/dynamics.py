@@ -13,6 +13,7 @@ robots stop (velocity zero) where they are.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numba as nb
@@ -26,7 +27,11 @@ from .state import Series, SwarmState
 
 
 def rule_weights(weights: np.ndarray, context: np.ndarray) -> np.ndarray:
-    """The gather of the decision layer: ``(B, 20), (B, N) -> (B, N, 5)`` weights in use."""
+    """The gather of the decision layer: ``(B, 20), (B, N) -> (B, N, 5)`` weights in use.
+
+    With :func:`combine`, the readable numpy statement of what :func:`decide` compiles
+    (the tests hold the two to bit-for-bit agreement).
+    """
     table = weights.reshape(weights.shape[0], N_RULES, N_TERMS)
     return np.take_along_axis(table, context[:, :, None], axis=1)
 
@@ -269,11 +274,18 @@ def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 #: Batches with fewer robots than this run the kernels on one thread: below it, waking
 #: numba's worker threads costs more than it saves (and a busy machine makes it worse).
 SERIAL_BELOW = 512
-_MAX_THREADS = nb.config.NUMBA_NUM_THREADS
 
 
-def _use_threads(n_robots: int) -> None:
-    nb.set_num_threads(1 if n_robots < SERIAL_BELOW else _MAX_THREADS)
+@contextlib.contextmanager
+def _threads_for(n_robots: int):
+    """Run small batches on one thread; otherwise keep the caller's numba thread count."""
+    previous = nb.get_num_threads()
+    if n_robots < SERIAL_BELOW:
+        nb.set_num_threads(1)
+    try:
+        yield
+    finally:
+        nb.set_num_threads(previous)
 
 
 class Simulator:
@@ -319,8 +331,8 @@ class Simulator:
         """Sensing-layer output for the current state (cached until the next step)."""
         if self._sensing is None:
             s = self.state
-            _use_threads(s.batch_size * s.n_agents)
-            self._sensing = sense(s.pos, s.vel, s.active, self.scenario, self.config)
+            with _threads_for(s.batch_size * s.n_agents):
+                self._sensing = sense(s.pos, s.vel, s.active, self.scenario, self.config)
         return self._sensing
 
     def step(self, weights: np.ndarray | None = None, dv: np.ndarray | None = None) -> None:
@@ -330,16 +342,16 @@ class Simulator:
         if self.truncated:
             raise RuntimeError(f"episode already truncated at {self.config.max_steps} steps")
         s, c, sc, se = self.state, self.config, self.scenario, self.series
-        _use_threads(s.batch_size * s.n_agents)
-        if dv is None:
-            dv = decide(weights, self.sensing(), self.config)
         k = s.steps + 1
         seg = sc.segments
-        _act_kernel(s.pos, s.vel, dv, s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
-                    c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
-                    seg.a, seg.b, seg.start, seg.bbox, sc.target, sc.target_radius, c.heading_min_speed, k,
-                    se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
-                    se.n_alive, se.n_arrived)
+        with _threads_for(s.batch_size * s.n_agents):
+            if dv is None:
+                dv = decide(weights, self.sensing(), self.config)
+            _act_kernel(s.pos, s.vel, dv, s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
+                        c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
+                        seg.a, seg.b, seg.start, seg.bbox, sc.target, sc.target_radius, c.heading_min_speed,
+                        k, se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
+                        se.n_alive, se.n_arrived)
         s.steps = k
         self._sensing = None
         self._record(k)

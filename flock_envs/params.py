@@ -201,12 +201,14 @@ class SimConfig:
         return int(math.ceil(self.time_limit / self.dt - 1e-9))
 
     @property
-    def confined_cos(self) -> float:
-        return math.cos(math.radians(self.confined_angle))
+    def confined_cos_half(self) -> float:
+        """cos(confined_angle / 2): the largest mean resultant length of the obstacle
+        directions that still counts as confined (see ``flock_envs.sensing``)."""
+        return math.cos(math.radians(self.confined_angle) / 2.0)
 
 
 def config_table() -> list[dict[str, Any]]:
-    """Name, unit, bounds, default and meaning of every SimConfig field (for docs/CLI)."""
+    """Name, unit, bounds, default and meaning of every SimConfig field (for documentation)."""
     return [{"name": f.name, "unit": f.metadata["unit"], "low": f.metadata["low"],
              "high": f.metadata["high"], "default": f.default, "doc": f.metadata["doc"]}
             for f in dataclasses.fields(SimConfig)]

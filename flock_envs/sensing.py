@@ -264,7 +264,7 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenar
     seg = scenario.segments
     _sense_kernel(pos, vel, active, seg.a, seg.b, seg.normal, seg.start, seg.bbox, scenario.target,
                   config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle,
-                  config.r_near_target, math.cos(math.radians(config.confined_angle) / 2.0),
+                  config.r_near_target, config.confined_cos_half,
                   config.heading_min_speed, out.features, out.context)
     return out
 
@@ -328,7 +328,7 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenar
         rt = np.linalg.norm(to_t, axis=-1)
         feats[b, idx, 4] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
         c = np.where(near_any, OBSTACLE_SIDE, FREE_FLIGHT)
-        confined = (n_near >= 2) & (resultant <= math.cos(math.radians(config.confined_angle) / 2) * n_near)
+        confined = (n_near >= 2) & (resultant <= config.confined_cos_half * n_near)
         c = np.where(confined, CONFINED, c)
         c = np.where(rt < config.r_near_target, NEAR_TARGET, c)
         ctx[b, idx] = c

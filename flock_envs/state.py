@@ -85,8 +85,3 @@ class Series:
         return Series(c(self.gamma[:, :k]), c(self.heading[:, :k]), c(self.anisotropy[:, :k]),
                       c(self.n_active[:, :k]), c(self.n_moving[:, :k]), c(self.n_alive[:, :k]),
                       c(self.n_arrived[:, :k]), k)
-
-    def select(self, rows) -> "Series":
-        """The series of some batch members (``rows`` indexes axis 0)."""
-        return Series(self.gamma[rows], self.heading[rows], self.anisotropy[rows], self.n_active[rows],
-                      self.n_moving[rows], self.n_alive[rows], self.n_arrived[rows], self.length)

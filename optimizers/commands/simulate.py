@@ -35,7 +35,7 @@ def register(subparsers) -> None:
                       help="'bream', 'brian' (shipped rules for --n-agents) or a rules JSON file "
                            "(default: %(default)s)")
     what.add_argument("--policy", default=None, metavar="ZIP",
-                      help="a learned per-robot policy (.zip from gflock train_rl) instead of rules")
+                      help="a learned per-robot policy (.zip from gflock train-rl) instead of rules")
     add_sim_arguments(p)
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="start-layout seeds (default: 0)")
     p.add_argument("--gif", default="simulate.gif", help="animation of the first seed (default: %(default)s)")
