@@ -22,7 +22,7 @@ import numpy as np
 from .geometry import ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig
 from .scenarios import Scenario
-from .sensing import Sensing, sense
+from .sensing import Sensing, SortedSwarm, _sort_by_x, sense
 from .state import Series, SwarmState
 
 
@@ -48,19 +48,25 @@ def combine(w: np.ndarray, features: np.ndarray, config: SimConfig) -> np.ndarra
     return (config.dt * config.gain) * total
 
 
+@nb.njit(cache=True, inline="always")
+def _rule_dv(weights, context, features, scale, b, i, c):
+    """Component ``c`` of robot ``i``'s velocity change: its context rule's weighted sum."""
+    base = context[b, i] * 5
+    # same operation order as ``combine``: w0 f0 + w1 f1 + ... then * scale
+    total = weights[b, base] * features[b, i, 0, c]
+    for k in range(1, 5):
+        total = total + weights[b, base + k] * features[b, i, k, c]
+    return scale * total
+
+
 @nb.njit(parallel=True, cache=True)
 def _decide_kernel(weights, context, features, scale, out):
     B, N = context.shape
     for flat in nb.prange(B * N):
         b = flat // N
         i = flat - b * N
-        base = context[b, i] * 5
         for c in range(2):
-            # same operation order as ``combine``: w0 f0 + w1 f1 + ... then * scale
-            total = weights[b, base] * features[b, i, 0, c]
-            for k in range(1, 5):
-                total = total + weights[b, base + k] * features[b, i, k, c]
-            out[b, i, c] = scale * total
+            out[b, i, c] = _rule_dv(weights, context, features, scale, b, i, c)
 
 
 def decide(weights: np.ndarray, sensing: Sensing, config: SimConfig) -> np.ndarray:
@@ -115,8 +121,11 @@ def _record(b, k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
                 g += math.sqrt((pos[b, i, 0] - cx) ** 2 + (pos[b, i, 1] - cy) ** 2)
                 sp = math.sqrt(vel[b, i, 0] ** 2 + vel[b, i, 1] ** 2)
                 if sp > min_speed:
-                    dth = math.atan2(vel[b, i, 1], vel[b, i, 0]) - delta
-                    dth = (dth + math.pi) % (2.0 * math.pi) - math.pi  # wrap to [-pi, pi)
+                    # wrapped to [-pi, pi); the modulo (slow) only where it changes something
+                    dth = math.atan2(vel[b, i, 1], vel[b, i, 0]) - delta + math.pi
+                    if dth < 0.0 or dth >= 2.0 * math.pi:
+                        dth = dth % (2.0 * math.pi)
+                    dth -= math.pi
                     dev2 += dth * dth
         g /= n
         if nm > 0:
@@ -139,36 +148,40 @@ def _record_all(k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
 
 
 @nb.njit(cache=True)
-def _collisions(cx, cy, m, cd2):
-    """``hit[a] > 0`` iff robot ``a`` of the first ``m`` is closer than sqrt(cd2) to another.
+def _collisions(b, pos, index, m, cd2, dies):
+    """Mark ``dies[a]`` for every robot ``a`` closer than sqrt(cd2) to another.
 
-    Sweep and prune: sorted by x, robot a only meets the robots whose x lies within the
-    collision distance to its right, a handful instead of all m.
+    Sweep and prune over the first ``m`` robots of ``index[b]`` (sorted by x): robot a
+    only meets the robots whose x lies within the collision distance to its right, a
+    handful instead of all m.
     """
-    hit = np.zeros(m)
-    order = np.argsort(cx[:m])
     cd = math.sqrt(cd2)
     for ia in range(m):
-        a = order[ia]
-        xa = cx[a]
-        ya = cy[a]
+        a = index[b, ia]
+        xa = pos[b, a, 0]
+        ya = pos[b, a, 1]
         for ic in range(ia + 1, m):
-            c = order[ic]
-            dx = cx[c] - xa
+            c = index[b, ic]
+            dx = pos[b, c, 0] - xa
             if dx >= cd:
                 break
-            dy = cy[c] - ya
+            dy = pos[b, c, 1] - ya
             if dx * dx + dy * dy < cd2:
-                hit[a] = 1.0
-                hit[c] = 1.0
-    return hit
+                dies[a] = True
+                dies[c] = True
 
 
 @nb.njit(parallel=True, cache=True)
-def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
-                dt, a_max, v_max, collision_distance, robot_radius,
+def _act_kernel(pos, vel, dv, weights, context, features, scale, alive, arrived, death_time,
+                arrival_time, t_now, dt, a_max, v_max, collision_distance, robot_radius,
                 seg_a, seg_b, start, bbox, target, target_radius, min_speed, k,
-                gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
+                gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived,
+                index, count, clearance, use_clearance):
+    """The action layer, with the decision layer fused in when ``weights`` has rows.
+
+    The velocity change of robot i is ``dv[b, i]``, or, when ``weights`` is a (B, 20)
+    array, its rule's weighted sum of ``features`` computed here (as ``decide`` would).
+    """
     B, N = alive.shape
     n_poly = bbox.shape[0]
     dv_max = a_max * dt
@@ -178,15 +191,16 @@ def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
     for b in nb.prange(B):
         was_active = np.empty(N, dtype=np.bool_)
         dies = np.zeros(N, dtype=np.bool_)
-        cid = np.empty(N, dtype=np.int64)
-        cx = np.empty(N)
-        cy = np.empty(N)
         for i in range(N):
             was_active[i] = alive[b, i] and not arrived[b, i]
             if not was_active[i]:
                 continue
-            ddx = dv[b, i, 0]
-            ddy = dv[b, i, 1]
+            if weights.shape[0] > 0:
+                ddx = _rule_dv(weights, context, features, scale, b, i, 0)
+                ddy = _rule_dv(weights, context, features, scale, b, i, 1)
+            else:
+                ddx = dv[b, i, 0]
+                ddy = dv[b, i, 1]
             m = math.sqrt(ddx * ddx + ddy * ddy)
             if m > dv_max:
                 ddx *= dv_max / m
@@ -202,10 +216,16 @@ def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
             pos[b, i, 0] += vx * dt
             pos[b, i, 1] += vy * dt
         # obstacle contact: too close to an edge, or inside a polygon (even-odd per polygon);
-        # polygons whose bounding box is out of reach are skipped whole.
+        # polygons whose bounding box is out of reach are skipped whole, and so is every
+        # robot whose clearance before the step exceeds robot_radius plus its step length
+        # (it was outside every polygon, so it cannot have reached or crossed an edge).
         for i in range(N):
             if not was_active[i]:
                 continue
+            if use_clearance:
+                step = math.sqrt(vel[b, i, 0] ** 2 + vel[b, i, 1] ** 2) * dt
+                if clearance[b, i] > robot_radius + step + 1e-6:
+                    continue
             px = pos[b, i, 0]
             py = pos[b, i, 1]
             for p in range(n_poly):
@@ -225,20 +245,11 @@ def _act_kernel(pos, vel, dv, alive, arrived, death_time, arrival_time, t_now,
                         parity = not parity
                 if parity:
                     dies[i] = True
-        # robot-robot collisions among the robots that moved this step (compacted, so
-        # the inner loop runs over contiguous memory without branches)
+        # robot-robot collisions among the robots that moved this step, swept in x order
+        # (last step's order, re-sorted: the robots moved little)
         if cd2 > 0.0:
-            m = 0
-            for i in range(N):
-                if was_active[i]:
-                    cid[m] = i
-                    cx[m] = pos[b, i, 0]
-                    cy[m] = pos[b, i, 1]
-                    m += 1
-            hit = _collisions(cx, cy, m, cd2)
-            for a in range(m):
-                if hit[a] > 0.0:
-                    dies[cid[a]] = True
+            m = _sort_by_x(b, pos, was_active, index, count)
+            _collisions(b, pos, index, m, cd2, dies)
         for i in range(N):
             if not was_active[i]:
                 continue
@@ -278,14 +289,31 @@ SERIAL_BELOW = 512
 
 @contextlib.contextmanager
 def _threads_for(n_robots: int):
-    """Run small batches on one thread; otherwise keep the caller's numba thread count."""
+    """Run small batches on one thread; otherwise keep the caller's numba thread count.
+
+    Changing numba's thread count costs microseconds, so it is changed (and restored)
+    only when a small batch meets a multi-threaded setting.
+    """
+    if n_robots >= SERIAL_BELOW:
+        yield
+        return
     previous = nb.get_num_threads()
-    if n_robots < SERIAL_BELOW:
-        nb.set_num_threads(1)
+    if previous == 1:
+        yield
+        return
+    nb.set_num_threads(1)
     try:
         yield
     finally:
         nb.set_num_threads(previous)
+
+
+# Typed placeholders for the arguments a step does not use (one compiled signature).
+_NO_CLEARANCE = np.zeros((0, 0))
+_NO_DV = np.zeros((0, 0, 2))
+_NO_WEIGHTS = np.zeros((0, 20))
+_NO_FEATURES = np.zeros((0, 0, 5, 2))
+_NO_CONTEXT = np.zeros((0, 0), dtype=np.int64)
 
 
 class Simulator:
@@ -306,7 +334,12 @@ class Simulator:
         self.series = Series.empty(state.batch_size, config.max_steps)
         self.trajectory: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = \
             [] if record_trajectory else None
-        self._sensing: Sensing | None = None
+        self._sensing: Sensing | None = None  # what sensing() returned for this step
+        self._scratch: Sensing | None = None  # arrays reused by steps nobody sensed from outside
+        self._order = SortedSwarm.empty(state.batch_size, state.n_agents)
+        # Robots are known to be outside every polygon once one step checked them all;
+        # from then on the clearance may let the action layer skip the contact test.
+        self._checked_outside = False
         self._record(0)
 
     def _record(self, k: int) -> None:
@@ -330,10 +363,13 @@ class Simulator:
     def sensing(self) -> Sensing:
         """Sensing-layer output for the current state (cached until the next step)."""
         if self._sensing is None:
-            s = self.state
-            with _threads_for(s.batch_size * s.n_agents):
-                self._sensing = sense(s.pos, s.vel, s.active, self.scenario, self.config)
+            self._sensing = self._sense(None)
         return self._sensing
+
+    def _sense(self, out: Sensing | None) -> Sensing:
+        s = self.state
+        with _threads_for(s.batch_size * s.n_agents):
+            return sense(s.pos, s.vel, s.active, self.scenario, self.config, out=out, order=self._order)
 
     def step(self, weights: np.ndarray | None = None, dv: np.ndarray | None = None) -> None:
         """Advance every episode by ``dt``: with rule ``weights (B, 20)`` or a raw ``dv (B, N, 2)``."""
@@ -345,13 +381,29 @@ class Simulator:
         k = s.steps + 1
         seg = sc.segments
         with _threads_for(s.batch_size * s.n_agents):
-            if dv is None:
-                dv = decide(weights, self.sensing(), self.config)
-            _act_kernel(s.pos, s.vel, dv, s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
+            if dv is None:  # decide inside the action kernel
+                sensing = self._sensing
+                if sensing is None:  # nobody looked at this step's sensing: reuse scratch arrays
+                    if self._scratch is None:
+                        self._scratch = Sensing.empty(s.batch_size, s.n_agents)
+                    sensing = self._sense(self._scratch)
+                weights = np.ascontiguousarray(weights, dtype=np.float64)
+                dv = _NO_DV
+            else:
+                sensing = self._sensing
+                weights = _NO_WEIGHTS
+            # the clearance describes the current positions only if they were sensed
+            use_clearance = sensing is not None and self._checked_outside
+            features, context, clearance = (sensing.features, sensing.context, sensing.clearance) \
+                if sensing is not None else (_NO_FEATURES, _NO_CONTEXT, _NO_CLEARANCE)
+            _act_kernel(s.pos, s.vel, dv, weights, context, features, c.dt * c.gain,
+                        s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
                         c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
                         seg.a, seg.b, seg.start, seg.bbox, sc.target, sc.target_radius, c.heading_min_speed,
                         k, se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
-                        se.n_alive, se.n_arrived)
+                        se.n_alive, se.n_arrived, self._order.index, self._order.count,
+                        clearance, use_clearance)
+        self._checked_outside = True
         s.steps = k
         self._sensing = None
         self._record(k)

@@ -9,6 +9,7 @@ reference of the sensing layer.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba as nb
@@ -56,6 +57,53 @@ def segments_of(polygons: list[np.ndarray]) -> Segments:
     start = np.cumsum([0] + [len(p) for p in polygons]).astype(np.int64)
     bbox = np.array([[p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()] for p in polygons])
     return Segments(a_, b_, np.concatenate(idx), len(polygons), start, bbox, normal)
+
+
+@dataclass(frozen=True)
+class EdgeGrid:
+    """A square grid over the arena listing, per cell, the edges within ``reach`` of it.
+
+    A robot looks up its cell and tests only those edges instead of every polygon.
+    The lists are a superset (cell centre within reach + half the cell diagonal) of
+    the edges closer than ``reach`` to any point of the cell, ascending (so grouped by
+    polygon, in polygon order); outside the grid no edge is within reach.
+    """
+
+    origin: np.ndarray  # (2,) float64: lower-left corner of cell (0, 0)
+    cell: float  # side of a cell (m)
+    nx: int  # cells along x
+    ny: int  # cells along y; cell (ix, iy) has index ix * ny + iy
+    start: np.ndarray  # (nx * ny + 1,) int64: the edges of cell c are edges[start[c]:start[c + 1]]
+    edges: np.ndarray  # (K,) int64: edge indices into Segments
+    reach: float  # (m)
+
+    @classmethod
+    def build(cls, seg: Segments, reach: float, max_cells: int = 4_000_000) -> "EdgeGrid":
+        """Index ``seg`` for queries of radius ``reach`` (cells of side reach / 2)."""
+        if len(seg.a) == 0:
+            return cls(np.zeros(2), 1.0, 1, 1, np.zeros(2, dtype=np.int64), np.zeros(0, dtype=np.int64), reach)
+        lo = np.minimum(seg.a, seg.b).min(axis=0)
+        hi = np.maximum(seg.a, seg.b).max(axis=0)
+        cell = reach / 2.0 if reach > 0.0 else 1.0
+        extent = hi - lo + 2.0 * (reach + cell)
+        while np.prod(np.ceil(extent / cell)) > max_cells:
+            cell *= 2.0
+            extent = hi - lo + 2.0 * (reach + cell)
+        origin = lo - (reach + cell)
+        nx, ny = (int(v) for v in np.ceil(extent / cell))
+        # generous margin: rounding of the kernels' distances can never drop an edge
+        within = reach + cell * math.sqrt(0.5) + 1e-9 + 1e-12 * reach
+        ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+        centres = origin + (np.stack([ix.ravel(), iy.ravel()], axis=1) + 0.5) * cell  # (C, 2)
+        lists = []
+        for chunk in np.array_split(np.arange(len(centres)), max(1, len(centres) * len(seg.a) // 2_000_000)):
+            near = nearest_on_segments(centres[chunk], seg.a, seg.b)  # (c, S, 2)
+            d = np.linalg.norm(near - centres[chunk, None, :], axis=-1)
+            lists.extend(np.flatnonzero(row) for row in d < within)
+        counts = np.array([len(x) for x in lists], dtype=np.int64)
+        start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        edges = np.concatenate(lists).astype(np.int64) if lists else np.zeros(0, dtype=np.int64)
+        return cls(origin.astype(np.float64), float(cell), nx, ny, start, edges, float(reach))
 
 
 # --- batched numpy reference --------------------------------------------------------

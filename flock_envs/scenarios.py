@@ -9,12 +9,12 @@ number of robots so that any swarm size spawns at the configured density.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from .geometry import Segments, as_polygon, segments_of
+from .geometry import EdgeGrid, Segments, as_polygon, segments_of
 from .params import SimConfig
 
 
@@ -31,6 +31,13 @@ class Scenario:
     target_radius: float
     bounds: tuple[float, float, float, float]  # (xmin, ymin, xmax, ymax) for rendering
     segments: Segments  # all obstacle edges, flattened for the kernels
+    _grids: dict = field(default_factory=dict, compare=False, repr=False)  # reach -> EdgeGrid
+
+    def edge_grid(self, reach: float) -> EdgeGrid:
+        """The edges near each cell of the arena, for queries of radius ``reach`` (built once)."""
+        if reach not in self._grids:
+            self._grids[reach] = EdgeGrid.build(self.segments, reach)
+        return self._grids[reach]
 
     def spawn(self, n_agents: int, config: SimConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Random start positions with minimum spacing, and initial velocities.

@@ -40,11 +40,47 @@ assert RULES[NEAR_TARGET] == "near_target" and RULES[CONFINED] == "confined"
 
 
 @dataclass
+class SortedSwarm:
+    """The active robots of each episode sorted by ``(x, index)``, kept from step to step.
+
+    Robots move a fraction of a metre per step, so last step's order is nearly sorted
+    and an insertion sort restores it in about one pass; the sensing layer (neighbour
+    windows) and the collision check of the action layer both use it. The other rows
+    are scratch space of the sensing kernel, kept only so that no step allocates.
+    """
+
+    index: np.ndarray  # (B, N) int64: robot indices; the first count[b] of row b are sorted
+    count: np.ndarray  # (B,) int64: valid entries of each row; -1 = no order yet
+    x: np.ndarray  # (B, N) float64: position of the robot index[b, m] ...
+    y: np.ndarray  # (B, N) float64
+    hx: np.ndarray  # (B, N) float64: ... its unit heading (0 without one) ...
+    hy: np.ndarray  # (B, N) float64
+    lo: np.ndarray  # (B, N) int64: ... and its neighbour window: the robots with
+    hi: np.ndarray  # (B, N) int64    |x_j - x_i| <= R2 are index[b, lo:hi]
+
+    @classmethod
+    def empty(cls, batch_size: int, n_agents: int) -> "SortedSwarm":
+        shape = (batch_size, n_agents)
+        return cls(np.zeros(shape, dtype=np.int64), np.full(batch_size, -1, dtype=np.int64),
+                   np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape),
+                   np.empty(shape, dtype=np.int64), np.empty(shape, dtype=np.int64))
+
+
+@dataclass
 class Sensing:
     """Output of the sensing layer for a batch."""
 
     features: np.ndarray  # (B, N, 5, 2) float64: the five rule vectors, in params.TERMS order
     context: np.ndarray  # (B, N) int64: index into params.RULES (0 for inactive robots)
+    # (B, N) float64: a lower bound on the distance to the nearest obstacle edge, capped
+    # at R3 (R3 for inactive robots). The action layer skips the contact test of robots
+    # that cannot reach an edge within one step.
+    clearance: np.ndarray
+
+    @classmethod
+    def empty(cls, batch_size: int, n_agents: int) -> "Sensing":
+        B, N = batch_size, n_agents
+        return cls(np.empty((B, N, 5, 2)), np.empty((B, N), dtype=np.int64), np.empty((B, N)))
 
     # Each rule's term as a named (B, N, 2) view, for inspection.
     @property
@@ -122,31 +158,68 @@ def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
     return repx, repy, alx, aly, int(n_alif), atx, aty
 
 
-@nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, start, bbox, target,
-                  r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
-                  features, context):
-    B, N = active.shape
-    n_poly = bbox.shape[0]
-    r3sq = r3 * r3
-    # Pass 1: the active robots of each episode, compacted into contiguous rows sorted by
-    # x (so a robot only scans the window |x_j - x_i| < R2, found by binary search), with
-    # their unit headings computed once instead of once per neighbour pair.
-    cx = np.empty((B, N))
-    cy = np.empty((B, N))
-    hx = np.empty((B, N))
-    hy = np.empty((B, N))
-    cid = np.empty((B, N), dtype=np.int64)
-    n_act = np.zeros(B, dtype=np.int64)
-    for b in nb.prange(B):
+@nb.njit(cache=True, inline="always")
+def _sort_by_x(b, pos, mask, index, count):
+    """Sort the robots of episode ``b`` with ``mask[j]`` into ``index[b, :m]`` by ``(x, j)``; return m.
+
+    Starts from the previous order (robots that left the mask dropped) and insertion-sorts
+    it: about one pass when robots moved little. Sorts from scratch when there is no
+    previous order or it misses a robot. Either way the result is the unique
+    ``(x, index)`` order, so it never depends on the history.
+    """
+    N = mask.shape[0]
+    n = 0
+    for j in range(N):
+        if mask[j]:
+            n += 1
+    m = 0
+    if count[b] >= 0:
+        for k in range(count[b]):  # in place: m <= k
+            j = index[b, k]
+            if mask[j]:
+                index[b, m] = j
+                m += 1
+    if m == n:
+        for k in range(1, m):
+            j = index[b, k]
+            x = pos[b, j, 0]
+            q = k - 1
+            while q >= 0:
+                jq = index[b, q]
+                xq = pos[b, jq, 0]
+                if xq > x or (xq == x and jq > j):
+                    index[b, q + 1] = jq
+                    q -= 1
+                else:
+                    break
+            index[b, q + 1] = j
+    else:
         keys = np.empty(N)
         for j in range(N):
-            keys[j] = pos[b, j, 0] if active[b, j] else np.inf
-        order = np.argsort(keys, kind="mergesort")  # stable: ties by index; inactive last
-        m = 0
-        for j in order:
-            if not active[b, j]:
-                break
+            keys[j] = pos[b, j, 0] if mask[j] else np.inf
+        order = np.argsort(keys, kind="mergesort")  # stable: ties by index; masked-out last
+        for k in range(n):
+            index[b, k] = order[k]
+        m = n
+    count[b] = m
+    return m
+
+
+@nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
+def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
+                  g_origin, g_cell, g_nx, g_ny, g_start, g_edges, target,
+                  r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
+                  index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance):
+    B, N = active.shape
+    r3sq = r3 * r3
+    # Pass 1: the active robots of each episode, compacted into contiguous rows sorted by
+    # x, with their unit headings computed once instead of once per neighbour pair, and
+    # each robot's neighbour window lo:hi (the robots with |x_j - x_i| <= R2), found by
+    # two pointers sweeping the sorted row.
+    for b in nb.prange(B):
+        m_b = _sort_by_x(b, pos, active[b], index, count)
+        for m in range(m_b):
+            j = index[b, m]
             cx[b, m] = pos[b, j, 0]
             cy[b, m] = pos[b, j, 1]
             vx = vel[b, j, 0]
@@ -158,74 +231,92 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, start, bbox, target,
             else:  # no heading: counts in N_ali, adds nothing
                 hx[b, m] = 0.0
                 hy[b, m] = 0.0
-            cid[b, m] = j
-            m += 1
-        n_act[b] = m
-    # Pass 2: every robot against the active robots of its episode.
+        lo = 0
+        hi = 0
+        for m in range(m_b):
+            while cx[b, lo] < cx[b, m] - r2:
+                lo += 1
+            while hi < m_b and cx[b, hi] <= cx[b, m] + r2:
+                hi += 1
+            wlo[b, m] = lo
+            whi[b, m] = hi
+        for j in range(N):
+            if not active[b, j]:
+                for k in range(5):
+                    features[b, j, k, 0] = 0.0
+                    features[b, j, k, 1] = 0.0
+                context[b, j] = 0
+                clearance[b, j] = r3
+    # Pass 2: every active robot against the active robots of its episode.
     for flat in nb.prange(B * N):
         b = flat // N
-        i = flat - b * N
-        for k in range(5):
-            features[b, i, k, 0] = 0.0
-            features[b, i, k, 1] = 0.0
-        context[b, i] = 0
-        if not active[b, i]:
+        m = flat - b * N
+        if m >= count[b]:
             continue
-        px = pos[b, i, 0]
-        py = pos[b, i, 1]
-        xs = cx[b, :n_act[b]]
-        lo = np.searchsorted(xs, px - r2, side="left")
-        hi = np.searchsorted(xs, px + r2, side="right")
+        i = index[b, m]
+        px = cx[b, m]
+        py = cy[b, m]
+        lo = wlo[b, m]
+        hi = whi[b, m]
         repx, repy, alx, aly, n_ali, atx, aty = _pair_terms(
-            cx[b, lo:hi], cy[b, lo:hi], hx[b, lo:hi], hy[b, lo:hi], cid[b, lo:hi], hi - lo, i, px, py, r0, r1, r2)
+            cx[b, lo:hi], cy[b, lo:hi], hx[b, lo:hi], hy[b, lo:hi], index[b, lo:hi], hi - lo, i, px, py, r0, r1, r2)
         if n_ali > 0:
             alx /= n_ali
             aly /= n_ali
-        # Obstacles: nearest boundary point per polygon; polygons whose bounding box is
-        # farther than R3 are skipped whole (most of them, most of the time).
+        # Obstacles: nearest boundary point per polygon, among the edges the grid lists for
+        # the robot's cell (every edge within R3 is listed; they come grouped by polygon).
         obx = 0.0
         oby = 0.0
         near_any = False
         sumx = 0.0
         sumy = 0.0
         n_near = 0
-        for p in range(n_poly):
-            if (px < bbox[p, 0] - r3 or px > bbox[p, 2] + r3
-                    or py < bbox[p, 1] - r3 or py > bbox[p, 3] + r3):
-                continue
-            best = np.inf
-            bqx = 0.0
-            bqy = 0.0
-            bs = start[p]
-            for s_ in range(start[p], start[p + 1]):
-                qx, qy = seg_nearest(px, py, seg_a[s_, 0], seg_a[s_, 1], seg_b[s_, 0], seg_b[s_, 1])
-                ex = px - qx
-                ey = py - qy
-                dsq = ex * ex + ey * ey
-                if dsq < r3sq:
-                    n_near += 1
-                    if dsq > 0.0:
-                        d = math.sqrt(dsq)
-                        sumx += ex / d
-                        sumy += ey / d
-                    else:  # on the edge: its outward normal is the direction
-                        sumx += normal[s_, 0]
-                        sumy += normal[s_, 1]
-                if dsq < best:
-                    best = dsq
-                    bqx = qx
-                    bqy = qy
-                    bs = s_
-            if best < r3sq:
-                near_any = True
-                if best > 0.0:
-                    d = math.sqrt(best)
-                    g = (r3 - d) / d
-                    obx += g * (px - bqx)
-                    oby += g * (py - bqy)
-                else:
-                    obx += r3 * normal[bs, 0]
-                    oby += r3 * normal[bs, 1]
+        clear = r3
+        fx = (px - g_origin[0]) / g_cell
+        fy = (py - g_origin[1]) / g_cell
+        if fx >= 0.0 and fy >= 0.0 and fx < g_nx and fy < g_ny:
+            c = int(fx) * g_ny + int(fy)
+            q = g_start[c]
+            q_end = g_start[c + 1]
+            while q < q_end:  # one run of listed edges per polygon
+                poly = seg_poly[g_edges[q]]
+                best = np.inf
+                bqx = 0.0
+                bqy = 0.0
+                bs = 0
+                while q < q_end and seg_poly[g_edges[q]] == poly:
+                    s_ = g_edges[q]
+                    q += 1
+                    qx, qy = seg_nearest(px, py, seg_a[s_, 0], seg_a[s_, 1], seg_b[s_, 0], seg_b[s_, 1])
+                    ex = px - qx
+                    ey = py - qy
+                    dsq = ex * ex + ey * ey
+                    if dsq < r3sq:
+                        n_near += 1
+                        if dsq > 0.0:
+                            d = math.sqrt(dsq)
+                            clear = min(clear, d)
+                            sumx += ex / d
+                            sumy += ey / d
+                        else:  # on the edge: its outward normal is the direction
+                            clear = 0.0
+                            sumx += normal[s_, 0]
+                            sumy += normal[s_, 1]
+                    if dsq < best:
+                        best = dsq
+                        bqx = qx
+                        bqy = qy
+                        bs = s_
+                if best < r3sq:
+                    near_any = True
+                    if best > 0.0:
+                        d = math.sqrt(best)
+                        g = (r3 - d) / d
+                        obx += g * (px - bqx)
+                        oby += g * (py - bqy)
+                    else:
+                        obx += r3 * normal[bs, 0]
+                        oby += r3 * normal[bs, 1]
         tx = target[0] - px
         ty = target[1] - py
         rt = math.sqrt(tx * tx + ty * ty)
@@ -245,6 +336,7 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, start, bbox, target,
         features[b, i, 3, 1] = oby
         features[b, i, 4, 0] = tx
         features[b, i, 4, 1] = ty
+        clearance[b, i] = clear
         if rt < r_near_target:
             context[b, i] = 3
         elif n_near >= 2 and math.sqrt(sumx * sumx + sumy * sumy) <= cos_half_confined * n_near:
@@ -256,16 +348,27 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, start, bbox, target,
 
 
 def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,
-          config: SimConfig, out: Sensing | None = None) -> Sensing:
-    """Run the sensing layer on ``(B, N, 2)`` positions/velocities and a ``(B, N)`` active mask."""
+          config: SimConfig, out: Sensing | None = None, order: SortedSwarm | None = None) -> Sensing:
+    """Run the sensing layer on ``(B, N, 2)`` positions/velocities and a ``(B, N)`` active mask.
+
+    Args:
+        out: arrays to write into (fresh ones when None).
+        order: the x-order kept from the previous step (updated in place); None sorts
+            from scratch. It changes the speed, never the result.
+    """
     B, N, _ = pos.shape
     if out is None:
-        out = Sensing(np.empty((B, N, 5, 2)), np.empty((B, N), dtype=np.int64))
+        out = Sensing.empty(B, N)
+    if order is None:
+        order = SortedSwarm.empty(B, N)
     seg = scenario.segments
-    _sense_kernel(pos, vel, active, seg.a, seg.b, seg.normal, seg.start, seg.bbox, scenario.target,
+    grid = scenario.edge_grid(config.r_obstacle)
+    _sense_kernel(pos, vel, active, seg.a, seg.b, seg.normal, seg.poly,
+                  grid.origin, grid.cell, grid.nx, grid.ny, grid.start, grid.edges, scenario.target,
                   config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle,
-                  config.r_near_target, config.confined_cos_half,
-                  config.heading_min_speed, out.features, out.context)
+                  config.r_near_target, config.confined_cos_half, config.heading_min_speed,
+                  order.index, order.count, order.x, order.y, order.hx, order.hy, order.lo, order.hi,
+                  out.features, out.context, out.clearance)
     return out
 
 
@@ -275,6 +378,7 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenar
     B, N, _ = pos.shape
     feats = np.zeros((B, N, 5, 2))
     ctx = np.zeros((B, N), dtype=np.int64)
+    clear = np.full((B, N), config.r_obstacle)
     R0, R1, R2, R3 = config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle
     seg = scenario.segments
     for b in range(B):
@@ -332,4 +436,5 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenar
         c = np.where(confined, CONFINED, c)
         c = np.where(rt < config.r_near_target, NEAR_TARGET, c)
         ctx[b, idx] = c
-    return Sensing(feats, ctx)
+        clear[b, idx] = np.minimum(dseg.min(axis=1, initial=R3), R3)
+    return Sensing(feats, ctx, clear)
