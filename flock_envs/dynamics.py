@@ -22,7 +22,7 @@ import numpy as np
 from .geometry import ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig
 from .scenarios import Scenario
-from .sensing import Sensing, SortedSwarm, _sort_by_x, sense
+from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense
 from .state import Series, SwarmState
 
 
@@ -270,6 +270,41 @@ def _act_kernel(pos, vel, dv, weights, context, features, scale, alive, arrived,
                 n_active, n_moving, n_alive, n_arrived)
 
 
+@nb.njit(cache=True)
+def _run_kernel(k, max_steps, dt, weights, scale, pos, vel, alive, arrived, death_time, arrival_time,
+                active, features, context, clearance, index, count, cx, cy, hx, hy, wlo, whi,
+                seg_a, seg_b, normal, seg_poly, start, bbox, g_origin, g_cell, g_nx, g_ny, g_start,
+                g_edges, target, target_radius, r0, r1, r2, r3, r_near_target, cos_half_confined,
+                min_speed, a_max, v_max, collision_distance, robot_radius,
+                gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
+    """``Simulator.run`` without Python in the loop: the same two kernels, step after step.
+
+    Steps from column ``k`` until no robot is left in any episode or ``max_steps``;
+    returns the last column written.
+    """
+    B, N = alive.shape
+    no_dv = np.zeros((0, 0, 2))
+    while k < max_steps:
+        left = 0
+        for b in range(B):
+            left += n_active[b, k]
+        if left == 0:
+            break
+        for b in range(B):
+            for i in range(N):
+                active[b, i] = alive[b, i] and not arrived[b, i]
+        _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly, g_origin, g_cell, g_nx, g_ny,
+                      g_start, g_edges, target, r0, r1, r2, r3, r_near_target, cos_half_confined,
+                      min_speed, index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance)
+        k += 1
+        _act_kernel(pos, vel, no_dv, weights, context, features, scale, alive, arrived, death_time,
+                    arrival_time, k * dt, dt, a_max, v_max, collision_distance, robot_radius,
+                    seg_a, seg_b, start, bbox, target, target_radius, min_speed, k,
+                    gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived,
+                    index, count, clearance, True)
+    return k
+
+
 def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     """Check an externally supplied velocity change; name the first bad entry."""
     arr = np.asarray(dv, dtype=np.float64)
@@ -375,40 +410,83 @@ class Simulator:
         """Advance every episode by ``dt``: with rule ``weights (B, 20)`` or a raw ``dv (B, N, 2)``."""
         if (weights is None) == (dv is None):
             raise ValueError("step needs exactly one of weights or dv")
+        if weights is not None:
+            weights = self._rule_weights(weights)
+        else:
+            dv = np.ascontiguousarray(dv, dtype=np.float64)
+            shape = (self.state.batch_size, self.state.n_agents, 2)
+            if dv.shape != shape:
+                raise ValueError(f"dv must have shape {shape}, got {dv.shape}")
+        with _threads_for(self.state.batch_size * self.state.n_agents):
+            self._advance(weights, dv)
+
+    def run(self, weights: np.ndarray) -> None:
+        """Fly every episode to its end with per-episode rule weights ``(B, 20)``.
+
+        Exactly a loop of ``step(weights)``; unless a trajectory is recorded, the loop
+        itself runs compiled (``_run_kernel``) after a first step from Python.
+        """
+        weights = self._rule_weights(weights)
+        s, c, sc, se = self.state, self.config, self.scenario, self.series
+        with _threads_for(s.batch_size * s.n_agents):
+            while not self.done and (self.trajectory is not None or not self._checked_outside):
+                self._advance(weights, None)
+            if self.done:
+                return
+            if self._scratch is None:
+                self._scratch = Sensing.empty(s.batch_size, s.n_agents)
+            out, o, seg = self._scratch, self._order, sc.segments
+            grid = sc.edge_grid(c.r_obstacle)
+            k = _run_kernel(
+                s.steps, c.max_steps, c.dt, weights, c.dt * c.gain, s.pos, s.vel, s.alive, s.arrived,
+                s.death_time, s.arrival_time, np.empty(s.alive.shape, dtype=np.bool_),
+                out.features, out.context, out.clearance, o.index, o.count, o.x, o.y, o.hx, o.hy, o.lo, o.hi,
+                seg.a, seg.b, seg.normal, seg.poly, seg.start, seg.bbox, grid.origin, grid.cell,
+                grid.nx, grid.ny, grid.start, grid.edges, sc.target, sc.target_radius,
+                c.r_repulsion, c.r_alignment, c.r_attraction, c.r_obstacle, c.r_near_target,
+                c.confined_cos_half, c.heading_min_speed, c.a_max, c.v_max, c.collision_distance,
+                c.robot_radius, se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
+                se.n_alive, se.n_arrived)
+            s.steps = k
+            se.length = k + 1
+            self._sensing = None
+
+    def _rule_weights(self, weights: np.ndarray) -> np.ndarray:
+        arr = np.ascontiguousarray(weights, dtype=np.float64)
+        if arr.shape != (self.state.batch_size, N_RULES * N_TERMS):
+            raise ValueError(f"weights must have shape {(self.state.batch_size, N_RULES * N_TERMS)}, "
+                             f"got {arr.shape}")
+        return arr
+
+    def _advance(self, weights: np.ndarray | None, dv: np.ndarray | None) -> None:
+        """One step (the caller has set the thread count and checked the arguments)."""
         if self.truncated:
             raise RuntimeError(f"episode already truncated at {self.config.max_steps} steps")
         s, c, sc, se = self.state, self.config, self.scenario, self.series
         k = s.steps + 1
         seg = sc.segments
-        with _threads_for(s.batch_size * s.n_agents):
-            if dv is None:  # decide inside the action kernel
-                sensing = self._sensing
-                if sensing is None:  # nobody looked at this step's sensing: reuse scratch arrays
-                    if self._scratch is None:
-                        self._scratch = Sensing.empty(s.batch_size, s.n_agents)
-                    sensing = self._sense(self._scratch)
-                weights = np.ascontiguousarray(weights, dtype=np.float64)
-                dv = _NO_DV
-            else:
-                sensing = self._sensing
-                weights = _NO_WEIGHTS
-            # the clearance describes the current positions only if they were sensed
-            use_clearance = sensing is not None and self._checked_outside
-            features, context, clearance = (sensing.features, sensing.context, sensing.clearance) \
-                if sensing is not None else (_NO_FEATURES, _NO_CONTEXT, _NO_CLEARANCE)
-            _act_kernel(s.pos, s.vel, dv, weights, context, features, c.dt * c.gain,
-                        s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
-                        c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
-                        seg.a, seg.b, seg.start, seg.bbox, sc.target, sc.target_radius, c.heading_min_speed,
-                        k, se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
-                        se.n_alive, se.n_arrived, self._order.index, self._order.count,
-                        clearance, use_clearance)
+        if dv is None:  # decide inside the action kernel
+            sensing = self._sensing
+            if sensing is None:  # nobody looked at this step's sensing: reuse scratch arrays
+                if self._scratch is None:
+                    self._scratch = Sensing.empty(s.batch_size, s.n_agents)
+                sensing = self._sense(self._scratch)
+            dv = _NO_DV
+        else:
+            sensing = self._sensing
+            weights = _NO_WEIGHTS
+        # the clearance describes the current positions only if they were sensed
+        use_clearance = sensing is not None and self._checked_outside
+        features, context, clearance = (sensing.features, sensing.context, sensing.clearance) \
+            if sensing is not None else (_NO_FEATURES, _NO_CONTEXT, _NO_CLEARANCE)
+        _act_kernel(s.pos, s.vel, dv, weights, context, features, c.dt * c.gain,
+                    s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
+                    c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
+                    seg.a, seg.b, seg.start, seg.bbox, sc.target, sc.target_radius, c.heading_min_speed,
+                    k, se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
+                    se.n_alive, se.n_arrived, self._order.index, self._order.count,
+                    clearance, use_clearance)
         self._checked_outside = True
         s.steps = k
         self._sensing = None
         self._record(k)
-
-    def run(self, weights: np.ndarray) -> None:
-        """Fly every episode to its end with per-episode rule weights ``(B, 20)``."""
-        while not self.done:
-            self.step(weights=weights)

@@ -164,8 +164,8 @@ def _sort_by_x(b, pos, mask, index, count):
 
     Starts from the previous order (robots that left the mask dropped) and insertion-sorts
     it: about one pass when robots moved little. Sorts from scratch when there is no
-    previous order or it misses a robot. Either way the result is the unique
-    ``(x, index)`` order, so it never depends on the history.
+    previous order or it is not a permutation of the robots in the mask. Either way the
+    result is the unique ``(x, index)`` order, so it never depends on the history.
     """
     N = mask.shape[0]
     n = 0
@@ -174,9 +174,9 @@ def _sort_by_x(b, pos, mask, index, count):
             n += 1
     m = 0
     if count[b] >= 0:
-        for k in range(count[b]):  # in place: m <= k
+        for k in range(min(count[b], N)):  # in place: m <= k
             j = index[b, k]
-            if mask[j]:
+            if 0 <= j < N and mask[j]:
                 index[b, m] = j
                 m += 1
     if m == n:
@@ -193,7 +193,11 @@ def _sort_by_x(b, pos, mask, index, count):
                 else:
                     break
             index[b, q + 1] = j
-    else:
+        for k in range(1, m):  # strictly increasing keys: no robot twice (so none missing)
+            if index[b, k - 1] == index[b, k]:
+                m = -1
+                break
+    if m != n:
         keys = np.empty(N)
         for j in range(N):
             keys[j] = pos[b, j, 0] if mask[j] else np.inf

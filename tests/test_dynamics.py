@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from conftest import make_test_scenario, rect
 from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator, decide, validate_dv
+from flock_envs.evaluate import spawn_batch
 from flock_envs.params import SimConfig, validate_weights
 from flock_envs.scenarios import make_scenario
 from flock_envs.sensing import sense
@@ -97,6 +98,27 @@ def test_same_seed_same_result_and_batch_equals_single_runs():
             np.testing.assert_array_equal(batch.per_seed[name][p], single.per_seed[name][0])
     other = evaluate(W[0], n_agents=12, seeds=[5], time_limit=40)
     assert other.fitness[0] != batch.per_seed["fitness"][0, 0]
+
+
+def test_shortcuts_of_the_step_change_nothing():
+    """Clearance-skipped contact tests and the kept x-order give the brute-force episode."""
+    cfg = SimConfig(time_limit=60)
+    sc = make_scenario("tunnel", 30, cfg)
+    rng = np.random.default_rng(5)
+    W = np.vstack([BREAM, rng.uniform(0, 1, (5, 20))])  # random rules crash into walls and each other
+    state = spawn_batch(sc, 30, cfg, [0] * len(W))
+    fast = Simulator(sc, cfg, state.copy())
+    fast.run(W)
+    slow = Simulator(sc, cfg, state.copy())
+    while not slow.done:
+        s = slow.state
+        slow._order.count[:] = -1  # sort from scratch in every kernel
+        dv = decide(W, sense(s.pos, s.vel, s.active, sc, cfg), cfg)
+        slow.step(dv=dv)  # no sensing of its own: no clearance, every contact tested
+    assert (~fast.state.alive).sum() > 0
+    for name in ("pos", "vel", "alive", "arrived", "death_time", "arrival_time"):
+        np.testing.assert_array_equal(getattr(fast.state, name), getattr(slow.state, name))
+    np.testing.assert_array_equal(fast.series.gamma, slow.series.gamma)
 
 
 def test_seeds_give_min_spacing_and_layout():

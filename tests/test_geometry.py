@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from flock_envs.geometry import (inside_polygon, nearest_on_polygon, nearest_on_segments,
-                                 ray_crosses, seg_nearest)
+from flock_envs.geometry import (EdgeGrid, inside_polygon, nearest_on_polygon, nearest_on_segments,
+                                 ray_crosses, seg_nearest, segments_of)
 
 SQUARE = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])
 C_SHAPE = np.array([[0, 0], [4, 0], [4, 4], [0, 4], [0, 3], [3, 3], [3, 1], [0, 1]], dtype=float)
@@ -37,3 +37,21 @@ def test_inside_tests_convex_and_non_convex():
     for p, inside in zip(pts, inside_polygon(pts, C_SHAPE)):
         crossings = sum(ray_crosses(p[0], p[1], *C_SHAPE[k], *C_SHAPE[(k + 1) % 8]) for k in range(8))
         assert (crossings % 2 == 1) == inside
+
+
+def test_edge_grid_lists_every_edge_within_reach():
+    seg = segments_of([SQUARE + [5.0, 1.0], C_SHAPE, C_SHAPE * 3.0 + [-20.0, 4.0]])
+    rng = np.random.default_rng(0)
+    for reach in (0.0, 0.7, 4.0):
+        grid = EdgeGrid.build(seg, reach)
+        points = rng.uniform([-40.0, -15.0], [30.0, 30.0], size=(4000, 2))
+        d = np.linalg.norm(nearest_on_segments(points, seg.a, seg.b) - points[:, None, :], axis=-1)
+        fx, fy = ((points - grid.origin) / grid.cell).T
+        inside = (fx >= 0) & (fy >= 0) & (fx < grid.nx) & (fy < grid.ny)
+        assert not (d[~inside] < reach).any()  # off the grid nothing is in reach
+        cells = fx[inside].astype(int) * grid.ny + fy[inside].astype(int)
+        for row, c in zip(d[inside], cells):
+            listed = grid.edges[grid.start[c]:grid.start[c + 1]]
+            assert set(np.flatnonzero(row < reach)) <= set(listed)
+            assert list(listed) == sorted(listed)  # grouped by polygon, in order
+    assert EdgeGrid.build(segments_of([]), 4.0).edges.size == 0

@@ -7,8 +7,8 @@ import pytest
 
 from conftest import make_test_scenario, rect
 from flock_envs.scenarios import make_scenario
-from flock_envs.sensing import (CONFINED, FREE_FLIGHT, NEAR_TARGET, OBSTACLE_SIDE, sense,
-                                sense_reference)
+from flock_envs.sensing import (CONFINED, FREE_FLIGHT, NEAR_TARGET, OBSTACLE_SIDE, SortedSwarm,
+                                sense, sense_reference)
 
 
 def _one(pos, vel=None, active=None):
@@ -113,3 +113,31 @@ def test_kernel_matches_numpy_reference(n, config):
     ref = sense_reference(pos, vel, active, sc, config)
     np.testing.assert_allclose(fast.features, ref.features, rtol=1e-10, atol=1e-10)
     np.testing.assert_array_equal(fast.context, ref.context)
+    np.testing.assert_allclose(fast.clearance, ref.clearance, rtol=1e-12, atol=1e-12)
+
+
+def test_kept_order_gives_the_same_result_as_sorting_from_scratch(config):
+    """The x-order kept between steps (any permutation, robots gone since) changes nothing."""
+    rng = np.random.default_rng(11)
+    n, B = 40, 3
+    sc = make_scenario("tunnel", n, config)
+    pos = rng.uniform([20, -12], [70, 12], size=(B, n, 2))
+    pos[:, :6, 0] = 50.0  # ties in x are ordered by index
+    vel = rng.normal(size=(B, n, 2))
+    active = rng.random((B, n)) < 0.8
+    fresh = sense(pos, vel, active, sc, config)
+    kept = SortedSwarm.empty(B, n)
+    kept.index[:] = np.stack([rng.permutation(n) for _ in range(B)])  # stale order of all robots
+    kept.count[:] = n
+    again = sense(pos, vel, active, sc, config, order=kept)
+    np.testing.assert_array_equal(again.features, fresh.features)
+    np.testing.assert_array_equal(again.context, fresh.context)
+    for b in range(B):
+        m = kept.count[b]
+        idx = kept.index[b, :m]
+        assert sorted(idx) == list(np.flatnonzero(active[b]))
+        keys = list(zip(pos[b, idx, 0], idx))
+        assert keys == sorted(keys)
+    kept.index[0, :2] = kept.index[0, 2]  # an order that misses robots is replaced, not trusted
+    third = sense(pos, vel, active, sc, config, order=kept)
+    np.testing.assert_array_equal(third.features, fresh.features)
