@@ -9,6 +9,16 @@
 
 Only robots active before the step move, collide or arrive; dead and arrived
 robots stop (velocity zero) where they are.
+
+One step is two compiled kernels, ``_sense_kernel`` then ``_act_kernel`` (with the
+decision fused in); ``Simulator.step`` calls them from Python (the PettingZoo face,
+external ``dv``), ``Simulator.run`` calls the same two in a compiled loop. Neither
+allocates per step: the x-order of the robots and all scratch rows live in the
+simulator. Shortcuts that never change a result: the order is repaired by insertion
+sort instead of rebuilt, a robot's obstacle queries see only the edges the
+scenario's ``EdgeGrid`` lists for its cell, and the contact test skips robots whose
+sensed clearance exceeds ``robot_radius`` plus their step length
+(``tests/test_dynamics.py::test_shortcuts_of_the_step_change_nothing``).
 """
 
 from __future__ import annotations
@@ -148,23 +158,23 @@ def _record_all(k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
 
 
 @nb.njit(cache=True)
-def _collisions(b, pos, index, m, cd2, dies):
+def _collisions(b, pos, index, xs, m, cd2, dies):
     """Mark ``dies[a]`` for every robot ``a`` closer than sqrt(cd2) to another.
 
-    Sweep and prune over the first ``m`` robots of ``index[b]`` (sorted by x): robot a
-    only meets the robots whose x lies within the collision distance to its right, a
-    handful instead of all m.
+    Sweep and prune over the first ``m`` robots of ``index[b]``, sorted by x (their x in
+    ``xs[b]``): robot a only meets the robots whose x lies within the collision distance
+    to its right, a handful instead of all m.
     """
     cd = math.sqrt(cd2)
     for ia in range(m):
         a = index[b, ia]
-        xa = pos[b, a, 0]
+        xa = xs[b, ia]
         ya = pos[b, a, 1]
         for ic in range(ia + 1, m):
-            c = index[b, ic]
-            dx = pos[b, c, 0] - xa
+            dx = xs[b, ic] - xa
             if dx >= cd:
                 break
+            c = index[b, ic]
             dy = pos[b, c, 1] - ya
             if dx * dx + dy * dy < cd2:
                 dies[a] = True
@@ -176,7 +186,7 @@ def _act_kernel(pos, vel, dv, weights, context, features, scale, alive, arrived,
                 arrival_time, t_now, dt, a_max, v_max, collision_distance, robot_radius,
                 seg_a, seg_b, start, bbox, target, target_radius, min_speed, k,
                 gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived,
-                index, count, clearance, use_clearance):
+                index, count, xs, clearance, use_clearance):
     """The action layer, with the decision layer fused in when ``weights`` has rows.
 
     The velocity change of robot i is ``dv[b, i]``, or, when ``weights`` is a (B, 20)
@@ -248,8 +258,8 @@ def _act_kernel(pos, vel, dv, weights, context, features, scale, alive, arrived,
         # robot-robot collisions among the robots that moved this step, swept in x order
         # (last step's order, re-sorted: the robots moved little)
         if cd2 > 0.0:
-            m = _sort_by_x(b, pos, was_active, index, count)
-            _collisions(b, pos, index, m, cd2, dies)
+            m = _sort_by_x(b, pos, was_active, index, count, xs)
+            _collisions(b, pos, index, xs, m, cd2, dies)
         for i in range(N):
             if not was_active[i]:
                 continue
@@ -301,7 +311,7 @@ def _run_kernel(k, max_steps, dt, weights, scale, pos, vel, alive, arrived, deat
                     arrival_time, k * dt, dt, a_max, v_max, collision_distance, robot_radius,
                     seg_a, seg_b, start, bbox, target, target_radius, min_speed, k,
                     gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived,
-                    index, count, clearance, True)
+                    index, count, cx, clearance, True)
     return k
 
 
@@ -484,7 +494,7 @@ class Simulator:
                     c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
                     seg.a, seg.b, seg.start, seg.bbox, sc.target, sc.target_radius, c.heading_min_speed,
                     k, se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
-                    se.n_alive, se.n_arrived, self._order.index, self._order.count,
+                    se.n_alive, se.n_arrived, self._order.index, self._order.count, self._order.x,
                     clearance, use_clearance)
         self._checked_outside = True
         s.steps = k

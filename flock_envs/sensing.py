@@ -51,8 +51,8 @@ class SortedSwarm:
 
     index: np.ndarray  # (B, N) int64: robot indices; the first count[b] of row b are sorted
     count: np.ndarray  # (B,) int64: valid entries of each row; -1 = no order yet
-    x: np.ndarray  # (B, N) float64: position of the robot index[b, m] ...
-    y: np.ndarray  # (B, N) float64
+    x: np.ndarray  # (B, N) float64: x of the robot index[b, m] (the sort key), ...
+    y: np.ndarray  # (B, N) float64: ... its y (sensing only) ...
     hx: np.ndarray  # (B, N) float64: ... its unit heading (0 without one) ...
     hy: np.ndarray  # (B, N) float64
     lo: np.ndarray  # (B, N) int64: ... and its neighbour window: the robots with
@@ -159,13 +159,14 @@ def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
 
 
 @nb.njit(cache=True, inline="always")
-def _sort_by_x(b, pos, mask, index, count):
+def _sort_by_x(b, pos, mask, index, count, xs):
     """Sort the robots of episode ``b`` with ``mask[j]`` into ``index[b, :m]`` by ``(x, j)``; return m.
 
-    Starts from the previous order (robots that left the mask dropped) and insertion-sorts
-    it: about one pass when robots moved little. Sorts from scratch when there is no
-    previous order or it is not a permutation of the robots in the mask. Either way the
-    result is the unique ``(x, index)`` order, so it never depends on the history.
+    ``xs[b, :m]`` receives their x, in that order. Starts from the previous order (robots
+    that left the mask dropped) and insertion-sorts it: about one pass when robots moved
+    little. Sorts from scratch when there is no previous order or it is not a
+    permutation of the robots in the mask. Either way the result is the unique
+    ``(x, index)`` order, so it never depends on the history.
     """
     N = mask.shape[0]
     n = 0
@@ -178,21 +179,19 @@ def _sort_by_x(b, pos, mask, index, count):
             j = index[b, k]
             if 0 <= j < N and mask[j]:
                 index[b, m] = j
+                xs[b, m] = pos[b, j, 0]
                 m += 1
     if m == n:
         for k in range(1, m):
             j = index[b, k]
-            x = pos[b, j, 0]
+            x = xs[b, k]
             q = k - 1
-            while q >= 0:
-                jq = index[b, q]
-                xq = pos[b, jq, 0]
-                if xq > x or (xq == x and jq > j):
-                    index[b, q + 1] = jq
-                    q -= 1
-                else:
-                    break
+            while q >= 0 and (xs[b, q] > x or (xs[b, q] == x and index[b, q] > j)):
+                index[b, q + 1] = index[b, q]
+                xs[b, q + 1] = xs[b, q]
+                q -= 1
             index[b, q + 1] = j
+            xs[b, q + 1] = x
         for k in range(1, m):  # strictly increasing keys: no robot twice (so none missing)
             if index[b, k - 1] == index[b, k]:
                 m = -1
@@ -204,6 +203,7 @@ def _sort_by_x(b, pos, mask, index, count):
         order = np.argsort(keys, kind="mergesort")  # stable: ties by index; masked-out last
         for k in range(n):
             index[b, k] = order[k]
+            xs[b, k] = keys[order[k]]
         m = n
     count[b] = m
     return m
@@ -221,10 +221,9 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
     # each robot's neighbour window lo:hi (the robots with |x_j - x_i| <= R2), found by
     # two pointers sweeping the sorted row.
     for b in nb.prange(B):
-        m_b = _sort_by_x(b, pos, active[b], index, count)
+        m_b = _sort_by_x(b, pos, active[b], index, count, cx)
         for m in range(m_b):
             j = index[b, m]
-            cx[b, m] = pos[b, j, 0]
             cy[b, m] = pos[b, j, 1]
             vx = vel[b, j, 0]
             vy = vel[b, j, 1]

@@ -1,11 +1,13 @@
 """Throughput of the batched simulator (agent-steps per second) and of ``evaluate``.
 
-Usage: python scripts/bench_sim.py [--quick]
+Usage: python scripts/bench_sim.py [--quick] [--repeats K]
 
 Each (N, B) cell steps B episodes of N robots flying BREAM from their start layout for a
-fixed number of steps after one warm-up step (which also triggers numba compilation);
-only robots still in the flock (alive, not arrived) count as agent-steps. The last line
-reads ``agent_steps_per_s N=100 B=32: <number>``.
+fixed number of ``Simulator.step`` calls after one warm-up step (which also triggers numba
+compilation); only robots still in the flock (alive, not arrived) count as agent-steps.
+Each cell is measured ``--repeats`` times (fresh episodes each time) and reported as the
+median with the range, since a shared machine's speed drifts from run to run. The last
+line reads ``agent_steps_per_s N=100 B=32: <median>``.
 """
 
 from __future__ import annotations
@@ -40,18 +42,20 @@ def agent_steps_per_second(n_agents: int, batch: int, steps: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps per cell")
+    parser.add_argument("--repeats", type=int, default=3, help="measurements per cell (median reported)")
     args = parser.parse_args()
-    budget = 2e6 if args.quick else 2e7  # agent-steps per cell
-    print(f"{'N':>6} {'B':>5} {'agent-steps/s':>15}")
+    budget = 2e6 if args.quick else 1e7  # agent-steps per measurement
+    print(f"{'N':>6} {'B':>5} {'agent-steps/s':>15}   range over {args.repeats} runs")
     results = {}
     for n in (20, 60, 100, 1000):
         for b in (1, 32, 256):
             steps = int(np.clip(budget / (n * b), 5, 500))
             if n == 1000 and b == 256:
                 steps = 3 if args.quick else 5
-            rate = agent_steps_per_second(n, b, steps)
-            results[(n, b)] = rate
-            print(f"{n:>6} {b:>5} {rate:>15,.0f}")
+            rates = [agent_steps_per_second(n, b, steps) for _ in range(args.repeats)]
+            results[(n, b)] = float(np.median(rates))
+            print(f"{n:>6} {b:>5} {results[(n, b)]:>15,.0f}   {min(rates) / 1e6:.2f}-{max(rates) / 1e6:.2f} M")
+    evaluate(BREAM, n_agents=100, seeds=[0])  # warm-up of the compiled episode loop
     start = time.perf_counter()
     single = evaluate(BREAM, n_agents=100, seeds=[0])
     print(f"one full 100-robot BREAM episode ({single['episode_time'][0]:.0f} s simulated, "

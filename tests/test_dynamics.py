@@ -193,4 +193,6 @@ def test_fresh_compilation_gives_the_cached_result(tmp_path):
     env = {**__import__("os").environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     fresh = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     here = evaluate(BREAM, n_agents=12, seeds=[3], time_limit=60)
-    assert float(fresh.stdout.strip()) == float(here.fitness[0])
+    assert float(fresh.stdout.strip()) == float(here.fitness[0]), (
+        "cached kernels differ from freshly compiled ones: a stale numba cache? "
+        "touch flock_envs/dynamics.py (numba only watches each kernel's own file)")
