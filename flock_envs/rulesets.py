@@ -27,11 +27,13 @@ from .params import N_RULES, validate_weights, weights_from_dict, weights_to_dic
 FORMAT = "flock_envs.rules/1"
 
 #: BREAM, the basic rule-based model: classic Reynolds flocking (separation, alignment,
-#: cohesion) plus obstacle avoidance and target seeking, with the same hand-chosen weights
-#: (a, b, c, d, e) = (1.0, 0.4, 0.005, 0.5, 0.15) in all four contexts: the best uniform
-#: weight set of a coarse grid (a in {0.5, 1}, b in {0.1, 0.4, 0.8}, c in {0, 0.005, 0.02,
-#: 0.05}, d in {0.5, 1}, e in {0.05, 0.15, 0.3, 0.6}) by the geometric mean fitness over
-#: 20, 60 and 100 robots, seeds 0-2 (``scripts/bream_grid.py`` reproduces it).
+#: cohesion) plus obstacle avoidance and target seeking, with the same weights
+#: (a, b, c, d, e) = (1.0, 0.4, 0.005, 0.5, 0.15) in all four contexts: of a coarse grid of
+#: uniform weight sets (a in {0.5, 1}, b in {0.1, 0.4, 0.8}, c in {0, 0.005, 0.02, 0.05},
+#: d in {0.5, 1}, e in {0.05, 0.15, 0.3, 0.6}), the one with cohesion (c > 0) whose worst
+#: fitness over 20, 60 and 100 robots (seeds 0-2) is lowest (``scripts/bream_grid.py``
+#: reproduces the choice; without cohesion, c = 0, the grid has a better set, which is no
+#: Reynolds model).
 BREAM_TERMS = (1.0, 0.4, 0.005, 0.5, 0.15)
 BREAM: np.ndarray = np.tile(np.array(BREAM_TERMS), N_RULES)
 BREAM.setflags(write=False)

@@ -1,13 +1,15 @@
 """Throughput of the batched simulator (agent-steps per second) and of ``evaluate``.
 
-Usage: python scripts/bench_sim.py [--quick] [--repeats K]
+Usage: python scripts/bench_sim.py [--quick] [--repeats K] [--sizes N ...] [--batches B ...]
 
 Each (N, B) cell steps B episodes of N robots flying BREAM from their start layout for a
-fixed number of ``Simulator.step`` calls after one warm-up step (which also triggers numba
-compilation); only robots still in the flock (alive, not arrived) count as agent-steps.
-Each cell is measured ``--repeats`` times (fresh episodes each time) and reported as the
-median with the range, since a shared machine's speed drifts from run to run. The last
-line reads ``agent_steps_per_s N=100 B=32: <median>``.
+fixed number of steps after one warm-up step, twice: as a Python loop of
+``Simulator.step`` (the PettingZoo path) and as ``Simulator.run``, the same kernels in a
+compiled loop (the path of ``evaluate``, the optimizers and both Gymnasium envs). Only
+robots still in the flock (alive, not arrived) count as agent-steps. Each cell is measured
+``--repeats`` times (fresh episodes each time) and reported as the median with the range,
+since a shared machine's speed drifts from run to run. The last line reads
+``agent_steps_per_s N=100 B=32: <median of the run loop>``.
 """
 
 from __future__ import annotations
@@ -24,37 +26,53 @@ from flock_envs.params import SimConfig
 from flock_envs.scenarios import make_scenario
 
 
-def agent_steps_per_second(n_agents: int, batch: int, steps: int) -> float:
-    cfg = SimConfig()
+def agent_steps_per_second(n_agents: int, batch: int, steps: int, compiled_loop: bool = False) -> float:
+    """Agent-steps per second over ``steps`` steps after one warm-up step.
+
+    ``compiled_loop=False`` times a Python loop of ``Simulator.step`` (the PettingZoo
+    path); True times ``Simulator.run``, the same kernels in a compiled loop (the path of
+    ``evaluate`` and both Gymnasium envs), stopped by the time limit after as many steps.
+    """
+    cfg = SimConfig(time_limit=(steps + 1) * SimConfig().dt)
     sc = make_scenario("tunnel", n_agents, cfg)
     sim = Simulator(sc, cfg, spawn_batch(sc, n_agents, cfg, list(range(batch))))
     w = np.tile(BREAM, (batch, 1))
     sim.step(weights=w)  # warm-up (compilation, caches)
     start = time.perf_counter()
-    for _ in range(steps):
-        sim.step(weights=w)
+    if compiled_loop:
+        sim.run(w)
+    else:
+        for _ in range(steps):
+            sim.step(weights=w)
     elapsed = time.perf_counter() - start
     # count only robots that were active (in the flock) at the start of each timed step
     active = sim.series.n_active[:, 1:1 + steps].sum()
     return float(active) / elapsed
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps per cell")
     parser.add_argument("--repeats", type=int, default=3, help="measurements per cell (median reported)")
-    args = parser.parse_args()
+    parser.add_argument("--sizes", type=int, nargs="+", default=[20, 60, 100, 1000], help="swarm sizes N")
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 32, 256], help="batch sizes B")
+    args = parser.parse_args(argv)
     budget = 2e6 if args.quick else 1e7  # agent-steps per measurement
-    print(f"{'N':>6} {'B':>5} {'agent-steps/s':>15}   range over {args.repeats} runs")
+    agent_steps_per_second(5, 2, 5, compiled_loop=True)  # compile / load the kernels once
+    print(f"{'N':>6} {'B':>5} {'step loop':>12} {'(range)':>13} {'run loop':>12} {'(range)':>13}   "
+          f"agent-steps/s, median of {args.repeats}")
     results = {}
-    for n in (20, 60, 100, 1000):
-        for b in (1, 32, 256):
+    for n in args.sizes:
+        for b in args.batches:
             steps = int(np.clip(budget / (n * b), 5, 500))
             if n == 1000 and b == 256:
-                steps = 3 if args.quick else 5
-            rates = [agent_steps_per_second(n, b, steps) for _ in range(args.repeats)]
-            results[(n, b)] = float(np.median(rates))
-            print(f"{n:>6} {b:>5} {results[(n, b)]:>15,.0f}   {min(rates) / 1e6:.2f}-{max(rates) / 1e6:.2f} M")
+                steps = 5
+            line = f"{n:>6} {b:>5}"
+            for compiled in (False, True):
+                rates = [agent_steps_per_second(n, b, steps, compiled) for _ in range(args.repeats)]
+                results[(n, b, compiled)] = float(np.median(rates))
+                line += f" {results[(n, b, compiled)]:>12,.0f} {min(rates) / 1e6:>5.2f}-{max(rates) / 1e6:.2f} M"
+            print(line)
     evaluate(BREAM, n_agents=100, seeds=[0])  # warm-up of the compiled episode loop
     start = time.perf_counter()
     single = evaluate(BREAM, n_agents=100, seeds=[0])
@@ -66,8 +84,11 @@ def main() -> None:
     res = evaluate(W, n_agents=100, seeds=3)
     print(f"evaluate 32 weight vectors x 3 seeds, N=100: {time.perf_counter() - start:.2f} s wall "
           f"(mean episode {res['episode_time'].mean():.0f} s simulated)")
-    print(f"agent_steps_per_s N=100 B=32: {results[(100, 32)]:.0f}")
+    if (100, 32, True) in results:
+        print(f"agent_steps_per_s N=100 B=32 (step loop): {results[(100, 32, False)]:.0f}")
+        print(f"agent_steps_per_s N=100 B=32: {results[(100, 32, True)]:.0f}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

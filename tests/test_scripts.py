@@ -1,0 +1,40 @@
+"""The benchmark and BREAM's grid script, end to end."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+from flock_envs.rulesets import BREAM_TERMS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_script_prints_both_loops(capsys):
+    bench = script("bench_sim")
+    assert bench.main(["--quick", "--repeats", "1", "--sizes", "6", "--batches", "1", "3"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = [line.split() for line in lines if line.split()[:1] == ["6"]]
+    assert [r[1] for r in rows] == ["1", "3"]
+    for r in rows:  # step loop and run loop, each a positive rate
+        assert float(r[2].replace(",", "")) > 0 and float(r[5].replace(",", "")) > 0
+    assert any("evaluate 32 weight vectors" in line for line in lines)
+    assert bench.agent_steps_per_second(6, 2, 5, compiled_loop=True) > 0
+
+
+def test_bream_grid_script_picks_bream(capsys):
+    grid = script("bream_grid")
+    combos, fitness, arrival = grid.grid_fitness([20, 60, 100], seeds=3)
+    assert combos.shape == (192, 5) and fitness.shape == arrival.shape == (3, 192)
+    np.testing.assert_array_equal(combos[grid.bream_choice(combos, fitness)], BREAM_TERMS)
+    assert grid.main(["--n-agents", "4", "--seeds", "1", "--top", "2"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("| a | b | c | d | e | worst F |") and len(out) == 5
+    assert out[-1].startswith("BREAM's criterion")
