@@ -157,7 +157,8 @@ class SimConfig:
     robot_radius: float = _p(0.2, "m", 0.0, 10.0, "a robot closer than this to an obstacle edge dies")
     spawn_spacing: float = _p(1.0, "m", 0.0, 100.0, "minimum distance between spawned robots")
     spawn_density: float = _p(0.25, "1/m^2", 1e-4, 10.0,
-                              "robots per square metre of start region (the region grows with N)")
+                              "lattice cells per square metre of start region (cell side 1/sqrt(density));"
+                              " 1.5 cells per robot, so the region grows with N")
     initial_speed: float = _p(0.0, "m/s", 0.0, 100.0,
                               "initial speed, in a random direction per robot")
     heading_min_speed: float = _p(1e-6, "m/s", 0.0, 1.0,

@@ -78,8 +78,9 @@ def tunnel(n_agents: int, config: SimConfig) -> Scenario:
 
     Left to right (metres): the start region (its right edge at x = 25, growing to the
     left with the swarm), a tunnel through a wall that spans the arena: a funnel from a
-    24 m wide mouth at x = 35 narrowing to a 6 m wide, 15 m long corridor (x 45-60), a C-shaped obstacle (x 80-92, |y| <= 10) whose 8 m deep pocket
-    opens towards the incoming swarm, a convex hexagon of radius 7 centred at
+    24 m wide mouth at x = 35 narrowing to a 6 m wide, 15 m long corridor (x 45-60), a
+    C-shaped obstacle (x 80-92, y -3..17) whose 8 m deep pocket (y 1..13) opens towards
+    the incoming swarm, a convex hexagon of radius 7 centred at
     (112, 0), and the circular target of radius 6 centred at (140, 0).
     """
     area = n_agents / config.spawn_density * 1.5  # 1/3 of the lattice cells stay free

@@ -142,7 +142,8 @@ class GAConfig:
         if check_int("seed", self.seed, 0) >= 2**32:  # PyGAD's random_seed limit
             raise ValueError(f"seed must be < 2**32, got {self.seed}")
         if self.parents_mating > self.population:
-            raise ValueError(f"parents_mating = {self.parents_mating} exceeds population = {self.population}")
+            raise ValueError(f"parents_mating = {self.parents_mating} exceeds population = {self.population}; "
+                             "lower parents_mating (gflock optimize --parents-mating)")
         if self.keep_elitism >= self.population:
             raise ValueError(f"keep_elitism = {self.keep_elitism} must be < population = {self.population}")
         if self.tournament_size > self.population:
@@ -190,8 +191,8 @@ class GAConfig:
 class GAResult:
     """Outcome of :func:`run_ga` / :func:`resume_ga`."""
 
-    best_weights: np.ndarray  # (20,), best individual of the final generation
-    best_fitness: float  # its seed-mean F on the final generation's seeds
+    best_weights: np.ndarray  # (20,), the run's result (see select_champion)
+    best_fitness: float  # its seed-mean F on the seeds that selected it
     history: list[dict[str, Any]]  # one record per generation, 0..M
     out_dir: Path
     held_out: dict[str, Any]  # best vs BREAM on the held-out seeds (see results.write_report)
@@ -500,7 +501,7 @@ def run_ga(config: GAConfig, out_dir: str | os.PathLike, *, progress: bool = Tru
         command: command line recorded in the outputs (default: this process's argv).
 
     Returns:
-        The best rules of the final generation, their fitness and the history.
+        The run's best rules (``select_champion``), their fitness and the history.
 
     Raises:
         ValueError: ``out_dir`` already holds a run (resume it or pick another one).

@@ -234,7 +234,7 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
         "",
     ]
     if best_fitness is not None:
-        lines += [f"Best training fitness (mean over the last generation's seeds): {best_fitness:.4g}", ""]
+        lines += [f"Best training fitness (mean over the seeds that selected it): {best_fitness:.4g}", ""]
     lines += ["## Held-out metrics (mean ± sd over seeds)", "",
               comparison_table(per_seed, baseline="BREAM",
                                metrics=(*METRIC_NAMES, "arrival_rate")), "",
