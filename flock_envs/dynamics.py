@@ -369,6 +369,12 @@ class Simulator:
         config: physical constants.
         state: the initial batched state.
         record_trajectory: keep every position (for traces and GIFs).
+
+    Attributes:
+        state: the batched state, advanced in place.
+        series: the per-step order-parameter series (column k = after k steps).
+        max_steps: the truncation step, ``config.max_steps``.
+        trajectory: ``(pos, alive, arrived)`` per step when recorded, else None.
     """
 
     def __init__(self, scenario: Scenario, config: SimConfig, state: SwarmState,
@@ -376,7 +382,8 @@ class Simulator:
         self.scenario = scenario
         self.config = config
         self.state = state
-        self.series = Series.empty(state.batch_size, config.max_steps)
+        self.max_steps = config.max_steps
+        self.series = Series.empty(state.batch_size, self.max_steps)
         self.trajectory: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = \
             [] if record_trajectory else None
         self._sensing: Sensing | None = None  # what sensing() returned for this step
@@ -399,7 +406,7 @@ class Simulator:
 
     @property
     def truncated(self) -> bool:
-        return self.state.steps >= self.config.max_steps
+        return self.state.steps >= self.max_steps
 
     @property
     def done(self) -> bool:
@@ -408,13 +415,14 @@ class Simulator:
     def sensing(self) -> Sensing:
         """Sensing-layer output for the current state (cached until the next step)."""
         if self._sensing is None:
-            self._sensing = self._sense(None)
+            with _threads_for(self.state.batch_size * self.state.n_agents):
+                self._sensing = self._sense(None)
         return self._sensing
 
     def _sense(self, out: Sensing | None) -> Sensing:
+        """The sensing layer into ``out`` (the caller has set the thread count)."""
         s = self.state
-        with _threads_for(s.batch_size * s.n_agents):
-            return sense(s.pos, s.vel, s.active, self.scenario, self.config, out=out, order=self._order)
+        return sense(s.pos, s.vel, s.active, self.scenario, self.config, out=out, order=self._order)
 
     def step(self, weights: np.ndarray | None = None, dv: np.ndarray | None = None) -> None:
         """Advance every episode by ``dt``: with rule ``weights (B, 20)`` or a raw ``dv (B, N, 2)``."""
@@ -448,7 +456,7 @@ class Simulator:
             out, o, seg = self._scratch, self._order, sc.segments
             grid = sc.edge_grid(c.r_obstacle)
             k = _run_kernel(
-                s.steps, c.max_steps, c.dt, weights, c.dt * c.gain, s.pos, s.vel, s.alive, s.arrived,
+                s.steps, self.max_steps, c.dt, weights, c.dt * c.gain, s.pos, s.vel, s.alive, s.arrived,
                 s.death_time, s.arrival_time, np.empty(s.alive.shape, dtype=np.bool_),
                 out.features, out.context, out.clearance, o.index, o.count, o.x, o.y, o.hx, o.hy, o.lo, o.hi,
                 seg.a, seg.b, seg.normal, seg.poly, seg.start, seg.bbox, grid.origin, grid.cell,
@@ -471,7 +479,7 @@ class Simulator:
     def _advance(self, weights: np.ndarray | None, dv: np.ndarray | None) -> None:
         """One step (the caller has set the thread count and checked the arguments)."""
         if self.truncated:
-            raise RuntimeError(f"episode already truncated at {self.config.max_steps} steps")
+            raise RuntimeError(f"episode already truncated at {self.max_steps} steps")
         s, c, sc, se = self.state, self.config, self.scenario, self.series
         k = s.steps + 1
         seg = sc.segments
