@@ -32,7 +32,7 @@ import numpy as np
 from .geometry import ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig
 from .scenarios import Scenario
-from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense
+from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense, sense_constants
 from .state import Series, SwarmState
 
 
@@ -182,17 +182,20 @@ def _collisions(b, pos, index, xs, m, cd2, dies):
 
 
 @nb.njit(parallel=True, cache=True)
-def _act_kernel(pos, vel, dv, weights, context, features, scale, alive, arrived, death_time,
-                arrival_time, t_now, dt, a_max, v_max, collision_distance, robot_radius,
-                seg_a, seg_b, start, bbox, target, target_radius, min_speed, k,
-                gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived,
-                index, count, xs, clearance, use_clearance):
-    """The action layer, with the decision layer fused in when ``weights`` has rows.
+def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
+                dv, weights, context, features, clearance, use_clearance, index, count, xs,
+                scale, dt, a_max, v_max, collision_distance, robot_radius,
+                seg_a, seg_b, start, bbox, target, target_radius, min_speed,
+                gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
+    """Step ``k`` of the action layer, with the decision layer fused in when ``weights`` has rows.
 
     The velocity change of robot i is ``dv[b, i]``, or, when ``weights`` is a (B, 20)
     array, its rule's weighted sum of ``features`` computed here (as ``decide`` would).
+    The arguments from ``scale`` to ``min_speed`` are ``act_constants``, the last seven
+    ``Series.columns()``.
     """
     B, N = alive.shape
+    t_now = k * dt
     n_poly = bbox.shape[0]
     dv_max = a_max * dt
     cd2 = collision_distance * collision_distance
@@ -281,19 +284,17 @@ def _act_kernel(pos, vel, dv, weights, context, features, scale, alive, arrived,
 
 
 @nb.njit(cache=True)
-def _run_kernel(k, max_steps, dt, weights, scale, pos, vel, alive, arrived, death_time, arrival_time,
-                active, features, context, clearance, index, count, cx, cy, hx, hy, wlo, whi,
-                seg_a, seg_b, normal, seg_poly, start, bbox, g_origin, g_cell, g_nx, g_ny, g_start,
-                g_edges, target, target_radius, r0, r1, r2, r3, r_near_target, cos_half_confined,
-                min_speed, a_max, v_max, collision_distance, robot_radius,
-                gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
+def _run_kernel(k, max_steps, weights, pos, vel, alive, arrived, death_time, arrival_time,
+                active, features, context, clearance, rows, sense_consts, act_consts, series):
     """``Simulator.run`` without Python in the loop: the same two kernels, step after step.
 
     Steps from column ``k`` until no robot is left in any episode or ``max_steps``;
-    returns the last column written.
+    returns the last column written. ``rows`` is ``SortedSwarm.rows()``, the constants
+    ``sense_constants`` and ``act_constants``, ``series`` ``Series.columns()``.
     """
     B, N = alive.shape
     no_dv = np.zeros((0, 0, 2))
+    n_active = series[3]
     while k < max_steps:
         left = 0
         for b in range(B):
@@ -303,16 +304,18 @@ def _run_kernel(k, max_steps, dt, weights, scale, pos, vel, alive, arrived, deat
         for b in range(B):
             for i in range(N):
                 active[b, i] = alive[b, i] and not arrived[b, i]
-        _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly, g_origin, g_cell, g_nx, g_ny,
-                      g_start, g_edges, target, r0, r1, r2, r3, r_near_target, cos_half_confined,
-                      min_speed, index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance)
+        _sense_kernel(pos, vel, active, *sense_consts, *rows, features, context, clearance)
         k += 1
-        _act_kernel(pos, vel, no_dv, weights, context, features, scale, alive, arrived, death_time,
-                    arrival_time, k * dt, dt, a_max, v_max, collision_distance, robot_radius,
-                    seg_a, seg_b, start, bbox, target, target_radius, min_speed, k,
-                    gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived,
-                    index, count, cx, clearance, True)
+        _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time, no_dv, weights, context,
+                    features, clearance, True, rows[0], rows[1], rows[2], *act_consts, *series)
     return k
+
+
+def act_constants(scenario: Scenario, config: SimConfig) -> tuple:
+    """The arguments of ``_act_kernel`` fixed by the scenario and the config, in its order."""
+    c, seg = config, scenario.segments
+    return (c.dt * c.gain, c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
+            seg.a, seg.b, seg.start, seg.bbox, scenario.target, scenario.target_radius, c.heading_min_speed)
 
 
 def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -389,6 +392,7 @@ class Simulator:
         self._sensing: Sensing | None = None  # what sensing() returned for this step
         self._scratch: Sensing | None = None  # arrays reused by steps nobody sensed from outside
         self._order = SortedSwarm.empty(state.batch_size, state.n_agents)
+        self._act_constants = act_constants(scenario, config)
         # Robots are known to be outside every polygon once one step checked them all;
         # from then on the clearance may let the action layer skip the contact test.
         self._checked_outside = False
@@ -397,9 +401,7 @@ class Simulator:
     def _record(self, k: int) -> None:
         s, se = self.state, self.series
         if k == 0:
-            _record_all(0, s.pos, s.vel, s.alive, s.arrived, self.config.heading_min_speed,
-                        se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
-                        se.n_alive, se.n_arrived)
+            _record_all(0, s.pos, s.vel, s.alive, s.arrived, self.config.heading_min_speed, *se.columns())
         se.length = k + 1
         if self.trajectory is not None:
             self.trajectory.append((s.pos.copy(), s.alive.copy(), s.arrived.copy()))
@@ -419,6 +421,12 @@ class Simulator:
                 self._sensing = self._sense(None)
         return self._sensing
 
+    def _scratch_sensing(self) -> Sensing:
+        """Sensing arrays reused by every step whose sensing nobody asked for."""
+        if self._scratch is None:
+            self._scratch = Sensing.empty(self.state.batch_size, self.state.n_agents)
+        return self._scratch
+
     def _sense(self, out: Sensing | None) -> Sensing:
         """The sensing layer into ``out`` (the caller has set the thread count)."""
         s = self.state
@@ -431,10 +439,7 @@ class Simulator:
         if weights is not None:
             weights = self._rule_weights(weights)
         else:
-            dv = np.ascontiguousarray(dv, dtype=np.float64)
-            shape = (self.state.batch_size, self.state.n_agents, 2)
-            if dv.shape != shape:
-                raise ValueError(f"dv must have shape {shape}, got {dv.shape}")
+            dv = validate_dv(dv, (self.state.batch_size, self.state.n_agents, 2))
         with _threads_for(self.state.batch_size * self.state.n_agents):
             self._advance(weights, dv)
 
@@ -445,26 +450,17 @@ class Simulator:
         itself runs compiled (``_run_kernel``) after a first step from Python.
         """
         weights = self._rule_weights(weights)
-        s, c, sc, se = self.state, self.config, self.scenario, self.series
+        s, c, se = self.state, self.config, self.series
         with _threads_for(s.batch_size * s.n_agents):
             while not self.done and (self.trajectory is not None or not self._checked_outside):
                 self._advance(weights, None)
             if self.done:
                 return
-            if self._scratch is None:
-                self._scratch = Sensing.empty(s.batch_size, s.n_agents)
-            out, o, seg = self._scratch, self._order, sc.segments
-            grid = sc.edge_grid(c.r_obstacle)
-            k = _run_kernel(
-                s.steps, self.max_steps, c.dt, weights, c.dt * c.gain, s.pos, s.vel, s.alive, s.arrived,
-                s.death_time, s.arrival_time, np.empty(s.alive.shape, dtype=np.bool_),
-                out.features, out.context, out.clearance, o.index, o.count, o.x, o.y, o.hx, o.hy, o.lo, o.hi,
-                seg.a, seg.b, seg.normal, seg.poly, seg.start, seg.bbox, grid.origin, grid.cell,
-                grid.nx, grid.ny, grid.start, grid.edges, sc.target, sc.target_radius,
-                c.r_repulsion, c.r_alignment, c.r_attraction, c.r_obstacle, c.r_near_target,
-                c.confined_cos_half, c.heading_min_speed, c.a_max, c.v_max, c.collision_distance,
-                c.robot_radius, se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
-                se.n_alive, se.n_arrived)
+            out = self._scratch_sensing()
+            k = _run_kernel(s.steps, self.max_steps, weights, s.pos, s.vel, s.alive, s.arrived,
+                            s.death_time, s.arrival_time, np.empty(s.alive.shape, dtype=np.bool_),
+                            out.features, out.context, out.clearance, self._order.rows(),
+                            sense_constants(self.scenario, c), self._act_constants, se.columns())
             s.steps = k
             se.length = k + 1
             self._sensing = None
@@ -480,15 +476,12 @@ class Simulator:
         """One step (the caller has set the thread count and checked the arguments)."""
         if self.truncated:
             raise RuntimeError(f"episode already truncated at {self.max_steps} steps")
-        s, c, sc, se = self.state, self.config, self.scenario, self.series
+        s, o = self.state, self._order
         k = s.steps + 1
-        seg = sc.segments
         if dv is None:  # decide inside the action kernel
             sensing = self._sensing
             if sensing is None:  # nobody looked at this step's sensing: reuse scratch arrays
-                if self._scratch is None:
-                    self._scratch = Sensing.empty(s.batch_size, s.n_agents)
-                sensing = self._sense(self._scratch)
+                sensing = self._sense(self._scratch_sensing())
             dv = _NO_DV
         else:
             sensing = self._sensing
@@ -497,13 +490,9 @@ class Simulator:
         use_clearance = sensing is not None and self._checked_outside
         features, context, clearance = (sensing.features, sensing.context, sensing.clearance) \
             if sensing is not None else (_NO_FEATURES, _NO_CONTEXT, _NO_CLEARANCE)
-        _act_kernel(s.pos, s.vel, dv, weights, context, features, c.dt * c.gain,
-                    s.alive, s.arrived, s.death_time, s.arrival_time, k * c.dt,
-                    c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
-                    seg.a, seg.b, seg.start, seg.bbox, sc.target, sc.target_radius, c.heading_min_speed,
-                    k, se.gamma, se.heading, se.anisotropy, se.n_active, se.n_moving,
-                    se.n_alive, se.n_arrived, self._order.index, self._order.count, self._order.x,
-                    clearance, use_clearance)
+        _act_kernel(k, s.pos, s.vel, s.alive, s.arrived, s.death_time, s.arrival_time, dv, weights,
+                    context, features, clearance, use_clearance, o.index, o.count, o.x,
+                    *self._act_constants, *self.series.columns())
         self._checked_outside = True
         s.steps = k
         self._sensing = None

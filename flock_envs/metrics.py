@@ -16,13 +16,12 @@ Per episode (smaller is better for all of them):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 from typing import Protocol
 
 import numpy as np
 
-from .params import SimConfig
+from .params import SimConfig, check_number
 from .state import Series, SwarmState
 
 #: The paper's evaluation indices, in Table I's order.
@@ -72,9 +71,7 @@ class ProductFitness:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"ProductFitness.{f.name} must be a finite number >= 0, got {v!r}")
+            check_number(f"ProductFitness.{f.name}", getattr(self, f.name), 0.0)
 
     def __call__(self, m: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         parts = {

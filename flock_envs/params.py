@@ -53,6 +53,22 @@ WEIGHT_LOW = np.array([w.low for w in WEIGHTS])
 WEIGHT_HIGH = np.array([w.high for w in WEIGHTS])
 
 
+def check_int(name: str, value: Any, minimum: int) -> int:
+    """``value`` as an int >= ``minimum``, or a ValueError naming ``name`` and the value."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_number(name: str, value: Any, minimum: float = -math.inf) -> float:
+    """``value`` as a finite float >= ``minimum``, or a ValueError naming ``name`` and the value."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or value < minimum:
+        bound = "" if minimum == -math.inf else f" >= {minimum:g}"
+        raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
+    return float(value)
+
+
 def weight_bounds() -> list[tuple[float, float]]:
     """``[(low, high)] * 20`` in gene order, for optimizers that want bounds as data."""
     return [(w.low, w.high) for w in WEIGHTS]

@@ -58,6 +58,10 @@ class SortedSwarm:
     lo: np.ndarray  # (B, N) int64: ... and its neighbour window: the robots with
     hi: np.ndarray  # (B, N) int64    |x_j - x_i| <= R2 are index[b, lo:hi]
 
+    def rows(self) -> tuple[np.ndarray, ...]:
+        """The eight arrays in the order ``_sense_kernel`` takes them."""
+        return self.index, self.count, self.x, self.y, self.hx, self.hy, self.lo, self.hi
+
     @classmethod
     def empty(cls, batch_size: int, n_agents: int) -> "SortedSwarm":
         shape = (batch_size, n_agents)
@@ -364,15 +368,18 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenar
         out = Sensing.empty(B, N)
     if order is None:
         order = SortedSwarm.empty(B, N)
-    seg = scenario.segments
-    grid = scenario.edge_grid(config.r_obstacle)
-    _sense_kernel(pos, vel, active, seg.a, seg.b, seg.normal, seg.poly,
-                  grid.origin, grid.cell, grid.nx, grid.ny, grid.start, grid.edges, scenario.target,
-                  config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle,
-                  config.r_near_target, config.confined_cos_half, config.heading_min_speed,
-                  order.index, order.count, order.x, order.y, order.hx, order.hy, order.lo, order.hi,
+    _sense_kernel(pos, vel, active, *sense_constants(scenario, config), *order.rows(),
                   out.features, out.context, out.clearance)
     return out
+
+
+def sense_constants(scenario: Scenario, config: SimConfig) -> tuple:
+    """The arguments of ``_sense_kernel`` fixed by the scenario and the config, in its order."""
+    seg = scenario.segments
+    grid = scenario.edge_grid(config.r_obstacle)
+    return (seg.a, seg.b, seg.normal, seg.poly, grid.origin, grid.cell, grid.nx, grid.ny, grid.start,
+            grid.edges, scenario.target, config.r_repulsion, config.r_alignment, config.r_attraction,
+            config.r_obstacle, config.r_near_target, config.confined_cos_half, config.heading_min_speed)
 
 
 def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,

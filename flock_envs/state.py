@@ -78,6 +78,11 @@ class Series:
                    n_active=np.zeros(shape, dtype=np.int64), n_moving=np.zeros(shape, dtype=np.int64),
                    n_alive=np.zeros(shape, dtype=np.int64), n_arrived=np.zeros(shape, dtype=np.int64))
 
+    def columns(self) -> tuple[np.ndarray, ...]:
+        """The seven arrays in the order the dynamics kernels take them."""
+        return (self.gamma, self.heading, self.anisotropy, self.n_active, self.n_moving,
+                self.n_alive, self.n_arrived)
+
     def view(self) -> "Series":
         """The written columns only, as contiguous copies (so row reductions do not depend on B)."""
         k = self.length

@@ -18,15 +18,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from flock_envs import evaluate
-from flock_envs.params import SimConfig, validate_weights
+from flock_envs.params import SimConfig, check_int, validate_weights
 from flock_envs.scenarios import SCENARIOS
-
-
-def check_int(name: str, value: Any, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``, or a ValueError naming ``name`` and the value."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    return int(value)
 
 
 @dataclass(frozen=True)

@@ -38,10 +38,10 @@ import numpy as np
 from flock_envs import BREAM, WEIGHT_NAMES, SimConfig, evaluate, make_scenario, weight_bounds
 from flock_envs.evaluate import Evaluation, resolve_seeds
 from flock_envs.metrics import Fitness
+from flock_envs.params import check_int
 
 from . import results
 from .commands.common import add_sim_arguments, sim_config
-from .evaluators import check_int
 from .results import training_seeds
 
 

@@ -59,9 +59,9 @@ import pygad
 
 import flock_envs
 from flock_envs import BREAM
-from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig
+from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig, check_int
 
-from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, check_int, make_evaluator
+from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, make_evaluator
 from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar,
                       progress_postfix, read_json, to_jsonable, training_seeds, write_best_rules,
                       write_report)

@@ -71,7 +71,7 @@ from flock_envs.envs.parallel_env import (OBS_SIZE, OBS_SLICES, RewardConfig, ro
                                           robot_observations, target_distance)
 from flock_envs.evaluate import Evaluation, resolve_seeds, spawn_batch
 from flock_envs.metrics import METRIC_NAMES, Fitness, episode_metrics
-from flock_envs.params import SimConfig
+from flock_envs.params import SimConfig, check_int
 from flock_envs.scenarios import make_scenario
 from flock_envs.sensing import Sensing
 from flock_envs.state import SwarmState
@@ -414,9 +414,8 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
     Returns:
         The path of the saved policy.
     """
-    for name, value, low in (("timesteps", timesteps, 1), ("seed", seed, 0)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    check_int("timesteps", timesteps, 1)
+    check_int("seed", seed, 0)
     out_path = Path(out_path)
     if out_path.suffix != ".zip":
         out_path = out_path.with_name(out_path.name + ".zip")

@@ -46,10 +46,9 @@ from gymnasium.wrappers import RescaleAction
 
 import flock_envs
 from flock_envs import ENV_IDS
-from flock_envs.params import SimConfig, validate_weights
+from flock_envs.params import SimConfig, check_int, validate_weights
 
 from . import results
-from .evaluators import check_int
 from .external import generation_record, write_outputs
 
 METHODS = ("ars", "ppo", "sac")

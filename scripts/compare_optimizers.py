@@ -60,8 +60,8 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import numpy as np
 
 from flock_envs import BREAM, evaluate
+from flock_envs.params import check_int
 from optimizers.commands.common import add_sim_arguments, sim_config
-from optimizers.evaluators import check_int
 from optimizers.ga import GAConfig
 from optimizers.results import HELD_OUT_SEEDS, History, atomic_write_text, held_out_comparison, training_seeds
 

@@ -10,7 +10,6 @@ module-level functions over batched arrays, so the RL adapter
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
@@ -23,7 +22,7 @@ from pettingzoo import ParallelEnv
 from ..dynamics import Simulator
 from ..evaluate import resolve_seeds, spawn_batch
 from ..metrics import Fitness, episode_metrics
-from ..params import RULES, TERMS, SimConfig
+from ..params import RULES, TERMS, SimConfig, check_number
 from ..scenarios import Scenario, make_scenario
 from ..sensing import Sensing
 from ..state import SwarmState
@@ -100,9 +99,7 @@ class RewardConfig:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"RewardConfig.{f.name} must be a finite number, got {v!r}")
+            check_number(f"RewardConfig.{f.name}", getattr(self, f.name))
 
     def __call__(self, d_before: np.ndarray, d_after: np.ndarray, died: np.ndarray,
                  arrived: np.ndarray) -> np.ndarray:

@@ -18,6 +18,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from ..fileio import atomic_write
+from ..params import check_int
 from ..scenarios import Scenario
 
 BACKGROUND = (255, 255, 255)
@@ -34,12 +35,6 @@ TRAIL_TINT = 0.55
 _TRAIL_COLOURS = (ROBOT_COLOURS + TRAIL_TINT * (255.0 - ROBOT_COLOURS)).astype(np.uint8)
 #: Longest trail segment drawn, in pixels (a longer jump is sampled this coarsely).
 _MAX_SEGMENT_SAMPLES = 64
-
-
-def _check_int(name: str, value: object, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
-    return int(value)
 
 
 def _disk_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -62,9 +57,9 @@ class Renderer:
     """
 
     def __init__(self, scenario: Scenario, width: int = 720, trail: int = 20, dot_radius: int = 2):
-        self.width = _check_int("width (pixels)", width, 16)
-        trail = _check_int("trail", trail, 0)
-        dot_radius = _check_int("dot_radius", dot_radius, 0)
+        self.width = check_int("width (pixels)", width, 16)
+        trail = check_int("trail", trail, 0)
+        dot_radius = check_int("dot_radius", dot_radius, 0)
         self.scenario = scenario
         xmin, ymin, xmax, ymax = scenario.bounds
         self.scale = self.width / (xmax - xmin)  # pixels per metre
@@ -190,7 +185,7 @@ class Renderer:
         Returns:
             A list of ``(H, W, 3)`` uint8 frames.
         """
-        steps = list(range(0, len(trajectory), _check_int("every", every, 1)))
+        steps = list(range(0, len(trajectory), check_int("every", every, 1)))
         if steps and steps[-1] != len(trajectory) - 1:
             steps.append(len(trajectory) - 1)
         if not steps:
