@@ -87,43 +87,62 @@ def load_rules(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
     return parse_rules(doc, source=str(path))
 
 
+#: File name (in ``flock_envs/rules/``) of the generalist BRIAN, tuned on several sizes at once.
+GENERALIST_FILE = "brian_mixed.json"
+
+
 def shipped_sizes() -> list[int]:
-    """Swarm sizes for which BRIAN rules ship with the package."""
+    """Swarm sizes for which per-size BRIAN rules ship with the package."""
     sizes = []
     for entry in resources.files("flock_envs").joinpath("rules").iterdir():
         name = entry.name
-        if name.startswith("brian_n") and name.endswith(".json"):
-            sizes.append(int(name[len("brian_n"):-len(".json")]))
+        stem = name[len("brian_n"):-len(".json")]
+        if name.startswith("brian_n") and name.endswith(".json") and stem.isdigit():
+            sizes.append(int(stem))
     return sorted(sizes)
 
 
-def brian_rules(n_agents: int) -> tuple[np.ndarray, dict[str, Any]]:
-    """The shipped BRIAN rules for ``n_agents`` robots and their provenance."""
-    sizes = shipped_sizes()
-    if n_agents not in sizes:
-        raise ValueError(f"no shipped BRIAN rules for n_agents={n_agents}; shipped sizes: {sizes}")
-    res = resources.files("flock_envs").joinpath("rules", f"brian_n{n_agents}.json")
+def brian_rules(n_agents: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    """The shipped BRIAN rules and their provenance: for ``n_agents`` robots, or the generalist (None)."""
+    if n_agents is None:
+        name = GENERALIST_FILE
+    else:
+        sizes = shipped_sizes()
+        if n_agents not in sizes:
+            raise ValueError(f"no shipped BRIAN rules for n_agents={n_agents}; shipped sizes: {sizes} "
+                             "(brian() without a size is the generalist, tuned on all of them at once)")
+        name = f"brian_n{n_agents}.json"
+    res = resources.files("flock_envs").joinpath("rules", name)
     try:
         doc = json.loads(res.read_text())
-    except json.JSONDecodeError as exc:
-        raise RulesFileError(f"{res}: not valid JSON ({exc.msg})") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RulesFileError(f"{res}: cannot read shipped rules ({exc})") from None
     return parse_rules(doc, source=str(res))
 
 
-def brian(n_agents: int = 20) -> np.ndarray:
-    """The shipped BRIAN 20-vector (GA-optimised) for 20, 60 or 100 robots."""
+def brian(n_agents: int | None = None) -> np.ndarray:
+    """A shipped BRIAN 20-vector: tuned for ``n_agents`` (20, 60 or 100), or the generalist.
+
+    ``brian()`` is the generalist, tuned on 20, 60 and 100 robots at once (meant for any
+    size); ``brian(n)`` the rule set tuned for n robots alone.
+    """
     vec, _ = brian_rules(n_agents)
     return vec
 
 
 def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np.ndarray, str]:
-    """``"bream"``, ``"brian"`` (for ``n_agents``), a rules-file path, or a 20-vector -> (vector, label)."""
+    """``"bream"``, ``"brian"`` (for ``n_agents``; the generalist for other sizes), ``"brian-generalist"``,
+    a rules-file path, or a 20-vector -> (vector, label)."""
     if isinstance(spec, (str, os.PathLike)):
         key = str(spec)
         if key.lower() == "bream":
             return BREAM.copy(), "BREAM"
-        if key.lower() == "brian":
-            return brian(n_agents), f"BRIAN (n={n_agents})"
+        if key.lower() == "brian":  # the per-size rules where they ship, else the generalist
+            if n_agents in shipped_sizes():
+                return brian(n_agents), f"BRIAN (n={n_agents})"
+            return brian(), "BRIAN (generalist)"
+        if key.lower() == "brian-generalist":
+            return brian(), "BRIAN (generalist)"
         vec, meta = load_rules(key)
         return vec, meta.get("name") or Path(key).stem
     return validate_weights(spec)[0], "custom"

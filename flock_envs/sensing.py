@@ -21,6 +21,13 @@ from the obstacle edges within R3 to the robot spread widely (their mean resulta
 length is at most cos(confined_angle / 2): exactly "two walls at least
 confined_angle apart" for two edges, e.g. in the tunnel or the C-pocket); else
 ``obstacle_side`` if any obstacle is within R3; else ``free_flight``.
+
+With ``blocked_lookahead`` = L > 0 (the *line-of-sight* context model) ``obstacle_side``
+means instead "an obstacle lies between me and the target": some obstacle edge crosses
+the straight segment from the robot towards the target, up to L metres long (or to the
+target if nearer). A robot then learns to steer around an obstacle before it is within
+R3 of it, and one flying beside a wall with a clear line to the target uses
+``free_flight``. The precedence is the same (near_target, confined, obstacle_side).
 """
 
 from __future__ import annotations
@@ -213,10 +220,32 @@ def _sort_by_x(b, pos, mask, index, count, xs):
     return m
 
 
+@nb.njit(cache=True)
+def _line_blocked(px, py, ex, ey, seg_a, seg_b):
+    """Whether the segment ``(px, py) -> (ex, ey)`` crosses or touches any obstacle edge."""
+    dx = ex - px
+    dy = ey - py
+    for s_ in range(seg_a.shape[0]):
+        ax = seg_a[s_, 0]
+        ay = seg_a[s_, 1]
+        fx = seg_b[s_, 0] - ax
+        fy = seg_b[s_, 1] - ay
+        den = dx * fy - dy * fx
+        if den == 0.0:  # parallel: a grazing edge is seen by the obstacle term anyway
+            continue
+        wx = ax - px
+        wy = ay - py
+        t = (wx * fy - wy * fx) / den  # along the line of sight
+        u = (wx * dy - wy * dx) / den  # along the edge
+        if 0.0 <= t <= 1.0 and 0.0 <= u <= 1.0:
+            return True
+    return False
+
+
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
                   g_origin, g_cell, g_nx, g_ny, g_start, g_edges, target,
-                  r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
+                  r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed, lookahead,
                   index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance):
     B, N = active.shape
     r3sq = r3 * r3
@@ -348,6 +377,9 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
             context[b, i] = 3
         elif n_near >= 2 and math.sqrt(sumx * sumx + sumy * sumy) <= cos_half_confined * n_near:
             context[b, i] = 2
+        elif lookahead > 0.0:
+            reach = min(lookahead, rt)
+            context[b, i] = 1 if _line_blocked(px, py, px + reach * tx, py + reach * ty, seg_a, seg_b) else 0
         elif near_any:
             context[b, i] = 1
         else:
@@ -379,7 +411,8 @@ def sense_constants(scenario: Scenario, config: SimConfig) -> tuple:
     grid = scenario.edge_grid(config.r_obstacle)
     return (seg.a, seg.b, seg.normal, seg.poly, grid.origin, grid.cell, grid.nx, grid.ny, grid.start,
             grid.edges, scenario.target, config.r_repulsion, config.r_alignment, config.r_attraction,
-            config.r_obstacle, config.r_near_target, config.confined_cos_half, config.heading_min_speed)
+            config.r_obstacle, config.r_near_target, config.confined_cos_half, config.heading_min_speed,
+            config.blocked_lookahead)
 
 
 def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,
@@ -441,10 +474,34 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenar
         to_t = scenario.target - p
         rt = np.linalg.norm(to_t, axis=-1)
         feats[b, idx, 4] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
-        c = np.where(near_any, OBSTACLE_SIDE, FREE_FLIGHT)
+        if config.blocked_lookahead > 0:
+            c = np.where(line_blocked_reference(p, to_t, rt, config.blocked_lookahead, seg.a, seg.b),
+                         OBSTACLE_SIDE, FREE_FLIGHT)
+        else:
+            c = np.where(near_any, OBSTACLE_SIDE, FREE_FLIGHT)
         confined = (n_near >= 2) & (resultant <= config.confined_cos_half * n_near)
         c = np.where(confined, CONFINED, c)
         c = np.where(rt < config.r_near_target, NEAR_TARGET, c)
         ctx[b, idx] = c
         clear[b, idx] = np.minimum(dseg.min(axis=1, initial=R3), R3)
     return Sensing(feats, ctx, clear)
+
+
+def line_blocked_reference(p: np.ndarray, to_target: np.ndarray, dist: np.ndarray, lookahead: float,
+                           seg_a: np.ndarray, seg_b: np.ndarray) -> np.ndarray:
+    """``(M,)``: whether an edge crosses the line of sight of each robot (numpy twin of ``_line_blocked``).
+
+    Args:
+        p: ``(M, 2)`` positions; to_target: ``(M, 2)`` target minus position; dist: ``(M,)``
+            its length; lookahead: L; seg_a, seg_b: ``(S, 2)`` edge end points.
+    """
+    unit = np.where(dist[:, None] > 0, to_target / np.where(dist > 0, dist, 1.0)[:, None], 0.0)
+    d = np.minimum(lookahead, dist)[:, None] * unit  # (M, 2) the line of sight
+    f = seg_b - seg_a  # (S, 2)
+    den = d[:, None, 0] * f[None, :, 1] - d[:, None, 1] * f[None, :, 0]  # (M, S)
+    w = seg_a[None, :, :] - p[:, None, :]  # (M, S, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[..., 0] * f[None, :, 1] - w[..., 1] * f[None, :, 0]) / den
+        u = (w[..., 0] * d[:, None, 1] - w[..., 1] * d[:, None, 0]) / den
+    hit = (den != 0) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    return hit.any(axis=1)

@@ -1,5 +1,8 @@
-"""Population evaluators: one batch of weight vectors x common seeds -> metrics.
+"""Population evaluators: one batch of weight vectors x common seeds -> metrics and objective.
 
+An :class:`EpisodeSpec` (scenario, sizes, config, fitness, objective) says what to fly;
+an evaluator flies a population (plus the objective's reference rule set, on the same
+layouts) at every size and returns a :class:`BatchResult` with the objective applied.
 Both evaluators go through :func:`flock_envs.evaluate` (the one physics kernel).
 :class:`InProcessEvaluator` flies the whole batch at once (the numba kernels are
 already parallel over episodes); :class:`PoolEvaluator` splits the rows over worker
@@ -12,48 +15,128 @@ from __future__ import annotations
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, is_dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from flock_envs import evaluate
+from flock_envs.metrics import Fitness
 from flock_envs.params import SimConfig, check_int, validate_weights
 from flock_envs.scenarios import SCENARIOS
 
-
-@dataclass(frozen=True)
-class BatchResult:
-    """Metrics of ``P`` weight vectors on ``S`` common seeds."""
-
-    metrics: dict[str, np.ndarray]  # name -> (P,) seed means
-    per_seed: dict[str, np.ndarray]  # name -> (P, S)
-    seeds: tuple[int, ...]
-
-    @property
-    def fitness(self) -> np.ndarray:
-        return self.metrics["fitness"]
+from .objectives import SizeScores, describe, make_objective, score
 
 
 @dataclass(frozen=True)
 class EpisodeSpec:
-    """The episode setting every evaluation of a run shares."""
+    """The episode setting every evaluation of a run shares, carried to every worker and report.
 
-    scenario: str = "tunnel"
-    n_agents: int = 20
-    config: Mapping[str, Any] = field(default_factory=dict)  # SimConfig keyword arguments
+    Attributes:
+        scenario: scenario name (``flock_envs.SCENARIOS``) or a scenario object.
+        sizes: swarm sizes; every candidate flies every size on the same layouts.
+        config: :class:`flock_envs.SimConfig` keyword arguments.
+        fitness: the episode fitness (default :class:`flock_envs.ProductFitness`).
+        objective: what the tuner minimises (:mod:`optimizers.objectives`; a name,
+            an objective object or a callable).
+    """
+
+    scenario: Any = "tunnel"
+    sizes: Any = (20,)
+    config: Mapping[str, Any] = field(default_factory=dict)
+    fitness: Fitness | None = None
+    objective: Any = "fitness"
 
     def __post_init__(self) -> None:
-        if self.scenario not in SCENARIOS:
+        if isinstance(self.scenario, str) and self.scenario not in SCENARIOS:
             raise ValueError(f"unknown scenario {self.scenario!r}; choose from {sorted(SCENARIOS)}")
-        check_int("n_agents", self.n_agents, 1)
+        sizes = (self.sizes,) if isinstance(self.sizes, (int, np.integer)) else tuple(self.sizes)
+        if not sizes:
+            raise ValueError("sizes must name at least one swarm size")
+        sizes = tuple(check_int("n_agents", n, 1) for n in sizes)
+        if len(set(sizes)) != len(sizes):
+            raise ValueError(f"sizes must be distinct, got {list(sizes)}")
+        object.__setattr__(self, "sizes", sizes)
         SimConfig.from_kwargs(**self.config)  # unknown keys / bad values fail here, not in a worker
         object.__setattr__(self, "config", dict(self.config))
+        object.__setattr__(self, "objective", make_objective(self.objective))
+
+    @property
+    def n_agents(self) -> int:
+        """The one swarm size of a single-size spec."""
+        if len(self.sizes) != 1:
+            raise ValueError(f"this spec flies several sizes {list(self.sizes)}; use .sizes")
+        return self.sizes[0]
+
+    @property
+    def scenario_name(self) -> str:
+        return self.scenario if isinstance(self.scenario, str) else str(getattr(self.scenario, "name", self.scenario))
+
+    @property
+    def label(self) -> str:
+        """``"tunnel n=20"`` or ``"tunnel n=20+60+100"`` (progress bars, reports)."""
+        return f"{self.scenario_name} n={'+'.join(map(str, self.sizes))}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready description (run records; the fitness by its parameters)."""
+        fit = self.fitness
+        return {"scenario": self.scenario_name, "sizes": list(self.sizes), "config": dict(self.config),
+                "fitness": None if fit is None else {"type": type(fit).__name__,
+                                                      **(asdict(fit) if is_dataclass(fit) else {})},
+                "objective": describe(self.objective)}
 
 
-def _evaluate_rows(spec: EpisodeSpec, weights: np.ndarray, seeds: Sequence[int]) -> BatchResult:
-    ev = evaluate(weights, scenario=spec.scenario, n_agents=spec.n_agents, seeds=list(seeds), **spec.config)
-    return BatchResult(metrics=ev.metrics, per_seed=ev.per_seed, seeds=ev.seeds)
+@dataclass(frozen=True)
+class BatchResult:
+    """Metrics of ``P`` weight vectors on ``S`` common seeds at every size of a spec, and their objective."""
+
+    objective: np.ndarray  # (P,) the spec's objective, smaller is better
+    per_size: dict[int, dict[str, np.ndarray]]  # n_agents -> metric -> (P, S)
+    reference: dict[int, dict[str, np.ndarray]] | None  # n_agents -> metric -> (S,), the objective's reference
+    seeds: tuple[int, ...]
+
+    @property
+    def metrics(self) -> dict[str, np.ndarray]:
+        """metric -> (P,): mean over the sizes of the seed means."""
+        per = list(self.per_size.values())
+        return {k: np.mean([p[k].mean(axis=1) for p in per], axis=0) for k in per[0]}
+
+    @property
+    def fitness(self) -> np.ndarray:  # (P,) mean over sizes of the seed-mean fitness
+        return self.metrics["fitness"]
+
+    @property
+    def per_seed(self) -> dict[str, np.ndarray]:
+        """metric -> (P, S) of a single-size batch."""
+        if len(self.per_size) != 1:
+            raise ValueError(f"several sizes {list(self.per_size)}: use .per_size")
+        return next(iter(self.per_size.values()))
+
+    def metrics_of(self, p: int) -> dict[str, Any]:
+        """Candidate ``p``'s seed-mean metrics, per size when there are several (history records)."""
+        if len(self.per_size) == 1:
+            return {k: float(v[p].mean()) for k, v in self.per_seed.items()}
+        return {f"n{n}": {k: float(v[p].mean()) for k, v in m.items()} for n, m in self.per_size.items()}
+
+
+def fly_rows(spec: EpisodeSpec, weights: np.ndarray, seeds: Sequence[int]) -> dict[int, dict[str, np.ndarray]]:
+    """Per-seed metrics ``{n: {metric: (P, S)}}`` of every row at every size of ``spec``."""
+    out = {}
+    for n in spec.sizes:
+        ev = evaluate(weights, scenario=spec.scenario, n_agents=n, seeds=list(seeds), fitness=spec.fitness,
+                      **spec.config)
+        out[n] = ev.per_seed
+    return out
+
+
+def score_rows(spec: EpisodeSpec, flown: Mapping[int, Mapping[str, np.ndarray]], n_candidates: int,
+               seeds: Sequence[int]) -> BatchResult:
+    """Split off the reference row (the last one, if the objective has one) and apply the objective."""
+    has_ref = spec.objective.reference is not None
+    cand = {n: {k: v[:n_candidates] for k, v in m.items()} for n, m in flown.items()}
+    ref = {n: {k: v[n_candidates] for k, v in m.items()} for n, m in flown.items()} if has_ref else None
+    sizes = [SizeScores(n, cand[n], None if ref is None else ref[n]) for n in spec.sizes]
+    return BatchResult(objective=score(spec.objective, sizes), per_size=cand, reference=ref, seeds=tuple(seeds))
 
 
 class InProcessEvaluator:
@@ -63,7 +146,15 @@ class InProcessEvaluator:
         self.spec = spec
 
     def __call__(self, weights: Any, seeds: Sequence[int]) -> BatchResult:
-        return _evaluate_rows(self.spec, validate_weights(weights, name="population"), seeds)
+        """Fly ``weights (P, 20)`` (plus the objective's reference) on ``seeds`` at every size."""
+        w = validate_weights(weights, name="population")
+        ref = self.spec.objective.reference
+        rows = w if ref is None else np.vstack([w, ref])
+        return score_rows(self.spec, self.fly(rows, tuple(int(s) for s in seeds)), len(w), seeds)
+
+    def fly(self, rows: np.ndarray, seeds: tuple[int, ...]) -> dict[int, dict[str, np.ndarray]]:
+        """Per-seed metrics of ``rows`` at every size (this process, one batch per size)."""
+        return fly_rows(self.spec, rows, seeds)
 
     def close(self) -> None:
         pass
@@ -101,13 +192,10 @@ class PoolEvaluator(InProcessEvaluator):
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                          initializer=_init_worker, initargs=(threads,))
 
-    def __call__(self, weights: Any, seeds: Sequence[int]) -> BatchResult:
-        w = validate_weights(weights, name="population")
-        chunks = [c for c in np.array_split(w, min(self.workers, len(w))) if len(c)]
-        parts = list(self._pool.map(_evaluate_rows, [self.spec] * len(chunks), chunks, [tuple(seeds)] * len(chunks)))
-        return BatchResult(metrics={k: np.concatenate([p.metrics[k] for p in parts]) for k in parts[0].metrics},
-                           per_seed={k: np.concatenate([p.per_seed[k] for p in parts]) for k in parts[0].per_seed},
-                           seeds=parts[0].seeds)
+    def fly(self, rows: np.ndarray, seeds: tuple[int, ...]) -> dict[int, dict[str, np.ndarray]]:
+        chunks = [c for c in np.array_split(rows, min(self.workers, len(rows))) if len(c)]
+        parts = list(self._pool.map(fly_rows, [self.spec] * len(chunks), chunks, [seeds] * len(chunks)))
+        return {n: {k: np.concatenate([p[n][k] for p in parts]) for k in parts[0][n]} for n in self.spec.sizes}
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -36,11 +36,13 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from flock_envs import BREAM, WEIGHT_NAMES, SimConfig, evaluate, make_scenario, weight_bounds
-from flock_envs.evaluate import Evaluation, resolve_seeds
+from flock_envs.evaluate import resolve_seeds
 from flock_envs.metrics import Fitness
 from flock_envs.params import check_int
 
 from . import results
+from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator
+from .objectives import OBJECTIVES
 from .commands.common import add_sim_arguments, sim_config
 from .results import training_seeds
 
@@ -101,23 +103,29 @@ def search_space() -> SearchSpace:
 
 
 class BatchObjective:
-    """The episode fitness of ``P`` rule sets, flown as one batch: ``(P, 20) -> (P,)``.
+    """The run's objective of ``P`` rule sets, flown as one batch: ``(P, 20) -> (P,)``.
 
     Each call flies every candidate on the same ``K`` start layouts (common random
-    numbers, so candidates of one batch are compared fairly) and returns the mean
-    fitness over those layouts. By default every call meets ``K`` fresh layouts (call
-    ``c`` flies the GA's training seeds of generation ``c``, disjoint from
-    :data:`optimizers.results.HELD_OUT_SEEDS`), so that no candidate is tuned to a
-    fixed set of layouts; pass ``seeds`` to use the same layouts for every call instead.
+    numbers, so candidates of one batch are compared fairly) at every size of the
+    episode spec, plus the objective's reference rule set on the same layouts, and
+    returns the objective (:mod:`optimizers.objectives`; smaller is better). With the
+    default ``objective="fitness"`` that is the mean fitness over the layouts. By default
+    every call meets ``K`` fresh layouts (call ``c`` flies the GA's training seeds of
+    generation ``c``, disjoint from :data:`optimizers.results.HELD_OUT_SEEDS`), so that no
+    candidate is tuned to a fixed set of layouts; pass ``seeds`` to use the same layouts
+    for every call instead.
 
     Args:
         scenario: scenario name (``flock_envs.SCENARIOS``).
-        n_agents: robots per episode.
+        n_agents: robots per episode (or ``sizes``: several swarm sizes at once).
         seeds_per_call: ``K``, layouts per candidate per call (ignored when ``seeds`` is given).
         seeds: fixed layout seeds for every call (an int ``k`` means ``range(k)``), or ``None``.
         seed: run seed; call ``c`` flies :func:`optimizers.results.training_seeds`
             ``(seed, c, K)``, which never include the held-out seeds.
         fitness: fitness object (default :class:`flock_envs.ProductFitness`).
+        objective: a name (``"fitness"``, ``"log_fitness"``, ``"dominance"``), an objective
+            object or a callable (see :mod:`optimizers.objectives`).
+        sizes: swarm sizes flown by every candidate (overrides ``n_agents``).
         clip: clip candidates into the bounds before flying them (for optimizers whose
             samples may step a rounding error outside ``[0, 1]``); otherwise an
             out-of-range candidate raises ``ValueError`` naming it.
@@ -126,23 +134,28 @@ class BatchObjective:
 
     Attributes:
         names, lower, upper, bounds, x0: the search space (see :func:`search_space`).
-        episodes: episodes flown so far (``P x K`` per call).
-        best_fitness, best_weights: the best candidate seen so far (its fitness on the
-            layouts it was flown on; re-evaluate on held-out seeds before trusting it).
-        trace: ``[(episodes, best_fitness_so_far)]`` after every call (convergence curve).
+        spec: the :class:`~optimizers.evaluators.EpisodeSpec` every call flies.
+        episodes: episodes flown so far (``P x K x sizes`` per call, the reference not counted).
+        best_fitness, best_weights: the best candidate seen so far by the objective (its
+            objective value on the layouts it was flown on; re-evaluate on held-out seeds
+            before trusting it).
+        trace: ``[(episodes, best_so_far)]`` after every call (convergence curve).
     """
 
     def __init__(self, *, scenario: str = "tunnel", n_agents: int = 20, seeds_per_call: int = 1,
                  seeds: int | Iterable[int] | None = None, seed: int = 0,
-                 fitness: Fitness | None = None, clip: bool = True,
-                 history: results.History | None = None, **config: Any):
+                 fitness: Fitness | None = None, objective: Any = "fitness", sizes: Sequence[int] | None = None,
+                 clip: bool = True, history: results.History | None = None, **config: Any):
         check_int("seeds_per_call", seeds_per_call, 1)
         space = search_space()
         self.names, self.lower, self.upper, self.x0 = space.names, space.lower, space.upper, space.x0
         self.bounds = space.bounds
+        self.spec = EpisodeSpec(scenario=scenario, sizes=tuple(sizes) if sizes else (n_agents,),
+                                config=dict(config), fitness=fitness, objective=objective)
         self.scenario = scenario
-        self.n_agents = n_agents
+        self.n_agents = self.spec.sizes[0]
         self.fitness = fitness
+        self.objective = self.spec.objective
         self.config = dict(config)
         self.clip = clip
         self.fixed_seeds = None if seeds is None else resolve_seeds(seeds)
@@ -152,12 +165,13 @@ class BatchObjective:
         self.episodes = 0
         self.best_fitness = float("inf")
         self.best_weights: np.ndarray | None = None
-        self.last: Evaluation | None = None
+        self.last: BatchResult | None = None
         self.trace: list[tuple[int, float]] = []
         self.history = history
+        self._evaluator = InProcessEvaluator(self.spec)
         self._t0 = self._clock = time.perf_counter()
         # Fail now, not at the first call, on a bad scenario / n_agents / config key.
-        make_scenario(scenario, n_agents, SimConfig.from_kwargs(**self.config))
+        make_scenario(scenario, self.n_agents, SimConfig.from_kwargs(**self.config))
 
     def draw_seeds(self) -> tuple[int, ...]:
         """The layout seeds of the next call: the fixed ones, or call ``c``'s fresh training seeds."""
@@ -165,32 +179,31 @@ class BatchObjective:
             return self.fixed_seeds
         return training_seeds(self.seed, self.calls, self.seeds_per_call)
 
-    def evaluation(self, candidates: Any) -> Evaluation:
-        """Fly ``candidates (P, 20)`` on the next layouts; the full :class:`~flock_envs.Evaluation`."""
+    def evaluation(self, candidates: Any) -> BatchResult:
+        """Fly ``candidates (P, 20)`` on the next layouts; the full :class:`~optimizers.evaluators.BatchResult`."""
         X = np.atleast_2d(np.asarray(candidates, dtype=np.float64))
         if self.clip and X.ndim == 2 and X.shape[1] == len(self.names):
             X = np.clip(X, self.lower, self.upper)
-        ev = evaluate(X, scenario=self.scenario, n_agents=self.n_agents, seeds=self.draw_seeds(),
-                      fitness=self.fitness, **self.config)
+        res = self._evaluator(X, self.draw_seeds())
         self.calls += 1
-        self.episodes += X.shape[0] * len(ev.seeds)
-        p = int(np.argmin(ev.fitness))
-        if ev.fitness[p] < self.best_fitness:
-            self.best_fitness = float(ev.fitness[p])
+        self.episodes += X.shape[0] * len(res.seeds) * len(self.spec.sizes)
+        p = int(np.argmin(res.objective))
+        if res.objective[p] < self.best_fitness:
+            self.best_fitness = float(res.objective[p])
             self.best_weights = X[p].copy()
         self.trace.append((self.episodes, self.best_fitness))
-        self.last = ev
+        self.last = res
         if self.history is not None:
             now = time.perf_counter()
             self.history.append(generation_record(
-                self.calls - 1, ev.fitness, ev.metrics, X, ev.seeds, episodes=self.episodes,
+                self.calls - 1, res.objective, res.metrics, X, res.seeds, episodes=self.episodes,
                 best_so_far=self.best_fitness, wall_s=now - self._clock, elapsed_s=now - self._t0))
             self._clock = now
-        return ev
+        return res
 
     def __call__(self, candidates: Any) -> np.ndarray:
-        """Mean fitness ``(P,)`` of ``candidates (P, 20)`` (or one 20-vector -> ``(1,)``)."""
-        return self.evaluation(candidates).fitness.copy()
+        """The objective ``(P,)`` of ``candidates (P, 20)`` (or one 20-vector -> ``(1,)``)."""
+        return self.evaluation(candidates).objective.copy()
 
 
 # --------------------------------------------------------------------------- script helpers
@@ -210,6 +223,8 @@ def add_script_arguments(parser: argparse.ArgumentParser, *, population: int = 1
     parser.add_argument("--seed", type=int, default=0, help="optimizer and layout seed; default %(default)s")
     parser.add_argument("--out", type=Path, default=None,
                         help="write best_rules.json, history.jsonl and report.md (held-out vs BREAM) here")
+    parser.add_argument("--objective", default="fitness", choices=sorted(OBJECTIVES),
+                        help="what is minimised (optimizers.objectives); default %(default)s")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_sim_arguments(parser)
 
@@ -239,7 +254,8 @@ def history_for(args: argparse.Namespace) -> results.History | None:
 def objective_from_args(args: argparse.Namespace) -> BatchObjective:
     """The :class:`BatchObjective` the flags describe (history in ``--out`` when given)."""
     return BatchObjective(scenario=args.scenario, n_agents=args.n_agents, seeds_per_call=args.eval_seeds,
-                          seed=args.seed, history=history_for(args), **sim_config(args))
+                          seed=args.seed, objective=getattr(args, "objective", "fitness"),
+                          history=history_for(args), **sim_config(args))
 
 
 def run_ask_tell(objective: BatchObjective, ask: Callable[[], Any], tell: Callable[[Any, np.ndarray], Any],

@@ -59,16 +59,19 @@ import pygad
 
 import flock_envs
 from flock_envs import BREAM
-from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig, check_int
+from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig, check_int, check_number
 
 from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, make_evaluator
+from .objectives import FitnessObjective, describe, make_objective, objective_from_description
 from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar,
-                      progress_postfix, read_json, to_jsonable, training_seeds, write_best_rules,
-                      write_report)
+                      progress_postfix, read_json, to_jsonable, training_seeds)
+from .tuning import generation_record, select_champion, write_outputs
 
 #: PyGAD operators that make sense for a real-valued 20-gene chromosome.
 CROSSOVER_TYPES = ("single_point", "two_points", "uniform", "scattered", "sbx")
 MUTATION_TYPES = ("polynomial", "random")
+#: Initial populations (see :func:`initial_population`).
+INIT_TYPES = ("random", "bream")
 SELECTION_TYPES = ("tournament", "sss", "rank", "rws", "sus", "random")
 
 RUN_FILE = "run.json"
@@ -91,7 +94,8 @@ class GAConfig:
         scenario: scenario name (``flock_envs.SCENARIOS``).
         generations: generations to evolve [M]; the initial population is generation 0.
         population: individuals per generation [N_p]; one is BREAM, the rest random.
-        parents_mating: parents selected to breed each generation [N_s].
+        parents_mating: parents selected to breed each generation [N_s]; default half
+            the population.
         mutation_rate: per-gene mutation probability [r] (PyGAD ``mutation_probability``).
         mutation_type: ``"polynomial"`` (default: PyGAD's bounded polynomial mutation, a
             small step near the parent's value, size set by ``mutation_eta``) or
@@ -101,9 +105,10 @@ class GAConfig:
         mutation_eta: distribution index of the polynomial mutation (larger = smaller steps).
         crossover_type: PyGAD crossover operator (:data:`CROSSOVER_TYPES`).
         selection_type: PyGAD parent selection (:data:`SELECTION_TYPES`).
-        tournament_size: contestants per tournament (PyGAD ``K_tournament``).
+        tournament_size: contestants per tournament (PyGAD ``K_tournament``); default 3
+            (at most the population).
         keep_elitism: best individuals copied unchanged into the next generation
-            (re-evaluated there on the new seeds).
+            (re-evaluated there on the new seeds); default 2 (fewer than the population).
         eval_seeds: episodes per individual and generation [K], common to all individuals.
         final_seeds: episodes on which the generation champions are compared at the end
             (0: take the final generation's best as it is).
@@ -111,29 +116,48 @@ class GAConfig:
         workers: processes evaluating a generation (1 = in this process; > 1 uses a
             ``spawn`` pool, see :class:`optimizers.evaluators.PoolEvaluator`).
         sim: :class:`flock_envs.SimConfig` keyword overrides (e.g. ``time_limit``).
+        sizes: swarm sizes flown by every individual (on common layouts); empty means
+            ``(n_agents,)``.
+        objective: what the GA minimises (a name of :data:`optimizers.objectives.OBJECTIVES`
+            or an objective object); PyGAD maximises ``-objective`` (``-log F`` for ``"fitness"``).
+        init: the initial population: ``"random"`` (BREAM plus uniform random rule sets,
+            the paper's Algorithm 1) or ``"bream"`` (BREAM plus Gaussian perturbations of it,
+            sd ``init_sigma``, clipped to the bounds).
+        init_sigma: sd of the ``"bream"`` perturbations, in weight units.
     """
 
     n_agents: int = 20
     scenario: str = "tunnel"
     generations: int = 40
     population: int = 32
-    parents_mating: int = 16
+    parents_mating: int | None = None
     mutation_rate: float = 0.1
     mutation_type: str = "polynomial"
     mutation_eta: float = 20.0
     crossover_type: str = "uniform"
     selection_type: str = "tournament"
-    tournament_size: int = 3
-    keep_elitism: int = 2
+    tournament_size: int | None = None
+    keep_elitism: int | None = None
     eval_seeds: int = 3
     final_seeds: int = 30
     seed: int = 0
     workers: int = 1
     sim: Mapping[str, Any] = field(default_factory=dict)
+    sizes: tuple[int, ...] = ()
+    objective: Any = "fitness"
+    init: str = "random"
+    init_sigma: float = 0.05
 
     def __post_init__(self) -> None:
         check_int("generations", self.generations, 1)
         check_int("population", self.population, 2)
+        # Defaults that fit every population: half of it breeds (16 of 32), 2 elites, tournaments of 3.
+        if self.parents_mating is None:
+            object.__setattr__(self, "parents_mating", max(2, self.population // 2))
+        if self.keep_elitism is None:
+            object.__setattr__(self, "keep_elitism", min(2, self.population - 1))
+        if self.tournament_size is None:
+            object.__setattr__(self, "tournament_size", min(3, self.population))
         check_int("parents_mating", self.parents_mating, 2)
         check_int("tournament_size", self.tournament_size, 1)
         check_int("keep_elitism", self.keep_elitism, 0)
@@ -162,6 +186,13 @@ class GAConfig:
         if self.selection_type not in SELECTION_TYPES:
             raise ValueError(f"unknown selection_type {self.selection_type!r}; choose from {list(SELECTION_TYPES)}")
         check_int("workers", self.workers, 1)
+        if self.init not in INIT_TYPES:
+            raise ValueError(f"unknown init {self.init!r}; choose from {list(INIT_TYPES)}")
+        if not 0.0 < check_number("init_sigma", self.init_sigma, 0.0) <= 1.0:
+            raise ValueError(f"init_sigma must be in (0, 1] (weight units), got {self.init_sigma!r}")
+        object.__setattr__(self, "init_sigma", float(self.init_sigma))
+        object.__setattr__(self, "sizes", tuple(self.sizes))
+        object.__setattr__(self, "objective", make_objective(self.objective))
         if not isinstance(self.sim, Mapping):
             raise TypeError(f"sim must be a mapping of SimConfig keyword arguments, got {self.sim!r}")
         self.episode  # noqa: B018 -- EpisodeSpec validates scenario, n_agents and the SimConfig
@@ -172,7 +203,9 @@ class GAConfig:
 
     @property
     def episode(self) -> EpisodeSpec:
-        return EpisodeSpec(scenario=self.scenario, n_agents=self.n_agents, config=self.sim)
+        """The run's episode spec: ``sizes`` if given, else ``(n_agents,)``."""
+        return EpisodeSpec(scenario=self.scenario, sizes=self.sizes or (self.n_agents,), config=self.sim,
+                           objective=self.objective)
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "GAConfig":
@@ -181,24 +214,36 @@ class GAConfig:
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown GA config key(s) {unknown}; valid keys: {sorted(known)}")
+        values = dict(values)
+        if isinstance(values.get("objective"), Mapping):
+            values["objective"] = objective_from_description(values["objective"])
         return cls(**values)
 
     def to_dict(self) -> dict[str, Any]:
-        return to_jsonable(dataclasses.asdict(self))
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["objective"] = describe(self.objective)
+        return to_jsonable(d)
 
 
 @dataclass
 class GAResult:
     """Outcome of :func:`run_ga` / :func:`resume_ga`."""
 
-    best_weights: np.ndarray  # (20,), the run's result (see select_champion)
-    best_fitness: float  # its seed-mean F on the seeds that selected it
+    best_weights: np.ndarray  # (20,), the run's result (see optimizers.tuning.select_champion)
+    best_fitness: float  # its objective on the layouts that selected it (seed-mean F for "fitness")
     history: list[dict[str, Any]]  # one record per generation, 0..M
     out_dir: Path
     held_out: dict[str, Any]  # best vs BREAM on the held-out seeds (see results.write_report)
 
 
 # --------------------------------------------------------------------------- PyGAD glue
+
+def to_pygad_value(objective: Any, values: np.ndarray) -> np.ndarray:
+    """Objective values (minimised) -> what PyGAD maximises: ``-log F`` for the fitness, else ``-value``."""
+    if isinstance(objective, FitnessObjective):
+        return to_pygad_fitness(values)
+    return -np.asarray(values, dtype=np.float64)
+
 
 def to_pygad_fitness(fitness: np.ndarray) -> np.ndarray:
     """Episode fitness F (> 0, minimised) -> the value PyGAD maximises, ``-log F``."""
@@ -250,9 +295,17 @@ class GFlockGA(pygad.GA):
 
 
 def initial_population(config: GAConfig) -> np.ndarray:
-    """BREAM followed by ``population - 1`` uniform random rule sets (Algorithm 1's P(0))."""
+    """BREAM followed by ``population - 1`` rule sets (Algorithm 1's P(0)).
+
+    ``init="random"``: uniform random rule sets; ``init="bream"``: BREAM plus Gaussian
+    noise of sd ``init_sigma``, clipped to the bounds (a population around the expert).
+    """
     rng = np.random.default_rng(config.seed)
-    rand = rng.uniform(WEIGHT_LOW, WEIGHT_HIGH, size=(config.population - 1, len(WEIGHTS)))
+    shape = (config.population - 1, len(WEIGHTS))
+    if config.init == "bream":
+        rand = np.clip(BREAM + rng.normal(0.0, config.init_sigma, size=shape), WEIGHT_LOW, WEIGHT_HIGH)
+    else:
+        rand = rng.uniform(WEIGHT_LOW, WEIGHT_HIGH, size=shape)
     return np.vstack([BREAM, rand])
 
 
@@ -385,7 +438,7 @@ class _Run:
         seeds = training_seeds(self.config.seed, g, self.config.eval_seeds)
         result = self.evaluator(solutions, seeds)
         self.last = (g, result)
-        return to_pygad_fitness(result.fitness)
+        return to_pygad_value(self.config.objective, result.objective)
 
     def record(self, ga: GFlockGA) -> None:
         """History line, then checkpoint, then progress, for the generation just evaluated."""
@@ -395,99 +448,48 @@ class _Run:
         if self.last is None or self.last[0] != g or len(self.last[1].fitness) != len(ga.population):
             raise RuntimeError(f"generation {g} was not evaluated as one batch")
         result = self.last[1]
-        fitness = result.fitness
         best = int(np.argmax(ga.last_generation_fitness))  # PyGAD's best_solution() choice
         now = time.perf_counter()
-        record = {
-            "generation": g,
-            "best_fitness": float(fitness[best]),
-            "mean_fitness": float(np.mean(fitness)),
-            "median_fitness": float(np.median(fitness)),
-            "worst_fitness": float(np.max(fitness)),
-            "best_metrics": {k: float(v[best]) for k, v in result.metrics.items()},
-            "best_weights": [float(x) for x in ga.population[best]],
-            "eval_seeds": list(result.seeds),
-            "wall_s": now - self.clock,
-            "elapsed_s": now - self.started,
-        }
+        record = generation_record(g, result, ga.population, wall_s=now - self.clock,
+                                   elapsed_s=now - self.started, best=best)
         self.clock = now
         self.history.append(record)
         save_checkpoint(ga, self.out_dir, self.config, result.seeds)
         self.recorded_through = g
         if g > 0:
             self.bar.update(1)
-        progress_postfix(self.bar, g, record["best_fitness"], record["mean_fitness"])
+        progress_postfix(self.bar, g, record["best_objective"], record["mean_objective"])
 
 
 def _drive(ga: GFlockGA, config: GAConfig, out: Path, *, recorded_through: int, run_info: dict[str, Any],
            progress: bool) -> GAResult:
     owed = config.generations - max(recorded_through, 0)
     ga.num_generations = owed  # PyGAD's run() after load runs num_generations *more*
-    with make_evaluator(config.episode, config.workers) as evaluator, \
+    spec = config.episode
+    with make_evaluator(spec, config.workers) as evaluator, \
             progress_bar(config.generations, initial=max(recorded_through, 0),
-                         desc=f"GA {config.scenario} n={config.n_agents}", enabled=progress) as bar:
+                         desc=f"GA {spec.label}", enabled=progress) as bar:
         ga._gflock = _Run(config, out, evaluator, bar, recorded_through)
         try:
             if recorded_through < 0 or owed > 0:
                 ga.run()
         finally:
             ga._gflock = None
-    return _finalize(config, out, run_info)
-
-
-def _finalize(config: GAConfig, out: Path, run_info: dict[str, Any]) -> GAResult:
-    history = History(out / HISTORY_FILE).read()
-    if len(history) != config.generations + 1 or history[-1]["generation"] != config.generations:
-        raise RuntimeError(f"{out / HISTORY_FILE}: expected generations 0..{config.generations}, "
-                           f"found {[r.get('generation') for r in history]}")
-    last = history[-1]
-    best, best_fitness, selection = select_champion(config, history)
-    held_out = write_report(out, best, n_agents=config.n_agents, scenario=config.scenario,
-                            config=config.sim, method="ga", run_config=config.to_dict(),
-                            best_fitness=best_fitness, command=run_info["command"])
-    meta = {
-        "method": "ga",
-        "command": run_info["command"],
-        **({"resumed_with": run_info["resumed_with"]} if run_info.get("resumed_with") else {}),
-        "seed": config.seed,
-        "n_agents": config.n_agents,
-        "scenario": config.scenario,
-        "config": config.to_dict(),
-        "pygad_version": pygad.__version__,
-        "generations_completed": last["generation"],
-        "best_fitness": best_fitness,
-        "selection": selection,
-        "held_out": {k: held_out[k] for k in ("seeds", "fitness", "bream_fitness")},
-    }
-    name = f"brian_n{config.n_agents}" if config.scenario == "tunnel" else f"brian_{config.scenario}_n{config.n_agents}"
-    write_best_rules(out, best, meta, name=name)
-    return GAResult(best_weights=best, best_fitness=best_fitness, history=history,
+        history = History(out / HISTORY_FILE).read()
+        if len(history) != config.generations + 1 or history[-1].get("generation") != config.generations:
+            raise RuntimeError(f"{out / HISTORY_FILE}: expected generations 0..{config.generations}, "
+                               f"found {[r.get('generation') for r in history]}")
+        best, best_objective, selection = select_champion(evaluator, history, run_seed=config.seed,
+                                                          final_seeds=config.final_seeds)
+    held_out = write_outputs(out, best, best_objective, spec=spec, method="ga", run_config=config.to_dict(),
+                             command=run_info["command"],
+                             meta={**({"resumed_with": run_info["resumed_with"]} if run_info.get("resumed_with") else {}),
+                                   "seed": config.seed, "pygad_version": pygad.__version__,
+                                   "generations_completed": history[-1]["generation"],
+                                   "best_fitness": selection.get("fitness", history[-1]["best_fitness"]),
+                                   "selection": selection})
+    return GAResult(best_weights=best, best_fitness=best_objective, history=history,
                     out_dir=out, held_out=held_out)
-
-
-def select_champion(config: GAConfig, history: list[dict[str, Any]]) -> tuple[np.ndarray, float, dict[str, Any]]:
-    """The run's result: the generation champion with the lowest mean F on fresh seeds.
-
-    Returns ``(weights, fitness, selection record)``; see the module docstring.
-    """
-    last = history[-1]
-    if config.final_seeds == 0:
-        return (np.array(last["best_weights"]), float(last["best_fitness"]),
-                {"rule": "best of the final generation", "seeds": last["eval_seeds"],
-                 "generation": last["generation"]})
-    champions: dict[tuple[float, ...], int] = {}
-    for record in history:  # first generation in which each distinct champion appeared
-        champions.setdefault(tuple(record["best_weights"]), record["generation"])
-    weights = np.array(list(champions))
-    seeds = training_seeds(config.seed, config.generations + 1, config.final_seeds)
-    result = flock_envs.evaluate(weights, scenario=config.scenario, n_agents=config.n_agents,
-                                 seeds=seeds, **config.sim)
-    k = int(np.argmin(result.fitness))
-    return weights[k], float(result.fitness[k]), {
-        "rule": "generation champion with the lowest mean fitness on fresh training seeds",
-        "seeds": list(seeds), "candidates": len(weights),
-        "generation": int(list(champions.values())[k]),
-        "metrics": result.row(k)}
 
 
 def run_ga(config: GAConfig, out_dir: str | os.PathLike, *, progress: bool = True,
@@ -557,6 +559,6 @@ def resume_ga(out_dir: str | os.PathLike, *, progress: bool = True, command: str
     return _drive(ga, config, out, recorded_through=generation, run_info=run_info, progress=progress)
 
 
-__all__ = ["CROSSOVER_TYPES", "SELECTION_TYPES", "GAConfig", "GAResult", "GFlockGA", "build_ga",
+__all__ = ["CROSSOVER_TYPES", "INIT_TYPES", "SELECTION_TYPES", "GAConfig", "GAResult", "GFlockGA", "build_ga",
            "fitness_func", "initial_population", "load_checkpoint", "resume_ga", "run_ga",
-           "save_checkpoint", "to_pygad_fitness"]
+           "save_checkpoint", "to_pygad_fitness", "to_pygad_value"]

@@ -26,13 +26,15 @@ import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from flock_envs import BREAM, METRIC_NAMES, Evaluation, brian, evaluate, load_rules
+from flock_envs.rulesets import GENERALIST_FILE
 from flock_envs.params import SimConfig, weights_to_dict
 
+from .stats import ALPHA, Comparison, paired_comparison, sample_sd, sign_flip_p_value  # noqa: F401 -- re-exported
 from .results import (BEST_RULES_FILE, HELD_OUT_SEEDS, TRAIN_SEED_LOW, atomic_write_text, read_json,
                       to_jsonable)
 
@@ -44,12 +46,6 @@ PAPER_CHANGE_PCT: dict[str, float] = {"aggregation": -56.0, "anisotropy": -88.61
                                       "uniformity": -89.69, "death_rate": -100.0, "fitness": -99.92}
 #: Number of held-out seeds of a full reproduction (``results.HELD_OUT_SEEDS``) and of ``--quick``.
 FULL_SEEDS, QUICK_SEEDS = len(HELD_OUT_SEEDS), 3
-#: The GA budget of ``--quick --optimize`` (a first look, not a result).
-QUICK_GA = {"generations": 3, "population": 8}
-#: Significance level of the paired test behind each verdict.
-ALPHA = 0.05
-#: Sign vectors are enumerated exactly up to this many seeds, sampled above it.
-_EXACT_SIGN_FLIP = 16
 
 
 def held_out_seeds(count: int = FULL_SEEDS, start: int = HELD_OUT_SEEDS[0]) -> tuple[int, ...]:
@@ -61,103 +57,6 @@ def held_out_seeds(count: int = FULL_SEEDS, start: int = HELD_OUT_SEEDS[0]) -> t
     if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 1:
         raise ValueError(f"number of held-out seeds must be an int >= 1, got {count!r}")
     return tuple(range(int(start), int(start) + int(count)))
-
-
-# ----------------------------------------------------------------------------- statistics
-@dataclass(frozen=True)
-class Comparison:
-    """BRIAN vs BREAM on one metric, paired over the seeds (smaller is better).
-
-    ``change`` is ``mean(BRIAN) / mean(BREAM) - 1`` (-0.56: BRIAN 56 % lower);
-    ``ci_low``/``ci_high`` its paired-bootstrap 95 % interval; ``p_value`` the two-sided
-    sign-flip test of the mean paired difference; ``verdict`` one of ``better``,
-    ``worse`` (significant at :data:`ALPHA`), ``better, n.s.``, ``worse, n.s.``, ``equal``
-    (the same seed mean).
-    """
-
-    bream_mean: float
-    bream_sd: float
-    brian_mean: float
-    brian_sd: float
-    change: float
-    ci_low: float
-    ci_high: float
-    p_value: float
-    verdict: str
-
-    @property
-    def improves(self) -> bool:
-        """BRIAN's seed mean is strictly lower than BREAM's."""
-        return self.brian_mean < self.bream_mean
-
-
-def sample_sd(x: np.ndarray) -> float:
-    """Sample standard deviation (ddof = 1); 0 for a single seed."""
-    return float(np.std(x, ddof=1)) if x.size > 1 else 0.0
-
-
-def _relative_change(bream_mean: np.ndarray, brian_mean: np.ndarray) -> np.ndarray:
-    """``brian / bream - 1``; 0 where both are 0, +inf where only BREAM is 0."""
-    bream_mean, brian_mean = np.asarray(bream_mean, float), np.asarray(brian_mean, float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        change = brian_mean / bream_mean - 1.0
-    return np.where((bream_mean == 0) & (brian_mean == 0), 0.0, change)
-
-
-def sign_flip_p_value(diff: np.ndarray, rng: np.random.Generator, n_samples: int = 20_000) -> float:
-    """Two-sided paired sign-flip (permutation) test of ``mean(diff) == 0``.
-
-    Under the null each paired difference is as likely positive as negative. Up to
-    :data:`_EXACT_SIGN_FLIP` pairs every sign vector is enumerated (exact p-value); above
-    that ``n_samples`` random ones are drawn and the observed one is counted in.
-    """
-    diff = np.asarray(diff, dtype=np.float64)
-    observed = abs(diff.mean())
-    if observed == 0.0:
-        return 1.0
-    S = diff.size
-    if S <= _EXACT_SIGN_FLIP:
-        bits = (np.arange(2 ** S)[:, None] >> np.arange(S)[None, :]) & 1
-        means = np.abs((1 - 2 * bits) @ diff) / S
-        # A relative tolerance so the observed vector itself always counts despite rounding.
-        return float(np.mean(means >= observed * (1 - 1e-12)))
-    signs = rng.choice(np.array([-1.0, 1.0]), size=(n_samples, S))
-    means = np.abs(signs @ diff) / S
-    return float((1 + np.sum(means >= observed * (1 - 1e-12))) / (1 + n_samples))
-
-
-def paired_comparison(bream_values: Sequence[float], brian_values: Sequence[float], *,
-                      rng: np.random.Generator, n_boot: int = 4000, alpha: float = ALPHA) -> Comparison:
-    """Compare per-seed values of BREAM and BRIAN flown on the same seeds.
-
-    Args:
-        bream_values: ``(S,)`` BREAM's value on each seed.
-        brian_values: ``(S,)`` BRIAN's value on the same seeds.
-        rng: the generator of the bootstrap and of a sampled sign-flip test.
-        n_boot: bootstrap resamples of the seeds (pairs kept together).
-        alpha: significance level of the verdict.
-    """
-    a = np.asarray(bream_values, dtype=np.float64)
-    b = np.asarray(brian_values, dtype=np.float64)
-    if a.shape != b.shape or a.ndim != 1 or a.size < 1:
-        raise ValueError(f"paired values need equal 1-D shapes, got {a.shape} and {b.shape}")
-    change = float(_relative_change(a.mean(), b.mean()))
-    idx = rng.integers(0, a.size, size=(n_boot, a.size))
-    boot = _relative_change(a[idx].mean(axis=1), b[idx].mean(axis=1))
-    boot = boot[np.isfinite(boot)]
-    ci_low, ci_high = (np.percentile(boot, [100 * alpha / 2, 100 * (1 - alpha / 2)]) if boot.size
-                       else (change, change))
-    diff = b - a
-    p = sign_flip_p_value(diff, rng)
-    if diff.mean() == 0:
-        verdict = "equal"
-    else:
-        verdict = "better" if diff.mean() < 0 else "worse"
-        if p >= alpha:
-            verdict += ", n.s."
-    return Comparison(bream_mean=float(a.mean()), bream_sd=sample_sd(a), brian_mean=float(b.mean()),
-                      brian_sd=sample_sd(b), change=change, ci_low=float(ci_low), ci_high=float(ci_high),
-                      p_value=p, verdict=verdict)
 
 
 # ----------------------------------------------------------------------------- experiments
@@ -178,6 +77,7 @@ class Reproduction:
     """The whole comparison plus the files written."""
 
     results: list[SizeResult]
+    generalist: list[SizeResult]  # the generalist BRIAN vs BREAM at every size (empty if not asked)
     seeds: tuple[int, ...]
     scenario: str
     config: SimConfig
@@ -185,68 +85,119 @@ class Reproduction:
     seconds: float
 
 
-def brian_source_path(brian_dir: str | Path, n_agents: int) -> Path:
-    """The BRIAN rules file for ``n_agents`` in ``brian_dir``.
+#: Key of the generalist BRIAN (one rule set tuned on every size at once) in the rules dicts.
+GENERALIST = "mixed"
+#: Sizes the generalist is also tested at, never seen in its tuning.
+UNSEEN_SIZES: tuple[int, ...] = (40, 80, 150)
+#: How the shipped BRIAN rules are made (``gflock reproduce --optimize``): CMA-ES from BREAM
+#: on the dominance objective; generations per run (per size, and the generalist on all sizes).
+SHIPPED_METHOD = "cma"
+SHIPPED_GENERATIONS: dict[Any, int] = {20: 150, 60: 120, 100: 120, GENERALIST: 150}
+#: Generations of every run of ``--quick --optimize`` (a first look, not a result).
+QUICK_GENERATIONS = 3
 
-    Accepts the shipped layout (``brian_n20.json``) and the layout of ``gflock optimize
-    --out DIR/n20`` (``n20/best_rules.json``).
+
+def brian_source_path(brian_dir: str | Path, n_agents: int | str) -> Path:
+    """The BRIAN rules file for ``n_agents`` (or :data:`GENERALIST`) in ``brian_dir``.
+
+    Accepts the shipped layout (``brian_n20.json``, ``brian_mixed.json``) and the layout of
+    ``gflock reproduce --optimize --out DIR`` (``n20/best_rules.json``, ``mixed/best_rules.json``).
     """
     folder = Path(brian_dir)
-    candidates = [folder / f"brian_n{n_agents}.json", folder / f"n{n_agents}" / BEST_RULES_FILE]
+    if n_agents == GENERALIST:
+        candidates = [folder / GENERALIST_FILE, folder / GENERALIST / BEST_RULES_FILE]
+    else:
+        candidates = [folder / f"brian_n{n_agents}.json", folder / f"n{n_agents}" / BEST_RULES_FILE]
     for path in candidates:
         if path.is_file():
             return path
-    raise FileNotFoundError(f"no BRIAN rules for n_agents={n_agents} in {folder}: expected "
-                            + " or ".join(str(p) for p in candidates))
+    raise FileNotFoundError(f"no BRIAN rules for {'the generalist' if n_agents == GENERALIST else f'n_agents={n_agents}'} "
+                            f"in {folder}: expected " + " or ".join(str(p) for p in candidates))
 
 
-def load_brian(sizes: Sequence[int], brian_dir: str | Path | None) -> dict[int, tuple[np.ndarray, str]]:
-    """BRIAN's 20-vector and its source for every size: shipped, or from ``brian_dir``."""
-    out = {}
-    for n in sizes:
+def load_brian(sizes: Sequence[int], brian_dir: str | Path | None, *,
+               generalist: bool = False) -> dict[Any, tuple[np.ndarray, str]]:
+    """BRIAN's 20-vector and its source for every size (and the generalist): shipped, or from ``brian_dir``."""
+    out: dict[Any, tuple[np.ndarray, str]] = {}
+    for n in [*sizes, *([GENERALIST] if generalist else [])]:
         if brian_dir is None:
             try:
-                out[n] = (brian(n), f"shipped flock_envs/rules/brian_n{n}.json")
+                if n == GENERALIST:
+                    out[n] = (brian(), f"shipped flock_envs/rules/{GENERALIST_FILE}")
+                else:
+                    out[n] = (brian(n), f"shipped flock_envs/rules/brian_n{n}.json")
             except ValueError as exc:
                 raise ValueError(f"{exc}; take BRIAN from a folder (brian_dir=, --brian-dir DIR) or "
-                                 "from fresh GA runs (optimize=True, --optimize)") from None
+                                 "from fresh runs (optimize=True, --optimize)") from None
         else:
             path = brian_source_path(brian_dir, n)
             out[n] = (load_rules(path)[0], str(path))
     return out
 
 
-def optimize_brian(sizes: Sequence[int], out_dir: str | Path, *, generations: int | None = None,
-                   population: int | None = None, seed: int = 0, scenario: str = "tunnel",
-                   progress: bool = True, **config: Any) -> dict[int, tuple[np.ndarray, str]]:
-    """Run the G-flocking GA for each size (into ``out_dir/n<N>``) and return its best rules.
+def _run_or_resume(method: str, config: Any, run_dir: Path, progress: bool) -> np.ndarray:
+    """Run ``config`` into ``run_dir``, or resume / re-finalise the same run found there."""
+    from . import cma_es, ga
 
-    ``generations`` / ``population`` default to :class:`~optimizers.ga.GAConfig`'s; a
-    given population breeds from half of it (the GA's own default ratio, 16 of 32).
-    A run already in ``out_dir/n<N>`` with the same GA config is resumed (a finished one
-    is only re-finalised), so a killed reproduction picks up where it stopped; one with
-    another config is an error rather than silently reused.
+    module = cma_es if method == "cma" else ga
+    if (run_dir / module.RUN_FILE).exists():
+        stored = read_json(run_dir / module.RUN_FILE, what="run description").get("config") or {}
+        wanted = config.to_dict()
+        differ = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
+        if differ:
+            raise ValueError(f"{run_dir} holds a run with another config (key: run's, asked): "
+                             f"{differ}; choose another --out or remove it")
+        result = (cma_es.resume_cma if method == "cma" else ga.resume_ga)(run_dir, progress=progress)
+    else:
+        result = (cma_es.run_cma if method == "cma" else ga.run_ga)(config, run_dir, progress=progress)
+    return np.asarray(result.best_weights, dtype=np.float64)
+
+
+def optimize_brian(sizes: Sequence[int], out_dir: str | Path, *, method: str = SHIPPED_METHOD,
+                   generations: int | Mapping[Any, int] | None = None, population: int | None = None,
+                   seed: int = 0, scenario: str = "tunnel", generalist: bool = True, progress: bool = True,
+                   objective: Any = "dominance", **config: Any) -> dict[Any, tuple[np.ndarray, str]]:
+    """Tune BRIAN for each size (into ``out_dir/n<N>``) and the generalist on all sizes (``out_dir/mixed``).
+
+    Args:
+        sizes: swarm sizes, one run each.
+        out_dir: parent folder of the runs.
+        method: ``"cma"`` (CMA-ES from BREAM, how the shipped rules are made) or ``"ga"``.
+        generations: one count for every run, or a mapping size / :data:`GENERALIST` -> count
+            (default :data:`SHIPPED_GENERATIONS`, the method's default for other sizes).
+        population: candidates per generation (default: the method's).
+        seed: the runs' seed.
+        generalist: also tune one rule set on all ``sizes`` at once.
+        objective: the runs' objective (default ``"dominance"``: beat BREAM on all six metrics).
+        **config: :class:`~flock_envs.params.SimConfig` keywords.
+
+    A run already in its folder with the same config is resumed (a finished one is only
+    re-finalised), so a killed reproduction picks up where it stopped; one with another
+    config is an error rather than silently reused.
     """
-    from .ga import RUN_FILE, GAConfig, resume_ga, run_ga  # the GA is only needed in this mode
+    from .cma_es import CMAConfig
+    from .ga import GAConfig
 
-    budget: dict[str, Any] = {} if generations is None else {"generations": generations}
-    if population is not None:
-        budget.update(population=population, parents_mating=max(2, population // 2))
-    out = {}
-    for n in sizes:
-        ga_config = GAConfig(n_agents=n, scenario=scenario, seed=seed, sim=dict(config), **budget)
-        run_dir = Path(out_dir) / f"n{n}"
-        if (run_dir / RUN_FILE).exists():
-            stored = read_json(run_dir / RUN_FILE, what="run description").get("config") or {}
-            wanted = ga_config.to_dict()
-            differ = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
-            if differ:
-                raise ValueError(f"{run_dir} holds a GA run with another config (key: run's, asked): "
-                                 f"{differ}; choose another --out or remove it")
-            result = resume_ga(run_dir, progress=progress)
+    if method not in ("cma", "ga"):
+        raise ValueError(f"method must be 'cma' or 'ga', got {method!r}")
+    gens = SHIPPED_GENERATIONS if generations is None else generations
+    runs: list[tuple[Any, tuple[int, ...]]] = [(n, (n,)) for n in sizes]
+    if generalist and len(sizes) > 1:
+        runs.append((GENERALIST, tuple(sizes)))
+    out: dict[Any, tuple[np.ndarray, str]] = {}
+    for key, run_sizes in runs:
+        budget: dict[str, Any] = {"seed": seed, "scenario": scenario, "objective": objective, "sim": dict(config)}
+        count = gens.get(key) if isinstance(gens, Mapping) else gens
+        if count is not None:
+            budget["generations"] = count
+        if population is not None:
+            budget["population"] = population
+        if method == "cma":
+            run_config = CMAConfig(sizes=run_sizes, **budget)
         else:
-            result = run_ga(ga_config, run_dir, progress=progress)
-        out[n] = (np.asarray(result.best_weights, dtype=np.float64), f"GA run {result.out_dir}")
+            run_config = GAConfig(sizes=run_sizes, init="bream", **budget)
+        run_dir = Path(out_dir) / (GENERALIST if key == GENERALIST else f"n{key}")
+        out[key] = (_run_or_resume(method, run_config, run_dir, progress), f"{method} run {run_dir}")
     return out
 
 
@@ -353,6 +304,24 @@ def report_markdown(rep: Reproduction) -> str:
         "BRIAN rules: " + "; ".join(f"n={r.n_agents}: {r.brian_source}" for r in rep.results),
         "",
     ]
+    if rep.generalist:
+        seen = {r.n_agents for r in rep.results}
+        parts += [
+            "## The generalist BRIAN: one rule set for every size",
+            "",
+            f"Tuned on {', '.join(str(n) for n in sorted(seen))} robots at once; "
+            f"{', '.join(str(r.n_agents) for r in rep.generalist if r.n_agents not in seen) or 'no'} "
+            "robots were never seen in its tuning. Same held-out layouts and statistics.",
+            "",
+            table_one(rep.generalist),
+            "",
+            change_table(rep.generalist),
+            "",
+            *summary_lines(rep.generalist),
+            "",
+            f"Generalist rules: {rep.generalist[0].brian_source}",
+            "",
+        ]
     return "\n".join(parts)
 
 
@@ -402,6 +371,13 @@ def results_document(rep: Reproduction) -> dict[str, Any]:
                              for i, model in enumerate(MODELS)},
                 "comparison": {k: asdict(c) for k, c in r.comparison.items()},
             } for r in rep.results},
+        "generalist": {
+            str(r.n_agents): {
+                "rules": weights_to_dict(r.weights[1]), "brian_source": r.brian_source,
+                "per_seed": {model: {k: v[i] for k, v in r.evaluation.per_seed.items()}
+                             for i, model in enumerate(MODELS)},
+                "comparison": {k: asdict(c) for k, c in r.comparison.items()},
+            } for r in rep.generalist},
     }
 
 
@@ -495,8 +471,9 @@ def plot_uniformity(results: Sequence[SizeResult], path: Path) -> None:
 # ----------------------------------------------------------------------------- driver
 def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds: Sequence[int] | None = None,
               scenario: str = "tunnel", brian_dir: str | Path | None = None, optimize: bool = False,
-              generations: int | None = None, population: int | None = None, ga_seed: int = 0,
-              figures: bool = True,
+              method: str = SHIPPED_METHOD, generations: int | Mapping[Any, int] | None = None,
+              population: int | None = None, ga_seed: int = 0, generalist: bool = True,
+              unseen_sizes: Sequence[int] = UNSEEN_SIZES, figures: bool = True,
               progress: bool = True, **config: Any) -> Reproduction:
     """Evaluate BREAM and BRIAN at each size on held-out seeds and write Table I and the figures.
 
@@ -504,12 +481,16 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
         out_dir: folder for ``table.md``, ``table.csv``, ``changes.csv``, ``results.json``
             and the figures (created if missing).
         sizes: swarm sizes (Table I: 20, 60, 100).
-        seeds: held-out start-layout seeds (default: ``results.HELD_OUT_SEEDS``).
+        seeds: held-out start-layout seeds (default: ``results.HELD_OUT_SEEDS``, 30 layouts).
         scenario: scenario name.
-        brian_dir: take BRIAN from ``brian_n<N>.json`` or ``n<N>/best_rules.json`` in this
-            folder instead of the shipped rules.
-        optimize: run the GA for every size first (into ``out_dir/n<N>``) and use its best rules.
-        generations, population, ga_seed: the GA budget when ``optimize`` (default: GAConfig's).
+        brian_dir: take BRIAN from ``brian_n<N>.json`` / ``brian_mixed.json`` or
+            ``n<N>/best_rules.json`` / ``mixed/best_rules.json`` in this folder instead of the
+            shipped rules.
+        optimize: tune BRIAN first (per size into ``out_dir/n<N>``, the generalist into
+            ``out_dir/mixed``; see :func:`optimize_brian`) and use the results.
+        method, generations, population, ga_seed: the tuning when ``optimize``.
+        generalist: also compare the generalist BRIAN (one rule set for all sizes) with BREAM
+            at ``sizes`` and at ``unseen_sizes``.
         figures: write Figs. 3 and 4.
         progress: show tqdm progress bars.
         **config: :class:`~flock_envs.params.SimConfig` keywords (``time_limit``, ``dt``, ...).
@@ -531,20 +512,25 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
                          f"got {trained_on[:5]}")
     if optimize and brian_dir is not None:
         raise ValueError("give either optimize=True or brian_dir, not both")
+    generalist = generalist and len(sizes) > 1
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if optimize:
-        rules = optimize_brian(sizes, out, generations=generations, population=population, seed=ga_seed,
-                               scenario=scenario, progress=progress, **config)
+        rules = optimize_brian(sizes, out, method=method, generations=generations, population=population,
+                               seed=ga_seed, scenario=scenario, generalist=generalist, progress=progress, **config)
     else:
-        rules = load_brian(sizes, brian_dir)
+        rules = load_brian(sizes, brian_dir, generalist=generalist)
     rng = np.random.default_rng(0)  # the bootstrap / permutation draws, fixed for a reproducible table
-    results = []
-    bar = tqdm(sizes, desc="BREAM vs BRIAN", unit="size", disable=not progress)
-    for n in bar:
+    results, general = [], []
+    jobs = [(n, n) for n in sizes]
+    if generalist:
+        jobs += [(GENERALIST, n) for n in (*sizes, *[m for m in unseen_sizes if m not in sizes])]
+    bar = tqdm(jobs, desc="BREAM vs BRIAN", unit="size", disable=not progress)
+    for key, n in bar:
         bar.set_postfix_str(f"n={n}")
-        results.append(compare_size(n, *rules[n], seeds, scenario=scenario, rng=rng, **config))
-        c = results[-1].comparison["fitness"]
+        r = compare_size(n, *rules[key], seeds, scenario=scenario, rng=rng, **config)
+        (general if key == GENERALIST else results).append(r)
+        c = r.comparison["fitness"]
         bar.set_postfix_str(f"n={n} F BREAM {c.bream_mean:.3g} BRIAN {c.brian_mean:.3g}")
     bar.close()
     files = {"table.md": out / "table.md", "table.csv": out / "table.csv", "changes.csv": out / "changes.csv",
@@ -554,8 +540,8 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
         files["fig4_uniformity.png"] = out / "fig4_uniformity.png"
         plot_traces(results, files["fig3_traces.png"])
         plot_uniformity(results, files["fig4_uniformity.png"])
-    rep = Reproduction(results=results, seeds=seeds, scenario=scenario, config=cfg, files=files,
-                       seconds=time.perf_counter() - start)
+    rep = Reproduction(results=results, generalist=general, seeds=seeds, scenario=scenario, config=cfg,
+                       files=files, seconds=time.perf_counter() - start)
     atomic_write_text(files["table.md"], report_markdown(rep))
     atomic_write_text(files["table.csv"], table_csv(results))
     atomic_write_text(files["changes.csv"], changes_csv(results))

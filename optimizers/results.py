@@ -19,7 +19,7 @@ import json
 import os
 import shlex
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -32,8 +32,10 @@ from flock_envs import BREAM, METRIC_NAMES, evaluate
 from flock_envs.params import WEIGHT_NAMES, validate_weights
 from flock_envs.rulesets import load_rules, save_rules
 
+from .stats import Comparison, paired_comparison
+
 #: Start-layout seeds of the final comparison; never used while optimising.
-HELD_OUT_SEEDS: tuple[int, ...] = tuple(range(1000, 1010))
+HELD_OUT_SEEDS: tuple[int, ...] = tuple(range(1000, 1030))
 #: Training seeds are drawn from [TRAIN_SEED_LOW, TRAIN_SEED_HIGH), disjoint from HELD_OUT_SEEDS.
 TRAIN_SEED_LOW = 10_000
 TRAIN_SEED_HIGH = 2**31 - 1
@@ -155,9 +157,9 @@ def progress_postfix(bar: tqdm, generation: int, best: float, mean: float) -> No
 
 # --------------------------------------------------------------------------- comparison
 
-def held_out_comparison(weights: Mapping[str, Any], *, n_agents: int, scenario: str,
+def held_out_comparison(weights: Mapping[str, Any], *, n_agents: int, scenario: Any,
                         config: Mapping[str, Any] | None = None,
-                        seeds: Iterable[int] = HELD_OUT_SEEDS) -> dict[str, dict[str, np.ndarray]]:
+                        seeds: Iterable[int] = HELD_OUT_SEEDS, fitness: Any = None) -> dict[str, dict[str, np.ndarray]]:
     """Fly each labelled 20-vector on the held-out seeds, all in one batch.
 
     Returns:
@@ -165,7 +167,8 @@ def held_out_comparison(weights: Mapping[str, Any], *, n_agents: int, scenario: 
     """
     labels = list(weights)
     stack = np.vstack([validate_weights(weights[k], name=k) for k in labels])
-    ev = evaluate(stack, scenario=scenario, n_agents=n_agents, seeds=list(seeds), **dict(config or {}))
+    ev = evaluate(stack, scenario=scenario, n_agents=n_agents, seeds=list(seeds), fitness=fitness,
+                  **dict(config or {}))
     return {label: {k: v[i] for k, v in ev.per_seed.items()} for i, label in enumerate(labels)}
 
 
@@ -174,74 +177,111 @@ def _sd(values: np.ndarray) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
 
+def _fmt_change(c: Comparison) -> str:
+    """Relative change with its interval and verdict; the absolute change where BREAM's mean is 0."""
+    mark = {"better": "✓", "better, n.s.": "(✓)", "worse": "✗", "worse, n.s.": "(✗)", "equal": "="}[c.verdict]
+    if c.bream_mean == 0:
+        return f"{c.brian_mean - c.bream_mean:+.3g} (abs.) {mark}"
+    return f"{100 * c.change:+.1f} % [{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] {mark}"
+
+
 def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseline: str,
-                     metrics: Sequence[str] = METRIC_NAMES) -> str:
-    """Markdown: one row per metric, ``mean ± sd`` per label, change vs ``baseline``."""
+                     metrics: Sequence[str] = METRIC_NAMES, rng: np.random.Generator | None = None) -> str:
+    """Markdown: one row per metric, ``mean ± sd`` per label, paired change vs ``baseline``.
+
+    The change is ``mean / mean(baseline) - 1`` with a paired-bootstrap 95 % interval and
+    the verdict of a paired sign-flip test (✓/✗ p < 0.05, (✓)/(✗) not significant).
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
     labels = list(per_seed)
     others = [lb for lb in labels if lb != baseline]
     head = "| metric | " + " | ".join(labels) + " | " + " | ".join(f"{lb} vs {baseline}" for lb in others) + " |"
     lines = [head, "|---" * (1 + len(labels) + len(others)) + "|"]
     for m in metrics:
         cells = [f"{np.mean(per_seed[lb][m]):.4g} ± {_sd(per_seed[lb][m]):.2g}" for lb in labels]
-        base = float(np.mean(per_seed[baseline][m]))
-        changes = []
-        for lb in others:
-            value = float(np.mean(per_seed[lb][m]))
-            changes.append(f"{100.0 * (value - base) / abs(base):+.1f} %" if base != 0 else
-                           ("0 %" if value == 0 else "n/a (baseline 0)"))
+        changes = [_fmt_change(paired_comparison(per_seed[baseline][m], per_seed[lb][m], rng=rng)) for lb in others]
         lines.append(f"| {m} | " + " | ".join(cells) + " | " + " | ".join(changes) + " |")
     return "\n".join(lines)
 
 
-def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int, scenario: str,
+def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int | Sequence[int], scenario: Any,
                  config: Mapping[str, Any] | None, method: str, run_config: Mapping[str, Any] | None = None,
                  best_fitness: float | None = None, command: str | None = None,
-                 seeds: Sequence[int] = HELD_OUT_SEEDS) -> dict[str, Any]:
-    """Compare the best rules with BREAM on held-out seeds; write ``report.md``.
+                 seeds: Sequence[int] = HELD_OUT_SEEDS, fitness: Any = None,
+                 objective: str | None = None) -> dict[str, Any]:
+    """Compare the best rules with BREAM on held-out seeds, paired, at every size; write ``report.md``.
 
     Args:
         out_dir: the run directory.
         best_weights: the tuned 20-vector.
-        n_agents, scenario, config: the episode setting of the run (``config`` are
+        n_agents: the run's swarm size, or its sizes (a table per size).
+        scenario, config, fitness: the episode setting of the run (``config`` are
             SimConfig keyword arguments).
-        method: tuner name shown in the report ("ga", "ars", ...).
+        method: tuner name shown in the report ("ga", "cma", "ars", ...).
         run_config: the tuner's configuration, listed in the report.
-        best_fitness: the best training fitness (seed mean on training seeds).
+        best_fitness: the run's best training score (its objective on the selection seeds).
         command: the command line that produced the run.
-        seeds: held-out seeds (default :data:`HELD_OUT_SEEDS`).
+        seeds: held-out seeds (default :data:`HELD_OUT_SEEDS`, 30 layouts).
+        objective: the objective's name, shown in the report.
 
     Returns:
-        ``{"seeds", "fitness", "bream_fitness", "metrics", "bream_metrics"}`` (seed means).
+        ``{"seeds", "fitness", "bream_fitness", "metrics", "bream_metrics", "sizes"}``: the
+        top-level values are means over the sizes, ``sizes[str(n)]`` holds each size's
+        seed means and per-metric paired comparison.
     """
+    sizes = [int(n_agents)] if isinstance(n_agents, (int, np.integer)) else [int(n) for n in n_agents]
+    seeds = list(seeds)
     label = f"best ({method})"
-    per_seed = held_out_comparison({"BREAM": BREAM, label: best_weights}, n_agents=n_agents,
-                                   scenario=scenario, config=config, seeds=seeds)
-    summary = {
-        "seeds": list(seeds),
-        "fitness": float(np.mean(per_seed[label]["fitness"])),
-        "bream_fitness": float(np.mean(per_seed["BREAM"]["fitness"])),
-        "metrics": {k: float(np.mean(v)) for k, v in per_seed[label].items()},
-        "bream_metrics": {k: float(np.mean(v)) for k, v in per_seed["BREAM"].items()},
-    }
+    rng = np.random.default_rng(0)
     vec = validate_weights(best_weights)[0]
-    verdict = "beat" if summary["fitness"] < summary["bream_fitness"] else "do NOT beat"
-    lines = [
-        f"# Tuning report ({method}, {scenario}, {n_agents} robots)",
-        "",
-        f"The best rules {verdict} BREAM on the {len(seeds)} held-out seeds "
-        f"{seeds[0]}..{seeds[-1]} (never used in optimisation): fitness "
-        f"{summary['fitness']:.4g} vs {summary['bream_fitness']:.4g} (smaller is better).",
-        "",
-    ]
+    summary: dict[str, Any] = {"seeds": seeds, "sizes": {}}
+    tables = []
+    for n in sizes:
+        per_seed = held_out_comparison({"BREAM": BREAM, label: vec}, n_agents=n, scenario=scenario,
+                                       config=config, seeds=seeds, fitness=fitness)
+        comp = {m: paired_comparison(per_seed["BREAM"][m], per_seed[label][m], rng=np.random.default_rng(0))
+                for m in (*METRIC_NAMES, "arrival_rate")}
+        summary["sizes"][str(n)] = {
+            "fitness": float(np.mean(per_seed[label]["fitness"])),
+            "bream_fitness": float(np.mean(per_seed["BREAM"]["fitness"])),
+            "metrics": {k: float(np.mean(v)) for k, v in per_seed[label].items()},
+            "bream_metrics": {k: float(np.mean(v)) for k, v in per_seed["BREAM"].items()},
+            "comparison": {m: asdict(c) for m, c in comp.items()},
+            "beats_bream_on": [m for m in METRIC_NAMES if comp[m].brian_mean < comp[m].bream_mean],
+        }
+        tables += [f"## {n} robots: held-out metrics (mean ± sd over {len(seeds)} layouts)", "",
+                   comparison_table(per_seed, baseline="BREAM", metrics=(*METRIC_NAMES, "arrival_rate"), rng=rng),
+                   ""]
+    per_size = summary["sizes"].values()
+    summary["fitness"] = float(np.mean([v["fitness"] for v in per_size]))
+    summary["bream_fitness"] = float(np.mean([v["bream_fitness"] for v in per_size]))
+    summary["metrics"] = {k: float(np.mean([v["metrics"][k] for v in per_size])) for k in METRIC_NAMES}
+    summary["bream_metrics"] = {k: float(np.mean([v["bream_metrics"][k] for v in per_size])) for k in METRIC_NAMES}
+    size_text = ", ".join(map(str, sizes))
+    lines = [f"# Tuning report ({method}, {scenario if isinstance(scenario, str) else getattr(scenario, 'name', scenario)}, "
+             f"{size_text} robots)", ""]
+    for n in sizes:
+        s = summary["sizes"][str(n)]
+        wins = s["beats_bream_on"]
+        missing = [m for m in METRIC_NAMES if m not in wins]
+        verdict = ("beat BREAM on all six metrics" if not missing else
+                   f"beat BREAM on {len(wins)} of 6 metrics; NOT on {', '.join(missing)}")
+        lines.append(f"- {n} robots: the best rules {verdict} (means over the {len(seeds)} held-out layouts "
+                     f"{seeds[0]}..{seeds[-1]}, never used in tuning or selection); fitness "
+                     f"{s['fitness']:.4g} vs {s['bream_fitness']:.4g} (smaller is better).")
+    lines.append("")
     if best_fitness is not None:
-        lines += [f"Best training fitness (mean over the seeds that selected it): {best_fitness:.4g}", ""]
-    lines += ["## Held-out metrics (mean ± sd over seeds)", "",
-              comparison_table(per_seed, baseline="BREAM",
-                               metrics=(*METRIC_NAMES, "arrival_rate")), "",
+        what = f"objective `{objective}`" if objective else "fitness"
+        lines += [f"Best training score ({what} on the layouts that selected it): {best_fitness:.4g}", ""]
+    lines += tables
+    lines += ["Change: mean / mean(BREAM) − 1 with a paired-bootstrap 95 % interval; ✓ / ✗ better / worse "
+              "by a paired sign-flip test (p < 0.05), (✓) / (✗) not significant.", "",
               "## Best weights", "", "| weight | value |", "|---|---|"]
     lines += [f"| {name} | {vec[i]:.6f} |" for i, name in enumerate(WEIGHT_NAMES)]
-    lines += ["", "## Setting", "", f"- scenario: {scenario}", f"- robots: {n_agents}",
+    lines += ["", "## Setting", "", f"- scenario: {scenario}", f"- robots: {size_text}",
               f"- simulation config overrides: {json.dumps(dict(config or {}))}"]
+    if objective is not None:
+        lines.append(f"- objective: {objective}")
     if run_config is not None:
         lines.append(f"- {method} config: `{json.dumps(to_jsonable(run_config))}`")
     if command is not None:

@@ -94,7 +94,7 @@ def test_tiny_run_end_to_end(tiny_run):
     np.testing.assert_array_equal(tiny_run.best_weights, champions[np.argmin(final.fitness)])
     # The report compares with BREAM on the held-out seeds.
     report = (out / "report.md").read_text()
-    assert "BREAM" in report and "1000..1009" in report
+    assert "BREAM" in report and "1000..1029" in report
     held = evaluate(np.vstack([BREAM, tiny_run.best_weights]), n_agents=5, seeds=HELD_OUT_SEEDS, time_limit=20.0)
     assert tiny_run.held_out["bream_fitness"] == pytest.approx(held.fitness[0], rel=1e-12)
     assert tiny_run.held_out["fitness"] == pytest.approx(held.fitness[1], rel=1e-12)
@@ -198,14 +198,21 @@ def test_history_drops_a_torn_last_line_and_truncates(tmp_path):
         hist.read()
 
 
-def test_pool_evaluator_matches_in_process():
-    spec = EpisodeSpec(n_agents=5, config={"time_limit": 10.0})
+@pytest.mark.parametrize("objective", ["fitness", "dominance"])
+def test_pool_evaluator_matches_in_process(objective):
+    # Two sizes, and (dominance) the reference row split off after the pool's chunks come back.
+    spec = EpisodeSpec(sizes=(5, 7), config={"time_limit": 10.0}, objective=objective)
     weights = np.vstack([BREAM, np.random.default_rng(0).random((2, 20))])
     with InProcessEvaluator(spec) as one, PoolEvaluator(spec, workers=2) as pool:
         a, b = one(weights, (11, 12)), pool(weights, (11, 12))
-    assert a.metrics.keys() == b.metrics.keys()
-    for k in a.metrics:
-        np.testing.assert_array_equal(a.per_seed[k], b.per_seed[k])
+    np.testing.assert_array_equal(a.objective, b.objective)
+    for n in (5, 7):
+        assert a.per_size[n].keys() == b.per_size[n].keys()
+        for k in a.per_size[n]:
+            np.testing.assert_array_equal(a.per_size[n][k], b.per_size[n][k])
+            # Each size's rows are what evaluate gives for that size alone.
+            np.testing.assert_array_equal(a.per_size[n][k], evaluate(weights, n_agents=n, seeds=[11, 12],
+                                                                     time_limit=10.0).per_seed[k])
 
 
 def _parse(argv):
@@ -219,7 +226,7 @@ def test_cli_refuses_flags_it_would_ignore(tiny_run):
     with pytest.raises(ValueError, match="drop --population"):
         args.func(args)
     args = _parse(["optimize", "--method", "ppo", "--out", "x", "--keep-elitism", "2"])
-    with pytest.raises(ValueError, match="--keep-elitism only apply to --method ga"):
+    with pytest.raises(ValueError, match="--keep-elitism do not apply to --method ppo"):
         args.func(args)
     with pytest.raises(SystemExit):
         _parse(["optimize", "--out", "x", "--resume", "y"])
@@ -251,7 +258,7 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     done = subprocess.run(_gflock("--resume", str(killed), "--no-progress"), cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    assert "best fitness" in done.stdout and str(killed) in done.stdout
+    assert "selected rules: fitness" in done.stdout and str(killed) in done.stdout
 
     reference = run_ga(GAConfig(n_agents=10, generations=8, population=6, parents_mating=3, eval_seeds=2,
                                 seed=3, sim={"time_limit": 40}), tmp_path / "reference", progress=False)

@@ -153,7 +153,7 @@ def test_batch_objective_is_evaluate_on_fresh_common_layouts(tmp_path):
     fixed = BatchObjective(n_agents=5, seeds=[7, 8], **TINY)
     fixed(BREAM)
     assert fixed.last.seeds == (7, 8)
-    with pytest.raises(ValueError, match=r"action|weights\[0\] free_flight.repulsion = 1.5"):
+    with pytest.raises(ValueError, match=r"action|(weights|population)\[0\] free_flight.repulsion = 1.5"):
         BatchObjective(n_agents=5, clip=False, **TINY)(np.r_[1.5, BREAM[1:]])
     with pytest.raises(ValueError, match="seeds_per_call"):
         BatchObjective(seeds_per_call=0)

@@ -7,13 +7,12 @@ import argparse
 from flock_envs.scenarios import SCENARIOS
 
 from .. import reproduce as rp
-from ..ga import GAConfig
 from .common import add_config_arguments, sim_config
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "reproduce", help="Table I and Figs. 3-4: BREAM vs BRIAN at 20, 60, 100 robots",
+        "reproduce", help="Table I and Figs. 3-4: BREAM vs BRIAN at 20, 60, 100 robots (and the generalist)",
         description="Evaluate BREAM and BRIAN on held-out seeds at each swarm size; write table.md, "
                     "table.csv, changes.csv, results.json, fig3_traces.png and fig4_uniformity.png.")
     p.add_argument("--out", default=None,
@@ -33,12 +32,20 @@ def register(subparsers) -> None:
                         help="BRIAN rules from DIR/brian_n<N>.json or DIR/n<N>/best_rules.json "
                              "instead of the shipped ones")
     source.add_argument("--optimize", action="store_true",
-                        help="run the GA for every size first (into OUT/n<N>) and use its best rules")
-    for name in ("generations", "population"):
-        p.add_argument(f"--{name}", type=int, default=None,
-                       help=f"GA {name} (default {GAConfig.__dataclass_fields__[name].default}, "
-                            f"--quick {rp.QUICK_GA[name]})")
-    p.add_argument("--ga-seed", type=int, default=0, help="GA random seed (default: %(default)s)")
+                        help="tune BRIAN first (per size into OUT/n<N>, the generalist on all sizes into "
+                             "OUT/mixed) and use the results: how the shipped rules are made")
+    p.add_argument("--method", choices=("cma", "ga"), default=rp.SHIPPED_METHOD,
+                   help="tuner of --optimize (default: %(default)s)")
+    p.add_argument("--generations", type=int, default=None,
+                   help="generations of every --optimize run (default "
+                        + ", ".join(f"{k if k == rp.GENERALIST else f'n={k}'}: {v}" for k, v in rp.SHIPPED_GENERATIONS.items())
+                        + f"; --quick {rp.QUICK_GENERATIONS})")
+    p.add_argument("--population", type=int, default=None,
+                   help="candidates per generation of --optimize (default: the method's)")
+    p.add_argument("--no-generalist", action="store_true",
+                   help="skip the generalist BRIAN (one rule set for all sizes, also tested at "
+                        f"{', '.join(map(str, rp.UNSEEN_SIZES))} robots)")
+    p.add_argument("--ga-seed", type=int, default=0, help="seed of the --optimize runs (default: %(default)s)")
     p.add_argument("--no-figures", action="store_true", help="skip Figs. 3 and 4")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_config_arguments(p)
@@ -47,14 +54,13 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     n_seeds = args.seeds if args.seeds is not None else (rp.QUICK_SEEDS if args.quick else rp.FULL_SEEDS)
-    quick_ga = rp.QUICK_GA if args.quick else {}
-    generations = args.generations if args.generations is not None else quick_ga.get("generations")
-    population = args.population if args.population is not None else quick_ga.get("population")
+    generations = args.generations if args.generations is not None else (rp.QUICK_GENERATIONS if args.quick else None)
+    population = args.population
     out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
     rep = rp.reproduce(out, sizes=args.sizes, seeds=rp.held_out_seeds(n_seeds, args.first_seed),
                        scenario=args.scenario, brian_dir=args.brian_dir, optimize=args.optimize,
-                       generations=generations, population=population, ga_seed=args.ga_seed,
-                       figures=not args.no_figures, progress=not args.no_progress, **sim_config(args))
+                       method=args.method, generations=generations, population=population, ga_seed=args.ga_seed,
+                       generalist=not args.no_generalist, figures=not args.no_figures, progress=not args.no_progress, **sim_config(args))
     print(rp.report_markdown(rep))
     print("### Table I (CSV)\n")
     print(rep.files["table.csv"].read_text())

@@ -1,0 +1,117 @@
+"""What every tuning method shares: the history line, the final selection, the outputs.
+
+A run of any method (the GA, CMA-ES, ...) is a sequence of generations; generation ``g``
+flies its candidates on the fresh training layouts ``training_seeds(seed, g, K)`` at
+every size of the run's :class:`~optimizers.evaluators.EpisodeSpec` and scores them
+with the spec's objective. Then:
+
+* :func:`generation_record` is the one ``history.jsonl`` line layout (objective and
+  fitness of the generation's best, its metrics and weights, the seeds, wall time);
+* :func:`select_champion` picks the run's answer: the distinct generation champions are
+  flown once more on ``final_seeds`` fresh training layouts (never the held-out ones) and
+  the lowest value *of the run's own objective* wins, which limits the winner's curse of
+  picking the best of a generation on ``K`` layouts;
+* :func:`write_outputs` writes ``report.md`` (the answer vs BREAM on the 30 held-out
+  layouts, paired, per size) and ``best_rules.json`` (weights plus provenance).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from . import results
+from .evaluators import BatchResult, EpisodeSpec
+from .results import training_seeds
+
+
+def generation_record(generation: int, result: BatchResult, weights: np.ndarray, *, wall_s: float,
+                      elapsed_s: float, best: int | None = None, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """One ``history.jsonl`` line for a generation of ``P`` candidates.
+
+    Args:
+        generation: 0-based generation index.
+        result: the generation's evaluation (objective, per-size metrics).
+        weights: ``(P, 20)`` the candidates, in the order of ``result``.
+        wall_s, elapsed_s: seconds for this generation and since the run started.
+        best: the candidate the method calls its best (default: lowest objective).
+        extra: more fields (e.g. a method's full population for its resume).
+    """
+    obj = np.asarray(result.objective, dtype=np.float64)
+    best = int(np.argmin(obj)) if best is None else int(best)
+    return results.to_jsonable({
+        "generation": int(generation),
+        "best_objective": float(obj[best]),
+        "mean_objective": float(obj.mean()),
+        "median_objective": float(np.median(obj)),
+        "worst_objective": float(obj.max()),
+        "best_fitness": float(result.fitness[best]),
+        "mean_fitness": float(np.mean(result.fitness)),
+        "median_fitness": float(np.median(result.fitness)),
+        "worst_fitness": float(np.max(result.fitness)),
+        "best_metrics": result.metrics_of(best),
+        "best_weights": np.asarray(weights, dtype=np.float64)[best],
+        "eval_seeds": [int(s) for s in result.seeds],
+        "wall_s": float(wall_s),
+        "elapsed_s": float(elapsed_s),
+        **dict(extra or {}),
+    })
+
+
+def select_champion(evaluator: Any, history: Sequence[Mapping[str, Any]], *, run_seed: int,
+                    final_seeds: int) -> tuple[np.ndarray, float, dict[str, Any]]:
+    """The run's answer: the generation champion with the lowest objective on fresh layouts.
+
+    Args:
+        evaluator: the run's evaluator (its spec's objective and sizes are used).
+        history: the run's records, generations ``0..G``.
+        run_seed: the run's seed; the selection flies ``training_seeds(run_seed, G + 1, final_seeds)``.
+        final_seeds: layouts of the selection (0: the final generation's best as it is).
+
+    Returns:
+        ``(weights, objective value, selection record)``.
+    """
+    last = history[-1]
+    if final_seeds == 0:
+        return (np.array(last["best_weights"]), float(last["best_objective"]),
+                {"rule": "best of the final generation", "seeds": last["eval_seeds"],
+                 "generation": last["generation"]})
+    champions: dict[tuple[float, ...], int] = {}
+    for record in history:  # first generation in which each distinct champion appeared
+        champions.setdefault(tuple(record["best_weights"]), record["generation"])
+    weights = np.array(list(champions))
+    seeds = training_seeds(run_seed, int(last["generation"]) + 1, final_seeds)
+    result = evaluator(weights, seeds)
+    k = int(np.argmin(result.objective))
+    return weights[k], float(result.objective[k]), {
+        "rule": "generation champion with the lowest objective on fresh training layouts",
+        "objective": evaluator.spec.objective.name,
+        "seeds": list(seeds), "candidates": len(weights),
+        "generation": int(list(champions.values())[k]),
+        "fitness": float(result.fitness[k]),
+        "metrics": result.metrics_of(k)}
+
+
+def rules_name(method: str, spec: EpisodeSpec) -> str:
+    """``brian_n20`` / ``brian_n20+60+100`` (tunnel), ``brian_<scenario>_n20`` otherwise; method prefix for non-GA."""
+    sizes = "+".join(map(str, spec.sizes))
+    scen = "" if spec.scenario_name == "tunnel" else f"{spec.scenario_name}_"
+    return f"brian_{scen}n{sizes}" if method == "ga" else f"{method}_{scen}n{sizes}"
+
+
+def write_outputs(out_dir: str | Path, best: np.ndarray, best_objective: float, *, spec: EpisodeSpec, method: str,
+                  run_config: Mapping[str, Any], command: str, meta: Mapping[str, Any]) -> dict[str, Any]:
+    """``report.md`` (held-out, paired, per size) and ``best_rules.json``; returns the held-out summary."""
+    held = results.write_report(out_dir, best, n_agents=spec.sizes, scenario=spec.scenario, config=spec.config,
+                                method=method, run_config=run_config, best_fitness=best_objective,
+                                command=command, fitness=spec.fitness, objective=spec.objective.name)
+    full = {"method": method, "command": command, "episode": spec.to_dict(), "n_agents": list(spec.sizes),
+            "scenario": spec.scenario_name, "config": dict(run_config), "objective": spec.objective.name,
+            "best_objective": best_objective, **dict(meta),
+            "held_out": {"seeds": held["seeds"], "fitness": held["fitness"], "bream_fitness": held["bream_fitness"],
+                         "sizes": {n: {k: v[k] for k in ("fitness", "bream_fitness", "beats_bream_on")}
+                                   for n, v in held["sizes"].items()}}}
+    results.write_best_rules(out_dir, best, full, name=rules_name(method, spec))
+    return held
