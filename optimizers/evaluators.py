@@ -112,6 +112,10 @@ class BatchResult:
             raise ValueError(f"several sizes {list(self.per_size)}: use .per_size")
         return next(iter(self.per_size.values()))
 
+    def size_scores(self) -> list[SizeScores]:
+        """What the objective saw: one :class:`~optimizers.objectives.SizeScores` per size."""
+        return [SizeScores(n, m, None if self.reference is None else self.reference[n]) for n, m in self.per_size.items()]
+
     def metrics_of(self, p: int) -> dict[str, Any]:
         """Candidate ``p``'s seed-mean metrics, per size when there are several (history records)."""
         if len(self.per_size) == 1:

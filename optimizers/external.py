@@ -301,6 +301,8 @@ def write_outputs(out_dir: str | Path, best_weights: Any, best_fitness: float, *
             **dict(extra_meta or {})}
     if held:
         meta["held_out"] = {k: held[k] for k in ("seeds", "fitness", "bream_fitness")}
+        meta["held_out"]["sizes"] = {n: {k: v[k] for k in ("fitness", "bream_fitness", "beats_bream_on")}
+                                     for n, v in held["sizes"].items()}
     results.write_best_rules(out_dir, best_weights, meta, name=f"{method}_n{n_agents}")
     return held
 

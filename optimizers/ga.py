@@ -72,7 +72,9 @@ CROSSOVER_TYPES = ("single_point", "two_points", "uniform", "scattered", "sbx")
 MUTATION_TYPES = ("polynomial", "random")
 #: Initial populations (see :func:`initial_population`).
 INIT_TYPES = ("random", "bream")
-SELECTION_TYPES = ("tournament", "sss", "rank", "rws", "sus", "random")
+SELECTION_TYPES = ("tournament", "sss", "rank", "rws", "sus", "random", "nsga2", "tournament_nsga2")
+#: Multi-objective selections (NSGA-II): PyGAD sees one value per size and metric.
+PARETO_SELECTIONS = ("nsga2", "tournament_nsga2")
 
 RUN_FILE = "run.json"
 CHECKPOINT_FILE = "checkpoint.json"
@@ -104,7 +106,10 @@ class GAConfig:
             collapses the swarm), so local steps search far better.
         mutation_eta: distribution index of the polynomial mutation (larger = smaller steps).
         crossover_type: PyGAD crossover operator (:data:`CROSSOVER_TYPES`).
-        selection_type: PyGAD parent selection (:data:`SELECTION_TYPES`).
+        selection_type: PyGAD parent selection (:data:`SELECTION_TYPES`); ``"nsga2"`` (or
+            ``"tournament_nsga2"``) makes it NSGA-II: PyGAD ranks Pareto fronts of one objective
+            per size and metric (the dominance objective's log ratios against BREAM), while
+            the history, the progress bar and the final selection use the scalar objective.
         tournament_size: contestants per tournament (PyGAD ``K_tournament``); default 3
             (at most the population).
         keep_elitism: best individuals copied unchanged into the next generation
@@ -193,6 +198,9 @@ class GAConfig:
         object.__setattr__(self, "init_sigma", float(self.init_sigma))
         object.__setattr__(self, "sizes", tuple(self.sizes))
         object.__setattr__(self, "objective", make_objective(self.objective))
+        if self.selection_type in PARETO_SELECTIONS and not hasattr(self.objective, "ratios"):
+            raise ValueError(f"selection_type {self.selection_type!r} (NSGA-II) needs a per-metric objective "
+                             "such as 'dominance', whose metrics become its objectives")
         if not isinstance(self.sim, Mapping):
             raise TypeError(f"sim must be a mapping of SimConfig keyword arguments, got {self.sim!r}")
         self.episode  # noqa: B018 -- EpisodeSpec validates scenario, n_agents and the SimConfig
@@ -438,6 +446,10 @@ class _Run:
         seeds = training_seeds(self.config.seed, g, self.config.eval_seeds)
         result = self.evaluator(solutions, seeds)
         self.last = (g, result)
+        if self.config.selection_type in PARETO_SELECTIONS:
+            # one value per (size, metric) to maximise: minus the log ratio against the reference
+            ratios = self.config.objective.ratios(result.size_scores())  # (sizes, metrics, P)
+            return -ratios.reshape(-1, ratios.shape[-1]).T
         return to_pygad_value(self.config.objective, result.objective)
 
     def record(self, ga: GFlockGA) -> None:
@@ -448,7 +460,10 @@ class _Run:
         if self.last is None or self.last[0] != g or len(self.last[1].fitness) != len(ga.population):
             raise RuntimeError(f"generation {g} was not evaluated as one batch")
         result = self.last[1]
-        best = int(np.argmax(ga.last_generation_fitness))  # PyGAD's best_solution() choice
+        if self.config.selection_type in PARETO_SELECTIONS:  # a front has no single best: the scalar objective's
+            best = int(np.argmin(result.objective))
+        else:
+            best = int(np.argmax(ga.last_generation_fitness))  # PyGAD's best_solution() choice
         now = time.perf_counter()
         record = generation_record(g, result, ga.population, wall_s=now - self.clock,
                                    elapsed_s=now - self.started, best=best)

@@ -49,7 +49,9 @@ from flock_envs import ENV_IDS
 from flock_envs.params import SimConfig, check_int, validate_weights
 
 from . import results
+from .evaluators import EpisodeSpec, InProcessEvaluator
 from .external import generation_record, write_outputs
+from .objectives import FitnessObjective, LogFitnessObjective, make_objective
 
 METHODS = ("ars", "ppo", "sac")
 INSTALL_HINT = 'pip install "flock-envs[sb3]"'
@@ -85,14 +87,46 @@ class WeightsInInfo(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+class ObjectiveReward(gym.Wrapper):
+    """Replaces the episode's reward by ``-objective`` of the run's episode spec.
+
+    After each one-episode step it flies the same weights on the same start layout
+    (``info["layout_seed"]``) at every size of ``spec``, beside the objective's reference
+    rule set (BREAM for ``dominance``), and scores them with ``spec.objective``; the value
+    goes to ``info["objective"]``. So ARS, PPO and SAC tune the same objective as the GA and
+    CMA-ES (per layout: a candidate's score over several episodes is the mean of its
+    per-layout scores). It costs the extra flights (the reference, the other sizes).
+    """
+
+    def __init__(self, env: gym.Env, spec: EpisodeSpec):
+        super().__init__(env)
+        self.episode_spec = spec  # (Wrapper.spec is Gymnasium's EnvSpec)
+        self._evaluator = InProcessEvaluator(spec)
+
+    def step(self, action):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        res = self._evaluator(np.asarray(info["weights"], dtype=np.float64), [int(info["layout_seed"])])
+        info = dict(info)
+        info["objective"] = float(res.objective[0])
+        return obs, -info["objective"], terminated, truncated, info
+
+
 def make_tuning_env(*, scenario: str = "tunnel", n_agents: int = 20,
-                    config: Mapping[str, Any] | None = None) -> gym.Env:
-    """The param env as the SB3 tuners see it: ``-log F`` rewards, actions in ``[-1, 1]``."""
+                    config: Mapping[str, Any] | None = None, objective: Any = "fitness",
+                    sizes: Any = None) -> gym.Env:
+    """The param env as the SB3 tuners see it: actions in ``[-1, 1]``, rewards ``-log F``
+    (the ``fitness`` / ``log_fitness`` objectives at ``n_agents``) or ``-objective``
+    (any other objective, or several ``sizes``: :class:`ObjectiveReward`)."""
     if scenario not in ENV_IDS:
         raise ValueError(f"unknown scenario {scenario!r}; choose from {sorted(ENV_IDS)}")
-    env = gym.make(ENV_IDS[scenario], n_agents=n_agents, reward_mode="neg_log", **dict(config or {}))
+    spec = EpisodeSpec(scenario=scenario, sizes=tuple(sizes) if sizes else (n_agents,), config=dict(config or {}),
+                       objective=objective)
+    env = gym.make(ENV_IDS[scenario], n_agents=spec.sizes[0], reward_mode="neg_log", **dict(config or {}))
+    env = WeightsInInfo(env)
+    if len(spec.sizes) > 1 or not isinstance(spec.objective, (FitnessObjective, LogFitnessObjective)):
+        env = ObjectiveReward(env, spec)
     # float32 bounds, as the env's Box (float64 ones make Gymnasium warn about a lossy cast)
-    return RescaleAction(WeightsInInfo(env), np.float32(-1.0), np.float32(1.0))
+    return RescaleAction(env, np.float32(-1.0), np.float32(1.0))
 
 
 @dataclass
@@ -165,12 +199,13 @@ def _sb3_classes() -> tuple[type, type]:
         def _episode(self, info: Mapping[str, Any]) -> None:
             self.episodes += 1
             self._candidate.append({
-                "fitness": float(info["fitness"]),
+                # the run's objective where the env reports one (ObjectiveReward), else F
+                "fitness": float(info.get("objective", info["fitness"])),
                 "weights": np.asarray(info["weights"], dtype=np.float64).copy(),
                 # The env's metrics are its scalar entries (SB3 adds arrays, dicts and flags).
                 "metrics": {k: float(v) for k, v in info.items()
                             if isinstance(v, (float, int, np.number)) and not isinstance(v, bool)
-                            and k != "layout_seed"},
+                            and k not in ("layout_seed", "objective")},
                 "layout_seed": int(info["layout_seed"])})
             if len(self._candidate) < self.episodes_per_candidate:
                 return
@@ -285,7 +320,8 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
             out_dir: str | Path, n_agents: int = 20, scenario: str = "tunnel",
             config: Mapping[str, Any] | None = None, progress: bool = True,
             eval_episodes: int = 1, hyperparams: Mapping[str, Any] | None = None,
-            report: bool = True, command: str | None = None) -> SB3Result:
+            report: bool = True, command: str | None = None, objective: Any = "fitness",
+            sizes: Any = None) -> SB3Result:
     """Tune the 20 rule weights with ARS, PPO or SAC on the parameter-episode env.
 
     Args:
@@ -307,9 +343,12 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
         report: fly the best rules and BREAM on :data:`optimizers.results.HELD_OUT_SEEDS`
             and write ``report.md`` (the held-out fitness also goes into the rules meta).
         command: the command line recorded in the outputs (default: ``sys.argv``).
+        objective: what is minimised (a name of :data:`optimizers.objectives.OBJECTIVES`, an
+            objective object or a callable); the fitness objectives use the env's ``-log F``.
+        sizes: swarm sizes flown by every candidate (overrides ``n_agents``).
 
     Returns:
-        An :class:`SB3Result`.
+        An :class:`SB3Result` (``best_fitness`` is the best candidate's score: its objective).
 
     Raises:
         ImportError: stable-baselines3 / sb3-contrib missing (says how to install).
@@ -334,7 +373,9 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
         history_path.unlink()  # a fresh run, not an append to an old one
     history = results.History(history_path)
 
-    env = make_tuning_env(scenario=scenario, n_agents=n_agents, config=config)
+    env = make_tuning_env(scenario=scenario, n_agents=n_agents, config=config, objective=objective, sizes=sizes)
+    sizes = tuple(sizes) if sizes else (n_agents,)
+    objective_name = make_objective(objective).name
     hyperparams = dict(hyperparams or {})
     model = _model(method, env, population=population, generations=generations, seed=seed,
                    eval_episodes=eval_episodes, hyperparams=hyperparams)
@@ -342,7 +383,7 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
         _ars_start(model, env, np.asarray(flock_envs.BREAM, dtype=np.float64))
     episodes_per_candidate = model.n_eval_episodes if method == "ars" else 1  # hyperparams may set it
     callback = best_weights_callback(population, generations, history=history,
-                                     desc=f"{method} n={n_agents}", progress=progress,
+                                     desc=f"{method} n={'+'.join(map(str, sizes))}", progress=progress,
                                      episodes_per_candidate=episodes_per_candidate)
     model.learn(total_timesteps=generations * population * episodes_per_candidate, callback=callback)
     env.close()
@@ -357,10 +398,12 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
     command = command or results.command_line()
     run_config = {"method": method, "generations": generations, "population": population, "seed": seed,
                   "eval_episodes": episodes_per_candidate, "episodes": callback.episodes, "hyperparams": hyperparams,
-                  "model": type(model).__name__}
-    held_out = write_outputs(out, best, callback.best_fitness, method=method, seed=seed, n_agents=n_agents,
+                  "model": type(model).__name__, "objective": objective_name, "sizes": list(sizes)}
+    held_out = write_outputs(out, best, callback.best_fitness, method=method, seed=seed,
+                             n_agents=sizes if len(sizes) > 1 else sizes[0],
                              scenario=scenario, config=config, run_config=run_config, command=command,
-                             report=report, extra_meta={"best_metrics": callback.best_info})
+                             report=report, extra_meta={"best_metrics": callback.best_info,
+                                                        "objective": objective_name})
     return SB3Result(method=method, best_weights=best, best_fitness=callback.best_fitness,
                      history=list(callback.records), episodes=callback.episodes, out_dir=out,
                      held_out=held_out, model_path=model_path)

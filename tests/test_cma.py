@@ -135,3 +135,38 @@ def test_cma_resume_refuses_a_history_from_another_run(tmp_path):
         resume_cma(out, progress=False)
     with pytest.raises(ValueError, match="already holds a run"):
         run_cma(cfg, out, progress=False)
+
+
+def test_nsga2_tiny_run_ranks_fronts_of_the_six_metrics(tmp_path):
+    from optimizers.cli import main
+
+    out = tmp_path / "nsga2"
+    assert main(["optimize", "--method", "nsga2", "--sizes", "5", "6", "--generations", "2", "--population", "6",
+                 "--eval-seeds", "2", "--final-seeds", "2", "--time-limit", "15", "--no-progress", "--out", str(out)]) == 0
+    meta = load_results(out).meta
+    assert meta["config"]["selection_type"] == "nsga2" and meta["objective"] == "dominance"
+    assert meta["config"]["init"] == "bream"
+    # PyGAD saw one objective per (size, metric): 2 x 6 values per individual.
+    from optimizers.ga import load_checkpoint
+    ga, _ = load_checkpoint(out)
+    assert np.asarray(ga.last_generation_fitness).shape == (6, 12)
+    with pytest.raises(ValueError, match="NSGA-II"):
+        GAConfig(selection_type="nsga2", objective="fitness")
+
+
+@pytest.mark.parametrize("objective", ["log_fitness", "dominance"])
+def test_sb3_tuner_takes_the_objective(objective, tmp_path):
+    pytest.importorskip("sb3_contrib")
+    from optimizers.sb3_tuner import make_tuning_env, run_sb3
+
+    res = run_sb3(method="ars", generations=2, population=4, seed=0, out_dir=tmp_path / "ars", sizes=(5, 6),
+                  config=SIM, objective=objective, progress=False)
+    meta = load_results(res.out_dir).meta
+    assert meta["objective"] == objective and set(meta["held_out"]["sizes"]) == {"5", "6"}
+    # The env's reward is minus the objective of the episode's own layout, at both sizes.
+    env = make_tuning_env(n_agents=5, config=SIM, objective=objective, sizes=(5, 6))
+    env.reset(seed=3)
+    _, reward, *_, info = env.step(np.zeros(20, dtype=np.float32))  # action 0 = weights 0.5
+    spec = EpisodeSpec(sizes=(5, 6), config=SIM, objective=objective)
+    expect = InProcessEvaluator(spec)(np.full(20, 0.5), [info["layout_seed"]]).objective[0]
+    assert reward == pytest.approx(-expect, rel=1e-12) and info["objective"] == pytest.approx(expect, rel=1e-12)

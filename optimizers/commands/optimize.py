@@ -24,7 +24,9 @@ from ..objectives import OBJECTIVES
 from ..results import BEST_RULES_FILE, HISTORY_FILE, REPORT_FILE, command_line, load_results
 from .common import add_sim_arguments, sim_config
 
-METHODS = ("ga", "cma", "ars", "ppo", "sac")
+METHODS = ("ga", "cma", "nsga2", "ars", "ppo", "sac")
+#: --method nsga2: PyGAD's GA with NSGA-II selection on the six metrics vs BREAM, around BREAM.
+_NSGA2 = {"selection_type": "nsga2", "objective": "dominance", "init": "bream"}
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(GAConfig) if f.name != "sim"}
 _CMA_DEFAULTS = {f.name: f.default for f in dataclasses.fields(CMAConfig) if f.name != "sim"}
 #: Budget flags every method takes (SB3: iterations x candidates, or episodes = product).
@@ -42,7 +44,10 @@ def register(subparsers) -> None:
         "optimize", help="tune the 20 rule weights (GA, CMA-ES, or ARS/PPO/SAC) or resume a GA/CMA-ES run",
         description="Tune the rule weights against an objective and write best_rules.json, "
                     "history.jsonl and report.md (best vs BREAM on 30 held-out layouts, paired, per size) into --out.")
-    p.add_argument("--method", choices=METHODS, default="ga", help="tuner (default: %(default)s)")
+    p.add_argument("--method", choices=METHODS, default="ga",
+                   help="tuner: ga (PyGAD, the paper's), cma (CMA-ES from BREAM), nsga2 (PyGAD NSGA-II on the "
+                        "six metrics vs BREAM, from a population around BREAM), ars/ppo/sac (SB3) "
+                        "(default: %(default)s)")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--out", type=Path, help="output directory of a new run")
     where.add_argument("--resume", type=Path, metavar="DIR",
@@ -126,17 +131,21 @@ def run(args: argparse.Namespace) -> int:
     command = command_line(prog="gflock") if sys.argv[1:2] == ["optimize"] else None
     progress = not args.no_progress
     if args.resume is not None:
-        if args.method not in ("ga", "cma"):
-            raise ValueError(f"--resume is for GA and CMA-ES runs, not --method {args.method}")
+        if args.method not in ("ga", "cma", "nsga2"):
+            raise ValueError(f"--resume is for GA, NSGA-II and CMA-ES runs, not --method {args.method}")
         if _given(args):
             raise ValueError(f"--resume takes the settings of the run it continues; drop {' '.join(_given(args))}")
         if is_cma_run(args.resume):
             out = resume_cma(args.resume, progress=progress, command=command).out_dir
         else:
             out = resume_ga(args.resume, progress=progress, command=command).out_dir
-    elif args.method == "ga":
-        _refuse(args, _CMA_ONLY, "ga")
+    elif args.method in ("ga", "nsga2"):
+        _refuse(args, _CMA_ONLY, args.method)
         settings = _settings(args, (*_BUDGET, *_POPULATION_METHODS, *_GA_ONLY), _DEFAULTS)
+        if args.method == "nsga2":
+            if args.selection_type is not None:
+                raise ValueError("--method nsga2 is the GA with --selection-type nsga2; drop --selection-type")
+            settings = {**_NSGA2, **settings}
         settings.update(_sizes(args))
         config = GAConfig(**settings, scenario=args.scenario or "tunnel", n_agents=args.n_agents or 20,
                           sim=sim_config(args))
@@ -151,12 +160,13 @@ def run(args: argparse.Namespace) -> int:
         except ImportError as exc:
             raise ValueError(str(exc)) from None
     else:
-        _refuse(args, (*_GA_ONLY, *_CMA_ONLY, "final_seeds", "workers", "objective", "sizes"), args.method)
+        _refuse(args, (*_GA_ONLY, *_CMA_ONLY, "final_seeds", "workers"), args.method)
         try:
             from ..sb3_tuner import run_sb3  # lazy: Stable-Baselines3 is an optional extra
 
             episodes = {} if args.eval_seeds is None else {"eval_episodes": args.eval_seeds}
-            budget = {n: getattr(args, n) for n in _BUDGET if getattr(args, n) is not None}
+            budget = {n: getattr(args, n) for n in (*_BUDGET, "objective") if getattr(args, n) is not None}
+            budget.update(_sizes(args))
             run_sb3(method=args.method, out_dir=args.out, config=sim_config(args), progress=progress,
                     command=command, scenario=args.scenario or "tunnel", n_agents=args.n_agents or 20,
                     **episodes, **budget)
@@ -168,8 +178,12 @@ def run(args: argparse.Namespace) -> int:
     held = res.meta.get("held_out", {})
     objective = res.meta.get("objective", "fitness")
     score = res.meta.get("best_objective", res.best_fitness)
-    print(f"selected rules: {objective} {score:.6g} on the {len(res.meta.get('selection', {}).get('seeds', [])) or 'training'} "
-          "fresh selection layouts (not the progress bar's figure, which is the best of one generation's layouts)")
+    selection = res.meta.get("selection", {}).get("seeds")
+    if selection:
+        print(f"selected rules: {objective} {score:.6g} on {len(selection)} fresh selection layouts "
+              "(not the progress bar's figure, the best of one generation on its own layouts)")
+    else:
+        print(f"best rules: {objective} {score:.6g} on the layouts they were flown on in training")
     for n, h in (held.get("sizes") or {}).items():
         missing = [m for m in flock_envs.METRIC_NAMES if m not in h["beats_bream_on"]]
         print(f"held-out n={n}: fitness {h['fitness']:.6g} vs BREAM {h['bream_fitness']:.6g}; "
