@@ -30,7 +30,7 @@ import numba as nb
 import numpy as np
 
 from .geometry import ray_crosses, seg_nearest
-from .params import N_RULES, N_TERMS, SimConfig
+from .params import N_RULES, N_TERMS, SimConfig, as_real_array
 from .scenarios import Scenario
 from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense, sense_constants
 from .state import Series, SwarmState
@@ -216,6 +216,10 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 ddy = dv[b, i, 1]
             m = math.sqrt(ddx * ddx + ddy * ddy)
             if m > dv_max:
+                if m == math.inf:  # the squares overflowed: scale down first (exact, a power of 2)
+                    ddx *= 2.0 ** -600
+                    ddy *= 2.0 ** -600
+                    m = math.sqrt(ddx * ddx + ddy * ddy)
                 ddx *= dv_max / m
                 ddy *= dv_max / m
             vx = vel[b, i, 0] + ddx
@@ -319,8 +323,11 @@ def act_constants(scenario: Scenario, config: SimConfig) -> tuple:
 
 
 def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    """Check an externally supplied velocity change; name the first bad entry."""
-    arr = np.asarray(dv, dtype=np.float64)
+    """Check an externally supplied velocity change; name the first bad entry.
+
+    Only real numbers are accepted (no strings, booleans, complex or masked arrays).
+    """
+    arr = as_real_array(dv, name="velocity change")
     if arr.shape != shape:
         raise ValueError(f"velocity change must have shape {shape}, got {arr.shape}")
     bad = ~np.isfinite(arr)

@@ -53,20 +53,74 @@ WEIGHT_LOW = np.array([w.low for w in WEIGHTS])
 WEIGHT_HIGH = np.array([w.high for w in WEIGHTS])
 
 
-def check_int(name: str, value: Any, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``, or a ValueError naming ``name`` and the value."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+#: Largest swarm accepted by every face (a larger one would not fit in memory anyway).
+MAX_AGENTS = 100_000
+#: Longest episode in steps (``time_limit / dt``): the per-step series of one episode
+#: then take at most about 60 MB.
+MAX_STEPS = 1_000_000
+
+
+def check_int(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
+    """``value`` as an int in ``[minimum, maximum]``, or a ValueError naming ``name`` and the value."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum \
+            or (maximum is not None and value > maximum):
+        bound = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        raise ValueError(f"{name} must be an int {bound}, got {_short(value)}")
     return int(value)
 
 
 def check_number(name: str, value: Any, minimum: float = -math.inf) -> float:
     """``value`` as a finite float >= ``minimum``, or a ValueError naming ``name`` and the value."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
-            or value < minimum:
-        bound = "" if minimum == -math.inf else f" >= {minimum:g}"
-        raise ValueError(f"{name} must be a finite number{bound}, got {value!r}")
-    return float(value)
+    bound = "" if minimum == -math.inf else f" >= {minimum:g}"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a finite number{bound}, got {_short(value)}")
+    number = _as_float(value)
+    if number is None or not math.isfinite(number) or number < minimum:
+        raise ValueError(f"{name} must be a finite number{bound}, got {_short(value)}")
+    return number
+
+
+def _as_float(value: Any) -> float | None:
+    """``float(value)``, or None for an int too large for a float (e.g. ``10**400``)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return None
+
+
+def _short(value: Any) -> str:
+    """``repr(value)``, shortened for huge ints and long strings."""
+    text = repr(value) if not isinstance(value, int) or abs(value) < 10**30 else \
+        f"an int of {len(str(abs(value)))} digits"
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+#: numpy dtype kinds accepted as real numbers: signed and unsigned ints, floats.
+_REAL_KINDS = "iuf"
+
+
+def as_real_array(value: Any, *, name: str) -> np.ndarray:
+    """``value`` as a float64 array, accepting real numbers only.
+
+    Strings, booleans, complex numbers, objects (e.g. ints too large for a float) and
+    masked arrays (whose mask would be ignored) are refused instead of converted.
+
+    Raises:
+        TypeError: naming ``name`` and what was given.
+    """
+    if isinstance(value, np.ma.MaskedArray):
+        raise TypeError(f"{name} must be a plain array of numbers, got a masked array "
+                        f"(its mask would be ignored; use .filled() or .compressed())")
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"{name} must be numeric, got {type(value).__name__}: {exc}") from None
+    if raw.dtype.kind not in _REAL_KINDS:
+        kind = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes",
+                "O": "Python objects"}.get(raw.dtype.kind, f"dtype {raw.dtype}")
+        raise TypeError(f"{name} must be numeric (real ints or floats), got {kind} "
+                        f"(dtype {raw.dtype}): {_short(value)}")
+    return raw.astype(np.float64, copy=False)
 
 
 def weight_bounds() -> list[tuple[float, float]]:
@@ -80,14 +134,11 @@ def validate_weights(weights: Any, *, name: str = "weights") -> np.ndarray:
     Accepts one 20-vector (returned as ``(1, 20)``) or a ``(P, 20)`` array.
 
     Raises:
-        TypeError: not numeric.
+        TypeError: not real numbers (strings, booleans, complex, objects, masked arrays).
         ValueError: wrong shape, NaN/inf, or outside ``[low, high]``; the message names
             the offending row, weight name and value.
     """
-    try:
-        arr = np.asarray(weights, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be numeric, got {type(weights).__name__}: {exc}") from None
+    arr = as_real_array(weights, name=name)
     if arr.ndim == 1:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != N_WEIGHTS or arr.shape[0] < 1:
@@ -135,9 +186,11 @@ def weights_from_dict(rules: Mapping[str, Mapping[str, float]]) -> np.ndarray:
             raise ValueError(f"rules[{rule!r}]: unknown term(s) {unknown}, missing term(s) {missing}")
         for t, term in enumerate(TERMS):
             value = terms[term]
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ValueError(f"rules[{rule!r}][{term!r}] must be a number, got {value!r}")
-            vec[r * N_TERMS + t] = float(value)
+            number = None if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                else _as_float(value)
+            if number is None:
+                raise ValueError(f"rules[{rule!r}][{term!r}] must be a number in [0, 1], got {_short(value)}")
+            vec[r * N_TERMS + t] = number
     return validate_weights(vec, name="rules")[0]
 
 
@@ -183,18 +236,24 @@ class SimConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise TypeError(f"config {f.name} must be a number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"config {f.name} = {value!r} must be finite")
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise TypeError(f"config {f.name} must be a number, got {_short(value)}")
+            number = _as_float(value)
             low, high = f.metadata["low"], f.metadata["high"]
-            if not low <= value <= high:
+            if number is None:  # an int beyond float range
+                raise ValueError(f"config {f.name} = {_short(value)} is outside [{low}, {high}]")
+            if not math.isfinite(number):
+                raise ValueError(f"config {f.name} = {value!r} must be finite")
+            if not low <= number <= high:
                 raise ValueError(f"config {f.name} = {value!r} {f.metadata['unit']} is outside [{low}, {high}]")
-            object.__setattr__(self, f.name, float(value))
+            object.__setattr__(self, f.name, number)
         if not self.r_repulsion <= self.r_alignment <= self.r_attraction:
             raise ValueError(
                 "zone radii must satisfy r_repulsion <= r_alignment <= r_attraction, got "
                 f"{self.r_repulsion}, {self.r_alignment}, {self.r_attraction}")
+        if self.max_steps > MAX_STEPS:
+            raise ValueError(f"config time_limit / dt = {self.time_limit:g} / {self.dt:g} = {self.max_steps} "
+                             f"steps exceeds the maximum of {MAX_STEPS} steps per episode")
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> "SimConfig":
