@@ -16,12 +16,13 @@ Per episode (smaller is better for all of them):
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from .params import SimConfig, check_number
+from .params import SimConfig, as_real_array, check_number
 from .state import Series, SwarmState
 
 #: The paper's evaluation indices, in Table I's order.
@@ -33,7 +34,9 @@ class Fitness(Protocol):
     """A swappable fitness: order parameters ``{name: (B,)}`` -> ``{factor name: (B,)}``.
 
     The returned dict must hold ``"fitness"``; any other entries are its factors and
-    are reported next to it.
+    are reported next to it. Every entry must be a ``(B,)`` array (or a scalar) of
+    finite real numbers: :func:`episode_metrics` checks this and names the offending
+    entry and episode.
     """
 
     def __call__(self, m: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
@@ -88,6 +91,11 @@ class ProductFitness:
         return {"fitness": fitness, **parts}
 
 
+#: The names :func:`order_parameters` returns (a fitness must not overwrite them).
+_ORDER_PARAMETERS = ("aggregation", "anisotropy", "average_time", "uniformity", "death_rate",
+                     "arrival_rate", "episode_steps", "episode_time")
+
+
 def _rowsum(x: np.ndarray) -> np.ndarray:
     """Row sums in strict left-to-right order.
 
@@ -131,5 +139,57 @@ def episode_metrics(series: Series, state: SwarmState, config: SimConfig,
                     fitness: Fitness | None = None) -> dict[str, np.ndarray]:
     """Order parameters plus the fitness and its factors, ``{name: (B,)}``."""
     m = order_parameters(series, state, config)
-    m.update((fitness or ProductFitness())(m))
+    fit = fitness or ProductFitness()
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below, by name
+        out = fit(dict(m))
+    m.update(check_fitness_output(out, state.batch_size, fit, order=m))
     return m
+
+
+def check_fitness_output(out: Any, batch_size: int, fitness: Any = None, *,
+                         order: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """A fitness's output as ``{name: (B,) float64}``, or a ValueError naming what is wrong.
+
+    Args:
+        out: what the fitness returned.
+        batch_size: B, the number of episodes scored.
+        fitness: the fitness object, named in the error.
+        order: the order parameters the fitness was given; an entry of the same name
+            is accepted (and dropped) only if it is returned unchanged.
+
+    Raises:
+        ValueError: not a mapping, no ``"fitness"`` entry, a name that is not a string
+            or changes an order parameter, an entry that is not real numbers of shape
+            ``(B,)`` (or a scalar), or a NaN / infinite value (the first one is named
+            with its episode).
+    """
+    who = type(fitness).__name__ if fitness is not None else "fitness"
+    if not isinstance(out, Mapping):
+        raise ValueError(f"{who} must return a dict {{name: (B,) array}} holding 'fitness', "
+                         f"got {type(out).__name__}")
+    if "fitness" not in out:
+        raise ValueError(f"{who} returned no 'fitness' entry (got keys {sorted(map(str, out))})")
+    checked = {}
+    for key, value in out.items():
+        if not isinstance(key, str):
+            raise ValueError(f"{who} returned a non-string key {key!r}")
+        if key in _ORDER_PARAMETERS:
+            if order is not None and key in order and np.array_equal(np.asarray(value), order[key]):
+                continue  # handed back unchanged (e.g. ``{**m, "fitness": ...}``)
+            raise ValueError(f"{who} returned {key!r} with other values than the order parameter of that "
+                             f"name; give its factors other names")
+        try:
+            arr = as_real_array(value, name=f"{who} output {key!r}")
+        except TypeError as exc:
+            raise ValueError(str(exc)) from None
+        if arr.ndim == 0:
+            arr = np.full(batch_size, float(arr))
+        if arr.shape != (batch_size,):
+            raise ValueError(f"{who} output {key!r} must have shape ({batch_size},), got {arr.shape}")
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            b = int(np.argmax(bad))
+            raise ValueError(f"{who} output {key!r} of episode {b} is {arr[b]} (must be finite; "
+                             f"{int(bad.sum())} of {batch_size} episodes are not)")
+        checked[key] = arr
+    return checked
