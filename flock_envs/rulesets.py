@@ -78,12 +78,18 @@ def load_rules(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
     path = Path(path)
     try:
         text = path.read_text()
+    except UnicodeDecodeError:
+        raise RulesFileError(f"{path}: not a rules file (not UTF-8 text)") from None
     except OSError as exc:
         raise RulesFileError(f"{path}: cannot read rules file ({exc.strerror or exc})") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
         raise RulesFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:
+        raise RulesFileError(f"{path}: not a rules file (JSON nested too deeply)") from None
+    except ValueError as exc:  # e.g. Python's limit on the digits of an int
+        raise RulesFileError(f"{path}: cannot read rules file ({exc})") from None
     return parse_rules(doc, source=str(path))
 
 

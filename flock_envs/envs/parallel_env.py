@@ -22,7 +22,7 @@ from pettingzoo import ParallelEnv
 from ..dynamics import Simulator
 from ..evaluate import resolve_seeds, spawn_batch
 from ..metrics import Fitness, episode_metrics
-from ..params import RULES, TERMS, SimConfig, check_number
+from ..params import MAX_AGENTS, RULES, TERMS, SimConfig, as_real_array, check_int, check_number
 from ..scenarios import Scenario, make_scenario
 from ..sensing import Sensing
 from ..state import SwarmState
@@ -125,7 +125,8 @@ class GFlockParallelEnv(ParallelEnv):
     in m/s. The kernel further limits ``|dv| <= a_max*dt`` (a disc inside the box)
     and ``|v| <= v_max``; any finite value is accepted (float64 is used as given).
     Every robot in ``env.agents`` must get an action; a missing, unknown or finished
-    robot, a wrong shape or a non-finite value raises ``ValueError`` naming the robot.
+    robot, a wrong shape, a non-finite value or anything but real numbers (strings,
+    booleans, complex numbers, masked arrays) raises ``ValueError`` naming the robot.
 
     ## Observation Space
     Per robot ``Box(16,)`` float32, layout :data:`OBS_SLICES`: the five rule vectors
@@ -157,12 +158,13 @@ class GFlockParallelEnv(ParallelEnv):
 
     ## Arguments
     * ``scenario``: scenario name (``flock_envs.SCENARIOS``), default ``"tunnel"``.
-    * ``n_agents``: robots (>= 1), default 20.
+    * ``n_agents``: robots (1 .. ``params.MAX_AGENTS``), default 20.
     * ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.
     * ``max_cycles``: steps before truncation (default ``config.max_steps``).
     * ``reward``: a :class:`RewardConfig` (or a callable with its signature).
     * ``fitness``: fitness object for the episode metrics (default ``ProductFitness``).
-    * ``render_width``, ``trail``: frame width in pixels and trail length in steps.
+    * ``render_width``, ``trail``: frame width in pixels (16 .. ``render.MAX_WIDTH``) and
+      trail length in steps (0 .. ``render.MAX_TRAIL``).
     * ``**config``: any :class:`flock_envs.params.SimConfig` field (``time_limit``,
       ``dt``, ...); an unknown keyword raises ``ValueError`` naming it.
     """
@@ -175,6 +177,7 @@ class GFlockParallelEnv(ParallelEnv):
                  fitness: Fitness | None = None, render_width: int = 720, trail: int = 20,
                  **config: Any):
         self.config = SimConfig.from_kwargs(**config)
+        check_int("n_agents", n_agents, 1, MAX_AGENTS)
         self.scenario = make_scenario(scenario, n_agents, self.config)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
@@ -208,7 +211,10 @@ class GFlockParallelEnv(ParallelEnv):
         self._sim: Simulator | None = None
         self._metrics: dict[str, float] | None = None
         self.layout_seed: int | None = None
-        self._trail: deque = deque(maxlen=int(trail) + 1)
+        from .render import MAX_TRAIL, MAX_WIDTH
+        render_width = check_int("render_width (pixels)", render_width, 16, MAX_WIDTH)
+        trail = check_int("trail", trail, 0, MAX_TRAIL)
+        self._trail: deque = deque(maxlen=trail + 1)
         self._renderer = None
         self._viewer = None
         if render_mode is not None:
@@ -313,9 +319,9 @@ class GFlockParallelEnv(ParallelEnv):
         dv = np.zeros((1, self.n_robots, 2))
         for a, value in actions.items():  # the dict API is per agent by nature
             try:
-                v = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(f"action for {a} must be numeric, got {value!r}") from None
+                v = as_real_array(value, name=f"action for {a}")
+            except TypeError as exc:
+                raise ValueError(str(exc)) from None
             if v.shape != (2,):
                 raise ValueError(f"action for {a} must have shape (2,), got {v.shape}")
             if not np.isfinite(v).all():

@@ -35,6 +35,12 @@ TRAIL_TINT = 0.55
 _TRAIL_COLOURS = (ROBOT_COLOURS + TRAIL_TINT * (255.0 - ROBOT_COLOURS)).astype(np.uint8)
 #: Longest trail segment drawn, in pixels (a longer jump is sampled this coarsely).
 _MAX_SEGMENT_SAMPLES = 64
+#: Widest frame, in pixels (a tunnel frame is then about 8192 x 3000 x 3 bytes, 74 MB).
+MAX_WIDTH = 8192
+#: Longest trail, in steps.
+MAX_TRAIL = 1000
+#: Largest set of frames :func:`check_frames_memory` allows, in bytes.
+MAX_FRAMES_BYTES = 2 * 1024**3
 
 
 def _disk_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -50,20 +56,24 @@ class Renderer:
 
     Args:
         scenario: the arena to draw; its ``bounds`` fix the world-to-pixel transform.
-        width: image width in pixels; the height follows the arena's aspect ratio.
+        width: image width in pixels (16 .. :data:`MAX_WIDTH`); the height follows the
+            arena's aspect ratio (at most ``4 * MAX_WIDTH``).
         trail: how many past positions :meth:`frame_at` / :meth:`frames_from_trajectory`
-            draw behind each robot (0: no trails).
-        dot_radius: robot dot radius in pixels.
+            draw behind each robot (0 .. :data:`MAX_TRAIL`; 0: no trails).
+        dot_radius: robot dot radius in pixels (0 .. 100).
     """
 
     def __init__(self, scenario: Scenario, width: int = 720, trail: int = 20, dot_radius: int = 2):
-        self.width = check_int("width (pixels)", width, 16)
-        trail = check_int("trail", trail, 0)
-        dot_radius = check_int("dot_radius", dot_radius, 0)
+        self.width = check_int("width (pixels)", width, 16, MAX_WIDTH)
+        trail = check_int("trail", trail, 0, MAX_TRAIL)
+        dot_radius = check_int("dot_radius", dot_radius, 0, 100)
         self.scenario = scenario
         xmin, ymin, xmax, ymax = scenario.bounds
         self.scale = self.width / (xmax - xmin)  # pixels per metre
         self.height = max(16, int(round((ymax - ymin) * self.scale)))
+        if self.height > 4 * MAX_WIDTH:
+            raise ValueError(f"a {self.width} pixels wide frame of this arena would be {self.height} pixels high "
+                             f"(at most {4 * MAX_WIDTH}); pass a smaller width")
         self.trail = int(trail)
         self._origin = np.array([xmin, ymax])
         self._dot = _disk_offsets(int(dot_radius))
@@ -157,6 +167,15 @@ class Renderer:
         colours = np.broadcast_to(_TRAIL_COLOURS[status], line.shape[:-1] + (3,)).reshape(-1, 3)
         self._stamp(img, line[..., 0].ravel(), line[..., 1].ravel(), colours)
 
+    def check_frames_memory(self, n_frames: int) -> int:
+        """The bytes of ``n_frames`` frames; a MemoryError saying so above :data:`MAX_FRAMES_BYTES`."""
+        nbytes = int(n_frames) * self.height * self.width * 3
+        if nbytes > MAX_FRAMES_BYTES:
+            raise MemoryError(f"{n_frames} frames of {self.width} x {self.height} pixels would take "
+                              f"{nbytes / 1024**3:.1f} GiB (at most {MAX_FRAMES_BYTES / 1024**3:.0f} GiB); "
+                              f"draw fewer frames or a smaller width")
+        return nbytes
+
     def frame_at(self, trajectory: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], k: int,
                  b: int = 0) -> np.ndarray:
         """Frame of step ``k`` of batch member ``b`` of a recorded trajectory, with its trail."""
@@ -190,6 +209,7 @@ class Renderer:
             steps.append(len(trajectory) - 1)
         if not steps:
             raise ValueError("trajectory is empty (was it recorded? pass record_trajectory=True)")
+        self.check_frames_memory(len(steps))
         return [self.frame_at(trajectory, k, b) for k in steps]
 
 
