@@ -277,10 +277,31 @@ def _title(metric: str) -> str:
 
 
 def _pct(x: float) -> str:
-    """A relative change as a signed percentage; above +900 % as a factor (x10.0) to stay readable."""
+    """A relative change as a signed percentage; above +900 % as a factor (x10.0) to stay readable.
+
+    A change that is not finite (the baseline is 0) has no percentage: ``n/a``; the
+    change table then shows the absolute change instead (:func:`_change_cell`).
+    """
     if not math.isfinite(x):
-        return "+inf %"
+        return "n/a"
     return f"{100 * x:+.1f} %" if x < 9.0 else f"x{1 + x:.3g}"
+
+
+def _change_cell(c: Comparison) -> str:
+    """One cell of the change table: relative change, CI and verdict, or the absolute
+    change BRIAN - BREAM where BREAM's mean is 0 (no relative change exists)."""
+    if not math.isfinite(c.change):
+        return f"{c.brian_mean - c.bream_mean:+.4g} (absolute; BREAM 0) {_MARK[c.verdict]}"
+    return f"{_pct(c.change)} [{_pct(c.ci_low)}, {_pct(c.ci_high)}] {_MARK[c.verdict]}"
+
+
+def _mean_change(changes: Sequence[float]) -> str:
+    """Mean relative change over the sizes that have one (BREAM's mean not 0)."""
+    finite = [x for x in changes if math.isfinite(x)]
+    if not finite:
+        return "n/a"
+    left_out = len(changes) - len(finite)
+    return _pct(float(np.mean(finite))) + (f" ({left_out} size(s) with BREAM 0 left out)" if left_out else "")
 
 
 _MARK = {"better": "✓", "better, n.s.": "(✓)", "worse": "✗", "worse, n.s.": "(✗)", "equal": "="}
@@ -307,8 +328,8 @@ def change_table(results: Sequence[SizeResult]) -> str:
         cells = [_title(m)]
         for r in results:
             c = r.comparison[m]
-            cells.append(f"{_pct(c.change)} [{_pct(c.ci_low)}, {_pct(c.ci_high)}] {_MARK[c.verdict]}")
-        cells += [_pct(float(np.mean([r.comparison[m].change for r in results]))),
+            cells.append(_change_cell(c))
+        cells += [_mean_change([r.comparison[m].change for r in results]),
                   f"{PAPER_CHANGE_PCT[m]:+.1f} %"]
         rows.append(cells)
     return markdown_table(header, rows)
@@ -444,6 +465,8 @@ def plot_traces(results: Sequence[SizeResult], path: Path) -> None:
     """Fig. 3: rows BREAM / BRIAN, one column per size, traces of the first held-out seed."""
     import matplotlib.pyplot as plt
 
+    from flock_envs.fileio import atomic_savefig
+
     fig, axes = plt.subplots(2, len(results), figsize=(4.6 * len(results), 4.4), squeeze=False)
     for j, r in enumerate(results):
         seed = r.traces.seeds[0]
@@ -454,8 +477,10 @@ def plot_traces(results: Sequence[SizeResult], path: Path) -> None:
                               f"seed {seed}: F = {fit:.3g}")
     fig.suptitle("Fig. 3: traces of BREAM and BRIAN swarms", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    try:
+        atomic_savefig(fig, path, dpi=130)
+    finally:
+        plt.close(fig)
 
 
 def plot_uniformity(results: Sequence[SizeResult], path: Path) -> None:
@@ -465,6 +490,8 @@ def plot_uniformity(results: Sequence[SizeResult], path: Path) -> None:
     seeds still flying at that time.
     """
     import matplotlib.pyplot as plt
+
+    from flock_envs.fileio import atomic_savefig
 
     fig, axes = plt.subplots(1, len(results), figsize=(4.6 * len(results), 3.2), squeeze=False, sharey=True)
     colours = {"BREAM": "tab:red", "BRIAN": "tab:blue"}
@@ -488,8 +515,10 @@ def plot_uniformity(results: Sequence[SizeResult], path: Path) -> None:
     axes[0, 0].set_ylabel("γ_t: mean distance to centroid (m)", fontsize=8)
     fig.suptitle("Fig. 4: flock spread γ_t through time (uniformity U = its variance)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    try:
+        atomic_savefig(fig, path, dpi=130)
+    finally:
+        plt.close(fig)
 
 
 # ----------------------------------------------------------------------------- driver

@@ -77,6 +77,8 @@ def read_json(path: str | os.PathLike, *, what: str) -> dict[str, Any]:
         raise ValueError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path}: {what} is corrupt (not valid JSON: {exc})") from None
+    except RecursionError:
+        raise ValueError(f"{path}: {what} is corrupt (JSON nested too deeply)") from None
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: {what} must hold a JSON object, got {type(doc).__name__}")
     return doc
@@ -114,22 +116,40 @@ class History:
             os.fsync(fh.fileno())
 
     def read(self) -> list[dict[str, Any]]:
-        """All complete records; a malformed line other than a torn last one -> ValueError."""
+        """All complete records; a malformed line other than a torn last one -> ValueError.
+
+        Every record must be a JSON object with an int ``"generation"`` >= 0; the error
+        names the file and the line.
+        """
         if not self.path.exists():
             return []
-        text = self.path.read_text()
+        try:
+            text = self.path.read_text()
+        except UnicodeDecodeError:
+            raise ValueError(f"{self.path}: history is corrupt (not UTF-8 text)") from None
         lines = text.split("\n")
         records = []
         for number, line in enumerate(lines, start=1):
             if not line.strip():
                 continue
             try:
-                records.append(json.loads(line))
+                record = json.loads(line)
             except json.JSONDecodeError as exc:
                 torn = number == len(lines) and not text.endswith("\n")
                 if torn:  # the write a kill interrupted
                     break
                 raise ValueError(f"{self.path}: line {number} is not valid JSON ({exc.msg})") from None
+            except (RecursionError, ValueError):  # nested too deeply; an int beyond the digit limit
+                raise ValueError(f"{self.path}: line {number} is not a history record (unreadable JSON)") from None
+            if not isinstance(record, dict):
+                raise ValueError(f"{self.path}: line {number} is not a history record "
+                                 f"(a JSON {type(record).__name__}, not an object)")
+            generation = record.get("generation")
+            if isinstance(generation, bool) or not isinstance(generation, int) or generation < 0:
+                what = "has no 'generation'" if "generation" not in record else \
+                    f"has 'generation' = {json.dumps(generation)[:40]} (must be an int >= 0)"
+                raise ValueError(f"{self.path}: line {number} {what}")
+            records.append(record)
         return records
 
     def truncate(self, last_generation: int) -> list[dict[str, Any]]:
@@ -138,7 +158,7 @@ class History:
         A run killed between appending a generation's line and checkpointing it
         wrote a line its checkpoint does not cover; the resumed run writes it again.
         """
-        keep = [r for r in self.read() if r.get("generation", -1) <= last_generation]
+        keep = [r for r in self.read() if r["generation"] <= last_generation]
         atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in keep))
         return keep
 

@@ -53,6 +53,11 @@ import numpy as np
 
 import numba
 
+#: How to install the sb3 extra without pulling a multi-GB CUDA build of torch.
+SB3_INSTALL_HINT = ("install it with: pip install torch==2.13.0 && pip install \"flock-envs[sb3]\" "
+                    "(torch first, CPU build; where that pin is not available: "
+                    "pip install torch --index-url https://download.pytorch.org/whl/cpu)")
+
 try:
     import torch as th
     from gymnasium import spaces
@@ -62,7 +67,7 @@ try:
     from stable_baselines3.common.vec_env import VecEnv
 except ImportError as exc:  # the sb3 extra is optional
     raise ImportError(
-        f"optimizers.rl needs Stable-Baselines3 ({exc}); install it with: pip install \"flock-envs[sb3]\""
+        f"optimizers.rl needs Stable-Baselines3 ({exc}); {SB3_INSTALL_HINT}"
     ) from exc
 
 from flock_envs import __version__
@@ -71,7 +76,8 @@ from flock_envs.envs.parallel_env import (OBS_SIZE, OBS_SLICES, RewardConfig, ro
                                           robot_observations, target_distance)
 from flock_envs.evaluate import Evaluation, resolve_seeds, spawn_batch
 from flock_envs.metrics import METRIC_NAMES, Fitness, episode_metrics
-from flock_envs.params import SimConfig, check_int
+from flock_envs.fileio import atomic_write
+from flock_envs.params import MAX_AGENTS, SimConfig, check_int
 from flock_envs.scenarios import make_scenario
 from flock_envs.sensing import Sensing
 from flock_envs.state import SwarmState
@@ -132,9 +138,11 @@ class SwarmVecEnv(VecEnv):
                  reward: RewardConfig | None = None, fitness: Fitness | None = None,
                  seed: int | None = None, **config: Any):
         self.config = SimConfig.from_kwargs(**config)
+        check_int("n_agents", n_agents, 1, MAX_AGENTS)
+        check_int("n_swarms", n_swarms, 1, MAX_AGENTS)
+        if n_agents * n_swarms > MAX_AGENTS:
+            raise ValueError(f"n_swarms x n_agents = {n_swarms} x {n_agents} robots exceeds {MAX_AGENTS}")
         self.scenario = make_scenario(scenario, n_agents, self.config)
-        if isinstance(n_swarms, bool) or not isinstance(n_swarms, (int, np.integer)) or n_swarms < 1:
-            raise ValueError(f"n_swarms must be an int >= 1, got {n_swarms!r}")
         self.n_agents, self.n_swarms = int(n_agents), int(n_swarms)
         self.reward = RewardConfig() if reward is None else reward
         self.fitness = fitness
@@ -358,17 +366,13 @@ def single_threaded():
 # Saving, loading, training ---------------------------------------------------------
 def save_policy(model: PPO, path: str | os.PathLike, meta: dict[str, Any]) -> Path:
     """Save ``model`` with ``meta`` (attribute ``gflock_meta``) to ``path`` atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     model.gflock_meta = {**meta, "num_timesteps": int(model.num_timesteps)}
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.zip")
-    try:
-        model.save(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as fh:  # a file object: SB3 neither renames nor appends ".zip"
+            model.save(fh)
+
+    return atomic_write(path, write)
 
 
 def load_policy(path: str | os.PathLike) -> PPO:
@@ -408,7 +412,9 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
         ppo_kwargs: overrides of :data:`DEFAULT_PPO` (any ``PPO`` keyword).
         progress: show a tqdm bar with the best swarm fitness.
         checkpoint_every: save ``<out>.ckpt.zip`` every this many timesteps (atomic).
-        resume: continue from ``<out>.ckpt.zip`` if it exists (same n_agents and scenario).
+        resume: continue from ``<out>.ckpt.zip`` if it exists; its scenario, n_agents,
+            n_swarms, config and reward must be this call's (a ValueError names each
+            difference).
         **config: any :class:`~flock_envs.params.SimConfig` field.
 
     Returns:
@@ -427,12 +433,10 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
             "reward": dataclasses.asdict(reward) if dataclasses.is_dataclass(reward) else repr(reward),
             "obs_layout": {k: [v.start, v.stop] for k, v in OBS_SLICES.items()},
             "obs_scale": obs_scale(env.config).tolist(), "action": "dv = action * a_max * dt"}
-    if resume and ckpt.is_file():
+    resumed = resume and ckpt.is_file()
+    if resumed:
         model = load_policy(ckpt)
-        old = getattr(model, "gflock_meta", {})
-        for key in ("scenario", "n_agents"):
-            if old.get(key) != meta[key]:
-                raise ValueError(f"checkpoint {ckpt} was trained with {key}={old.get(key)!r}, asked for {meta[key]!r}")
+        check_resume_settings(ckpt, getattr(model, "gflock_meta", {}), meta)
         # A resumed run draws new layouts: statistically, not bitwise, the same run.
         env = SwarmVecEnv(n_agents, n_swarms, scenario=scenario, reward=reward,
                           seed=int(np.random.SeedSequence([seed, model.num_timesteps]).generate_state(1)[0]),
@@ -454,9 +458,30 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
             model.learn(total_timesteps=remaining, callback=callbacks, reset_num_timesteps=fresh)
     meta["real_transitions"] = env.real_transitions
     save_policy(model, out_path, meta)
-    if ckpt.exists():
+    # The checkpoint is this run's (resumed from or written by it): done with it. Any
+    # other file of that name is left alone.
+    if ckpt.exists() and (resumed or checkpoint_every):
         ckpt.unlink()
     return out_path
+
+
+#: Settings a resumed run must share with the run it continues.
+RESUME_KEYS = ("format", "scenario", "n_agents", "n_swarms", "config", "reward")
+
+
+def check_resume_settings(ckpt: Path, old: dict[str, Any], new: dict[str, Any]) -> None:
+    """Refuse to resume ``ckpt`` (meta ``old``) with other settings (``new``); name every difference."""
+    diffs = []
+    for key in RESUME_KEYS:
+        before, after = old.get(key), new.get(key)
+        if isinstance(before, dict) and isinstance(after, dict):
+            diffs += [f"{key}.{k}={before.get(k)!r} (asked for {after.get(k)!r})"
+                      for k in sorted(set(before) | set(after)) if before.get(k) != after.get(k)]
+        elif before != after:
+            diffs.append(f"{key}={before!r} (asked for {after!r})")
+    if diffs:
+        raise ValueError(f"checkpoint {ckpt} was trained with {', '.join(diffs)}; resume with the same "
+                         f"settings, or start a new run without --resume")
 
 
 def evaluate_policy(policy: str | os.PathLike | PPO, *, scenario: str = "tunnel", n_agents: int = 20,

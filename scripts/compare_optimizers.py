@@ -60,6 +60,7 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import numpy as np
 
 from flock_envs import BREAM, evaluate
+from flock_envs.fileio import atomic_savefig
 from flock_envs.params import check_int
 from optimizers.commands.common import add_sim_arguments, sim_config
 from optimizers.ga import GAConfig
@@ -261,11 +262,10 @@ def plot(summary: dict[str, Any], runs: list[dict[str, Any]], path: Path) -> Non
     ax_train.legend(fontsize=8)
     ax_held.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        atomic_savefig(fig, path, dpi=110)
+    finally:
+        plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,16 +4,41 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
-from flock_envs.params import SimConfig
+from flock_envs.fileio import check_writable_folder, refuse_overwrite
+from flock_envs.params import MAX_AGENTS, SimConfig
 from flock_envs.scenarios import SCENARIOS
+
+
+def int_in(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an int in ``[low, high]``; anything else is a usage error naming the value."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"invalid int value: {text[:40]!r}") from None
+        if value < low or (high is not None and value > high):
+            bound = f">= {low}" if high is None else f"in [{low}, {high}]"
+            shown = text if len(text) <= 40 else f"{text[:20]}... ({len(text)} digits)"
+            raise argparse.ArgumentTypeError(f"must be an int {bound}, got {shown}")
+        return value
+
+    parse.__name__ = "int"  # argparse names the type in its messages
+    return parse
+
+
+#: ``--n-agents``: robots per episode.
+n_agents_type = int_in(1, MAX_AGENTS)
 
 
 def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
     """``--scenario``, ``--n-agents`` and one ``--<field>`` per :class:`SimConfig` field."""
-    parser.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS), help="scenario name")
-    parser.add_argument("--n-agents", type=int, default=20, help="robots per episode")
+    parser.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS),
+                        help="scenario name (default: tunnel)")
+    parser.add_argument("--n-agents", type=n_agents_type, default=20, metavar="N",
+                        help=f"robots per episode, 1..{MAX_AGENTS} (default: 20)")
     add_config_arguments(parser)
 
 
@@ -24,10 +49,48 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         meta = f.metadata
         group.add_argument(f"--{f.name.replace('_', '-')}", dest=f"cfg_{f.name}", type=float, default=None,
                            metavar=meta["unit"].upper().replace("/", "_").replace("^", ""),
-                           help=f"{meta['doc']} [{meta['unit']}, default {f.default}]")
+                           help=f"{meta['doc']} [{meta['unit']}, {meta['low']:g}..{meta['high']:g}, "
+                                f"default {f.default}]")
+
+
+def add_force_argument(parser: argparse.ArgumentParser, what: str = "output files") -> None:
+    """``--force``: replace existing outputs instead of refusing."""
+    parser.add_argument("--force", action="store_true", help=f"overwrite existing {what}")
 
 
 def sim_config(args: argparse.Namespace) -> dict[str, Any]:
     """The SimConfig keyword arguments given on the command line (unset ones omitted)."""
     return {f.name: getattr(args, f"cfg_{f.name}") for f in dataclasses.fields(SimConfig)
             if getattr(args, f"cfg_{f.name}", None) is not None}
+
+
+def check_outputs(paths: dict[str, Any], force: bool) -> None:
+    """Check every named output file before any work: no folder in the way, writable,
+    and no existing file unless ``force`` (see :func:`flock_envs.fileio.refuse_overwrite`).
+
+    Args:
+        paths: ``{flag or name: path}``; None entries are skipped.
+        force: allow replacing existing files.
+    """
+    seen: dict[Path, str] = {}
+    for what, path in paths.items():
+        if path is None:
+            continue
+        resolved = Path(path).resolve()
+        if resolved in seen:
+            raise ValueError(f"{what} and {seen[resolved]} name the same file {path}")
+        seen[resolved] = what
+        refuse_overwrite(path, force, what=what)
+
+
+def check_output_folder(folder: Any, names: list[str], force: bool, *, what: str = "--out") -> Path:
+    """Check an output folder: not a file, writable, and none of ``names`` in it unless ``force``."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise NotADirectoryError(20, f"{what} is a file, not a folder", str(folder))
+    check_writable_folder(folder, what=what)
+    existing = [n for n in names if (folder / n).exists()]
+    if existing and not force:
+        raise FileExistsError(17, f"{what} already holds {', '.join(existing)}; pass --force to overwrite "
+                                  f"them (other files are left alone)", str(folder))
+    return folder

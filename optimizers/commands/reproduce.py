@@ -8,7 +8,11 @@ from flock_envs.scenarios import SCENARIOS
 
 from .. import reproduce as rp
 from ..ga import GAConfig
-from .common import add_config_arguments, sim_config
+from .common import add_config_arguments, add_force_argument, check_output_folder, sim_config
+
+#: The files ``reproduce`` writes into ``--out``.
+OUTPUT_FILES = ("table.md", "table.csv", "changes.csv", "results.json")
+FIGURE_FILES = ("fig3_traces.png", "fig4_uniformity.png")
 
 
 def register(subparsers) -> None:
@@ -41,6 +45,7 @@ def register(subparsers) -> None:
     p.add_argument("--ga-seed", type=int, default=0, help="GA random seed (default: %(default)s)")
     p.add_argument("--no-figures", action="store_true", help="skip Figs. 3 and 4")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_force_argument(p, "results in --out (default: refuse; other files there are never touched)")
     add_config_arguments(p)
     p.set_defaults(func=run)
 
@@ -51,6 +56,9 @@ def run(args: argparse.Namespace) -> int:
     generations = args.generations if args.generations is not None else quick_ga.get("generations")
     population = args.population if args.population is not None else quick_ga.get("population")
     out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
+    names = [*OUTPUT_FILES, *(() if args.no_figures else FIGURE_FILES),
+             *((f"n{n}" for n in args.sizes) if args.optimize else ())]
+    check_output_folder(out, names, args.force)
     rep = rp.reproduce(out, sizes=args.sizes, seeds=rp.held_out_seeds(n_seeds, args.first_seed),
                        scenario=args.scenario, brian_dir=args.brian_dir, optimize=args.optimize,
                        generations=generations, population=population, ga_seed=args.ga_seed,

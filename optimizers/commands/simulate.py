@@ -14,12 +14,19 @@ from typing import Any
 import numpy as np
 
 from flock_envs import METRIC_NAMES, evaluate
-from flock_envs.params import weights_to_dict
+from flock_envs.envs.render import MAX_TRAIL, MAX_WIDTH
+from flock_envs.fileio import atomic_savefig
+from flock_envs.params import SimConfig, weights_to_dict
 from flock_envs.rulesets import resolve_rules
 
 from ..reproduce import draw_traces, markdown_table, sample_sd
 from ..results import atomic_write_text, to_jsonable
-from .common import add_sim_arguments, sim_config
+from .common import add_force_argument, add_sim_arguments, check_outputs, int_in, sim_config
+
+#: Most GIF frames.
+MAX_FRAMES = 10_000
+#: Largest recorded trajectory (positions and flags of every step), in bytes.
+MAX_TRAJECTORY_BYTES = 2 * 1024**3
 
 #: Per-seed columns are printed up to this many seeds (mean and sd always).
 _MAX_SEED_COLUMNS = 6
@@ -37,16 +44,19 @@ def register(subparsers) -> None:
     what.add_argument("--policy", default=None, metavar="ZIP",
                       help="a learned per-robot policy (.zip from gflock train-rl) instead of rules")
     add_sim_arguments(p)
-    p.add_argument("--seeds", type=int, nargs="+", default=[0], help="start-layout seeds (default: 0)")
+    p.add_argument("--seeds", type=int_in(0), nargs="+", default=[0], help="start-layout seeds (default: 0)")
     p.add_argument("--gif", default="simulate.gif", help="animation of the first seed (default: %(default)s)")
     p.add_argument("--no-gif", action="store_true", help="do not write the GIF")
-    p.add_argument("--png", default=None, help="also write the final frame with every robot's trace")
-    p.add_argument("--json", default=None, help="also write the metrics (mean and per seed) as JSON")
-    p.add_argument("--max-frames", type=int, default=150,
-                   help="GIF frames at most; steps are subsampled evenly (default: %(default)s)")
-    p.add_argument("--fps", type=float, default=20.0, help="GIF frame rate (default: %(default)s)")
-    p.add_argument("--width", type=int, default=720, help="GIF width in pixels (default: %(default)s)")
-    p.add_argument("--trail", type=int, default=20, help="GIF trail length in steps (default: %(default)s)")
+    p.add_argument("--png", default=None, help="also write the final frame with every robot's trace (default: none)")
+    p.add_argument("--json", default=None, help="also write the metrics (mean and per seed) as JSON (default: none)")
+    add_force_argument(p, "--gif, --png and --json files (default: refuse)")
+    p.add_argument("--max-frames", type=int_in(2, MAX_FRAMES), default=150,
+                   help=f"GIF frames at most, 2..{MAX_FRAMES}; steps are subsampled evenly (default: %(default)s)")
+    p.add_argument("--fps", type=float, default=20.0, help="GIF frame rate, (0, 100] (default: %(default)s)")
+    p.add_argument("--width", type=int_in(16, MAX_WIDTH), default=720,
+                   help=f"GIF width in pixels, 16..{MAX_WIDTH} (default: %(default)s)")
+    p.add_argument("--trail", type=int_in(0, MAX_TRAIL), default=20,
+                   help=f"GIF trail length in steps, 0..{MAX_TRAIL} (default: %(default)s)")
     p.set_defaults(func=run)
 
 
@@ -85,21 +95,41 @@ def _write_png(ev, path: str, label: str, seed: int) -> None:
     draw_traces(ax, ev.scenario, ev.trajectory, b=0,
                 title=f"{label}, {ev.trajectory[0][0].shape[1]} robots, seed {seed}")
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    try:
+        atomic_savefig(fig, path, dpi=130)
+    finally:
+        plt.close(fig)
+
+
+def check_trajectory_memory(config: SimConfig, n_agents: int, n_episodes: int) -> int:
+    """Bytes a recorded trajectory may take; a MemoryError saying so above :data:`MAX_TRAJECTORY_BYTES`."""
+    nbytes = (config.max_steps + 1) * n_episodes * n_agents * (2 * 8 + 2)  # positions, alive, arrived
+    if nbytes > MAX_TRAJECTORY_BYTES:
+        raise MemoryError(f"recording {config.max_steps + 1} steps of {n_episodes} x {n_agents} robots for the "
+                          f"GIF / PNG would take up to {nbytes / 1024**3:.1f} GiB (at most "
+                          f"{MAX_TRAJECTORY_BYTES / 1024**3:.0f} GiB); use fewer --seeds, robots or steps, "
+                          f"or --no-gif without --png")
+    return nbytes
 
 
 def run(args: argparse.Namespace) -> int:
     if args.max_frames < 2:
         raise ValueError(f"--max-frames must be >= 2 (first and last step), got {args.max_frames}")
+    if not 0 < args.fps <= 100:
+        raise ValueError(f"--fps must be in (0, 100], got {args.fps}")
     cfg = sim_config(args)
     seeds = tuple(args.seeds)
     gif = None if args.no_gif else args.gif
+    check_outputs({"--gif": gif, "--png": args.png, "--json": args.json}, args.force)
     record = bool(gif or args.png)
+    if record:
+        check_trajectory_memory(SimConfig.from_kwargs(**cfg), args.n_agents, len(seeds))
     weights = None
     if args.policy is not None:
-        from ..rl import evaluate_policy  # lazy: needs the sb3 extra
+        try:
+            from ..rl import evaluate_policy  # lazy: needs the sb3 extra
+        except ImportError as exc:
+            raise ImportError(f"--policy: {exc}") from None
 
         ev = evaluate_policy(args.policy, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
                              record_trajectory=record, **cfg)
