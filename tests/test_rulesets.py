@@ -1,6 +1,7 @@
 """BREAM, the shipped BRIAN rules and the rules JSON format."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -79,4 +80,13 @@ def test_malformed_rules_files_are_named(tmp_path, text, match):
 
 
 def test_package_exports():
-    assert flock_envs.brian is brian and callable(flock_envs.parallel_env)
+    # Every name in __all__ exists, and the top-level helpers do what they say.
+    missing = [name for name in flock_envs.__all__ if not hasattr(flock_envs, name)]
+    assert not missing
+    # brian(n) is the shipped file's weights, read here without the package's loader
+    doc = json.loads((Path(flock_envs.__file__).parent / "rules" / "brian_n60.json").read_text())
+    by_hand = [doc["weights"][rule][term] for rule in flock_envs.RULES for term in flock_envs.TERMS]
+    np.testing.assert_array_equal(flock_envs.brian(60), by_hand)
+    env = flock_envs.parallel_env(n_agents=3, time_limit=2.0)
+    assert env.possible_agents == ["robot_0", "robot_1", "robot_2"] and env.config.time_limit == 2.0
+    assert flock_envs.ENV_IDS["tunnel"] in __import__("gymnasium").registry

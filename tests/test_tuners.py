@@ -17,7 +17,7 @@ import pytest
 from PIL import Image
 
 import flock_envs
-from flock_envs import BREAM, WEIGHT_NAMES, evaluate
+from flock_envs import BREAM, evaluate
 from flock_envs.rulesets import load_rules
 from optimizers.external import BatchObjective, search_space
 from optimizers.results import HELD_OUT_SEEDS, TRAIN_SEED_LOW, History
@@ -126,7 +126,10 @@ def test_sb3_bad_input_and_missing_extra(tmp_path, monkeypatch):
 
 def test_search_space_is_the_declared_one():
     space = search_space()
-    assert space.names == WEIGHT_NAMES == flock_envs.WEIGHT_NAMES
+    # rule-major "<rule>.<term>", spelled out independently of params.WEIGHTS
+    rules = ("free_flight", "obstacle_side", "confined", "near_target")
+    terms = ("repulsion", "alignment", "attraction", "obstacle_avoidance", "target")
+    assert space.names == tuple(f"{r}.{t}" for r in rules for t in terms)
     assert space.bounds == flock_envs.weight_bounds()
     np.testing.assert_array_equal(space.x0, BREAM)
     space.x0[0] = 0.0  # a copy: BREAM stays intact
