@@ -163,7 +163,12 @@ def check_fitness_output(out: Any, batch_size: int, fitness: Any = None, *,
             ``(B,)`` (or a scalar), or a NaN / infinite value (the first one is named
             with its episode).
     """
-    who = type(fitness).__name__ if fitness is not None else "fitness"
+    if fitness is None:
+        who = "the fitness"
+    elif hasattr(fitness, "__qualname__"):  # a function
+        who = f"fitness function {fitness.__qualname__}"
+    else:
+        who = type(fitness).__name__
     if not isinstance(out, Mapping):
         raise ValueError(f"{who} must return a dict {{name: (B,) array}} holding 'fitness', "
                          f"got {type(out).__name__}")
