@@ -77,7 +77,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
     """
     path = Path(path)
     if path.is_dir():
-        raise IsADirectoryError(21, "is a directory, not a file", str(path))
+        raise IsADirectoryError(21, f"{path} is a folder, not a file")
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     tmp = temporary_path(path)
@@ -134,10 +134,10 @@ def refuse_overwrite(path: str | os.PathLike, force: bool, *, what: str = "outpu
     """
     path = Path(path)
     if path.is_dir():
-        raise IsADirectoryError(21, f"{what} is a folder, not a file", str(path))
+        raise IsADirectoryError(21, f"{what} {path} is a folder, not a file")
     if path.exists() and not force:
-        raise FileExistsError(17, f"{what} exists; pass --force to overwrite it", str(path))
-    check_writable_folder(path.parent, what=what)
+        raise FileExistsError(17, f"{what} {path} exists; pass --force to overwrite it")
+    check_writable_folder(path.parent, what=f"{what} {path}")
     return path
 
 
@@ -156,7 +156,7 @@ def check_writable_folder(folder: str | os.PathLike, *, what: str = "output") ->
             break
         probe = probe.parent
     if probe.exists() and not probe.is_dir():
-        raise NotADirectoryError(20, f"{what}: {probe} is a file, not a folder", str(folder))
+        raise NotADirectoryError(20, f"{what}: {probe} is a file, not a folder")
     if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
-        raise PermissionError(13, f"{what}: folder {probe} is not writable", str(folder))
+        raise PermissionError(13, f"{what}: folder {probe} is not writable")
     return folder

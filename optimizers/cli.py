@@ -5,8 +5,9 @@ Each subcommand lives in ``optimizers/commands/<name>.py`` and exposes
 
 Every failure ends in one line on stderr, ``gflock <command>: error: <problem>``, and
 an exit status: 2 for a usage error (a bad argument or input file: ``ValueError``,
-``TypeError``, ``FileNotFoundError``, an existing output without ``--force``), 1 for a
-failure while running (any other ``OSError``, ``RuntimeError``, ``MemoryError``,
+``TypeError``, a path that is missing, a folder where a file belongs or the other way
+round, an existing output without ``--force``), 1 for a failure while running (any
+other ``OSError`` such as a read-only folder, ``RuntimeError``, ``MemoryError``,
 ``OverflowError``, ``RecursionError``, a missing optional extra), 130 on Ctrl-C. A
 closed stdout (``gflock simulate | head -1``) ends the command quietly.
 """
@@ -71,8 +72,12 @@ def _quiet_stdout() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
     prefix = f"gflock {args.command}: error:"
+    if unknown:
+        print(f"{prefix} unrecognized arguments: {' '.join(unknown)} (see gflock {args.command} --help)",
+              file=sys.stderr)
+        return EXIT_USAGE
     try:
         rc = int(args.func(args) or 0)
         sys.stdout.flush()  # a closed pipe shows here, not at exit
@@ -83,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{prefix} interrupted", file=sys.stderr)
         return 130
-    except (ValueError, TypeError, FileNotFoundError, FileExistsError) as exc:
+    except (ValueError, TypeError, FileNotFoundError, FileExistsError, IsADirectoryError,
+            NotADirectoryError) as exc:
         # Bad input: one clear line, no traceback.
         print(f"{prefix} {error_line(exc)}", file=sys.stderr)
         return EXIT_USAGE

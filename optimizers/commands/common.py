@@ -87,10 +87,10 @@ def check_output_folder(folder: Any, names: list[str], force: bool, *, what: str
     """Check an output folder: not a file, writable, and none of ``names`` in it unless ``force``."""
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
-        raise NotADirectoryError(20, f"{what} is a file, not a folder", str(folder))
-    check_writable_folder(folder, what=what)
+        raise NotADirectoryError(20, f"{what} {folder} is a file, not a folder")
+    check_writable_folder(folder, what=f"{what} {folder}")
     existing = [n for n in names if (folder / n).exists()]
     if existing and not force:
-        raise FileExistsError(17, f"{what} already holds {', '.join(existing)}; pass --force to overwrite "
-                                  f"them (other files are left alone)", str(folder))
+        raise FileExistsError(17, f"{what} {folder} already holds {', '.join(existing)}; pass --force to "
+                                  f"overwrite them (other files are left alone)")
     return folder

@@ -31,7 +31,7 @@ def register(subparsers) -> None:
                         f"--quick {rp.QUICK_SEEDS})")
     p.add_argument("--first-seed", type=int, default=rp.HELD_OUT_SEEDS[0],
                    help="first held-out seed (default: %(default)s; keep it clear of the GA's seeds)")
-    p.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS), help="scenario name")
+    p.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS), help="scenario name (default: %(default)s)")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--brian-dir", default=None, metavar="DIR",
                         help="BRIAN rules from DIR/brian_n<N>.json or DIR/n<N>/best_rules.json "
