@@ -89,9 +89,18 @@ def _as_float(value: Any) -> float | None:
 
 
 def _short(value: Any) -> str:
-    """``repr(value)``, shortened for huge ints and long strings."""
-    text = repr(value) if not isinstance(value, int) or abs(value) < 10**30 else \
-        f"an int of {len(str(abs(value)))} digits"
+    """``repr(value)`` on one line, shortened for huge ints, arrays and long texts."""
+    if isinstance(value, np.ndarray):
+        return f"an array of shape {value.shape}"
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**30:
+        try:
+            return f"an int of {len(str(abs(value)))} digits"
+        except ValueError:  # beyond Python's limit on int-to-text conversion
+            return f"an int of about {int(abs(value).bit_length() * math.log10(2)) + 1} digits"
+    try:
+        text = " ".join(repr(value).split())
+    except ValueError:  # e.g. a list holding such an int
+        return f"a {type(value).__name__}"
     return text if len(text) <= 80 else text[:77] + "..."
 
 

@@ -191,7 +191,10 @@ class SwarmVecEnv(VecEnv):
         sim = self.simulator
         s = sim.state
         B, N = self.n_swarms, self.n_agents
-        a = validate_dv(np.asarray(self._actions, dtype=np.float64).reshape(B, N, 2), (B, N, 2))
+        actions = self._actions
+        if not np.ma.isMaskedArray(actions):  # refused by validate_dv, mask and all
+            actions = np.asarray(actions)
+        a = validate_dv(actions.reshape(B, N, 2) if actions.size == B * N * 2 else actions, (B, N, 2))
         was_active = s.active.copy()
         d_before = target_distance(s.pos, self.scenario)
         sim.step(dv=action_to_dv(a, self.config))
