@@ -8,8 +8,10 @@ an exit status: 2 for a usage error (a bad argument or input file: ``ValueError`
 ``TypeError``, a path that is missing, a folder where a file belongs or the other way
 round, an existing output without ``--force``), 1 for a failure while running (any
 other ``OSError`` such as a read-only folder, ``RuntimeError``, ``MemoryError``,
-``OverflowError``, ``RecursionError``, a missing optional extra), 130 on Ctrl-C. A
-closed stdout (``gflock simulate | head -1``) ends the command quietly.
+``OverflowError``, ``RecursionError``, a missing optional extra; also any other
+exception, reported as an internal error, with the traceback when ``GFLOCK_TRACEBACK``
+is set), 130 on Ctrl-C. A closed stdout (``gflock simulate | head -1``) ends the
+command quietly.
 """
 
 from __future__ import annotations
@@ -95,6 +97,12 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except (OSError, RuntimeError, MemoryError, OverflowError, RecursionError, ImportError) as exc:
         print(f"{prefix} {error_line(exc)}", file=sys.stderr)
+        return EXIT_RUNTIME
+    except Exception as exc:  # a bug: still one line, the traceback on request
+        if os.environ.get("GFLOCK_TRACEBACK"):
+            raise
+        print(f"{prefix} internal error, please report it ({type(exc).__name__}: {error_line(exc)}; "
+              f"GFLOCK_TRACEBACK=1 shows the traceback)", file=sys.stderr)
         return EXIT_RUNTIME
 
 

@@ -251,6 +251,18 @@ def test_cli_runtime_errors_exit_1(tmp_path, monkeypatch, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and text in err
 
+    def bug(args):
+        return {}["missing"]
+
+    for action in parser._subparsers._group_actions[0].choices.values():
+        action.set_defaults(func=bug)
+    assert cli.main(["simulate"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "internal error, please report it (KeyError: 'missing'" in err
+    monkeypatch.setenv("GFLOCK_TRACEBACK", "1")
+    with pytest.raises(KeyError):
+        cli.main(["simulate"])
+
 
 def test_read_only_output_folder_is_named(tmp_path, monkeypatch):
     folder = tmp_path / "ro"
