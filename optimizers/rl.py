@@ -379,7 +379,11 @@ def save_policy(model: PPO, path: str | os.PathLike, meta: dict[str, Any]) -> Pa
 
 
 def load_policy(path: str | os.PathLike) -> PPO:
-    """Load a policy written by :func:`train_ppo`; a wrong file raises a clear error."""
+    """Load a policy written by :func:`train_ppo`; a wrong file raises a clear error.
+
+    An SB3 ``.zip`` holds pickled Python objects, and loading one can run code: load
+    only policies from a trusted source.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"policy file {str(path)!r} does not exist")

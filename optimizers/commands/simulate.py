@@ -42,7 +42,8 @@ def register(subparsers) -> None:
                       help="'bream', 'brian' (shipped rules for --n-agents) or a rules JSON file "
                            "(default: %(default)s)")
     what.add_argument("--policy", default=None, metavar="ZIP",
-                      help="a learned per-robot policy (.zip from gflock train-rl) instead of rules")
+                      help="a learned per-robot policy (.zip from gflock train-rl) instead of rules; "
+                           "it holds pickled Python objects: load only files from a trusted source")
     add_sim_arguments(p)
     p.add_argument("--seeds", type=int_in(0), nargs="+", default=[0], help="start-layout seeds (default: 0)")
     p.add_argument("--gif", default="simulate.gif", help="animation of the first seed (default: %(default)s)")
