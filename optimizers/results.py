@@ -38,6 +38,12 @@ HELD_OUT_SEEDS: tuple[int, ...] = tuple(range(1000, 1010))
 TRAIN_SEED_LOW = 10_000
 TRAIN_SEED_HIGH = 2**31 - 1
 
+#: How to install the sb3 extra without pulling a multi-GB CUDA build of torch (for the
+#: errors of every module that needs Stable-Baselines3; importable without it).
+SB3_INSTALL_HINT = ("install it with: pip install torch==2.13.0 && pip install \"flock-envs[sb3]\" "
+                    "(torch first, CPU build; where that pin is not available: "
+                    "pip install torch --index-url https://download.pytorch.org/whl/cpu)")
+
 BEST_RULES_FILE = "best_rules.json"
 HISTORY_FILE = "history.jsonl"
 REPORT_FILE = "report.md"

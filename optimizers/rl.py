@@ -53,10 +53,7 @@ import numpy as np
 
 import numba
 
-#: How to install the sb3 extra without pulling a multi-GB CUDA build of torch.
-SB3_INSTALL_HINT = ("install it with: pip install torch==2.13.0 && pip install \"flock-envs[sb3]\" "
-                    "(torch first, CPU build; where that pin is not available: "
-                    "pip install torch --index-url https://download.pytorch.org/whl/cpu)")
+from optimizers.results import SB3_INSTALL_HINT
 
 try:
     import torch as th
