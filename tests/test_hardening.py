@@ -372,6 +372,35 @@ def test_atomic_write_keeps_the_old_file_when_the_write_is_killed(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fig.png"]
 
 
+def test_a_sigkilled_figure_write_leaves_the_old_figure_and_the_next_write_cleans_up(tmp_path):
+    import signal
+    import time
+
+    target = tmp_path / "fig3_traces.png"
+    target.write_bytes(b"old figure")
+    code = ("import sys, time\n"
+            "from flock_envs.fileio import atomic_write\n"
+            "def slow(tmp):\n"
+            "    open(tmp, 'wb').write(b'half a png'); print('writing', flush=True); time.sleep(60)\n"
+            f"atomic_write({str(target)!r}, slow)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.stdout.readline().strip() == b"writing"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    left = tmp_path / f".fig3_traces.png.tmp-{proc.pid}"
+    assert target.read_bytes() == b"old figure" and left.read_bytes() == b"half a png"
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:  # the pid is gone once reaped
+        try:
+            os.kill(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    atomic_write_text(target, "new figure")
+    assert target.read_text() == "new figure" and not left.exists()
+
+
 def test_atomic_savefig_writes_the_format_of_the_suffix(tmp_path):
     import matplotlib.pyplot as plt
     from PIL import Image
