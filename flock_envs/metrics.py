@@ -139,7 +139,9 @@ def episode_metrics(series: Series, state: SwarmState, config: SimConfig,
                     fitness: Fitness | None = None) -> dict[str, np.ndarray]:
     """Order parameters plus the fitness and its factors, ``{name: (B,)}``."""
     m = order_parameters(series, state, config)
-    fit = fitness or ProductFitness()
+    fit = ProductFitness() if fitness is None else fitness
+    if not callable(fit):
+        raise ValueError(f"fitness must be callable (a Fitness object), got {type(fit).__name__}: {fit!r:.60}")
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below, by name
         out = fit(dict(m))
     m.update(check_fitness_output(out, state.batch_size, fit, order=m))

@@ -76,6 +76,11 @@ def test_bad_fitness_output_is_named(fitness, match):
         evaluate(BREAM, n_agents=3, seeds=2, time_limit=5, fitness=fitness)
 
 
+def test_fitness_that_is_not_callable_is_named():
+    with pytest.raises(ValueError, match="fitness must be callable .* got int: 3"):
+        evaluate(BREAM, n_agents=2, time_limit=2, fitness=3)
+
+
 def test_good_fitness_outputs_pass_unchanged():
     ev = evaluate(BREAM, n_agents=3, seeds=2, time_limit=5,
                   fitness=lambda m: {**m, "fitness": m["average_time"] * 2.0})  # order parameters handed back
