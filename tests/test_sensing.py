@@ -107,6 +107,7 @@ def test_kernel_matches_numpy_reference(n, config):
     # random layouts around the obstacles, some inactive robots, some zero velocities
     pos = np.stack([rng.uniform([20, -15], [100, 15], size=(n, 2)) for _ in range(B)])
     pos[:, : n // 3] = rng.uniform([33, -4], [62, 4], size=(B, n // 3, 2))  # tunnel mouth & inside
+    pos[:, n // 3: 2 * (n // 3)] = rng.uniform([126, -14], [154, 14], size=(B, n // 3, 2))  # near the target
     vel = rng.normal(size=(B, n, 2)) * (rng.random((B, n, 1)) < 0.8)
     active = rng.random((B, n)) < 0.85
     fast = sense(pos, vel, active, sc, config)
@@ -114,6 +115,8 @@ def test_kernel_matches_numpy_reference(n, config):
     np.testing.assert_allclose(fast.features, ref.features, rtol=1e-10, atol=1e-10)
     np.testing.assert_array_equal(fast.context, ref.context)
     np.testing.assert_allclose(fast.clearance, ref.clearance, rtol=1e-12, atol=1e-12)
+    if n >= 40:  # every context occurs (near_target vs obstacles: tests/test_hand_checked.py)
+        assert set(ref.context[active].tolist()) == {0, 1, 2, 3}
 
 
 def test_kept_order_gives_the_same_result_as_sorting_from_scratch(config):
