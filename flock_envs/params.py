@@ -213,7 +213,8 @@ class SimConfig:
     """Physical and simulation constants (the one declaration of each).
 
     Every field carries ``unit``, ``low``, ``high`` and ``doc`` metadata; construction
-    validates bounds and :meth:`from_kwargs` rejects unknown keys. Derived constants
+    validates bounds (and ``time_limit / dt <= MAX_STEPS``) and :meth:`from_kwargs`
+    rejects unknown keys. Derived constants
     (number of steps, squared radii) are properties, never re-typed.
     """
 
