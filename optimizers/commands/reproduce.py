@@ -7,7 +7,11 @@ import argparse
 from flock_envs.scenarios import SCENARIOS
 
 from .. import reproduce as rp
-from .common import add_config_arguments, sim_config
+from .common import add_config_arguments, add_force_argument, check_output_folder, sim_config
+
+#: The files ``reproduce`` writes into ``--out``.
+OUTPUT_FILES = ("table.md", "table.csv", "changes.csv", "results.json")
+FIGURE_FILES = ("fig3_traces.png", "fig4_uniformity.png")
 
 
 def register(subparsers) -> None:
@@ -26,7 +30,7 @@ def register(subparsers) -> None:
                         f"--quick {rp.QUICK_SEEDS})")
     p.add_argument("--first-seed", type=int, default=rp.HELD_OUT_SEEDS[0],
                    help="first held-out seed (default: %(default)s; keep it clear of the GA's seeds)")
-    p.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS), help="scenario name")
+    p.add_argument("--scenario", default="tunnel", choices=sorted(SCENARIOS), help="scenario name (default: %(default)s)")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--brian-dir", default=None, metavar="DIR",
                         help="BRIAN rules from DIR/brian_n<N>.json or DIR/n<N>/best_rules.json "
@@ -48,6 +52,7 @@ def register(subparsers) -> None:
     p.add_argument("--ga-seed", type=int, default=0, help="seed of the --optimize runs (default: %(default)s)")
     p.add_argument("--no-figures", action="store_true", help="skip Figs. 3 and 4")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_force_argument(p, "results in --out (default: refuse; other files there are never touched)")
     add_config_arguments(p)
     p.set_defaults(func=run)
 
@@ -57,6 +62,9 @@ def run(args: argparse.Namespace) -> int:
     generations = args.generations if args.generations is not None else (rp.QUICK_GENERATIONS if args.quick else None)
     population = args.population
     out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
+    names = [*OUTPUT_FILES, *(() if args.no_figures else FIGURE_FILES),
+             *((*(f"n{n}" for n in args.sizes), rp.GENERALIST) if args.optimize else ())]
+    check_output_folder(out, names, args.force)
     rep = rp.reproduce(out, sizes=args.sizes, seeds=rp.held_out_seeds(n_seeds, args.first_seed),
                        scenario=args.scenario, brian_dir=args.brian_dir, optimize=args.optimize,
                        method=args.method, generations=generations, population=population, ga_seed=args.ga_seed,
