@@ -242,10 +242,10 @@ class SimConfig:
                               "initial speed, in a random direction per robot")
     heading_min_speed: float = _p(1e-6, "m/s", 0.0, 1.0,
                                   "robots slower than this have no heading (ignored by anisotropy)")
-    blocked_lookahead: float = _p(0.0, "m", 0.0, 1000.0,
-                                  "context model: 0 = obstacle_side (R2) when an obstacle is within R3; > 0 = "
-                                  "when an obstacle edge crosses the straight line to the target within this "
-                                  "distance (line of sight)")
+    blocked_lookahead: float = _p(10.0, "m", 0.0, 1000.0,
+                                  "context model: > 0 = obstacle_side (R2) when an obstacle edge crosses the "
+                                  "straight line to the target within this distance (line of sight, the "
+                                  "default); 0 = when an obstacle is within R3 (the first model)")
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

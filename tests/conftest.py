@@ -29,5 +29,7 @@ def rect(x0, y0, x1, y1):
 @pytest.fixture
 def config():
     # Round radii so the hand computations stay readable.
+    # The R3 context model (blocked_lookahead = 0): its contexts are computed by hand in the tests;
+    # the line-of-sight model has its own in tests/test_contexts.py.
     return SimConfig(r_repulsion=2.0, r_alignment=4.0, r_attraction=8.0, r_obstacle=4.0,
-                     r_near_target=15.0)
+                     r_near_target=15.0, blocked_lookahead=0.0)

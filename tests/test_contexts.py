@@ -14,6 +14,10 @@ def _one(pos):
     return pos, np.zeros_like(pos), np.ones(pos.shape[:2], dtype=bool)
 
 
+def test_line_of_sight_is_the_default_context_model():
+    assert SimConfig().blocked_lookahead == 10.0
+
+
 def test_line_of_sight_contexts_by_hand():
     # Target at (100, 0); a block x 40..42, y -1..1 lies on the line y = 0.
     sc = make_test_scenario([rect(40, -1, 42, 1)], target=(100.0, 0.0))
@@ -26,7 +30,7 @@ def test_line_of_sight_contexts_by_hand():
     s = sense(*_one(robots), sc, cfg)
     assert s.context[0].tolist() == [OBSTACLE_SIDE, FREE_FLIGHT, FREE_FLIGHT, FREE_FLIGHT, NEAR_TARGET]
     # The paper-style model: only robot 3 has an obstacle within R3.
-    s0 = sense(*_one(robots), sc, SimConfig())
+    s0 = sense(*_one(robots), sc, SimConfig(blocked_lookahead=0.0))
     assert s0.context[0].tolist() == [FREE_FLIGHT, FREE_FLIGHT, FREE_FLIGHT, OBSTACLE_SIDE, NEAR_TARGET]
     # The look-ahead never goes past the target: a block behind the target does not block.
     sc2 = make_test_scenario([rect(110, -1, 112, 1)], target=(100.0, 0.0))

@@ -60,7 +60,7 @@ def test_fast_robot_cannot_tunnel_into_an_obstacle():
 
 
 def test_decide_uses_the_weights_of_each_robots_context():
-    cfg = SimConfig(dt=0.5, gain=2.0)
+    cfg = SimConfig(dt=0.5, gain=2.0, blocked_lookahead=0.0)  # the R3 context model
     sc = make_scenario("tunnel", 2, cfg)
     pos = np.array([[[0.0, 0.0], [45.0, 0.0]]])  # free flight; inside the tunnel (confined)
     s = sense(pos, np.zeros_like(pos), np.ones((1, 2), bool), sc, cfg)
