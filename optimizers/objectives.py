@@ -14,7 +14,7 @@ two members works:
 * :class:`DominanceObjective` (``"dominance"``): relative to a reference rule set (BREAM by
   default) flown beside the candidates on the very same layouts. For every size n and
   metric k (the paper's six, deaths included) ``r_nk = log((mean cand + floor_k) /
-  (mean ref + floor_k))``; the score is ``max r_nk + mean_weight * mean r_nk``. It is
+  (mean ref + floor_k))``; the score is ``max r_nk + mean_weight * mean r_nk`` (0.3). It is
   below 0 only if the candidate beats the reference on every metric at every size, so
   the product fitness can no longer trade robots for a compact flock.
 
@@ -102,8 +102,8 @@ class DominanceObjective:
         metrics: the metrics that count (default the paper's six, deaths included).
         mean_weight: weight of the mean term.
         death_floor: floor of the death rate in robots per layout (divided by n_agents):
-            with 0.5, losing nobody against a reference that loses half a robot per
-            layout is worth log 2.
+            with 0.1, losing nobody against a reference that loses 0.1 robots per layout
+            is worth log 2; small floors press hardest on the last deaths.
         floors: floors of the other metrics (default :data:`DOMINANCE_FLOORS`).
         required: per-metric improvement that only counts as "beaten" from there on, as a
             fraction (``{"fitness": 0.9}``: the fitness must be 90 % lower for its ratio to
@@ -112,8 +112,8 @@ class DominanceObjective:
 
     reference: Any = field(default_factory=lambda: np.array(BREAM))
     metrics: tuple[str, ...] = METRIC_NAMES
-    mean_weight: float = 0.1
-    death_floor: float = 0.5
+    mean_weight: float = 0.3
+    death_floor: float = 0.1
     floors: Mapping[str, float] = field(default_factory=lambda: dict(DOMINANCE_FLOORS))
     required: Mapping[str, float] = field(default_factory=dict)
     name: str = "dominance"

@@ -38,3 +38,18 @@ def test_bream_grid_script_picks_bream(capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("| a | b | c | d | e | worst F |") and len(out) == 5
     assert out[-1].startswith("BREAM's criterion")
+
+
+def test_context_models_script_tiny_run(tmp_path, capsys):
+    ctx = script("context_models")
+    out = tmp_path / "ctx"
+    assert ctx.main(["--sizes", "5", "--lookaheads", "0", "10", "--generations", "2", "--population", "4",
+                     "--eval-seeds", "1", "--final-seeds", "2", "--time-limit", "15", "--no-progress",
+                     "--out", str(out)]) == 0
+    table = (out / "contexts.md").read_text().splitlines()
+    assert [r.split("|")[1].strip() for r in table[2:]] == ["BREAM (any)", "r3", "los10"]
+    import json
+    rows = json.loads((out / "contexts.json").read_text())
+    assert [r["blocked_lookahead"] for r in rows] == [0.0, 10.0]
+    meta = json.loads((out / "los10_n5" / "best_rules.json").read_text())["meta"]
+    assert meta["episode"]["config"]["blocked_lookahead"] == 10.0  # the run flew its context model
