@@ -6,16 +6,18 @@ do the work; this module supplies the population, the fitness, the bookkeeping
 
 Choices worth knowing:
 
-* **Objective.** The GA minimises the episode fitness ``F`` (smaller is better) averaged
-  over ``eval_seeds`` episodes. PyGAD maximises, so it sees ``-log(F)``: monotone, so
-  the order of individuals is unchanged, and it turns a fitness spanning six decades
-  (1e2 for a good swarm, 1e6 for one that never arrives) into a well-scaled number.
-  ``F`` itself is what the history, the progress bar and the results report.
+* **Objective.** The GA minimises the run's objective (:mod:`optimizers.objectives`; the
+  paper's mean episode fitness ``F`` by default, or ``log_fitness`` / ``dominance`` / a
+  user's own) over ``eval_seeds`` layouts at every size of the run. PyGAD maximises, so it
+  sees ``-log(F)`` for the fitness (monotone, and it turns a fitness spanning six decades
+  into a well-scaled number) and ``-objective`` otherwise; with ``selection_type="nsga2"``
+  it sees one value per size and metric (NSGA-II). The history, the progress bar and the
+  results report the objective and ``F``.
 * **Common random numbers.** All individuals of generation ``g`` fly the same start
   layouts, the seeds :func:`optimizers.results.training_seeds` ``(seed, g, K)``: fresh
   every generation, but a pure function of ``(seed, g)``, so a resumed run meets the
   same seeds. They are drawn from ``[10000, 2**31)``, disjoint from the held-out seeds
-  1000..1009 of the report.
+  1000..1029 of the report.
 * **No stale fitness.** PyGAD 3.9's ``cal_pop_fitness`` reuses the previous
   generation's fitness for rows equal to a kept elite (``keep_elitism``), to a selected
   parent (``keep_parents != 0``, which also catches offspring that crossover and
@@ -30,7 +32,8 @@ Choices worth knowing:
   winner (winner's curse). So the champions of every generation (the history's
   ``best_weights``, at most ``generations + 1`` distinct rule sets) are flown once more
   on ``final_seeds`` fresh training seeds (``training_seeds(seed, generations + 1, ...)``,
-  still disjoint from the held-out seeds) and the lowest mean fitness wins. With
+  still disjoint from the held-out seeds) and the lowest value of the run's objective
+  wins (:func:`optimizers.tuning.select_champion`, shared with CMA-ES). With
   ``final_seeds = 0`` the result is the best individual of the final generation.
 * **Checkpoints.** After each generation (generation 0 = the initial population) a
   history line is appended and fsync'ed, then the GA is saved with PyGAD's ``save``

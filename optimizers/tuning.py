@@ -94,11 +94,11 @@ def select_champion(evaluator: Any, history: Sequence[Mapping[str, Any]], *, run
         "metrics": result.metrics_of(k)}
 
 
-def rules_name(method: str, spec: EpisodeSpec) -> str:
-    """``brian_n20`` / ``brian_n20+60+100`` (tunnel), ``brian_<scenario>_n20`` otherwise; method prefix for non-GA."""
+def rules_name(spec: EpisodeSpec) -> str:
+    """``brian_n20`` / ``brian_n20+60+100`` (tunnel), ``brian_<scenario>_n20`` otherwise (the method is in ``meta``)."""
     sizes = "+".join(map(str, spec.sizes))
     scen = "" if spec.scenario_name == "tunnel" else f"{spec.scenario_name}_"
-    return f"brian_{scen}n{sizes}" if method == "ga" else f"{method}_{scen}n{sizes}"
+    return f"brian_{scen}n{sizes}"
 
 
 def write_outputs(out_dir: str | Path, best: np.ndarray, best_objective: float, *, spec: EpisodeSpec, method: str,
@@ -113,5 +113,5 @@ def write_outputs(out_dir: str | Path, best: np.ndarray, best_objective: float, 
             "held_out": {"seeds": held["seeds"], "fitness": held["fitness"], "bream_fitness": held["bream_fitness"],
                          "sizes": {n: {k: v[k] for k in ("fitness", "bream_fitness", "beats_bream_on")}
                                    for n, v in held["sizes"].items()}}}
-    results.write_best_rules(out_dir, best, full, name=rules_name(method, spec))
+    results.write_best_rules(out_dir, best, full, name=rules_name(spec))
     return held

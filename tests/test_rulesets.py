@@ -20,26 +20,42 @@ def test_bream_is_one_rule_set_in_every_context():
 
 def test_shipped_brian_sizes_and_provenance():
     assert shipped_sizes() == [20, 60, 100]
-    for n in shipped_sizes():
+    for n in [*shipped_sizes(), None]:
         vec, meta = brian_rules(n)
         assert vec.shape == (20,) and (vec >= 0).all() and (vec <= 1).all()
-        assert meta["n_agents"] == n and meta["seed"] == 0 and meta["method"] == "ga"
-        assert meta["command"].startswith("gflock ") and meta["flock_envs_version"] == flock_envs.__version__
+        assert meta["n_agents"] == ([n] if n else [20, 60, 100])
+        assert meta["seed"] == 0 and meta["method"] == "cma" and meta["objective"] == "dominance"
+        assert meta["command"].startswith("gflock reproduce --optimize")
+        assert meta["flock_envs_version"] == flock_envs.__version__
+        assert meta["episode"]["config"] == {}  # tuned under the default SimConfig it is flown with
         assert not np.array_equal(vec, BREAM)
     with pytest.raises(ValueError, match=r"n_agents=30; shipped sizes: \[20, 60, 100\]"):
         brian(30)
+    np.testing.assert_array_equal(resolve_rules("brian", 30)[0], brian())  # other sizes: the generalist
+    assert resolve_rules("brian", 30)[1] == "BRIAN (generalist)"
 
 
-@pytest.mark.parametrize("n", [20, 60, 100])
+@pytest.mark.parametrize("n", [None, 20, 60, 100])
 def test_shipped_rules_still_score_what_they_scored(n):
     # Guards against stale rules: a change to the physics or the fitness that the shipped
     # BRIAN was not re-optimised for shows up as a different held-out fitness.
     vec, meta = brian_rules(n)
     held = meta["held_out"]
-    res = evaluate(np.vstack([BREAM, vec]), n_agents=n, seeds=held["seeds"])
-    assert res.fitness[0] == pytest.approx(held["bream_fitness"], rel=1e-9)
-    assert res.fitness[1] == pytest.approx(held["fitness"], rel=1e-9)
-    assert res.fitness[1] < res.fitness[0]
+    for size, summary in held["sizes"].items():
+        res = evaluate(np.vstack([BREAM, vec]), n_agents=int(size), seeds=held["seeds"])
+        assert res.fitness[0] == pytest.approx(summary["bream_fitness"], rel=1e-9)
+        assert res.fitness[1] == pytest.approx(summary["fitness"], rel=1e-9)
+
+
+@pytest.mark.parametrize("n", [20, 60, 100])
+def test_shipped_brian_beats_bream_on_every_metric_on_30_held_out_layouts(n):
+    # The paper's claim, checked afresh (not against stored numbers): on the held-out layouts
+    # 1000..1029, never used in tuning or selection, brian(n) has lower means than BREAM on all
+    # six metrics and at least 90 % lower fitness.
+    res = evaluate(np.vstack([BREAM, brian(n)]), n_agents=n, seeds=range(1000, 1030))
+    for m in flock_envs.METRIC_NAMES:
+        assert res.metrics[m][1] < res.metrics[m][0], m
+    assert res.metrics["fitness"][1] <= 0.1 * res.metrics["fitness"][0]
 
 
 def test_rules_file_round_trip(tmp_path):

@@ -110,9 +110,10 @@ def test_simulate_bad_rules_file_exits_2_naming_the_file(tmp_path, capsys, conte
     assert "Traceback" not in err
 
 
-def test_simulate_brian_for_a_size_without_shipped_rules_exits_2(capsys):
-    assert cli.main(["simulate", "--rules", "brian", "--n-agents", "7", "--no-gif"]) == 2
-    assert "n_agents=7" in capsys.readouterr().err
+def test_simulate_brian_for_a_size_without_shipped_rules_flies_the_generalist(capsys):
+    assert cli.main(["simulate", "--rules", "brian", "--n-agents", "7", "--seeds", "1", "--no-gif",
+                     "--time-limit", "10"]) == 0
+    assert "generalist" in capsys.readouterr().out
 
 
 # ----------------------------------------------------------------------------- statistics

@@ -42,7 +42,7 @@ def register(subparsers) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue from <out>.ckpt.zip if present (same settings as the run that wrote it)")
     p.add_argument("--eval-seeds", type=int_in(0, len(HELD_OUT_SEEDS)), default=3,
-                   help=f"held-out layouts to score (the first K of seeds 1000..1009), 0..{len(HELD_OUT_SEEDS)}; "
+                   help=f"held-out layouts to score (the first K of seeds 1000..1029), 0..{len(HELD_OUT_SEEDS)}; "
                         f"0 skips (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     group = p.add_argument_group("reward shaping (default: RewardConfig)")
