@@ -210,7 +210,7 @@ class BatchObjective:
 # The scripts in scripts/ (CMA-ES, Optuna, a plain Gymnasium loop) share their flags,
 # their progress display and their outputs through these few functions.
 
-def add_script_arguments(parser: argparse.ArgumentParser, *, population: int = 16) -> None:
+def add_script_arguments(parser: argparse.ArgumentParser, *, population: int = 16, objective: bool = True) -> None:
     """Budget, output and episode flags: ``--budget --population --eval-seeds --seed --out
     --no-progress`` plus ``--scenario --n-agents`` and one ``--<field>`` per SimConfig field
     (``--time-limit`` ...)."""
@@ -223,8 +223,9 @@ def add_script_arguments(parser: argparse.ArgumentParser, *, population: int = 1
     parser.add_argument("--seed", type=int, default=0, help="optimizer and layout seed; default %(default)s")
     parser.add_argument("--out", type=Path, default=None,
                         help="write best_rules.json, history.jsonl and report.md (held-out vs BREAM) here")
-    parser.add_argument("--objective", default="fitness", choices=sorted(OBJECTIVES),
-                        help="what is minimised (optimizers.objectives); default %(default)s")
+    if objective:  # scripts that score through BatchObjective (not the plain Gymnasium loop)
+        parser.add_argument("--objective", default="fitness", choices=sorted(OBJECTIVES),
+                            help="what is minimised (optimizers.objectives); default %(default)s")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_sim_arguments(parser)
 

@@ -1,4 +1,4 @@
-"""A fair comparison of tuners: GA vs ARS vs random search vs CMA-ES at equal episode budgets.
+"""A fair comparison of tuners: GA vs NSGA-II vs ARS vs random search vs CMA-ES at equal episode budgets.
 
 Needs the ``sb3`` extra for ARS (``pip install "flock-envs[sb3]"``) and ``cma`` for CMA-ES
 (``pip install cma``; without it the CMA-ES rows are left out).
@@ -14,14 +14,19 @@ Usage::
 
 Every method spends the same number of episodes (one episode = one swarm flight on
 one start layout), ``population x eval_seeds`` per generation, and scores a candidate
-by its mean fitness over ``--eval-seeds`` fresh training layouts:
+by the run's ``--objective`` (``optimizers.objectives``; default ``dominance``, the
+objective of the shipped BRIAN; the reference flown beside the candidates is not charged
+to the budget) over ``--eval-seeds`` fresh training layouts:
 
-* ``ga``: the G-flocking GA (``optimizers.ga``), ``budget / (population x eval_seeds) - 1``
-  generations after the initial population (which holds BREAM);
+* ``ga``: the G-flocking GA (``optimizers.ga``, the paper's initial population of BREAM and
+  random rule sets), ``budget / (population x eval_seeds) - 1`` generations after the
+  initial population;
+* ``nsga2``: the same GA with NSGA-II selection on the six metrics (``--method nsga2``: a
+  population around BREAM);
 * ``ars``: Augmented Random Search (``optimizers.sb3_tuner``, from BREAM),
   ``budget / (population x eval_seeds)`` iterations of ``population`` candidates;
-* ``random``: uniform random search (``scripts/tune_gym_loop.py --algo random``, first
-  candidate BREAM);
+* ``random``: uniform random search (first candidate BREAM), through
+  ``optimizers.external.BatchObjective``;
 * ``cma``: CMA-ES from BREAM (``scripts/tune_cma.py``).
 
 The GA, random search and CMA-ES fly all candidates of a generation on the same
@@ -59,15 +64,18 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import numpy as np
 
-from flock_envs import BREAM, evaluate
+from flock_envs import BREAM, METRIC_NAMES
 from flock_envs.fileio import atomic_savefig
 from flock_envs.params import check_int
 from optimizers.commands.common import add_sim_arguments, sim_config
+from optimizers.evaluators import EpisodeSpec, InProcessEvaluator
 from optimizers.ga import GAConfig
+from optimizers.objectives import OBJECTIVES
 from optimizers.results import HELD_OUT_SEEDS, History, atomic_write_text, held_out_comparison, training_seeds
 
-METHODS = ("ga", "ars", "random", "cma")
-LABELS = {"ga": "GA (PyGAD)", "ars": "ARS (sb3-contrib)", "random": "random search", "cma": "CMA-ES",
+METHODS = ("ga", "nsga2", "cma", "ars", "random")
+LABELS = {"ga": "GA (PyGAD)", "nsga2": "NSGA-II (PyGAD)", "ars": "ARS (sb3-contrib)", "random": "random search",
+          "cma": "CMA-ES",
           "bream": "BREAM (expert)", "ppo": "PPO policy"}
 SCRIPTS = Path(__file__).resolve().parent
 
@@ -93,31 +101,49 @@ def run_one(method: str, seed: int, setting: dict[str, Any], run_dir: str) -> di
     budget, population, k = setting["budget"], setting["population"], setting["eval_seeds"]
     generations = budget // (population * k)
     start = time.perf_counter()
-    if method == "ga":
+    if method in ("ga", "nsga2"):
         from optimizers.ga import run_ga
 
+        # NSGA-II ranks the dominance objective's per-metric ratios (its scalar form picks the answer)
+        pareto = {"selection_type": "nsga2", "init": "bream"} if method == "nsga2" else {}
+        if method == "nsga2" and setting["objective"] != "dominance":
+            raise ValueError(f"nsga2 needs --objective dominance, got {setting['objective']!r}")
         config = GAConfig(n_agents=setting["n_agents"], scenario=setting["scenario"],
                           generations=generations - 1, population=population,
                           parents_mating=max(2, population // 2), eval_seeds=k, seed=seed,
-                          final_seeds=setting["final_seeds"],
-                          sim=setting["config"])
+                          final_seeds=setting["final_seeds"], objective=setting["objective"],
+                          sim=setting["config"], **pareto)
         run_ga(config, run_dir, progress=False)
     elif method == "ars":
         from optimizers.sb3_tuner import run_sb3
 
         run_sb3(method="ars", generations=generations, population=population, seed=seed,
                 eval_episodes=k, out_dir=run_dir, n_agents=setting["n_agents"], scenario=setting["scenario"],
-                config=setting["config"], progress=False)
+                config=setting["config"], progress=False, objective=setting["objective"])
+    elif method == "random":
+        from optimizers.external import BatchObjective, run_ask_tell
+
+        objective = BatchObjective(scenario=setting["scenario"], n_agents=setting["n_agents"], seeds_per_call=k,
+                                   seed=seed, objective=setting["objective"],
+                                   history=History(Path(run_dir) / "history.jsonl"), **setting["config"])
+        rng = np.random.default_rng(seed)
+        first = [True]
+
+        def ask() -> np.ndarray:
+            X = rng.uniform(objective.lower, objective.upper, size=(population, len(objective.names)))
+            if first[0]:
+                X[0], first[0] = objective.x0, False
+            return X
+
+        Path(run_dir).mkdir(parents=True, exist_ok=True)
+        run_ask_tell(objective, ask, lambda X, f: None, generations=generations, desc="random", progress=False)
     else:
         common = ["--budget", str(budget), "--population", str(population), "--eval-seeds", str(k),
-                  "--seed", str(seed),
+                  "--seed", str(seed), "--objective", setting["objective"],
                   "--out", run_dir, "--no-progress", *_flags(setting)]
         Path(run_dir).mkdir(parents=True, exist_ok=True)
         with open(Path(run_dir) / "log.txt", "w") as log, contextlib.redirect_stdout(log):
-            if method == "random":
-                rc = _script("tune_gym_loop").main(["--algo", "random", *common])
-            else:
-                rc = _script("tune_cma").main(common)
+            rc = _script("tune_cma").main(common)
         if rc != 0:
             raise RuntimeError(f"{method} seed {seed} failed with exit code {rc}")
     records = History(Path(run_dir) / "history.jsonl").read()
@@ -128,26 +154,33 @@ def run_one(method: str, seed: int, setting: dict[str, Any], run_dir: str) -> di
             "wall_s": wall}
 
 
+def score_of(record: dict[str, Any]) -> float:
+    """A history line's best score: its objective (GA, NSGA-II), else what the tuner logged (BatchObjective
+    and SB3 log the run's objective as ``best_fitness``)."""
+    return float(record.get("best_objective", record["best_fitness"]))
+
+
 def champions(records: list[dict[str, Any]], setting: dict[str, Any], seed: int) -> list[dict[str, Any]]:
-    """Each distinct generation champion, when it first appeared and its selection fitness.
+    """Each distinct generation champion, when it first appeared and its selection score.
 
     With ``final_seeds = F > 0`` every champion is flown once more on ``F`` fresh training
     layouts, ``training_seeds(seed, G, F)`` for a run of ``G`` generations (the GA's own
-    final selection, :func:`optimizers.ga.select_champion`, uses the same seeds), and
-    that mean fitness is its selection fitness; with ``F = 0`` it is the champion's
-    training fitness.
+    final selection, :func:`optimizers.tuning.select_champion`, uses the same seeds), and
+    its objective there (the reference flown beside it) is its selection score; with
+    ``F = 0`` it is the champion's training score.
     """
     first: dict[tuple[float, ...], dict[str, Any]] = {}
     for r in records:
         first.setdefault(tuple(r["best_weights"]), {"episodes": r["episodes"], "generation": r["generation"],
-                                                    "training_fitness": r["best_fitness"]})
+                                                    "training_fitness": score_of(r)})
     weights = np.array(list(first))
     out = [{"weights": w, **info} for w, info in zip(weights, first.values())]
     if setting["final_seeds"]:
         generations = setting["budget"] // (setting["population"] * setting["eval_seeds"])
-        ev = evaluate(weights, scenario=setting["scenario"], n_agents=setting["n_agents"],
-                      seeds=training_seeds(seed, generations, setting["final_seeds"]), **setting["config"])
-        for c, f in zip(out, ev.fitness):
+        spec = EpisodeSpec(scenario=setting["scenario"], sizes=(setting["n_agents"],), config=setting["config"],
+                           objective=setting["objective"])
+        res = InProcessEvaluator(spec)(weights, training_seeds(seed, generations, setting["final_seeds"]))
+        for c, f in zip(out, res.objective):
             c["selection_fitness"] = float(f)
     return out
 
@@ -165,9 +198,9 @@ def answer(method: str, run: dict[str, Any], budget: int, final_seeds: int) -> t
     if final_seeds:
         pick = min(done, key=lambda c: c["selection_fitness"])
         return pick["weights"], pick["selection_fitness"]
-    if method == "ga":
+    if method in ("ga", "nsga2"):
         last = [r for r in run["records"] if r["episodes"] <= budget][-1]
-        return np.array(last["best_weights"]), float(last["best_fitness"])
+        return np.array(last["best_weights"]), score_of(last)
     pick = min(done, key=lambda c: c["training_fitness"])
     return pick["weights"], pick["training_fitness"]
 
@@ -175,7 +208,7 @@ def answer(method: str, run: dict[str, Any], budget: int, final_seeds: int) -> t
 def best_so_far(records: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
     """Training convergence curve: episodes and the running minimum of each batch's best."""
     episodes = np.array([r["episodes"] for r in records])
-    return episodes, np.minimum.accumulate([r["best_fitness"] for r in records])
+    return episodes, np.minimum.accumulate([score_of(r) for r in records])
 
 
 def layout_summary(per_layout: dict[str, np.ndarray]) -> dict[str, float]:
@@ -204,20 +237,26 @@ def tables(summary: dict[str, Any]) -> str:
              f"Held-out fitness: mean over the {len(summary['held_out_seeds'])} held-out layouts "
              f"{summary['held_out_seeds'][0]}..{summary['held_out_seeds'][-1]} (never used in training); "
              f"± is the sd over optimizer seeds; 'best seed' is the best optimizer seed; 'held-out "
-             f"median' the median over the layouts; selection fitness is the answer's mean on the "
-             f"{s['final_seeds']} fresh training layouts of the final selection (training fitness "
+             f"median' the median over the layouts; 'beats BREAM on' counts the six metrics whose held-out "
+             f"mean is below BREAM's (per optimizer seed); the selection score is the answer's objective "
+             f"(`{s.get('objective', 'fitness')}`) on the "
+             f"{s['final_seeds']} fresh training layouts of the final selection (its training score "
              f"if 0). Smaller is better. Candidates scored on {s['eval_seeds']} layout(s) "
              f"each, {s['population']} per generation.", "",
              "## At the full budget", "",
-             "| method | episodes | held-out fitness | best seed | held-out median | arrival rate | "
-             "death rate | average time (s) | selection fitness | wall time (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| method | episodes | held-out fitness | best seed | held-out median | beats BREAM on | arrival rate | "
+             "death rate | average time (s) | selection score | wall time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    bream = next(r for r in summary["rows"] if r["method"] == "bream")["held_out"][0]
     for row in summary["rows"]:
         h = row["held_out"][str(final)] if "budget" not in row else row["held_out"]
         fit = [x["fitness"] for x in h]
+        wins = [sum(x[m] < bream[m] for m in METRIC_NAMES) for x in h]
         lines.append(
             f"| {LABELS[row['method']]} | {row.get('episodes', final)} | {mean_sd(fit)} | {min(fit):.4g} | "
-            f"{mean_sd([x['median_fitness'] for x in h])} | {mean_sd([x['arrival_rate'] for x in h])} | {mean_sd([x['death_rate'] for x in h])} | "
+            f"{mean_sd([x['median_fitness'] for x in h])} | "
+            f"{'–' if row['method'] == 'bream' else f'{min(wins)}-{max(wins)} of 6'} | "
+            f"{mean_sd([x['arrival_rate'] for x in h])} | {mean_sd([x['death_rate'] for x in h])} | "
             f"{mean_sd([x['average_time'] for x in h])} | "
             f"{mean_sd(row['training'][str(final)]) if 'training' in row else '-'} | "
             f"{mean_sd(row['wall_s']) if 'wall_s' in row else '-'} |")
@@ -255,7 +294,10 @@ def plot(summary: dict[str, Any], runs: list[dict[str, Any]], path: Path) -> Non
     for row, style in ((r, "--" if r["method"] == "bream" else ":") for r in summary["rows"] if "budget" in r):
         ax_held.axhline(np.mean([x["fitness"] for x in row["held_out"]]), color="k", ls=style,
                         label=LABELS[row["method"]])
-    ax_train.set(xlabel="episodes", ylabel="best training fitness so far", yscale="log",
+    objective = summary["setting"].get("objective", "fitness")
+    # the fitness spans decades (log axis); the other objectives are logs already (and may be < 0)
+    ax_train.set(xlabel="episodes", ylabel=f"best training {objective} so far",
+                 yscale="log" if objective == "fitness" else "linear",
                  title="convergence (one line per optimizer seed)")
     ax_held.set(xlabel="budget (episodes)", ylabel="held-out fitness of the answer", yscale="log",
                 title="held-out fitness (median and range over seeds)")
@@ -280,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
                              "its answer (the GA's final selection, for every method); 0 = each method's "
                              "own answer; default %(default)s")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="optimizer seeds; default 0 1 2")
+    parser.add_argument("--objective", choices=sorted(OBJECTIVES), default="dominance",
+                        help="what every method minimises; default %(default)s")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     parser.add_argument("--checkpoints", type=float, nargs="+", default=[0.25, 0.5, 1.0],
                         help="budget fractions at which the answers are evaluated; default 0.25 0.5 1")
@@ -303,12 +347,16 @@ def main(argv: list[str] | None = None) -> int:
     if "cma" in methods and importlib.util.find_spec("cma") is None:
         print("cma is not installed (pip install cma): leaving CMA-ES out", file=sys.stderr)
         methods.remove("cma")
+    if "nsga2" in methods and args.objective != "dominance":
+        print("NSGA-II ranks the dominance objective's metrics: leaving it out for --objective "
+              f"{args.objective}", file=sys.stderr)
+        methods.remove("nsga2")
     # Budgets on the generation grid; the GA needs two generations (initial + one).
     budgets = sorted({max(2, round(c * args.budget / per_generation)) * per_generation
                       for c in args.checkpoints})
     check_int("--final-seeds", args.final_seeds, 0)
     setting = {"budget": args.budget, "population": args.population, "eval_seeds": args.eval_seeds,
-               "final_seeds": args.final_seeds,
+               "final_seeds": args.final_seeds, "objective": args.objective,
                "n_agents": args.n_agents,
                "scenario": args.scenario, "config": sim_config(args)}
     out = args.out

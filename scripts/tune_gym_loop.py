@@ -67,7 +67,7 @@ def fly_single(env: gym.Env, candidates: np.ndarray, seeds: list[int]) -> dict[s
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_script_arguments(parser, population=16)
+    add_script_arguments(parser, population=16, objective=False)  # it scores by the env's own reward (-F)
     parser.add_argument("--algo", choices=("hill", "random"), default="hill", help="default %(default)s")
     parser.add_argument("--sigma", type=float, default=0.1, help="hill-climb step size; default %(default)s")
     parser.add_argument("--single", action="store_true", help="gym.make and one step per candidate")

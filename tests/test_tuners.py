@@ -231,7 +231,8 @@ def test_compare_optimizers_tiny(tmp_path, capsys):
          "--policy", str(policy), "--out", str(out), "--n-agents", "5", "--time-limit", "15"]) == 0
     text = (out / "compare.md").read_text()
     assert text in capsys.readouterr().out
-    for label in ("BREAM (expert)", "GA (PyGAD)", "ARS (sb3-contrib)", "random search", "CMA-ES", "PPO policy"):
+    for label in ("BREAM (expert)", "GA (PyGAD)", "NSGA-II (PyGAD)", "ARS (sb3-contrib)", "random search", "CMA-ES",
+                  "PPO policy"):
         assert f"| {label} |" in text
     summary = json.loads((out / "compare.json").read_text())
     assert summary["budgets"] == [8, 12]  # half the budget, on the generation grid, and all of it
@@ -241,8 +242,9 @@ def test_compare_optimizers_tiny(tmp_path, capsys):
     # The GA's own final selection and the comparison's (applied to every method) agree.
     vec, meta = load_rules(out / "runs" / "ga_seed0" / "best_rules.json")
     assert rows["ga"]["held_out"]["12"][0]["fitness"] == pytest.approx(meta["held_out"]["fitness"])
-    assert rows["ga"]["training"]["12"][0] == pytest.approx(meta["best_fitness"])
-    for method in ("ars", "random", "cma"):  # the answer is one of the run's generation champions
+    assert rows["ga"]["training"]["12"][0] == pytest.approx(meta["best_objective"])  # the dominance score
+    assert summary["setting"]["objective"] == "dominance" and meta["objective"] == "dominance"
+    for method in ("nsga2", "ars", "random", "cma"):  # the answer is one of the run's generation champions
         champs = [r["best_weights"] for r in History(out / "runs" / f"{method}_seed0" / "history.jsonl").read()]
         held = evaluate(np.array(champs), n_agents=5, seeds=list(HELD_OUT_SEEDS), **TINY).fitness
         assert np.isclose(held, rows[method]["held_out"]["12"][0]["fitness"]).any()
