@@ -21,7 +21,6 @@ config, fitness, objective).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import time
@@ -36,10 +35,10 @@ from flock_envs import BREAM
 from flock_envs.params import SimConfig, check_int, check_number, validate_weights
 
 from .evaluators import EpisodeSpec, make_evaluator
-from .objectives import describe, make_objective, objective_from_description
+from .objectives import make_objective
 from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar, progress_postfix,
-                      read_json, to_jsonable, training_seeds)
-from .tuning import generation_record, select_champion, write_outputs
+                      read_json, training_seeds)
+from .tuning import config_from_dict, config_to_dict, generation_record, select_champion, write_outputs
 
 INSTALL_HINT = 'pip install "flock-envs[cma]"  (or: pip install cma)'
 RUN_FILE = "run.json"
@@ -118,23 +117,12 @@ class CMAConfig:
         return np.array(BREAM if isinstance(self.x0, str) else self.x0, dtype=np.float64)
 
     def to_dict(self) -> dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        d["objective"] = describe(self.objective)
-        return to_jsonable(d)
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "CMAConfig":
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown CMA config key(s) {unknown}; valid keys: {sorted(known)}")
-        values = dict(values)
-        if isinstance(values.get("objective"), Mapping):
-            values["objective"] = objective_from_description(values["objective"])
-        if "sizes" in values:
-            values["sizes"] = tuple(values["sizes"])
-        return cls(**values)
+        return config_from_dict(cls, values, "CMA")
 
 
 @dataclass

@@ -35,7 +35,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from flock_envs import BREAM, WEIGHT_NAMES, SimConfig, evaluate, make_scenario, weight_bounds
+from flock_envs import BREAM, WEIGHT_NAMES, SimConfig, make_scenario, weight_bounds
 from flock_envs.evaluate import resolve_seeds
 from flock_envs.metrics import Fitness
 from flock_envs.params import check_int

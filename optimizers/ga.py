@@ -47,7 +47,6 @@ Choices worth knowing:
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -65,10 +64,10 @@ from flock_envs import BREAM
 from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig, check_int, check_number
 
 from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, make_evaluator
-from .objectives import FitnessObjective, describe, make_objective, objective_from_description
+from .objectives import FitnessObjective, make_objective
 from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar,
-                      progress_postfix, read_json, to_jsonable, training_seeds)
-from .tuning import generation_record, select_champion, write_outputs
+                      progress_postfix, read_json, training_seeds)
+from .tuning import config_from_dict, config_to_dict, generation_record, select_champion, write_outputs
 
 #: PyGAD operators that make sense for a real-valued 20-gene chromosome.
 CROSSOVER_TYPES = ("single_point", "two_points", "uniform", "scattered", "sbx")
@@ -221,19 +220,10 @@ class GAConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "GAConfig":
         """Build from a mapping; unknown keys raise ``ValueError`` naming them."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown GA config key(s) {unknown}; valid keys: {sorted(known)}")
-        values = dict(values)
-        if isinstance(values.get("objective"), Mapping):
-            values["objective"] = objective_from_description(values["objective"])
-        return cls(**values)
+        return config_from_dict(cls, values, "GA")
 
     def to_dict(self) -> dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        d["objective"] = describe(self.objective)
-        return to_jsonable(d)
+        return config_to_dict(self)
 
 
 @dataclass

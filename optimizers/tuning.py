@@ -17,6 +17,7 @@ with the spec's objective. Then:
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -24,7 +25,30 @@ import numpy as np
 
 from . import results
 from .evaluators import BatchResult, EpisodeSpec
+from .objectives import describe, objective_from_description
 from .results import training_seeds
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A method's frozen config dataclass as JSON (its objective described, see :func:`config_from_dict`)."""
+    d = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    d["objective"] = describe(config.objective)
+    return results.to_jsonable(d)
+
+
+def config_from_dict(cls: type, values: Mapping[str, Any], what: str) -> Any:
+    """Inverse of :func:`config_to_dict`; unknown keys raise ``ValueError`` naming them."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {what} config key(s) {unknown}; valid keys: {sorted(known)}")
+    values = dict(values)
+    if isinstance(values.get("objective"), Mapping):
+        values["objective"] = objective_from_description(values["objective"])
+    for key in ("sizes",):
+        if isinstance(values.get(key), list):
+            values[key] = tuple(values[key])
+    return cls(**values)
 
 
 def generation_record(generation: int, result: BatchResult, weights: np.ndarray, *, wall_s: float,

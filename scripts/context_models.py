@@ -30,8 +30,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from flock_envs import METRIC_NAMES
 from optimizers.cma_es import CMAConfig, resume_cma, run_cma
 from optimizers.commands.common import add_config_arguments, sim_config
