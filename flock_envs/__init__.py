@@ -11,14 +11,16 @@ from .evaluate import Evaluation, evaluate
 from .metrics import METRIC_NAMES, ProductFitness
 from .params import RULES, TERMS, WEIGHT_NAMES, WEIGHTS, SimConfig, weight_bounds
 from .rulesets import BREAM, brian, load_rules, save_rules
-from .scenarios import SCENARIOS, make_scenario
+from .scenarios import (SCENARIOS, Scenario, make_scenario, register_scenario, resolve_layouts,
+                        resolve_scenario, scenario_label)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BREAM", "ENV_IDS", "METRIC_NAMES", "RULES", "SCENARIOS", "TERMS", "WEIGHTS", "WEIGHT_NAMES",
-    "Evaluation", "ProductFitness", "SimConfig", "brian", "evaluate", "load_rules",
-    "make_scenario", "parallel_env", "save_rules", "weight_bounds",
+    "Evaluation", "ProductFitness", "Scenario", "SimConfig", "brian", "evaluate", "load_rules",
+    "make_scenario", "parallel_env", "register_scenario", "resolve_layouts", "resolve_scenario",
+    "save_rules", "scenario_label", "weight_bounds",
 ]
 
 #: Gymnasium ids registered on import: one per scenario.

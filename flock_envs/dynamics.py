@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from typing import Sequence
 
 import numba as nb
 import numpy as np
@@ -368,21 +369,36 @@ class Simulator:
     """Steps a batch of episodes of one scenario; the engine behind every face.
 
     Args:
-        scenario: the arena.
+        scenario: the arena of every episode, or a sequence of ``B`` arenas (one per batch
+            member, e.g. from :func:`~flock_envs.scenarios.resolve_layouts`).
         config: physical constants.
         state: the initial batched state.
         record_trajectory: keep every position (for traces and GIFs).
 
     Attributes:
+        scenario: the arena of batch member 0.
+        layouts: ``(B,)`` tuple, the arena of each batch member.
         state: the batched state, advanced in place.
         series: the per-step order-parameter series (column k = after k steps).
         max_steps: the truncation step, ``config.max_steps``.
         trajectory: ``(pos, alive, arrived)`` per step when recorded, else None.
     """
 
-    def __init__(self, scenario: Scenario, config: SimConfig, state: SwarmState,
+    def __init__(self, scenario: Scenario | Sequence[Scenario], config: SimConfig, state: SwarmState,
                  record_trajectory: bool = False):
-        self.scenario = scenario
+        if isinstance(scenario, Scenario):
+            layouts = (scenario,) * state.batch_size
+        else:
+            layouts = tuple(scenario)
+            if len(layouts) != state.batch_size:
+                raise ValueError(f"Simulator: {len(layouts)} layouts for a batch of {state.batch_size}")
+            for b, sc in enumerate(layouts):
+                if not isinstance(sc, Scenario):
+                    raise TypeError(f"Simulator: layout {b} is a {type(sc).__name__}, not a Scenario")
+            if any(sc is not layouts[0] for sc in layouts):
+                raise NotImplementedError("Simulator: different layouts in one batch")
+        self.layouts = layouts
+        self.scenario = layouts[0]
         self.config = config
         self.state = state
         self.max_steps = config.max_steps
@@ -392,7 +408,7 @@ class Simulator:
         self._sensing: Sensing | None = None  # what sensing() returned for this step
         self._scratch: Sensing | None = None  # arrays reused by steps nobody sensed from outside
         self._order = SortedSwarm.empty(state.batch_size, state.n_agents)
-        self._act_constants = act_constants(scenario, config)
+        self._act_constants = act_constants(self.scenario, config)
         # Robots are known to be outside every polygon once one step checked them all;
         # from then on the clearance may let the action layer skip the contact test.
         self._checked_outside = False

@@ -10,7 +10,7 @@ import numpy as np
 from .dynamics import Simulator
 from .metrics import METRIC_NAMES, Fitness, episode_metrics
 from .params import SimConfig, validate_weights
-from .scenarios import Scenario, make_scenario
+from .scenarios import Scenario, ScenarioSpec, resolve_layouts
 from .state import Series, SwarmState
 
 
@@ -31,14 +31,18 @@ def resolve_seeds(seeds: int | Iterable[int] | None) -> tuple[int, ...]:
     return tuple(int(s) for s in out)
 
 
-def spawn_batch(scenario: Scenario, n_agents: int, config: SimConfig, seeds: Sequence[int],
-                repeat: int = 1) -> SwarmState:
+def spawn_batch(scenario: Scenario | Sequence[Scenario], n_agents: int, config: SimConfig,
+                seeds: Sequence[int], repeat: int = 1) -> SwarmState:
     """Initial state for ``repeat`` x ``len(seeds)`` episodes; batch index = r * S + s.
 
     Episode ``s`` of every repeat uses ``np.random.default_rng(seeds[s])``: common random
-    numbers, so all weight vectors meet the same start layouts.
+    numbers, so all weight vectors meet the same start layouts. ``scenario`` is one layout
+    for every episode or one per seed (:func:`~flock_envs.scenarios.resolve_layouts`).
     """
-    layouts = [scenario.spawn(n_agents, config, np.random.default_rng(seed)) for seed in seeds]
+    per_seed = (scenario,) * len(seeds) if isinstance(scenario, Scenario) else tuple(scenario)
+    if len(per_seed) != len(seeds):
+        raise ValueError(f"spawn_batch: {len(per_seed)} layouts for {len(seeds)} seeds")
+    layouts = [sc.spawn(n_agents, config, np.random.default_rng(seed)) for sc, seed in zip(per_seed, seeds)]
     pos = np.stack([p for p, _ in layouts])
     vel = np.stack([v for _, v in layouts])
     return SwarmState.initial(np.tile(pos, (repeat, 1, 1)), np.tile(vel, (repeat, 1, 1)))
@@ -52,11 +56,12 @@ class Evaluation:
     per_seed: dict[str, np.ndarray]  # name -> (P, S)
     seeds: tuple[int, ...]
     n_agents: int
-    scenario: Scenario
+    scenario: Scenario  # the layout of the first seed (every seed's, unless a family varies it)
     config: SimConfig
     series: Series | None = None  # batch index p * S + s, when return_series=True
     trajectory: list | None = field(default=None, repr=False)  # per step (pos, alive, arrived)
     final_state: SwarmState | None = field(default=None, repr=False)
+    layouts: tuple[Scenario, ...] = field(default=(), repr=False)  # (S,) the layout of each seed
 
     @classmethod
     def from_simulator(cls, sim: Simulator, n_rows: int, seeds: tuple[int, ...], *,
@@ -67,7 +72,12 @@ class Evaluation:
         return cls(metrics={k: v.mean(axis=1) for k, v in per_seed.items()}, per_seed=per_seed,
                    seeds=tuple(seeds), n_agents=sim.state.n_agents, scenario=sim.scenario,
                    config=sim.config, series=sim.series.view() if return_series else None,
-                   trajectory=sim.trajectory, final_state=sim.state)
+                   trajectory=sim.trajectory, final_state=sim.state,
+                   layouts=tuple(sim.layouts[:len(seeds)]))
+
+    def layout(self, b: int) -> Scenario:
+        """The layout flown by batch member ``b`` (row ``b // S``, seed ``seeds[b % S]``)."""
+        return self.layouts[b % len(self.seeds)]
 
     @property
     def fitness(self) -> np.ndarray:  # (P,)
@@ -90,7 +100,7 @@ class Evaluation:
         return "\n".join(lines)
 
 
-def evaluate(weights: Any, *, scenario: str = "tunnel", n_agents: int = 20,
+def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int = 20,
              seeds: int | Iterable[int] | None = None, fitness: Fitness | None = None,
              return_series: bool = False, record_trajectory: bool = False,
              **config: Any) -> Evaluation:
@@ -98,7 +108,11 @@ def evaluate(weights: Any, *, scenario: str = "tunnel", n_agents: int = 20,
 
     Args:
         weights: one 20-vector or a ``(P, 20)`` array in ``[0, 1]`` (see ``params.WEIGHTS``).
-        scenario: registered scenario name (``flock_envs.scenarios.SCENARIOS``).
+        scenario: a registered name (``flock_envs.scenarios.SCENARIOS``), a
+            :class:`~flock_envs.scenarios.Scenario` or a builder ``(n_agents, config, rng)
+            -> Scenario``. Episode ``s`` flies the layout of layout seed ``s``
+            (:func:`~flock_envs.scenarios.resolve_layouts`): for a family such as
+            ``"random"`` a different map per seed, the same for every weight vector.
         n_agents: robots per episode (>= 1).
         seeds: start-layout seeds: an int k means ``range(k)``; default ``(0,)``. Every
             weight vector meets the same layouts (common random numbers).
@@ -113,9 +127,9 @@ def evaluate(weights: Any, *, scenario: str = "tunnel", n_agents: int = 20,
     w = validate_weights(weights)
     cfg = SimConfig.from_kwargs(**config)
     seed_list = resolve_seeds(seeds)
-    sc = make_scenario(scenario, n_agents, cfg)
+    layouts = resolve_layouts(scenario, n_agents, cfg, seed_list)
     P, S = w.shape[0], len(seed_list)
-    state = spawn_batch(sc, n_agents, cfg, seed_list, repeat=P)
-    sim = Simulator(sc, cfg, state, record_trajectory=record_trajectory)
+    state = spawn_batch(layouts, n_agents, cfg, seed_list, repeat=P)
+    sim = Simulator(layouts * P, cfg, state, record_trajectory=record_trajectory)
     sim.run(np.repeat(w, S, axis=0))
     return Evaluation.from_simulator(sim, P, seed_list, fitness=fitness, return_series=return_series)

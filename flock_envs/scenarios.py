@@ -4,23 +4,36 @@ The paper's test scenery (Sec. V) has three elements on the way from start to
 target: a tunnel obstacle, a non-convex obstacle and a convex obstacle. The
 ``tunnel`` scenario lays them out left to right; its start region grows with the
 number of robots so that any swarm size spawns at the configured density.
+
+Every face takes a *scenario spec*: a registered name (``"tunnel"``, ``"open"``,
+``"random"``, or one added with :func:`register_scenario`), a :class:`Scenario`
+(plain data, e.g. from :meth:`Scenario.from_polygons`) or a builder
+``(n_agents, config, rng) -> Scenario``. :func:`resolve_scenario` turns a spec into
+one layout, :func:`resolve_layouts` into the layout of each episode (layout seed
+``s`` gives the builder :func:`layout_rng` ``(s)``, so the same seed always gives the
+same layout). Scenarios and builders are picklable when the builders are
+module-level functions or classes.
 """
 
 from __future__ import annotations
 
+import hashlib
+import inspect
 import math
+import re
+from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable, Mapping, Sequence, Union
 
 import numpy as np
 
 from .geometry import EdgeGrid, Segments, as_polygon, segments_of
-from .params import SimConfig
+from .params import SimConfig, check_int
 
 
 @dataclass(frozen=True)
 class Scenario:
-    """A 2-D arena. Lengths in metres."""
+    """A 2-D arena. Lengths in metres. Plain data: picklable, shareable between processes."""
 
     name: str
     obstacles: tuple[np.ndarray, ...]  # each (V, 2): polygon vertices, counter-clockwise
@@ -31,13 +44,98 @@ class Scenario:
     target_radius: float
     bounds: tuple[float, float, float, float]  # (xmin, ymin, xmax, ymax) for rendering
     segments: Segments  # all obstacle edges, flattened for the kernels
+    #: provenance of a generated layout (e.g. ``layout_seed``, ``rejected_draws``); not compared
+    info: Mapping[str, Any] = field(default_factory=dict, compare=False)
     _grids: dict = field(default_factory=dict, compare=False, repr=False)  # reach -> EdgeGrid
+
+    @classmethod
+    def from_polygons(cls, name: str, obstacles: Sequence[Any], start_low: Any, start_high: Any,
+                      target: Any, target_radius: float, *, kinds: Sequence[str] | None = None,
+                      bounds: Sequence[float] | None = None, info: Mapping[str, Any] | None = None
+                      ) -> "Scenario":
+        """A scenario from obstacle polygons: checked, oriented counter-clockwise, flattened.
+
+        Args:
+            name: the scenario's name (reports, file names).
+            obstacles: polygons, each ``(V, 2)`` vertices (V >= 3, finite, simple: no edge
+                crosses or touches another except its two neighbours at their shared vertex).
+                Either orientation; clockwise ones are reversed.
+            start_low, start_high: ``(2,)`` corners of the start rectangle (low < high).
+            target: ``(2,)`` centre of the target circle.
+            target_radius: > 0, metres.
+            kinds: one label per obstacle (default ``"obstacle"``).
+            bounds: ``(xmin, ymin, xmax, ymax)`` drawn by the renderer (default: everything,
+                with a 2 m margin).
+            info: free-form provenance kept with the scenario.
+
+        Raises:
+            ValueError: naming the polygon (by index and kind) and its problem, or the bad
+                start region, target or bounds.
+        """
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"scenario name must be a non-empty string, got {name!r}")
+        obstacles = list(obstacles)
+        if kinds is None:
+            kinds = ("obstacle",) * len(obstacles)
+        kinds = tuple(str(k) for k in kinds)
+        if len(kinds) != len(obstacles):
+            raise ValueError(f"scenario {name!r}: {len(kinds)} kinds for {len(obstacles)} obstacles")
+        polys = tuple(check_polygon(p, f"obstacle {i} ({kinds[i]}) of scenario {name!r}")
+                      for i, p in enumerate(obstacles))
+        lo = _point(start_low, f"scenario {name!r}: start_low")
+        hi = _point(start_high, f"scenario {name!r}: start_high")
+        if not (lo < hi).all():
+            raise ValueError(f"scenario {name!r}: start_low {lo.tolist()} must be below start_high {hi.tolist()}")
+        tgt = _point(target, f"scenario {name!r}: target")
+        if isinstance(target_radius, bool) or not isinstance(target_radius, (int, float, np.floating)) \
+                or not math.isfinite(target_radius) or target_radius <= 0:
+            raise ValueError(f"scenario {name!r}: target_radius must be a finite number > 0, got {target_radius!r}")
+        if bounds is None:
+            pts = np.vstack([*polys, lo[None], hi[None], (tgt - target_radius)[None], (tgt + target_radius)[None]])
+            bounds = (*(pts.min(axis=0) - 2.0), *(pts.max(axis=0) + 2.0))
+        b = tuple(float(v) for v in bounds)
+        if len(b) != 4 or not all(math.isfinite(v) for v in b) or not (b[0] < b[2] and b[1] < b[3]):
+            raise ValueError(f"scenario {name!r}: bounds must be finite (xmin, ymin, xmax, ymax) with "
+                             f"min < max, got {bounds!r}")
+        return cls(name=name, obstacles=polys, obstacle_kinds=kinds, start_low=lo, start_high=hi,
+                   target=tgt, target_radius=float(target_radius), bounds=b,
+                   segments=segments_of(list(polys)), info=dict(info or {}))
 
     def edge_grid(self, reach: float) -> EdgeGrid:
         """The edges near each cell of the arena, for queries of radius ``reach`` (built once)."""
         if reach not in self._grids:
             self._grids[reach] = EdgeGrid.build(self.segments, reach)
         return self._grids[reach]
+
+    def fingerprint(self) -> str:
+        """A digest of the geometry (obstacles, start region, target, bounds): equal layouts share it."""
+        h = hashlib.sha1()
+        for poly in self.obstacles:
+            h.update(np.ascontiguousarray(poly, dtype=np.float64).tobytes())
+            h.update(b"|")
+        for arr in (self.start_low, self.start_high, self.target,
+                    np.array([self.target_radius, *self.bounds], dtype=np.float64)):
+            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        h.update(self.name.encode())
+        return h.hexdigest()
+
+    def __eq__(self, other: object) -> bool:
+        """Same geometry (name, obstacles, start region, target, bounds); ``info`` is not compared."""
+        if not isinstance(other, Scenario):
+            return NotImplemented
+        return self is other or (self.obstacle_kinds == other.obstacle_kinds
+                                 and self.fingerprint() == other.fingerprint())
+
+    def __hash__(self) -> int:
+        return hash(self.fingerprint())
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_grids"] = {}  # rebuilt on demand: keeps pickles (worker processes) small
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
 
     def spawn(self, n_agents: int, config: SimConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Random start positions with minimum spacing, and initial velocities.
@@ -69,19 +167,87 @@ class Scenario:
         return pos, vel
 
 
+def _point(value: Any, what: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (2,) or not np.isfinite(arr).all():
+        raise ValueError(f"{what} must be a finite (x, y) pair, got {value!r}")
+    return arr
+
+
+def _cross(ox, oy, ax, ay, bx, by):
+    """z of (a - o) x (b - o), elementwise."""
+    return (ax - ox) * (by - oy) - (ay - oy) * (bx - ox)
+
+
+def check_polygon(vertices: Any, label: str = "polygon") -> np.ndarray:
+    """Validate one obstacle polygon and return it counter-clockwise, ``(V, 2)`` float64.
+
+    Checks: shape ``(V >= 3, 2)``, finite, no zero-length edge, non-zero area, simple (no
+    two edges cross or touch except neighbours at their shared vertex, and no edge folds
+    back onto its neighbour).
+
+    Raises:
+        ValueError: ``"<label>: <problem>"``.
+    """
+    try:
+        poly = as_polygon(vertices)
+    except ValueError as exc:
+        raise ValueError(f"{label}: {exc}") from None
+    V = len(poly)
+    nxt = np.roll(poly, -1, axis=0)
+    edge = nxt - poly
+    zero = np.flatnonzero((edge == 0.0).all(axis=1))
+    if zero.size:
+        k = int(zero[0])
+        raise ValueError(f"{label}: zero-length edge {k} (vertices {k} and {(k + 1) % V} coincide at "
+                         f"{poly[k].tolist()})")
+    # neighbours folding back: collinear with opposite directions
+    prev = np.roll(edge, 1, axis=0)
+    cross = prev[:, 0] * edge[:, 1] - prev[:, 1] * edge[:, 0]
+    dot = (prev * edge).sum(axis=1)
+    fold = np.flatnonzero((cross == 0.0) & (dot < 0.0))
+    if fold.size:
+        k = int(fold[0])
+        raise ValueError(f"{label}: not simple: edges {(k - 1) % V} and {k} fold back onto each other at "
+                         f"vertex {k} {poly[k].tolist()}")
+    # every pair of non-adjacent edges: no intersection (touching included)
+    i, j = np.triu_indices(V, k=2)
+    keep = ~((i == 0) & (j == V - 1))
+    i, j = i[keep], j[keep]
+    if i.size:
+        ax, ay, bx, by = poly[i, 0], poly[i, 1], nxt[i, 0], nxt[i, 1]
+        cx, cy, dx, dy = poly[j, 0], poly[j, 1], nxt[j, 0], nxt[j, 1]
+        d1, d2 = _cross(cx, cy, dx, dy, ax, ay), _cross(cx, cy, dx, dy, bx, by)
+        d3, d4 = _cross(ax, ay, bx, by, cx, cy), _cross(ax, ay, bx, by, dx, dy)
+        proper = (d1 * d2 < 0) & (d3 * d4 < 0)
+
+        def on(px, py, qx, qy, rx, ry, d):  # r on segment pq, given cross d == 0
+            return (d == 0) & (np.minimum(px, qx) <= rx) & (rx <= np.maximum(px, qx)) \
+                & (np.minimum(py, qy) <= ry) & (ry <= np.maximum(py, qy))
+
+        touch = on(cx, cy, dx, dy, ax, ay, d1) | on(cx, cy, dx, dy, bx, by, d2) \
+            | on(ax, ay, bx, by, cx, cy, d3) | on(ax, ay, bx, by, dx, dy, d4)
+        bad = np.flatnonzero(proper | touch)
+        if bad.size:
+            a, c = int(i[bad[0]]), int(j[bad[0]])
+            raise ValueError(f"{label}: not simple: edge {a} ({poly[a].tolist()} -> {nxt[a].tolist()}) "
+                             f"meets edge {c} ({poly[c].tolist()} -> {nxt[c].tolist()})")
+    area2 = float(np.sum(poly[:, 0] * nxt[:, 1] - nxt[:, 0] * poly[:, 1]))
+    if area2 == 0.0:
+        raise ValueError(f"{label}: zero area (all vertices on one line?)")
+    if area2 < 0.0:
+        poly = np.ascontiguousarray(poly[::-1])
+    return poly
+
+
 def _rect(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
     return as_polygon([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
 
 
-def tunnel(n_agents: int, config: SimConfig) -> Scenario:
-    """The paper's test scenery: tunnel, non-convex pocket, convex obstacle, target.
+def start_region(n_agents: int, config: SimConfig, right: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
+    """The start rectangle of ``n_agents`` robots, right edge at x = ``right``, centred on y = 0.
 
-    Left to right (metres): the start region (its right edge at x = 25, growing to the
-    left with the swarm), a tunnel through a wall that spans the arena: a funnel from a
-    24 m wide mouth at x = 35 narrowing to a 6 m wide, 15 m long corridor (x 45-60), a
-    C-shaped obstacle (x 80-92, y -3..17) whose 8 m deep pocket (y 1..13) opens towards
-    the incoming swarm, a convex hexagon of radius 7 centred at
-    (112, 0), and the circular target of radius 6 centred at (140, 0).
+    About 1.5 lattice cells per robot, 10-40 m high, growing to the left with the swarm.
     """
     area = n_agents / config.spawn_density * 1.5  # 1/3 of the lattice cells stay free
     cell = max(config.spawn_spacing, math.sqrt(1.0 / config.spawn_density))
@@ -91,8 +257,22 @@ def tunnel(n_agents: int, config: SimConfig) -> Scenario:
     # Enough whole cells for n_agents (the lattice floors the sizes).
     while (int(width // cell)) * (int(height // cell)) < n_agents:
         width += cell
-    start_high = np.array([25.0, height / 2.0])
-    start_low = np.array([25.0 - width, -height / 2.0])
+    return np.array([right - width, -height / 2.0]), np.array([right, height / 2.0])
+
+
+def tunnel(n_agents: int, config: SimConfig, rng: np.random.Generator | None = None) -> Scenario:
+    """The paper's test scenery: tunnel, non-convex pocket, convex obstacle, target.
+
+    Left to right (metres): the start region (its right edge at x = 25, growing to the
+    left with the swarm), a tunnel through a wall that spans the arena: a funnel from a
+    24 m wide mouth at x = 35 narrowing to a 6 m wide, 15 m long corridor (x 45-60), a
+    C-shaped obstacle (x 80-92, y -3..17) whose 8 m deep pocket (y 1..13) opens towards
+    the incoming swarm, a convex hexagon of radius 7 centred at
+    (112, 0), and the circular target of radius 6 centred at (140, 0). ``rng`` is unused
+    (the layout is fixed).
+    """
+    start_low, start_high = start_region(n_agents, config)
+    height = start_high[1] - start_low[1]
     half_h = max(30.0, height / 2.0 + 5.0)
     x_left = start_low[0] - 5.0
     x_right = 150.0
@@ -112,38 +292,160 @@ def tunnel(n_agents: int, config: SimConfig) -> Scenario:
                     for a in np.linspace(0.0, 2.0 * math.pi, 6, endpoint=False) + math.pi / 6]),
     ]
     kinds = ("wall", "wall", "wall", "wall", "tunnel", "tunnel", "non_convex", "convex")
-    return Scenario(
-        name="tunnel",
-        obstacles=tuple(obstacles),
-        obstacle_kinds=kinds,
-        start_low=start_low,
-        start_high=start_high,
-        target=np.array([140.0, 0.0]),
-        target_radius=6.0,
-        bounds=(x_left - t, -half_h - t, x_right + t, half_h + t),
-        segments=segments_of(obstacles),
-    )
+    return Scenario.from_polygons("tunnel", obstacles, start_low, start_high, target=(140.0, 0.0),
+                                  target_radius=6.0, kinds=kinds,
+                                  bounds=(x_left - t, -half_h - t, x_right + t, half_h + t))
 
 
-def open_field(n_agents: int, config: SimConfig) -> Scenario:
+def open_field(n_agents: int, config: SimConfig, rng: np.random.Generator | None = None) -> Scenario:
     """No obstacles but the arena walls: a control scenario for pure flocking."""
     base = tunnel(n_agents, config)
-    walls = base.obstacles[:4]
-    return Scenario(name="open", obstacles=walls, obstacle_kinds=base.obstacle_kinds[:4],
-                    start_low=base.start_low, start_high=base.start_high, target=base.target,
-                    target_radius=base.target_radius, bounds=base.bounds, segments=segments_of(list(walls)))
+    return Scenario.from_polygons("open", base.obstacles[:4], base.start_low, base.start_high,
+                                  base.target, base.target_radius, kinds=base.obstacle_kinds[:4],
+                                  bounds=base.bounds)
 
 
-#: Registered scenario builders: ``name -> f(n_agents, config) -> Scenario``.
-SCENARIOS: dict[str, Callable[[int, SimConfig], Scenario]] = {"tunnel": tunnel, "open": open_field}
+#: A scenario builder: ``(n_agents, config, rng) -> Scenario``.
+ScenarioBuilder = Callable[[int, SimConfig, np.random.Generator], Scenario]
+#: What every face accepts as ``scenario=``: a registered name, a Scenario, or a builder.
+ScenarioSpec = Union[str, Scenario, ScenarioBuilder]
+
+#: Registered scenario builders: ``name -> f(n_agents, config, rng) -> Scenario``. (Older
+#: two-argument builders ``f(n_agents, config)`` placed here still work.)
+SCENARIOS: dict[str, Callable[..., Scenario]] = {"tunnel": tunnel, "open": open_field}
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
-def make_scenario(name: str, n_agents: int, config: SimConfig) -> Scenario:
-    """Build a registered scenario; unknown names and bad sizes raise ``ValueError``."""
-    if name not in SCENARIOS:
-        raise ValueError(f"unknown scenario {name!r}; available: {sorted(SCENARIOS)}")
+def register_scenario(name: str, builder: Callable[..., Scenario], *, overwrite: bool = False) -> None:
+    """Register ``builder(n_agents, config, rng) -> Scenario`` under ``name``.
+
+    The name then works in every face (``evaluate(scenario=name)``, ``gym.make(...,
+    scenario=name)``, ``parallel_env(scenario=name)``). Worker processes see the
+    registration only if they import the module that makes it: pass the builder itself
+    (a module-level function) to reach them for sure.
+
+    Raises:
+        ValueError: a bad name, or a name already taken (unless ``overwrite``).
+        TypeError: ``builder`` is not callable.
+    """
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise ValueError(f"scenario name must match {_NAME.pattern}, got {name!r}")
+    if not callable(builder) or isinstance(builder, Scenario):
+        raise TypeError(f"builder for scenario {name!r} must be callable (n_agents, config, rng), got {builder!r}")
+    if name in SCENARIOS and not overwrite and SCENARIOS[name] is not builder:
+        raise ValueError(f"scenario {name!r} is already registered; pass overwrite=True to replace it")
+    SCENARIOS[name] = builder
+
+
+#: Stream key that keeps a layout's generator independent of the spawn generator of the same seed.
+_LAYOUT_STREAM = 0x1A7_0075
+
+
+def layout_rng(seed: int) -> np.random.Generator:
+    """The generator a builder gets for layout seed ``seed`` (independent of ``default_rng(seed)``,
+    which draws the start positions of that episode)."""
+    return np.random.default_rng([_LAYOUT_STREAM, check_int("layout seed", seed, 0)])
+
+
+def _takes_rng(builder: Callable[..., Any]) -> bool:
+    try:
+        inspect.signature(builder).bind(0, None, None)
+        return True
+    except TypeError:
+        return False
+    except ValueError:  # no signature (builtins): assume the documented one
+        return True
+
+
+def _builder_of(spec: Any) -> Callable[..., Scenario]:
+    if isinstance(spec, str):
+        if spec not in SCENARIOS:
+            raise ValueError(f"unknown scenario {spec!r}; available: {sorted(SCENARIOS)}")
+        return SCENARIOS[spec]
+    if callable(spec):
+        return spec
+    raise TypeError(f"scenario must be a name ({sorted(SCENARIOS)}), a Scenario or a builder "
+                    f"(n_agents, config, rng) -> Scenario, got {type(spec).__name__}: {spec!r}")
+
+
+def resolve_scenario(spec: ScenarioSpec, n_agents: int, config: SimConfig,
+                     rng: np.random.Generator | None = None) -> Scenario:
+    """One layout of a scenario spec.
+
+    Args:
+        spec: a registered name, a :class:`Scenario` (returned as is) or a builder
+            ``(n_agents, config, rng) -> Scenario``.
+        n_agents: robots per episode (>= 1).
+        config: the simulation constants.
+        rng: the builder's generator; default ``layout_rng(0)`` (layout seed 0).
+
+    Raises:
+        ValueError: unknown name, bad ``n_agents``.
+        TypeError: a spec of the wrong type, or a builder that returns no Scenario.
+    """
     if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)):
         raise TypeError(f"n_agents must be an int, got {n_agents!r}")
     if n_agents < 1:
         raise ValueError(f"n_agents must be >= 1, got {n_agents}")
-    return SCENARIOS[name](int(n_agents), config)
+    if isinstance(spec, Scenario):
+        return spec
+    builder = _builder_of(spec)
+    if rng is None:
+        rng = layout_rng(0)
+    out = builder(int(n_agents), config, rng) if _takes_rng(builder) else builder(int(n_agents), config)
+    if not isinstance(out, Scenario):
+        raise TypeError(f"scenario builder {scenario_label(spec)!r} returned {type(out).__name__}, not a Scenario")
+    return out
+
+
+#: Layouts seen recently, by fingerprint: equal layouts share one object (and its edge grid).
+_CANONICAL: "OrderedDict[str, Scenario]" = OrderedDict()
+_CANONICAL_SIZE = 64
+
+
+def canonical(scenario: Scenario) -> Scenario:
+    """The first-seen object with ``scenario``'s geometry (so its edge grid is built once)."""
+    key = scenario.fingerprint()
+    hit = _CANONICAL.get(key)
+    if hit is not None:
+        _CANONICAL.move_to_end(key)
+        return hit
+    _CANONICAL[key] = scenario
+    if len(_CANONICAL) > _CANONICAL_SIZE:
+        _CANONICAL.popitem(last=False)
+    return scenario
+
+
+def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
+                    seeds: Sequence[int]) -> tuple[Scenario, ...]:
+    """The layout of each episode: episode ``k`` flies ``builder(n_agents, config, layout_rng(seeds[k]))``.
+
+    A :class:`Scenario` spec is every episode's layout. Equal layouts (a fixed builder such
+    as ``tunnel``) come back as one shared object.
+    """
+    if isinstance(spec, Scenario):
+        resolve_scenario(spec, n_agents, config)  # checks n_agents
+        return (spec,) * len(seeds)
+    out = []
+    for s in seeds:
+        out.append(canonical(resolve_scenario(spec, n_agents, config, layout_rng(s))))
+    return tuple(out)
+
+
+def scenario_label(spec: ScenarioSpec) -> str:
+    """A short file-name-safe label of a spec: the name, the Scenario's name, or the builder's name."""
+    if isinstance(spec, str):
+        raw = spec
+    elif isinstance(spec, Scenario):
+        raw = spec.name
+    else:
+        raw = next((n for n, b in SCENARIOS.items() if b is spec), None) \
+            or getattr(spec, "__name__", None) or type(spec).__name__
+    label = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(raw)).strip("_.")
+    return label or "scenario"
+
+
+def make_scenario(name: ScenarioSpec, n_agents: int, config: SimConfig) -> Scenario:
+    """Build a scenario (layout seed 0 for a family); unknown names and bad sizes raise ``ValueError``."""
+    return resolve_scenario(name, n_agents, config)

@@ -23,7 +23,7 @@ from ..dynamics import Simulator
 from ..evaluate import resolve_seeds, spawn_batch
 from ..metrics import Fitness, episode_metrics
 from ..params import RULES, TERMS, SimConfig, check_number
-from ..scenarios import Scenario, make_scenario
+from ..scenarios import Scenario, ScenarioSpec, resolve_layouts, resolve_scenario, scenario_label
 from ..sensing import Sensing
 from ..state import SwarmState
 
@@ -156,7 +156,10 @@ class GFlockParallelEnv(ParallelEnv):
     (also :meth:`episode_metrics`).
 
     ## Arguments
-    * ``scenario``: scenario name (``flock_envs.SCENARIOS``), default ``"tunnel"``.
+    * ``scenario``: a registered name (``flock_envs.SCENARIOS``; default ``"tunnel"``), a
+      :class:`flock_envs.scenarios.Scenario` or a builder ``(n_agents, config, rng) -> Scenario``.
+      ``reset(seed=s)`` flies the layout of layout seed ``s`` (a new map per episode for a
+      family such as ``"random"``); :attr:`scenario` is the current episode's layout.
     * ``n_agents``: robots (>= 1), default 20.
     * ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.
     * ``max_cycles``: steps before truncation (default ``config.max_steps``).
@@ -170,12 +173,13 @@ class GFlockParallelEnv(ParallelEnv):
     metadata = {"name": "gflock_v0", "render_modes": ["human", "rgb_array"], "render_fps": 5,
                 "is_parallelizable": True}
 
-    def __init__(self, scenario: str = "tunnel", n_agents: int = 20, render_mode: str | None = None,
+    def __init__(self, scenario: ScenarioSpec = "tunnel", n_agents: int = 20, render_mode: str | None = None,
                  max_cycles: int | None = None, reward: RewardConfig | None = None,
                  fitness: Fitness | None = None, render_width: int = 720, trail: int = 20,
                  **config: Any):
         self.config = SimConfig.from_kwargs(**config)
-        self.scenario = make_scenario(scenario, n_agents, self.config)
+        self.spec = scenario
+        self.scenario = resolve_scenario(scenario, n_agents, self.config)  # layout seed 0 until reset
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
                              f"got {render_mode!r}")
@@ -211,9 +215,14 @@ class GFlockParallelEnv(ParallelEnv):
         self._trail: deque = deque(maxlen=int(trail) + 1)
         self._renderer = None
         self._viewer = None
+        self._render_size = (render_width, trail)
         if render_mode is not None:
-            from .render import Renderer
-            self._renderer = Renderer(self.scenario, width=render_width, trail=trail)
+            self._renderer = self._make_renderer()
+
+    def _make_renderer(self):
+        from .render import Renderer
+        width, trail = self._render_size
+        return Renderer(self.scenario, width=width, trail=trail)
 
     # Spaces ----------------------------------------------------------------------
     def robot_index(self, agent: str) -> int:
@@ -269,6 +278,11 @@ class GFlockParallelEnv(ParallelEnv):
             if self._rng is None:
                 self._rng = np.random.default_rng()
             self.layout_seed = int(self._rng.integers(2**31 - 1))
+        (layout,) = resolve_layouts(self.spec, self.n_robots, self.config, [self.layout_seed])
+        if layout is not self.scenario:
+            self.scenario = layout
+            if self._renderer is not None:
+                self._renderer = self._make_renderer()
         state = spawn_batch(self.scenario, self.n_robots, self.config, [self.layout_seed])
         self._sim = Simulator(self.scenario, self.config, state)
         self._metrics = None
@@ -377,7 +391,7 @@ class GFlockParallelEnv(ParallelEnv):
             return frame
         if self._viewer is None:
             from .render import HumanViewer
-            self._viewer = HumanViewer(title=f"flock_envs {self.scenario.name}", fps=self.metadata["render_fps"])
+            self._viewer = HumanViewer(title=f"flock_envs {scenario_label(self.spec)}", fps=self.metadata["render_fps"])
         self._viewer.show(frame)
         return None
 

@@ -24,7 +24,7 @@ from ..dynamics import Simulator
 from ..evaluate import spawn_batch
 from ..metrics import Fitness, episode_metrics
 from ..params import N_WEIGHTS, WEIGHT_HIGH, WEIGHT_LOW, SimConfig, validate_weights
-from ..scenarios import Scenario, make_scenario
+from ..scenarios import Scenario, ScenarioSpec, resolve_layouts, resolve_scenario, scenario_label
 from .render import HumanViewer, Renderer
 
 #: Reward modes: ``"neg"`` gives ``-F``; ``"neg_log"`` gives ``-log F`` (F clipped below at
@@ -72,7 +72,10 @@ class ParamEpisodes:
     """What both parameter envs share: configuration, spaces, flying, rewards, frames.
 
     Args:
-        scenario: scenario name (``flock_envs.scenarios.SCENARIOS``).
+        scenario: a scenario spec: registered name (``flock_envs.scenarios.SCENARIOS``),
+            :class:`~flock_envs.scenarios.Scenario` or builder ``(n_agents, config, rng)``.
+            An episode of layout seed ``s`` flies ``resolve_layouts(scenario, ..., [s])``
+            (a new map per episode for a family such as ``"random"``).
         n_agents: robots per episode (>= 1).
         render_mode: ``None``, ``"rgb_array"`` or ``"human"``; any mode records trajectories.
         reward_mode: one of :data:`REWARD_MODES`.
@@ -80,7 +83,7 @@ class ParamEpisodes:
         **config: :class:`~flock_envs.params.SimConfig` fields; unknown keys raise ``ValueError``.
     """
 
-    def __init__(self, scenario: str = "tunnel", n_agents: int = 20, render_mode: str | None = None,
+    def __init__(self, scenario: ScenarioSpec = "tunnel", n_agents: int = 20, render_mode: str | None = None,
                  reward_mode: str = "neg", fitness: Fitness | None = None, **config: Any):
         if reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
@@ -89,22 +92,43 @@ class ParamEpisodes:
         if fitness is not None and not callable(fitness):
             raise TypeError(f"fitness must be callable (a Fitness object), got {fitness!r}")
         self.config = SimConfig.from_kwargs(**config)
-        self.scenario = make_scenario(scenario, n_agents, self.config)
+        self.spec = scenario
+        self.label = scenario_label(scenario)
+        self.scenario = resolve_scenario(scenario, n_agents, self.config)  # layout seed 0
         self.n_agents = int(n_agents)
         self.render_mode = render_mode
         self.reward_mode = reward_mode
         self.fitness = fitness
-        self.observation = np.array([f[2](self.scenario, self.config, self.n_agents)
-                                     for f in OBSERVATION_FEATURES], dtype=np.float32)
         self.observation_space = spaces.Box(np.zeros_like(OBSERVATION_HIGH), OBSERVATION_HIGH, dtype=np.float32)
-        if self.observation not in self.observation_space:
-            bad = [n for n, v, h in zip(OBSERVATION_NAMES, self.observation, OBSERVATION_HIGH) if not 0 <= v <= h]
-            raise ValueError(f"observation entries {bad} fall outside their declared bounds [0, high]")
+        self.observation = self.observe(self.scenario)  # of layout seed 0 (every episode's, for a fixed map)
         self.action_space = spaces.Box(WEIGHT_LOW.astype(np.float32), WEIGHT_HIGH.astype(np.float32),
                                        shape=(N_WEIGHTS,), dtype=np.float32)
         self.trajectory: list | None = None  # of the last flown batch, when rendering
-        self._renderer: Renderer | None = None
+        self.flown: tuple[Scenario, ...] = ()  # the layouts of the last flown batch
+        self._by_seed: dict[int, Scenario] = {}
+        self._renderers: dict[int, Renderer] = {}
         self._viewer: HumanViewer | None = None
+
+    def observe(self, layout: Scenario) -> np.ndarray:
+        """The constant observation of an episode on ``layout``, ``(9,)`` float32."""
+        obs = np.array([f[2](layout, self.config, self.n_agents) for f in OBSERVATION_FEATURES], dtype=np.float32)
+        if obs not in self.observation_space:
+            bad = [n for n, v, h in zip(OBSERVATION_NAMES, obs, OBSERVATION_HIGH) if not 0 <= v <= h]
+            raise ValueError(f"observation entries {bad} fall outside their declared bounds [0, high]")
+        return obs
+
+    def layouts(self, seeds: Sequence[int]) -> tuple[Scenario, ...]:
+        """The layout of each layout seed (the same object for a fixed map; the last few kept)."""
+        missing = [s for s in dict.fromkeys(seeds) if s not in self._by_seed]
+        if missing:
+            if len(self._by_seed) + len(missing) > 1024:
+                self._by_seed.clear()
+            self._by_seed.update(zip(missing, resolve_layouts(self.spec, self.n_agents, self.config, missing)))
+        return tuple(self._by_seed[s] for s in seeds)
+
+    def observations(self, seeds: Sequence[int]) -> np.ndarray:
+        """``(len(seeds), 9)`` float32: the observation of each layout seed's episode."""
+        return np.stack([self.observe(sc) for sc in self.layouts(seeds)])
 
     def check_actions(self, actions: Any, batch: int | None) -> np.ndarray:
         """Validated float64 weights: ``(20,)`` -> ``(1, 20)`` when ``batch`` is None, else ``(batch, 20)``."""
@@ -120,10 +144,12 @@ class ParamEpisodes:
         Returns:
             ``{metric: (K,)}``: every order parameter, the fitness and its factors.
         """
-        state = spawn_batch(self.scenario, self.n_agents, self.config, list(seeds))
-        sim = Simulator(self.scenario, self.config, state, record_trajectory=self.render_mode is not None)
+        layouts = self.layouts(seeds)
+        state = spawn_batch(layouts, self.n_agents, self.config, list(seeds))
+        sim = Simulator(layouts, self.config, state, record_trajectory=self.render_mode is not None)
         sim.run(weights)
         self.trajectory = sim.trajectory
+        self.flown = layouts
         return episode_metrics(sim.series, sim.state, self.config, self.fitness)
 
     def rewards(self, metrics: dict[str, np.ndarray]) -> np.ndarray:
@@ -142,11 +168,14 @@ class ParamEpisodes:
         out["layout_seed"] = int(layout_seed)
         return out
 
-    @property
-    def renderer(self) -> Renderer:
-        if self._renderer is None:
-            self._renderer = Renderer(self.scenario)
-        return self._renderer
+    def renderer(self, layout: Scenario) -> Renderer:
+        """The renderer of ``layout`` (kept for the last few layouts drawn)."""
+        key = id(layout)
+        if key not in self._renderers:
+            if len(self._renderers) >= 8:
+                self._renderers.clear()
+            self._renderers[key] = Renderer(layout)
+        return self._renderers[key]
 
     def frame(self, k: int, pending_seed: int | None) -> np.ndarray:
         """Episode ``k`` of the last flown batch (final state, with trails); before any
@@ -154,9 +183,10 @@ class ParamEpisodes:
         if self.trajectory is None:
             if pending_seed is None:
                 raise RuntimeError("nothing to render: call reset() first")
-            state = spawn_batch(self.scenario, self.n_agents, self.config, [pending_seed])
-            return self.renderer.frame(state.pos[0], state.alive[0], state.arrived[0])
-        return self.renderer.frame_at(self.trajectory, -1, k)
+            (layout,) = self.layouts([pending_seed])
+            state = spawn_batch(layout, self.n_agents, self.config, [pending_seed])
+            return self.renderer(layout).frame(state.pos[0], state.alive[0], state.arrived[0])
+        return self.renderer(self.flown[k]).frame_at(self.trajectory, -1, k)
 
     def render(self, pending_seeds: Sequence[int | None]) -> tuple[np.ndarray, ...] | None:
         """What ``render()`` returns for ``len(pending_seeds)`` sub-envs: a tuple of frames in
@@ -167,7 +197,7 @@ class ParamEpisodes:
             return None
         if self.render_mode == "human":
             if self._viewer is None:
-                self._viewer = HumanViewer(title=f"flock_envs {self.scenario.name}", fps=RENDER_FPS)
+                self._viewer = HumanViewer(title=f"flock_envs {self.label}", fps=RENDER_FPS)
             self._viewer.show(self.frame(0, pending_seeds[0]))
             return None
         return tuple(self.frame(k, seed) for k, seed in enumerate(pending_seeds))
@@ -181,8 +211,10 @@ class ParamEpisodes:
 _DOC_ARGUMENTS = """
     ## Arguments
 
-    * ``scenario``: scenario name (``"tunnel"`` for ``GFlock-Tunnel-v0``, ``"open"`` for
-      ``GFlock-Open-v0``; set by the registration).
+    * ``scenario``: a registered name (``"tunnel"`` for ``GFlock-Tunnel-v0``, ``"open"`` for
+      ``GFlock-Open-v0``, ``"random"`` for ``GFlock-Random-v0``: set by the registration), a
+      :class:`flock_envs.scenarios.Scenario` or a builder ``(n_agents, config, rng) -> Scenario``.
+      Each episode's layout comes from its layout seed, so a family draws a new map per reset.
     * ``n_agents``: robots per episode (default 20).
     * ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.
     * ``reward_mode``: ``"neg"`` (default, reward ``-F``) or ``"neg_log"`` (reward ``-log F``).
@@ -245,7 +277,7 @@ class GFlockParamEnv(gym.Env):
 
     metadata = {"render_modes": RENDER_MODES, "render_fps": RENDER_FPS}
 
-    def __init__(self, scenario: str = "tunnel", n_agents: int = 20, render_mode: str | None = None,
+    def __init__(self, scenario: ScenarioSpec = "tunnel", n_agents: int = 20, render_mode: str | None = None,
                  reward_mode: str = "neg", fitness: Fitness | None = None, **config: Any):
         self.core = ParamEpisodes(scenario, n_agents, render_mode, reward_mode, fitness, **config)
         self.render_mode = render_mode
@@ -259,7 +291,7 @@ class GFlockParamEnv(gym.Env):
         self.core.trajectory = None
         if self.render_mode == "human":
             self.render()
-        return self.core.observation.copy(), {"layout_seed": self._layout_seed}
+        return self.core.observations([self._layout_seed])[0], {"layout_seed": self._layout_seed}
 
     def step(self, action: Any):
         weights = self.core.check_actions(action, batch=None)
@@ -271,7 +303,7 @@ class GFlockParamEnv(gym.Env):
         info = self.core.info(metrics, 0, seed)
         if self.render_mode == "human":
             self.render()
-        return self.core.observation.copy(), reward, True, False, info
+        return self.core.observe(self.core.flown[0]), reward, True, False, info
 
     def render(self):
         frames = self.core.render([self._layout_seed])
@@ -325,7 +357,7 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
     metadata = {"render_modes": RENDER_MODES, "render_fps": RENDER_FPS,
                 "autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, num_envs: int = 1, scenario: str = "tunnel", n_agents: int = 20,
+    def __init__(self, num_envs: int = 1, scenario: ScenarioSpec = "tunnel", n_agents: int = 20,
                  render_mode: str | None = None, reward_mode: str = "neg",
                  fitness: Fitness | None = None, **config: Any):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -341,7 +373,7 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
         self._layout_seeds: list[int] | None = None
 
     def _observations(self) -> np.ndarray:
-        return np.tile(self.core.observation, (self.num_envs, 1))
+        return self.core.observations(self._layout_seeds)
 
     def _reset_infos(self) -> dict[str, Any]:
         return {"layout_seed": np.array(self._layout_seeds, dtype=np.int64),
@@ -378,7 +410,7 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
         rewards = self.core.rewards(metrics)
         final_obs = np.empty(self.num_envs, dtype=object)
         for i in range(self.num_envs):  # K small observation rows, not robots
-            final_obs[i] = self.core.observation.copy()
+            final_obs[i] = self.core.observe(self.core.flown[i])
         final_info = {name: np.asarray(v, dtype=np.float64) for name, v in metrics.items()}
         final_info["layout_seed"] = np.array(flown, dtype=np.int64)
         final_info.update({f"_{name}": np.ones(self.num_envs, dtype=bool) for name in list(final_info)})

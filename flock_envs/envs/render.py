@@ -19,7 +19,8 @@ from PIL import Image, ImageDraw
 
 from ..fileio import atomic_write
 from ..params import check_int
-from ..scenarios import Scenario
+from ..params import SimConfig
+from ..scenarios import Scenario, ScenarioSpec, resolve_scenario
 
 BACKGROUND = (255, 255, 255)
 OBSTACLE_FILL = (150, 150, 150)
@@ -49,19 +50,23 @@ class Renderer:
     """Draws frames of one scenario.
 
     Args:
-        scenario: the arena to draw; its ``bounds`` fix the world-to-pixel transform.
+        scenario: the arena to draw (a Scenario, or a name / builder resolved with
+            ``n_agents`` and ``config``, layout seed 0); its ``bounds`` fix the
+            world-to-pixel transform.
         width: image width in pixels; the height follows the arena's aspect ratio.
         trail: how many past positions :meth:`frame_at` / :meth:`frames_from_trajectory`
             draw behind each robot (0: no trails).
         dot_radius: robot dot radius in pixels.
+        n_agents, config: what a name or builder is resolved with (default 20 robots, ``SimConfig()``).
     """
 
-    def __init__(self, scenario: Scenario, width: int = 720, trail: int = 20, dot_radius: int = 2):
+    def __init__(self, scenario: ScenarioSpec, width: int = 720, trail: int = 20, dot_radius: int = 2,
+                 *, n_agents: int = 20, config: SimConfig | None = None):
         self.width = check_int("width (pixels)", width, 16)
         trail = check_int("trail", trail, 0)
         dot_radius = check_int("dot_radius", dot_radius, 0)
-        self.scenario = scenario
-        xmin, ymin, xmax, ymax = scenario.bounds
+        self.scenario = resolve_scenario(scenario, n_agents, SimConfig() if config is None else config)
+        xmin, ymin, xmax, ymax = self.scenario.bounds
         self.scale = self.width / (xmax - xmin)  # pixels per metre
         self.height = max(16, int(round((ymax - ymin) * self.scale)))
         self.trail = int(trail)

@@ -1,0 +1,153 @@
+"""Scenario API: from_polygons, the registry, resolving specs, every face taking a spec, pickling."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import flock_envs
+from flock_envs import BREAM, Scenario, SimConfig, evaluate
+from flock_envs.envs.render import Renderer
+from flock_envs.scenarios import (SCENARIOS, check_polygon, layout_rng, make_scenario, register_scenario,
+                                  resolve_layouts, resolve_scenario, scenario_label)
+
+gym.register_envs(flock_envs)
+
+
+def box_arena(n_agents, config, rng=None):
+    """A module-level builder (picklable): a walled box with one block on the way."""
+    walls = [[[-12, -12], [62, -12], [62, -10], [-12, -10]], [[-12, 10], [62, 10], [62, 12], [-12, 12]],
+             [[-12, -10], [-10, -10], [-10, 10], [-12, 10]], [[60, -10], [62, -10], [62, 10], [60, 10]]]
+    block = [[25, -3], [25, 3], [30, 3], [30, -3]]  # clockwise on purpose
+    return Scenario.from_polygons("box", walls + [block], start_low=(-8, -6), start_high=(4, 6),
+                                  target=(52, 0), target_radius=4, kinds=["wall"] * 4 + ["convex"])
+
+
+def _fly_in_worker(spec):
+    return evaluate(BREAM, scenario=spec, n_agents=6, seeds=[1], time_limit=20).fitness[0]
+
+
+def test_from_polygons_orients_counter_clockwise_and_flattens():
+    sc = box_arena(5, SimConfig())
+    block = sc.obstacles[4]
+    x, y = block[:, 0], block[:, 1]
+    assert np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0  # counter-clockwise now
+    assert sorted(map(tuple, block.tolist())) == sorted([(25, -3), (25, 3), (30, 3), (30, -3)])
+    seg = sc.segments
+    assert seg.n_polygons == 5 and len(seg.a) == 20
+    # outward normals: the block's edge at x = 25 points to -x
+    k = [i for i in range(16, 20) if seg.a[i, 0] == 25 and seg.b[i, 0] == 25][0]
+    np.testing.assert_allclose(seg.normal[k], [-1.0, 0.0])
+    assert sc.bounds == pytest.approx((-14.0, -14.0, 64.0, 14.0))  # default: everything + 2 m
+
+
+def test_tunnel_is_built_from_polygons_unchanged():
+    sc = make_scenario("tunnel", 20, SimConfig())
+    for poly in sc.obstacles:
+        np.testing.assert_array_equal(check_polygon(poly), poly)  # already counter-clockwise
+
+
+@pytest.mark.parametrize("poly, match", [
+    ([[0, 0], [1, 0]], r"obstacle 0 \(convex\).*shape \(V>=3, 2\)"),
+    ([[0, 0], [1, 0], [np.nan, 1]], "obstacle 0 .*finite"),
+    ([[0, 0], [2, 2], [2, 0], [0, 2]], "not simple: edge 0 .* meets edge 2"),  # bow tie
+    ([[0, 0], [1, 0], [1, 0], [0, 1]], "zero-length edge 1"),
+    ([[0, 0], [1, 0], [2, 0]], "fold back onto each other at vertex 0"),  # all on one line
+    ([[0, 0], [4, 0], [4, 4], [2, 4], [2, -1]], "not simple"),
+])
+def test_bad_polygons_are_named(poly, match):
+    with pytest.raises(ValueError, match=match):
+        Scenario.from_polygons("bad", [poly], (0, 0), (1, 1), (5, 5), 1.0, kinds=["convex"])
+
+
+def test_bad_scenario_fields_are_named():
+    good = [[0, 0], [1, 0], [0, 1]]
+    with pytest.raises(ValueError, match="start_low .* must be below start_high"):
+        Scenario.from_polygons("s", [good], (2, 2), (1, 1), (5, 5), 1.0)
+    with pytest.raises(ValueError, match="target_radius"):
+        Scenario.from_polygons("s", [good], (0, 0), (1, 1), (5, 5), -1.0)
+    with pytest.raises(ValueError, match="target must be a finite"):
+        Scenario.from_polygons("s", [good], (0, 0), (1, 1), (5, np.inf), 1.0)
+    with pytest.raises(ValueError, match="2 kinds for 1 obstacles"):
+        Scenario.from_polygons("s", [good], (0, 0), (1, 1), (5, 5), 1.0, kinds=["a", "b"])
+
+
+def test_registry_and_resolving():
+    register_scenario("test-box", box_arena, overwrite=True)
+    try:
+        assert SCENARIOS["test-box"] is box_arena
+        with pytest.raises(ValueError, match="already registered"):
+            register_scenario("test-box", lambda n, c, r: box_arena(n, c))
+        with pytest.raises(ValueError, match="scenario name"):
+            register_scenario("bad name!", box_arena)
+        with pytest.raises(TypeError, match="callable"):
+            register_scenario("x", 3)
+        cfg = SimConfig()
+        by_name = resolve_scenario("test-box", 5, cfg)
+        assert by_name == box_arena(5, cfg)
+        sc = box_arena(5, cfg)
+        assert resolve_scenario(sc, 5, cfg) is sc
+        layouts = resolve_layouts("tunnel", 5, cfg, [0, 1, 2])
+        assert layouts[0] is layouts[1] is layouts[2]  # a fixed map: one shared object (one edge grid)
+        assert resolve_layouts(sc, 5, cfg, [3, 4]) == (sc, sc)
+        with pytest.raises(TypeError, match="scenario must be a name"):
+            resolve_scenario(3, 5, cfg)
+        with pytest.raises(TypeError, match="returned int, not a Scenario"):
+            resolve_scenario(lambda n, c, r: 1, 5, cfg)
+        with pytest.raises(ValueError, match="unknown scenario 'maze'"):
+            resolve_scenario("maze", 5, cfg)
+        assert make_scenario("tunnel", 5, cfg).name == "tunnel"
+        # layout generators: one per seed, independent of the spawn stream of the same seed
+        assert layout_rng(3).random() == layout_rng(3).random() != np.random.default_rng(3).random()
+        assert scenario_label("test-box") == "test-box" and scenario_label(sc) == "box"
+        assert scenario_label(box_arena) == "test-box" and scenario_label(_fly_in_worker) == "fly_in_worker"
+        assert scenario_label(lambda n, c, r: sc) == "lambda"
+    finally:
+        SCENARIOS.pop("test-box", None)
+
+
+def test_evaluate_takes_a_name_a_scenario_or_a_builder_with_the_same_result():
+    cfg = SimConfig(time_limit=30)
+    kw = dict(n_agents=8, seeds=[0, 1], time_limit=30)
+    W = np.vstack([BREAM, np.full(20, 0.5)])
+    ref = evaluate(W, scenario="tunnel", **kw)
+    same = evaluate(W, scenario=make_scenario("tunnel", 8, cfg), **kw)
+    np.testing.assert_array_equal(ref.per_seed["fitness"], same.per_seed["fitness"])
+    a = evaluate(W, scenario=box_arena, **kw)
+    b = evaluate(W, scenario=box_arena(8, cfg), **kw)
+    for name in a.per_seed:
+        np.testing.assert_array_equal(a.per_seed[name], b.per_seed[name])
+    assert a.scenario.name == "box" and len(a.layouts) == 2 and a.layout(3) is a.layouts[1]
+
+
+def test_gym_parallel_env_and_renderer_take_any_spec():
+    sc = box_arena(6, SimConfig())
+    env = gym.make("GFlock-Tunnel-v0", scenario=sc, n_agents=6, time_limit=20)
+    env.reset(seed=0)
+    _, reward, *_ , info = env.step(BREAM.astype(np.float32))
+    ev = evaluate(BREAM.astype(np.float32), scenario=sc, n_agents=6, seeds=[info["layout_seed"]], time_limit=20)
+    assert reward == -ev.fitness[0]
+    envs = gym.make_vec("GFlock-Tunnel-v0", num_envs=2, scenario=box_arena, n_agents=6, time_limit=20)
+    envs.reset(seed=0)
+    envs.step(np.tile(BREAM, (2, 1)).astype(np.float32))
+    pz = flock_envs.parallel_env(scenario=box_arena, n_agents=6, time_limit=20, render_mode="rgb_array")
+    pz.reset(seed=0)
+    assert pz.scenario.name == "box" and pz.render().ndim == 3
+    for spec in ("tunnel", sc, box_arena):
+        assert Renderer(spec, width=100).frame(np.zeros((1, 2)), [True], [False]).shape[1] == 100
+
+
+def test_scenarios_and_builders_pickle_and_reach_spawned_workers():
+    sc = box_arena(6, SimConfig())
+    sc.edge_grid(4.0)
+    back = pickle.loads(pickle.dumps(sc))
+    assert back == sc and back._grids == {} and back.fingerprint() == sc.fingerprint()
+    assert pickle.loads(pickle.dumps(box_arena)) is box_arena
+    here = [_fly_in_worker(sc), _fly_in_worker(box_arena), _fly_in_worker("tunnel")]
+    with mp.get_context("spawn").Pool(1) as pool:
+        there = pool.map(_fly_in_worker, [sc, box_arena, "tunnel"])
+    assert there == here
