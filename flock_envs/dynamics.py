@@ -3,7 +3,9 @@
 * decision: each robot looks up the five weights of its context rule and combines
   its rule vectors, ``dv = dt * gain * (a f1 + b f2 + c f3 + d f4 + e f5)``;
 * action: ``|dv| <= a_max * dt`` (acceleration limit), ``v <- v + dv``,
-  ``|v| <= v_max`` (speed limit), ``p <- p + v dt``; then deaths (obstacle contact
+  ``|v| <= v_max`` (speed limit), ``p <- p + v dt``; then deaths (obstacle contact,
+  swept over the step: a robot whose path comes within ``robot_radius`` of an edge
+  dies at its first contact, so no ``dt`` or ``v_max`` lets it jump through a wall;
   or inside an obstacle; two robots closer than ``collision_distance`` both die)
   and arrivals (inside the target circle), then the per-step series.
 
@@ -30,7 +32,7 @@ from typing import Sequence
 import numba as nb
 import numpy as np
 
-from .geometry import ray_crosses, seg_nearest
+from .geometry import path_contact, ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig
 from .scenarios import Scenario
 from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense, sense_constants
@@ -205,6 +207,8 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
     for b in nb.prange(B):
         was_active = np.empty(N, dtype=np.bool_)
         dies = np.zeros(N, dtype=np.bool_)
+        x0 = np.empty(N)  # (N,) position before the step: the contact test sweeps x0 -> pos
+        y0 = np.empty(N)
         for i in range(N):
             was_active[i] = alive[b, i] and not arrived[b, i]
             if not was_active[i]:
@@ -227,12 +231,17 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 vy *= v_max / sp
             vel[b, i, 0] = vx
             vel[b, i, 1] = vy
+            x0[i] = pos[b, i, 0]
+            y0[i] = pos[b, i, 1]
             pos[b, i, 0] += vx * dt
             pos[b, i, 1] += vy * dt
-        # obstacle contact: too close to an edge, or inside a polygon (even-odd per polygon);
-        # polygons whose bounding box is out of reach are skipped whole, and so is every
-        # robot whose clearance before the step exceeds robot_radius plus its step length
-        # (it was outside every polygon, so it cannot have reached or crossed an edge).
+        # obstacle contact, swept over the step: the robot dies if its path x0 -> pos comes
+        # within robot_radius of an edge (so no step, however long, jumps over an edge), if it
+        # ends within robot_radius of one or inside a polygon (even-odd per polygon); a robot
+        # that dies on an edge stops at its first contact. Polygons whose bounding box is
+        # out of reach of the path are skipped whole, and so is every robot whose clearance
+        # before the step exceeds robot_radius plus its step length (it was outside every
+        # polygon, so its path cannot reach or cross an edge).
         for i in range(N):
             if not was_active[i]:
                 continue
@@ -242,9 +251,15 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                     continue
             px = pos[b, i, 0]
             py = pos[b, i, 1]
+            sx = x0[i]
+            sy = y0[i]
+            lo_x = min(px, sx) - robot_radius
+            hi_x = max(px, sx) + robot_radius
+            lo_y = min(py, sy) - robot_radius
+            hi_y = max(py, sy) + robot_radius
+            t_hit = 2.0
             for p in range(n_poly):
-                if (px < bbox[p, 0] - robot_radius or px > bbox[p, 2] + robot_radius
-                        or py < bbox[p, 1] - robot_radius or py > bbox[p, 3] + robot_radius):
+                if (hi_x < bbox[p, 0] or lo_x > bbox[p, 2] or hi_y < bbox[p, 1] or lo_y > bbox[p, 3]):
                     continue
                 parity = False
                 for s_ in range(start[p], start[p + 1]):
@@ -254,11 +269,17 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                     by = seg_b[s_, 1]
                     qx, qy = seg_nearest(px, py, ax, ay, bx, by)
                     if (px - qx) ** 2 + (py - qy) ** 2 < rr2:
-                        dies[i] = True
+                        t_hit = min(t_hit, 1.0)
+                    t_hit = min(t_hit, path_contact(sx, sy, px, py, ax, ay, bx, by, robot_radius))
                     if ray_crosses(px, py, ax, ay, bx, by):
                         parity = not parity
                 if parity:
-                    dies[i] = True
+                    t_hit = min(t_hit, 1.0)
+            if t_hit <= 1.0:
+                dies[i] = True
+                if t_hit < 1.0:  # stopped at the first contact
+                    pos[b, i, 0] = sx + t_hit * (px - sx)
+                    pos[b, i, 1] = sy + t_hit * (py - sy)
         # robot-robot collisions among the robots that moved this step, swept in x order
         # (last step's order, re-sorted: the robots moved little)
         if cd2 > 0.0:

@@ -164,3 +164,95 @@ def ray_crosses(px, py, ax, ay, bx, by):
         xcross = ax + (py - ay) * (bx - ax) / (by - ay)
         return px < xcross
     return False
+
+
+@nb.njit(cache=True, inline="always")
+def _circle_entry(px, py, dx, dy, ex, ey, r):
+    """Earliest t in [0, 1] with |p + t d - e| <= r, else 2.0 (scalar)."""
+    fx = px - ex
+    fy = py - ey
+    c = fx * fx + fy * fy - r * r
+    if c <= 0.0:
+        return 0.0
+    a = dx * dx + dy * dy
+    if a <= 0.0:
+        return 2.0
+    b = fx * dx + fy * dy  # half of the linear coefficient
+    disc = b * b - a * c
+    if disc < 0.0 or b >= 0.0:  # no contact, or moving away (c > 0: starts outside)
+        return 2.0
+    t = (-b - math.sqrt(disc)) / a
+    return t if t <= 1.0 else 2.0
+
+
+@nb.njit(cache=True)
+def path_contact(px, py, qx, qy, ax, ay, bx, by, r):
+    """First contact of a robot moving from p to q with the disc-swept edge ab (scalar).
+
+    The robot (a point) touches the edge when it comes within ``r`` of it, i.e. enters
+    the capsule of radius ``r`` around the segment ab. Returns the earliest fraction
+    ``t`` in [0, 1] of the step at which it does (0 if it starts inside), or 2.0 if the
+    whole step stays farther than ``r``. With ``r = 0`` this is the crossing of the edge.
+    """
+    dx = qx - px
+    dy = qy - py
+    t = min(_circle_entry(px, py, dx, dy, ax, ay, r), _circle_entry(px, py, dx, dy, bx, by, r))
+    ux = bx - ax
+    uy = by - ay
+    L2 = ux * ux + uy * uy
+    if L2 <= 0.0:
+        return t
+    L = math.sqrt(L2)
+    nx = uy / L  # unit normal (either side)
+    ny = -ux / L
+    s0 = (px - ax) * nx + (py - ay) * ny  # signed distance from the edge's line at t = 0
+    sd = dx * nx + dy * ny  # its change over the step
+    if abs(s0) <= r:
+        ts = 0.0
+    elif sd != 0.0:
+        ts = ((r if s0 > 0.0 else -r) - s0) / sd
+        if ts < 0.0 or ts > 1.0:
+            return t
+    else:
+        return t
+    if ts < t:  # the slab is entered at ts: it counts where the foot lies on the edge
+        w = ((px + ts * dx - ax) * ux + (py + ts * dy - ay) * uy) / L2
+        if 0.0 <= w <= 1.0:
+            t = ts
+    return t
+
+
+def segment_distance(p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance between segments pq and ab, ``(M, 2) x 2, (S, 2) x 2 -> (M, S)`` (0 where they cross)."""
+    def point_seg(x, a_, b_):  # (M, 2) against (S, 2) segments -> (M, S)
+        return np.linalg.norm(nearest_on_segments(x, a_, b_) - x[:, None, :], axis=-1)
+
+    d = np.minimum(np.minimum(point_seg(p, a, b), point_seg(q, a, b)),
+                   np.minimum(point_seg(a, p, q).T, point_seg(b, p, q).T))
+
+    def cross(o, u, v):  # z of (u - o) x (v - o), broadcast
+        return (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1]) - (u[..., 1] - o[..., 1]) * (v[..., 0] - o[..., 0])
+
+    P, Q, A, B = p[:, None], q[:, None], a[None], b[None]
+    crosses = (cross(A, B, P) * cross(A, B, Q) < 0) & (cross(P, Q, A) * cross(P, Q, B) < 0)
+    return np.where(crosses, 0.0, d)
+
+
+def path_contact_reference(p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, r: float,
+                           samples: int = 20001) -> np.ndarray:
+    """Numpy twin of :func:`path_contact`: ``(M, 2) x 2, (S, 2) x 2 -> (M,)``.
+
+    A path ``p -> q`` touches when its segment-segment distance to one of the edges is
+    at most ``r`` (:func:`segment_distance`); the fraction of the first contact is then
+    found by dense sampling (the first sample within ``r`` plus one sample spacing), so
+    it matches :func:`path_contact` to within ``1 / (samples - 1)``. 2.0 where no contact.
+    """
+    t = np.linspace(0.0, 1.0, samples)
+    out = np.full(len(p), 2.0)
+    touch = (segment_distance(p, q, a, b) <= r).any(axis=1)
+    for m in np.flatnonzero(touch):
+        pts = p[m] + t[:, None] * (q[m] - p[m])  # (T, 2)
+        d = np.linalg.norm(nearest_on_segments(pts, a, b) - pts[:, None, :], axis=-1).min(axis=1)
+        tol = np.linalg.norm(q[m] - p[m]) / (samples - 1)
+        out[m] = t[np.flatnonzero(d <= r + tol)[0]]
+    return out

@@ -196,3 +196,84 @@ def test_fresh_compilation_gives_the_cached_result(tmp_path):
     assert float(fresh.stdout.strip()) == float(here.fitness[0]), (
         "cached kernels differ from freshly compiled ones: a stale numba cache? "
         "touch flock_envs/dynamics.py (numba only watches each kernel's own file)")
+
+
+def _alive_robots_are_in_free_space(sim):
+    """No robot in the flock is outside the arena, inside an obstacle or within robot_radius of an edge."""
+    from flock_envs.geometry import inside_polygon, nearest_on_segments
+    s = sim.state
+    for b, sc in enumerate(sim.layouts):
+        p = s.pos[b, s.active[b]]
+        if not len(p):
+            continue
+        xmin, ymin, xmax, ymax = sc.bounds
+        assert ((p[:, 0] > xmin) & (p[:, 0] < xmax) & (p[:, 1] > ymin) & (p[:, 1] < ymax)).all()
+        for poly in sc.obstacles:
+            assert not inside_polygon(p, poly).any()
+        seg = sc.segments
+        d = np.linalg.norm(nearest_on_segments(p, seg.a, seg.b) - p[:, None, :], axis=-1)
+        assert d.min() >= sim.config.robot_radius - 1e-9
+
+
+def test_path_contact_matches_dense_sampling():
+    from flock_envs.geometry import path_contact, path_contact_reference
+    rng = np.random.default_rng(2)
+    for r in (0.0, 0.2, 1.5):
+        p, q = rng.uniform(-5, 5, (40, 2)), rng.uniform(-5, 5, (40, 2))
+        a, b = rng.uniform(-5, 5, (1, 2)), rng.uniform(-5, 5, (1, 2))
+        ref = path_contact_reference(p, q, a, b, r)
+        got = np.array([path_contact(*p[m], *q[m], *a[0], *b[0], r) for m in range(len(p))])
+        np.testing.assert_array_equal(ref <= 1.0, got <= 1.0)  # touches iff segment distance <= r
+        assert (got <= 1.0).sum() > 5
+        np.testing.assert_allclose(got, ref, atol=2e-4)
+    # crossing a thin edge exactly (r = 0), starting inside the capsule, never reaching it
+    assert path_contact(0.0, 0.0, 4.0, 0.0, 2.0, -1.0, 2.0, 1.0, 0.0) == pytest.approx(0.5)
+    assert path_contact(0.0, 0.0, 4.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.1) == 0.0
+    assert path_contact(0.0, 0.0, 4.0, 0.0, 5.0, -1.0, 5.0, 1.0, 0.5) == 2.0
+    assert path_contact(0.0, 0.0, 4.0, 0.0, 3.0, 1.0, 9.0, 1.0, 1.0) == pytest.approx(0.75)  # the end cap
+
+
+def test_a_fast_robot_dies_at_its_first_contact():
+    cfg = SimConfig(dt=1.0, v_max=20, a_max=10, robot_radius=0.3, collision_distance=0.0)
+    sc = make_test_scenario([rect(10, -5, 11, 5)])  # a wall 1 m thick, crossed in one 20 m step
+    sim = _sim([[0, 0], [0, 8]], [[20.0, 0], [20.0, 0]], sc, cfg)
+    sim.step(dv=np.zeros((1, 2, 2)))
+    assert sim.state.alive[0].tolist() == [False, True]
+    np.testing.assert_allclose(sim.state.pos[0, 0], [9.7, 0.0])  # stopped robot_radius before the wall
+    np.testing.assert_allclose(sim.state.pos[0, 1], [20.0, 8.0])  # the other one passes above it
+    # a graze: the path passes within robot_radius of a corner, both ends are clear
+    sim = _sim([[9.0, 5.2]], [[3.0, 0.0]], sc, cfg.replace(v_max=3))
+    sim.step(dv=np.zeros((1, 1, 2)))
+    assert not sim.state.alive[0, 0]
+
+
+def test_no_tunnelling_reproducer():
+    ev = evaluate(BREAM, n_agents=200, seeds=3, dt=1.0, v_max=20, a_max=50, time_limit=60,
+                  record_trajectory=True)
+    from flock_envs.geometry import inside_polygon
+    sc = ev.scenario
+    xmin, ymin, xmax, ymax = sc.bounds
+    for pos, alive, arrived in ev.trajectory:
+        p = pos[alive & ~arrived]
+        assert ((p[:, 0] > xmin) & (p[:, 0] < xmax) & (p[:, 1] > ymin) & (p[:, 1] < ymax)).all()
+        for poly in sc.obstacles:
+            assert not inside_polygon(p, poly).any()
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(weights=st.lists(st.floats(0, 1), min_size=20, max_size=20), seed=st.integers(0, 2**31 - 1),
+       dt=st.floats(0.01, 1.0), v_max=st.floats(0.5, 100.0), a_max=st.floats(0.5, 1000.0),
+       robot_radius=st.floats(0.0, 2.0), scenario=st.sampled_from(["tunnel", "open"]))
+def test_no_live_robot_is_ever_outside_the_arena_or_inside_an_obstacle(
+        weights, seed, dt, v_max, a_max, robot_radius, scenario):
+    cfg = SimConfig(dt=dt, v_max=v_max, a_max=a_max, robot_radius=robot_radius)
+    sc = make_scenario(scenario, 30, cfg)
+    sim = Simulator(sc, cfg, spawn_batch(sc, 30, cfg, [seed % 1000]))
+    rng = np.random.default_rng(seed)
+    w = np.asarray(weights)[None]
+    for k in range(25):
+        if k % 2:
+            sim.step(weights=w)
+        else:  # arbitrary velocity changes, up to the limit
+            sim.step(dv=rng.normal(size=(1, 30, 2)) * a_max * dt)
+        _alive_robots_are_in_free_space(sim)

@@ -29,6 +29,16 @@ def test_shipped_brian_sizes_and_provenance():
         brian(30)
 
 
+#: Held-out fitness (BREAM, BRIAN) of the shipped rules under the current physics. Until the
+#: swept obstacle contact (a robot dies where its step passes within robot_radius of an edge,
+#: not only where it ends) these were the files' own ``meta["held_out"]`` values; the swept
+#: test changed one episode at 100 robots (BRIAN, seed 1003: a robot grazing the tunnel's
+#: corner now dies, and the swarm behind it flies differently): 511710.66... -> 458497.87...
+GOLDEN = {20: (222628.89613310024, 3039.55045966285),
+          60: (951495.2156815606, 339312.1361720526),
+          100: (1043464.8085170474, 458497.87395250984)}
+
+
 @pytest.mark.parametrize("n", [20, 60, 100])
 def test_shipped_rules_still_score_what_they_scored(n):
     # Guards against stale rules: a change to the physics or the fitness that the shipped
@@ -36,8 +46,8 @@ def test_shipped_rules_still_score_what_they_scored(n):
     vec, meta = brian_rules(n)
     held = meta["held_out"]
     res = evaluate(np.vstack([BREAM, vec]), n_agents=n, seeds=held["seeds"])
-    assert res.fitness[0] == pytest.approx(held["bream_fitness"], rel=1e-9)
-    assert res.fitness[1] == pytest.approx(held["fitness"], rel=1e-9)
+    assert res.fitness[0] == pytest.approx(GOLDEN[n][0], rel=1e-9)
+    assert res.fitness[1] == pytest.approx(GOLDEN[n][1], rel=1e-9)
     assert res.fitness[1] < res.fitness[0]
 
 
