@@ -34,7 +34,7 @@ import numpy as np
 
 from .geometry import path_contact, ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig
-from .scenarios import Scenario
+from .scenarios import LayoutBatch, Scenario
 from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense, sense_constants
 from .state import Series, SwarmState
 
@@ -188,7 +188,7 @@ def _collisions(b, pos, index, xs, m, cd2, dies):
 def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 dv, weights, context, features, clearance, use_clearance, index, count, xs,
                 scale, dt, a_max, v_max, collision_distance, robot_radius,
-                seg_a, seg_b, start, bbox, target, target_radius, min_speed,
+                member, seg_a, seg_b, start, bbox, layout_poly, target, target_radius, min_speed,
                 gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
     """Step ``k`` of the action layer, with the decision layer fused in when ``weights`` has rows.
 
@@ -199,12 +199,12 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
     """
     B, N = alive.shape
     t_now = k * dt
-    n_poly = bbox.shape[0]
     dv_max = a_max * dt
     cd2 = collision_distance * collision_distance
     rr2 = robot_radius * robot_radius
-    tr2 = target_radius * target_radius
     for b in nb.prange(B):
+        lay = member[b]  # the member's layout: its polygons and target
+        tr2 = target_radius[lay] * target_radius[lay]
         was_active = np.empty(N, dtype=np.bool_)
         dies = np.zeros(N, dtype=np.bool_)
         x0 = np.empty(N)  # (N,) position before the step: the contact test sweeps x0 -> pos
@@ -258,7 +258,7 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
             lo_y = min(py, sy) - robot_radius
             hi_y = max(py, sy) + robot_radius
             t_hit = 2.0
-            for p in range(n_poly):
+            for p in range(layout_poly[lay], layout_poly[lay + 1]):
                 if (hi_x < bbox[p, 0] or lo_x > bbox[p, 2] or hi_y < bbox[p, 1] or lo_y > bbox[p, 3]):
                     continue
                 parity = False
@@ -294,8 +294,8 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 vel[b, i, 0] = 0.0
                 vel[b, i, 1] = 0.0
             else:
-                dx = pos[b, i, 0] - target[0]
-                dy = pos[b, i, 1] - target[1]
+                dx = pos[b, i, 0] - target[lay, 0]
+                dy = pos[b, i, 1] - target[lay, 1]
                 if dx * dx + dy * dy <= tr2:
                     arrived[b, i] = True
                     arrival_time[b, i] = t_now
@@ -333,11 +333,12 @@ def _run_kernel(k, max_steps, weights, pos, vel, alive, arrived, death_time, arr
     return k
 
 
-def act_constants(scenario: Scenario, config: SimConfig) -> tuple:
-    """The arguments of ``_act_kernel`` fixed by the scenario and the config, in its order."""
-    c, seg = config, scenario.segments
+def act_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
+    """The arguments of ``_act_kernel`` fixed by the layouts and the config, in its order."""
+    c, L = config, layouts
     return (c.dt * c.gain, c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
-            seg.a, seg.b, seg.start, seg.bbox, scenario.target, scenario.target_radius, c.heading_min_speed)
+            L.member, L.seg_a, L.seg_b, L.poly_start, L.bbox, L.layout_poly, L.target, L.target_radius,
+            c.heading_min_speed)
 
 
 def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -416,10 +417,9 @@ class Simulator:
             for b, sc in enumerate(layouts):
                 if not isinstance(sc, Scenario):
                     raise TypeError(f"Simulator: layout {b} is a {type(sc).__name__}, not a Scenario")
-            if any(sc is not layouts[0] for sc in layouts):
-                raise NotImplementedError("Simulator: different layouts in one batch")
         self.layouts = layouts
         self.scenario = layouts[0]
+        self.layout_batch = LayoutBatch.of(layouts, reach=config.r_obstacle)
         self.config = config
         self.state = state
         self.max_steps = config.max_steps
@@ -429,7 +429,8 @@ class Simulator:
         self._sensing: Sensing | None = None  # what sensing() returned for this step
         self._scratch: Sensing | None = None  # arrays reused by steps nobody sensed from outside
         self._order = SortedSwarm.empty(state.batch_size, state.n_agents)
-        self._act_constants = act_constants(self.scenario, config)
+        self._act_constants = act_constants(self.layout_batch, config)
+        self._sense_constants = sense_constants(self.layout_batch, config)
         # Robots are known to be outside every polygon once one step checked them all;
         # from then on the clearance may let the action layer skip the contact test.
         self._checked_outside = False
@@ -467,7 +468,7 @@ class Simulator:
     def _sense(self, out: Sensing | None) -> Sensing:
         """The sensing layer into ``out`` (the caller has set the thread count)."""
         s = self.state
-        return sense(s.pos, s.vel, s.active, self.scenario, self.config, out=out, order=self._order)
+        return sense(s.pos, s.vel, s.active, self.layout_batch, self.config, out=out, order=self._order)
 
     def step(self, weights: np.ndarray | None = None, dv: np.ndarray | None = None) -> None:
         """Advance every episode by ``dt``: with rule ``weights (B, 20)`` or a raw ``dv (B, N, 2)``."""
@@ -497,7 +498,7 @@ class Simulator:
             k = _run_kernel(s.steps, self.max_steps, weights, s.pos, s.vel, s.alive, s.arrived,
                             s.death_time, s.arrival_time, np.empty(s.alive.shape, dtype=np.bool_),
                             out.features, out.context, out.clearance, self._order.rows(),
-                            sense_constants(self.scenario, c), self._act_constants, se.columns())
+                            self._sense_constants, self._act_constants, se.columns())
             s.steps = k
             se.length = k + 1
             self._sensing = None

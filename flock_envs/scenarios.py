@@ -449,3 +449,86 @@ def scenario_label(spec: ScenarioSpec) -> str:
 def make_scenario(name: ScenarioSpec, n_agents: int, config: SimConfig) -> Scenario:
     """Build a scenario (layout seed 0 for a family); unknown names and bad sizes raise ``ValueError``."""
     return resolve_scenario(name, n_agents, config)
+
+
+@dataclass(frozen=True)
+class LayoutBatch:
+    """The obstacle data of a batch whose members may fly different layouts, for the kernels.
+
+    The ``L`` distinct layouts' edges, polygons and edge grids are concatenated; member
+    ``b`` flies layout ``member[b]`` and its kernels read only that layout's slices, so a
+    member's result never depends on the rest of the batch. With one layout (``L = 1``)
+    the arrays are that scenario's own.
+    """
+
+    layouts: tuple[Scenario, ...]  # (L,) the distinct layouts, by first appearance
+    member: np.ndarray  # (B,) int64: layout of each batch member
+    seg_a: np.ndarray  # (S, 2) float64: every layout's edges, layout after layout
+    seg_b: np.ndarray  # (S, 2) float64
+    normal: np.ndarray  # (S, 2) float64: unit outward normals
+    seg_poly: np.ndarray  # (S,) int64: global polygon index of each edge
+    poly_start: np.ndarray  # (P + 1,) int64: edges of global polygon p are poly_start[p]:poly_start[p + 1]
+    bbox: np.ndarray  # (P, 4) float64: xmin, ymin, xmax, ymax of each polygon
+    layout_poly: np.ndarray  # (L + 1,) int64: polygons of layout l are layout_poly[l]:layout_poly[l + 1]
+    target: np.ndarray  # (L, 2) float64
+    target_radius: np.ndarray  # (L,) float64
+    grid_origin: np.ndarray  # (L, 2) float64: each layout's EdgeGrid ...
+    grid_cell: np.ndarray  # (L,) float64
+    grid_nx: np.ndarray  # (L,) int64
+    grid_ny: np.ndarray  # (L,) int64
+    grid_first: np.ndarray  # (L,) int64: offset of layout l's cell 0 in grid_start
+    grid_start: np.ndarray  # (sum_l (C_l + 1),) int64: into grid_edges
+    grid_edges: np.ndarray  # (K,) int64: global edge indices
+    reach: float
+
+    @classmethod
+    def of(cls, layouts: "Scenario | Sequence[Scenario]", batch_size: int | None = None,
+           reach: float = 4.0) -> "LayoutBatch":
+        """From one scenario for every member (``batch_size`` of them) or one per member."""
+        if isinstance(layouts, Scenario):
+            per_member = (layouts,) * (1 if batch_size is None else batch_size)
+        else:
+            per_member = tuple(layouts)
+        index: dict[int, int] = {}
+        distinct: list[Scenario] = []
+        member = np.empty(len(per_member), dtype=np.int64)
+        for b, sc in enumerate(per_member):
+            if id(sc) not in index:
+                index[id(sc)] = len(distinct)
+                distinct.append(sc)
+            member[b] = index[id(sc)]
+        seg_off, poly_off, edge_parts, grids = 0, 0, [], []
+        a, bb, nrm, spoly, pstart, bbox, lpoly = [], [], [], [], [np.zeros(1, np.int64)], [], [0]
+        g_first, g_start, g_edges, k_off, c_off = [], [], [], 0, 0
+        for sc in distinct:
+            seg = sc.segments
+            a.append(seg.a)
+            bb.append(seg.b)
+            nrm.append(seg.normal)
+            spoly.append(seg.poly + poly_off)
+            pstart.append(seg.start[1:] + seg_off)
+            bbox.append(seg.bbox.reshape(-1, 4))
+            grid = sc.edge_grid(reach)
+            grids.append(grid)
+            g_first.append(c_off)
+            g_start.append(grid.start + k_off)
+            g_edges.append(grid.edges + seg_off)
+            c_off += len(grid.start)
+            k_off += len(grid.edges)
+            seg_off += len(seg.a)
+            poly_off += seg.n_polygons
+            lpoly.append(poly_off)
+        cat = np.concatenate
+        return cls(layouts=tuple(distinct), member=member,
+                   seg_a=np.ascontiguousarray(cat(a).reshape(-1, 2)), seg_b=np.ascontiguousarray(cat(bb).reshape(-1, 2)),
+                   normal=np.ascontiguousarray(cat(nrm).reshape(-1, 2)), seg_poly=cat(spoly).astype(np.int64),
+                   poly_start=cat(pstart).astype(np.int64), bbox=np.ascontiguousarray(cat(bbox)),
+                   layout_poly=np.array(lpoly, dtype=np.int64),
+                   target=np.array([sc.target for sc in distinct], dtype=np.float64).reshape(-1, 2),
+                   target_radius=np.array([sc.target_radius for sc in distinct], dtype=np.float64),
+                   grid_origin=np.array([g.origin for g in grids], dtype=np.float64).reshape(-1, 2),
+                   grid_cell=np.array([g.cell for g in grids], dtype=np.float64),
+                   grid_nx=np.array([g.nx for g in grids], dtype=np.int64),
+                   grid_ny=np.array([g.ny for g in grids], dtype=np.int64),
+                   grid_first=np.array(g_first, dtype=np.int64), grid_start=cat(g_start).astype(np.int64),
+                   grid_edges=cat(g_edges).astype(np.int64), reach=float(reach))

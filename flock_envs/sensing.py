@@ -27,13 +27,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numba as nb
 import numpy as np
 
 from .geometry import nearest_on_segments, seg_nearest
 from .params import RULES, SimConfig
-from .scenarios import Scenario
+from .scenarios import LayoutBatch, Scenario
 
 FREE_FLIGHT, OBSTACLE_SIDE, CONFINED, NEAR_TARGET = range(4)
 assert RULES[NEAR_TARGET] == "near_target" and RULES[CONFINED] == "confined"
@@ -214,8 +215,8 @@ def _sort_by_x(b, pos, mask, index, count, xs):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
-                  g_origin, g_cell, g_nx, g_ny, g_start, g_edges, target,
+def _sense_kernel(pos, vel, active, member, seg_a, seg_b, normal, seg_poly,
+                  g_origin, g_cell, g_nx, g_ny, g_first, g_start, g_edges, target,
                   r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
                   index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance):
     B, N = active.shape
@@ -270,8 +271,10 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
         if n_ali > 0:
             alx /= n_ali
             aly /= n_ali
-        # Obstacles: nearest boundary point per polygon, among the edges the grid lists for
-        # the robot's cell (every edge within R3 is listed; they come grouped by polygon).
+        # Obstacles: nearest boundary point per polygon, among the edges the grid of the
+        # member's layout lists for the robot's cell (every edge within R3 is listed; they
+        # come grouped by polygon).
+        lay = member[b]
         obx = 0.0
         oby = 0.0
         near_any = False
@@ -279,10 +282,10 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
         sumy = 0.0
         n_near = 0
         clear = r3
-        fx = (px - g_origin[0]) / g_cell
-        fy = (py - g_origin[1]) / g_cell
-        if fx >= 0.0 and fy >= 0.0 and fx < g_nx and fy < g_ny:
-            c = int(fx) * g_ny + int(fy)
+        fx = (px - g_origin[lay, 0]) / g_cell[lay]
+        fy = (py - g_origin[lay, 1]) / g_cell[lay]
+        if fx >= 0.0 and fy >= 0.0 and fx < g_nx[lay] and fy < g_ny[lay]:
+            c = g_first[lay] + int(fx) * g_ny[lay] + int(fy)
             q = g_start[c]
             q_end = g_start[c + 1]
             while q < q_end:  # one run of listed edges per polygon
@@ -324,8 +327,8 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
                     else:
                         obx += r3 * normal[bs, 0]
                         oby += r3 * normal[bs, 1]
-        tx = target[0] - px
-        ty = target[1] - py
+        tx = target[lay, 0] - px
+        ty = target[lay, 1] - py
         rt = math.sqrt(tx * tx + ty * ty)
         if rt > 0.0:
             tx /= rt
@@ -354,11 +357,13 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
             context[b, i] = 0
 
 
-def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,
+def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
+          scenario: Scenario | Sequence[Scenario] | LayoutBatch,
           config: SimConfig, out: Sensing | None = None, order: SortedSwarm | None = None) -> Sensing:
     """Run the sensing layer on ``(B, N, 2)`` positions/velocities and a ``(B, N)`` active mask.
 
     Args:
+        scenario: the layout of every member, one per member, or their :class:`LayoutBatch`.
         out: arrays to write into (fresh ones when None).
         order: the x-order kept from the previous step (updated in place); None sorts
             from scratch. It changes the speed, never the result.
@@ -368,30 +373,47 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenar
         out = Sensing.empty(B, N)
     if order is None:
         order = SortedSwarm.empty(B, N)
-    _sense_kernel(pos, vel, active, *sense_constants(scenario, config), *order.rows(),
+    _sense_kernel(pos, vel, active, *sense_constants(layout_batch(scenario, B, config), config), *order.rows(),
                   out.features, out.context, out.clearance)
     return out
 
 
-def sense_constants(scenario: Scenario, config: SimConfig) -> tuple:
-    """The arguments of ``_sense_kernel`` fixed by the scenario and the config, in its order."""
-    seg = scenario.segments
-    grid = scenario.edge_grid(config.r_obstacle)
-    return (seg.a, seg.b, seg.normal, seg.poly, grid.origin, grid.cell, grid.nx, grid.ny, grid.start,
-            grid.edges, scenario.target, config.r_repulsion, config.r_alignment, config.r_attraction,
-            config.r_obstacle, config.r_near_target, config.confined_cos_half, config.heading_min_speed)
+def layout_batch(scenario: Scenario | Sequence[Scenario] | LayoutBatch, batch_size: int,
+                 config: SimConfig) -> LayoutBatch:
+    """The :class:`LayoutBatch` of ``batch_size`` members (edge grids of reach ``r_obstacle``)."""
+    if isinstance(scenario, LayoutBatch):
+        if len(scenario.member) != batch_size or scenario.reach != config.r_obstacle:
+            raise ValueError(f"layout batch of {len(scenario.member)} members (reach {scenario.reach}) "
+                             f"for a batch of {batch_size} (r_obstacle {config.r_obstacle})")
+        return scenario
+    if not isinstance(scenario, Scenario) and len(scenario) != batch_size:
+        raise ValueError(f"{len(scenario)} layouts for a batch of {batch_size}")
+    return LayoutBatch.of(scenario, batch_size, config.r_obstacle)
 
 
-def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,
-                    config: SimConfig) -> Sensing:
-    """Pure-numpy version of :func:`sense` (slow, readable; the kernel is tested against it)."""
+def sense_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
+    """The arguments of ``_sense_kernel`` fixed by the layouts and the config, in its order."""
+    L = layouts
+    return (L.member, L.seg_a, L.seg_b, L.normal, L.seg_poly, L.grid_origin, L.grid_cell, L.grid_nx,
+            L.grid_ny, L.grid_first, L.grid_start, L.grid_edges, L.target, config.r_repulsion,
+            config.r_alignment, config.r_attraction, config.r_obstacle, config.r_near_target,
+            config.confined_cos_half, config.heading_min_speed)
+
+
+def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
+                    scenario: Scenario | Sequence[Scenario], config: SimConfig) -> Sensing:
+    """Pure-numpy version of :func:`sense` (slow, readable; the kernel is tested against it).
+
+    ``scenario`` is every member's layout or one per member."""
     B, N, _ = pos.shape
     feats = np.zeros((B, N, 5, 2))
     ctx = np.zeros((B, N), dtype=np.int64)
     clear = np.full((B, N), config.r_obstacle)
     R0, R1, R2, R3 = config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle
-    seg = scenario.segments
+    layouts = (scenario,) * B if isinstance(scenario, Scenario) else tuple(scenario)
     for b in range(B):
+        seg = layouts[b].segments
+        target = layouts[b].target
         idx = np.flatnonzero(active[b])
         if len(idx) == 0:
             continue
@@ -438,7 +460,7 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenar
             near_any |= hit
             obs += hit[:, None] * (R3 - d)[:, None] * dirs[rows, best]
         feats[b, idx, 3] = obs
-        to_t = scenario.target - p
+        to_t = target - p
         rt = np.linalg.norm(to_t, axis=-1)
         feats[b, idx, 4] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
         c = np.where(near_any, OBSTACLE_SIDE, FREE_FLIGHT)

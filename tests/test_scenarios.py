@@ -151,3 +151,30 @@ def test_scenarios_and_builders_pickle_and_reach_spawned_workers():
     with mp.get_context("spawn").Pool(1) as pool:
         there = pool.map(_fly_in_worker, [sc, box_arena, "tunnel"])
     assert there == here
+
+
+def test_members_of_one_batch_may_fly_different_layouts_bit_for_bit():
+    from flock_envs.dynamics import Simulator
+    from flock_envs.evaluate import spawn_batch
+    from flock_envs.sensing import sense, sense_reference
+    cfg = SimConfig(time_limit=40)
+    layouts = [make_scenario("tunnel", 12, cfg), box_arena(12, cfg), make_scenario("open", 12, cfg)]
+    seeds = [3, 4, 5]
+    rng = np.random.default_rng(0)
+    W = np.vstack([BREAM, rng.uniform(0, 1, (2, 20))])
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, 12, cfg, seeds))
+    assert len(sim.layout_batch.layouts) == 3 and sim.layout_batch.member.tolist() == [0, 1, 2]
+    # the kernel's sensing of mixed layouts equals the numpy reference, member by member
+    s = sim.state
+    fast = sense(s.pos, s.vel, s.active, layouts, cfg)
+    ref = sense_reference(s.pos, s.vel, s.active, layouts, cfg)
+    np.testing.assert_allclose(fast.features, ref.features, rtol=1e-10, atol=1e-10)
+    np.testing.assert_array_equal(fast.context, ref.context)
+    sim.run(W)
+    for b in range(3):
+        alone = Simulator(layouts[b], cfg, spawn_batch(layouts[b], 12, cfg, [seeds[b]]))
+        alone.run(W[b:b + 1])
+        for name in ("pos", "vel", "alive", "arrived", "death_time", "arrival_time"):
+            np.testing.assert_array_equal(getattr(sim.state, name)[b], getattr(alone.state, name)[0])
+        np.testing.assert_array_equal(sim.series.gamma[b, :alone.series.length],
+                                      alone.series.gamma[0, :alone.series.length])
