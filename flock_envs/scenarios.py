@@ -305,6 +305,14 @@ def open_field(n_agents: int, config: SimConfig, rng: np.random.Generator | None
                                   bounds=base.bounds)
 
 
+def random_family(n_agents: int, config: SimConfig, rng: np.random.Generator | None = None) -> Scenario:
+    """The ``random`` family: a solvable procedural map per generator
+    (:func:`flock_envs.procedural.random_layout`)."""
+    from .procedural import random_layout
+
+    return random_layout(n_agents, config, rng)
+
+
 #: A scenario builder: ``(n_agents, config, rng) -> Scenario``.
 ScenarioBuilder = Callable[[int, SimConfig, np.random.Generator], Scenario]
 #: What every face accepts as ``scenario=``: a registered name, a Scenario, or a builder.
@@ -312,7 +320,7 @@ ScenarioSpec = Union[str, Scenario, ScenarioBuilder]
 
 #: Registered scenario builders: ``name -> f(n_agents, config, rng) -> Scenario``. (Older
 #: two-argument builders ``f(n_agents, config)`` placed here still work.)
-SCENARIOS: dict[str, Callable[..., Scenario]] = {"tunnel": tunnel, "open": open_field}
+SCENARIOS: dict[str, Callable[..., Scenario]] = {"tunnel": tunnel, "open": open_field, "random": random_family}
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 

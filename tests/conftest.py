@@ -26,6 +26,23 @@ def rect(x0, y0, x1, y1):
     return [[x0, y0], [x1, y0], [x1, y1], [x0, y1]]
 
 
+def alive_robots_are_in_free_space(sim):
+    """No robot in the flock is outside the arena, inside an obstacle or within robot_radius of an edge."""
+    from flock_envs.geometry import inside_polygon, nearest_on_segments
+    s = sim.state
+    for b, sc in enumerate(sim.layouts):
+        p = s.pos[b, s.active[b]]
+        if not len(p):
+            continue
+        xmin, ymin, xmax, ymax = sc.bounds
+        assert ((p[:, 0] > xmin) & (p[:, 0] < xmax) & (p[:, 1] > ymin) & (p[:, 1] < ymax)).all()
+        for poly in sc.obstacles:
+            assert not inside_polygon(p, poly).any()
+        seg = sc.segments
+        d = np.linalg.norm(nearest_on_segments(p, seg.a, seg.b) - p[:, None, :], axis=-1)
+        assert d.min() >= sim.config.robot_radius - 1e-9
+
+
 @pytest.fixture
 def config():
     # Round radii so the hand computations stay readable.

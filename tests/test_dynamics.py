@@ -5,7 +5,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import make_test_scenario, rect
+from conftest import alive_robots_are_in_free_space, make_test_scenario, rect
 from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator, decide, validate_dv
 from flock_envs.evaluate import spawn_batch
@@ -198,23 +198,6 @@ def test_fresh_compilation_gives_the_cached_result(tmp_path):
         "touch flock_envs/dynamics.py (numba only watches each kernel's own file)")
 
 
-def _alive_robots_are_in_free_space(sim):
-    """No robot in the flock is outside the arena, inside an obstacle or within robot_radius of an edge."""
-    from flock_envs.geometry import inside_polygon, nearest_on_segments
-    s = sim.state
-    for b, sc in enumerate(sim.layouts):
-        p = s.pos[b, s.active[b]]
-        if not len(p):
-            continue
-        xmin, ymin, xmax, ymax = sc.bounds
-        assert ((p[:, 0] > xmin) & (p[:, 0] < xmax) & (p[:, 1] > ymin) & (p[:, 1] < ymax)).all()
-        for poly in sc.obstacles:
-            assert not inside_polygon(p, poly).any()
-        seg = sc.segments
-        d = np.linalg.norm(nearest_on_segments(p, seg.a, seg.b) - p[:, None, :], axis=-1)
-        assert d.min() >= sim.config.robot_radius - 1e-9
-
-
 def test_path_contact_matches_dense_sampling():
     from flock_envs.geometry import path_contact, path_contact_reference
     rng = np.random.default_rng(2)
@@ -276,4 +259,4 @@ def test_no_live_robot_is_ever_outside_the_arena_or_inside_an_obstacle(
             sim.step(weights=w)
         else:  # arbitrary velocity changes, up to the limit
             sim.step(dv=rng.normal(size=(1, 30, 2)) * a_max * dt)
-        _alive_robots_are_in_free_space(sim)
+        alive_robots_are_in_free_space(sim)
