@@ -1,6 +1,7 @@
 """Throughput of the batched simulator (agent-steps per second) and of ``evaluate``.
 
 Usage: python scripts/bench_sim.py [--quick] [--repeats K] [--sizes N ...] [--batches B ...]
+                                   [--scenarios NAME ...] [--compare-at N B]
 
 Each (N, B) cell steps B episodes of N robots flying BREAM from their start layout for a
 fixed number of steps after one warm-up step, twice: as a Python loop of
@@ -8,8 +9,11 @@ fixed number of steps after one warm-up step, twice: as a Python loop of
 compiled loop (the path of ``evaluate``, the optimizers and both Gymnasium envs). Only
 robots still in the flock (alive, not arrived) count as agent-steps. Each cell is measured
 ``--repeats`` times (fresh episodes each time) and reported as the median with the range,
-since a shared machine's speed drifts from run to run. The last line reads
-``agent_steps_per_s N=100 B=32: <median of the run loop>``.
+since a shared machine's speed drifts from run to run. Then the run loop on each of
+``--scenarios`` (default ``tunnel random``) at ``--compare-at N B`` (default 100 32), the
+scenarios measured in turn within each repeat so that they meet the same machine speed;
+``random`` flies a different procedural map in every episode of the batch. The last line
+reads ``agent_steps_per_s N=100 B=32: <median of the run loop>``.
 """
 
 from __future__ import annotations
@@ -23,10 +27,11 @@ from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator
 from flock_envs.evaluate import spawn_batch
 from flock_envs.params import SimConfig
-from flock_envs.scenarios import make_scenario
+from flock_envs.scenarios import resolve_layouts
 
 
-def agent_steps_per_second(n_agents: int, batch: int, steps: int, compiled_loop: bool = False) -> float:
+def agent_steps_per_second(n_agents: int, batch: int, steps: int, compiled_loop: bool = False,
+                           scenario: str = "tunnel") -> float:
     """Agent-steps per second over ``steps`` steps after one warm-up step.
 
     ``compiled_loop=False`` times a Python loop of ``Simulator.step`` (the PettingZoo
@@ -34,8 +39,9 @@ def agent_steps_per_second(n_agents: int, batch: int, steps: int, compiled_loop:
     ``evaluate`` and both Gymnasium envs), stopped by the time limit after as many steps.
     """
     cfg = SimConfig(time_limit=(steps + 1) * SimConfig().dt)
-    sc = make_scenario("tunnel", n_agents, cfg)
-    sim = Simulator(sc, cfg, spawn_batch(sc, n_agents, cfg, list(range(batch))))
+    seeds = list(range(batch))
+    layouts = resolve_layouts(scenario, n_agents, cfg, seeds)  # one per episode (all equal for tunnel)
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, n_agents, cfg, seeds))
     w = np.tile(BREAM, (batch, 1))
     sim.step(weights=w)  # warm-up (compilation, caches)
     start = time.perf_counter()
@@ -56,6 +62,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="measurements per cell (median reported)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[20, 60, 100, 1000], help="swarm sizes N")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 32, 256], help="batch sizes B")
+    parser.add_argument("--scenarios", nargs="+", default=["tunnel", "random"],
+                        help="scenarios compared with the run loop at --compare-at")
+    parser.add_argument("--compare-at", type=int, nargs=2, default=[100, 32], metavar=("N", "B"),
+                        help="swarm and batch size of the scenario comparison")
     args = parser.parse_args(argv)
     budget = 2e6 if args.quick else 1e7  # agent-steps per measurement
     agent_steps_per_second(5, 2, 5, compiled_loop=True)  # compile / load the kernels once
@@ -84,6 +94,20 @@ def main(argv: list[str] | None = None) -> int:
     res = evaluate(W, n_agents=100, seeds=3)
     print(f"evaluate 32 weight vectors x 3 seeds, N=100: {time.perf_counter() - start:.2f} s wall "
           f"(mean episode {res['episode_time'].mean():.0f} s simulated)")
+    n, b = args.compare_at
+    steps = int(np.clip(budget / (n * b), 5, 500))
+    rates: dict[str, list[float]] = {name: [] for name in args.scenarios}
+    for name in args.scenarios:
+        agent_steps_per_second(n, b, 5, True, scenario=name)  # builds (and caches) the layouts
+    for _ in range(args.repeats):
+        for name in args.scenarios:
+            rates[name].append(agent_steps_per_second(n, b, steps, True, scenario=name))
+    base = float(np.median(rates[args.scenarios[0]]))
+    for name in args.scenarios:
+        med = float(np.median(rates[name]))
+        print(f"scenario {name:<8} N={n} B={b} (run loop): {med:,.0f} agent-steps/s "
+              f"({min(rates[name]) / 1e6:.2f}-{max(rates[name]) / 1e6:.2f} M), "
+              f"{base / med:.2f}x the time of {args.scenarios[0]}")
     if (100, 32, True) in results:
         print(f"agent_steps_per_s N=100 B=32 (step loop): {results[(100, 32, False)]:.0f}")
         print(f"agent_steps_per_s N=100 B=32: {results[(100, 32, True)]:.0f}")

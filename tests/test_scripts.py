@@ -19,13 +19,15 @@ def script(name: str):
 
 def test_bench_script_prints_both_loops(capsys):
     bench = script("bench_sim")
-    assert bench.main(["--quick", "--repeats", "1", "--sizes", "6", "--batches", "1", "3"]) == 0
+    assert bench.main(["--quick", "--repeats", "1", "--sizes", "6", "--batches", "1", "3",
+                       "--compare-at", "6", "2"]) == 0
     lines = capsys.readouterr().out.splitlines()
     rows = [line.split() for line in lines if line.split()[:1] == ["6"]]
     assert [r[1] for r in rows] == ["1", "3"]
     for r in rows:  # step loop and run loop, each a positive rate
         assert float(r[2].replace(",", "")) > 0 and float(r[5].replace(",", "")) > 0
     assert any("evaluate 32 weight vectors" in line for line in lines)
+    assert [line.split()[1] for line in lines if line.startswith("scenario ")] == ["tunnel", "random"]
     assert bench.agent_steps_per_second(6, 2, 5, compiled_loop=True) > 0
 
 
