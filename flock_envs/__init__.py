@@ -1,7 +1,8 @@
 """flock_envs: the G-flocking swarm simulator, its environments and metrics.
 
 Importing the package registers the Gymnasium environments (``GFlock-Tunnel-v0``,
-``GFlock-Open-v0``, ``GFlock-Random-v0``: a new procedural map at each reset).
+``GFlock-Open-v0``, ``GFlock-Random-v0``: a new procedural map at each reset,
+``GFlock-Moving-v0``: the paper's map with moving obstacles).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ __all__ = [
 ]
 
 #: Gymnasium ids registered on import: one per scenario.
-ENV_IDS = {"tunnel": "GFlock-Tunnel-v0", "open": "GFlock-Open-v0", "random": "GFlock-Random-v0"}
+ENV_IDS = {"tunnel": "GFlock-Tunnel-v0", "open": "GFlock-Open-v0", "random": "GFlock-Random-v0",
+           "moving": "GFlock-Moving-v0"}
 
 for _scenario, _env_id in ENV_IDS.items():
     if _env_id not in registry:

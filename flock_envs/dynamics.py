@@ -32,7 +32,7 @@ from typing import Sequence
 import numba as nb
 import numpy as np
 
-from .geometry import path_contact, ray_crosses, seg_nearest
+from .geometry import motion_offset, path_contact, ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig
 from .scenarios import LayoutBatch, Scenario
 from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense, sense_constants
@@ -188,7 +188,8 @@ def _collisions(b, pos, index, xs, m, cd2, dies):
 def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 dv, weights, context, features, clearance, use_clearance, index, count, xs,
                 scale, dt, a_max, v_max, collision_distance, robot_radius,
-                member, seg_a, seg_b, start, bbox, layout_poly, target, target_radius, min_speed,
+                member, seg_a, seg_b, start, bbox, layout_poly,
+                mv_a, mv_b, mv_start, mv_bbox, mv_kind, mv_par, layout_mv, target, target_radius, min_speed,
                 gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
     """Step ``k`` of the action layer, with the decision layer fused in when ``weights`` has rows.
 
@@ -280,6 +281,53 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 if t_hit < 1.0:  # stopped at the first contact
                     pos[b, i, 0] = sx + t_hit * (px - sx)
                     pos[b, i, 1] = sy + t_hit * (py - sy)
+        # moving obstacles: the same swept test in each obstacle's own frame, where the
+        # robot moves from x0 - o(t_prev) to pos - o(t_now) (both move linearly within the
+        # step), so a robot dies whether it runs into the obstacle or the obstacle into it.
+        # No clearance shortcut: the obstacle moves too (and there are few of them).
+        m_lo = layout_mv[lay]
+        m_hi = layout_mv[lay + 1]
+        if m_hi > m_lo:
+            o0 = np.empty((m_hi - m_lo, 2))
+            o1 = np.empty((m_hi - m_lo, 2))
+            for mp in range(m_lo, m_hi):
+                ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_now - dt)
+                o0[mp - m_lo, 0] = ox
+                o0[mp - m_lo, 1] = oy
+                ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_now)
+                o1[mp - m_lo, 0] = ox
+                o1[mp - m_lo, 1] = oy
+            for i in range(N):
+                if not was_active[i] or dies[i]:
+                    continue
+                px = pos[b, i, 0]
+                py = pos[b, i, 1]
+                t_hit = 2.0
+                for mp in range(m_lo, m_hi):
+                    sx = x0[i] - o0[mp - m_lo, 0]
+                    sy = y0[i] - o0[mp - m_lo, 1]
+                    ex = px - o1[mp - m_lo, 0]
+                    ey = py - o1[mp - m_lo, 1]
+                    if (max(sx, ex) + robot_radius < mv_bbox[mp, 0] or min(sx, ex) - robot_radius > mv_bbox[mp, 2]
+                            or max(sy, ey) + robot_radius < mv_bbox[mp, 1]
+                            or min(sy, ey) - robot_radius > mv_bbox[mp, 3]):
+                        continue
+                    parity = False
+                    for s_ in range(mv_start[mp], mv_start[mp + 1]):
+                        ax = mv_a[s_, 0]
+                        ay = mv_a[s_, 1]
+                        bx = mv_b[s_, 0]
+                        by = mv_b[s_, 1]
+                        t_hit = min(t_hit, path_contact(sx, sy, ex, ey, ax, ay, bx, by, robot_radius))
+                        if ray_crosses(ex, ey, ax, ay, bx, by):
+                            parity = not parity
+                    if parity:
+                        t_hit = min(t_hit, 1.0)
+                if t_hit <= 1.0:
+                    dies[i] = True
+                    if t_hit < 1.0:
+                        pos[b, i, 0] = x0[i] + t_hit * (px - x0[i])
+                        pos[b, i, 1] = y0[i] + t_hit * (py - y0[i])
         # robot-robot collisions among the robots that moved this step, swept in x order
         # (last step's order, re-sorted: the robots moved little)
         if cd2 > 0.0:
@@ -326,7 +374,7 @@ def _run_kernel(k, max_steps, weights, pos, vel, alive, arrived, death_time, arr
         for b in range(B):
             for i in range(N):
                 active[b, i] = alive[b, i] and not arrived[b, i]
-        _sense_kernel(pos, vel, active, *sense_consts, *rows, features, context, clearance)
+        _sense_kernel(k * act_consts[1], pos, vel, active, *sense_consts, *rows, features, context, clearance)
         k += 1
         _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time, no_dv, weights, context,
                     features, clearance, True, rows[0], rows[1], rows[2], *act_consts, *series)
@@ -337,8 +385,8 @@ def act_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
     """The arguments of ``_act_kernel`` fixed by the layouts and the config, in its order."""
     c, L = config, layouts
     return (c.dt * c.gain, c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
-            L.member, L.seg_a, L.seg_b, L.poly_start, L.bbox, L.layout_poly, L.target, L.target_radius,
-            c.heading_min_speed)
+            L.member, L.seg_a, L.seg_b, L.poly_start, L.bbox, L.layout_poly, L.mv_a, L.mv_b, L.mv_start,
+            L.mv_bbox, L.mv_kind, L.mv_par, L.layout_mv, L.target, L.target_radius, c.heading_min_speed)
 
 
 def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -468,7 +516,8 @@ class Simulator:
     def _sense(self, out: Sensing | None) -> Sensing:
         """The sensing layer into ``out`` (the caller has set the thread count)."""
         s = self.state
-        return sense(s.pos, s.vel, s.active, self.layout_batch, self.config, out=out, order=self._order)
+        return sense(s.pos, s.vel, s.active, self.layout_batch, self.config, out=out, order=self._order,
+                     time=s.steps * self.config.dt)
 
     def step(self, weights: np.ndarray | None = None, dv: np.ndarray | None = None) -> None:
         """Advance every episode by ``dt``: with rule ``weights (B, 20)`` or a raw ``dv (B, N, 2)``."""

@@ -256,3 +256,81 @@ def path_contact_reference(p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.nd
         tol = np.linalg.norm(q[m] - p[m]) / (samples - 1)
         out[m] = t[np.flatnonzero(d <= r + tol)[0]]
     return out
+
+
+# --- moving obstacles ----------------------------------------------------------------
+
+#: Motions of a moving obstacle (its pose is a pure function of time, translation only).
+MOTIONS = ("line", "circle")
+
+
+@dataclass(frozen=True)
+class MovingObstacle:
+    """A polygon translated along a path; its pose is a pure function of time.
+
+    ``shape`` holds the vertices relative to the obstacle's reference point; at time t the
+    obstacle is ``shape + offset(t)``:
+
+    * ``motion="line"``: back and forth between ``a`` and ``b`` at constant ``speed``
+      (m/s); ``phase`` in [0, 1) is the fraction of the period (there and back) at t = 0
+      (0: at ``a``, 0.5: at ``b``);
+    * ``motion="circle"``: around ``centre`` at ``radius``, counter-clockwise at ``speed``
+      (m/s, negative: clockwise), starting at angle ``2 pi phase``.
+
+    Build with :meth:`line` or :meth:`circle`; robots it touches die.
+    """
+
+    shape: np.ndarray  # (V, 2) float64: counter-clockwise vertices around the reference point
+    motion: str  # one of MOTIONS
+    params: np.ndarray  # (6,) float64: line (ax, ay, bx, by, speed, phase); circle (cx, cy, radius, speed, phase, 0)
+    kind: str = "moving"
+
+    @classmethod
+    def line(cls, shape: np.ndarray, a, b, speed: float, phase: float = 0.0, kind: str = "moving") -> "MovingObstacle":
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        if a.shape != (2,) or b.shape != (2,) or not (np.isfinite(a).all() and np.isfinite(b).all()):
+            raise ValueError(f"moving obstacle: a and b must be finite (x, y) pairs, got {a!r}, {b!r}")
+        if not (math.isfinite(speed) and speed > 0.0) or not (math.isfinite(phase) and 0.0 <= phase < 1.0):
+            raise ValueError(f"moving obstacle: speed must be > 0 and phase in [0, 1), got {speed!r}, {phase!r}")
+        if np.array_equal(a, b):
+            raise ValueError(f"moving obstacle: a line motion needs a != b, got {a.tolist()} twice")
+        return cls(np.asarray(shape, float), "line", np.array([a[0], a[1], b[0], b[1], speed, phase]), kind)
+
+    @classmethod
+    def circle(cls, shape: np.ndarray, centre, radius: float, speed: float, phase: float = 0.0,
+               kind: str = "moving") -> "MovingObstacle":
+        c = np.asarray(centre, float)
+        if c.shape != (2,) or not np.isfinite(c).all():
+            raise ValueError(f"moving obstacle: centre must be a finite (x, y) pair, got {centre!r}")
+        if not (math.isfinite(radius) and radius > 0.0) or not (math.isfinite(speed) and speed != 0.0) \
+                or not (math.isfinite(phase) and 0.0 <= phase < 1.0):
+            raise ValueError(f"moving obstacle: radius > 0, speed != 0 and phase in [0, 1) needed, got "
+                             f"{radius!r}, {speed!r}, {phase!r}")
+        return cls(np.asarray(shape, float), "circle", np.array([c[0], c[1], radius, speed, phase, 0.0]), kind)
+
+    @property
+    def motion_index(self) -> int:
+        return MOTIONS.index(self.motion)
+
+    def offset(self, t: float) -> np.ndarray:
+        """``(2,)`` translation at time ``t`` (s): what the kernels compute."""
+        return np.array(motion_offset(self.motion_index, self.params, float(t)))
+
+    def polygon_at(self, t: float) -> np.ndarray:
+        """``(V, 2)`` world vertices at time ``t``."""
+        return self.shape + self.offset(t)
+
+
+@nb.njit(cache=True, inline="always")
+def motion_offset(kind, par, t):
+    """Translation of a moving obstacle at time t: ``kind`` 0 = line, 1 = circle (scalar)."""
+    if kind == 0:
+        dx = par[2] - par[0]
+        dy = par[3] - par[1]
+        length = math.sqrt(dx * dx + dy * dy)
+        u = t * par[4] / (2.0 * length) + par[5]
+        u = u - math.floor(u)
+        w = 2.0 * u if u < 0.5 else 2.0 - 2.0 * u
+        return par[0] + w * dx, par[1] + w * dy
+    theta = 2.0 * math.pi * par[4] + t * par[3] / par[2]
+    return par[0] + par[2] * math.cos(theta), par[1] + par[2] * math.sin(theta)

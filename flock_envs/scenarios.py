@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping, Sequence, Union
 
 import numpy as np
 
-from .geometry import EdgeGrid, Segments, as_polygon, segments_of
+from .geometry import EdgeGrid, MovingObstacle, Segments, as_polygon, segments_of
 from .params import SimConfig, check_int
 
 
@@ -44,6 +44,8 @@ class Scenario:
     target_radius: float
     bounds: tuple[float, float, float, float]  # (xmin, ymin, xmax, ymax) for rendering
     segments: Segments  # all obstacle edges, flattened for the kernels
+    #: obstacles whose pose is a pure function of time (sensed and touched where they are at each step)
+    moving: tuple[MovingObstacle, ...] = ()
     #: provenance of a generated layout (e.g. ``layout_seed``, ``rejected_draws``); not compared
     info: Mapping[str, Any] = field(default_factory=dict, compare=False)
     _grids: dict = field(default_factory=dict, compare=False, repr=False)  # reach -> EdgeGrid
@@ -51,8 +53,8 @@ class Scenario:
     @classmethod
     def from_polygons(cls, name: str, obstacles: Sequence[Any], start_low: Any, start_high: Any,
                       target: Any, target_radius: float, *, kinds: Sequence[str] | None = None,
-                      bounds: Sequence[float] | None = None, info: Mapping[str, Any] | None = None
-                      ) -> "Scenario":
+                      bounds: Sequence[float] | None = None, info: Mapping[str, Any] | None = None,
+                      moving: Sequence[MovingObstacle] = ()) -> "Scenario":
         """A scenario from obstacle polygons: checked, oriented counter-clockwise, flattened.
 
         Args:
@@ -67,6 +69,8 @@ class Scenario:
             bounds: ``(xmin, ymin, xmax, ymax)`` drawn by the renderer (default: everything,
                 with a 2 m margin).
             info: free-form provenance kept with the scenario.
+            moving: :class:`~flock_envs.geometry.MovingObstacle` s (their shapes are checked
+                and oriented like the obstacles).
 
         Raises:
             ValueError: naming the polygon (by index and kind) and its problem, or the bad
@@ -97,9 +101,19 @@ class Scenario:
         if len(b) != 4 or not all(math.isfinite(v) for v in b) or not (b[0] < b[2] and b[1] < b[3]):
             raise ValueError(f"scenario {name!r}: bounds must be finite (xmin, ymin, xmax, ymax) with "
                              f"min < max, got {bounds!r}")
+        checked = []
+        for i, m in enumerate(moving):
+            if not isinstance(m, MovingObstacle):
+                raise ValueError(f"scenario {name!r}: moving obstacle {i} must be a MovingObstacle, got {m!r}")
+            shape = check_polygon(m.shape, f"moving obstacle {i} ({m.kind}) of scenario {name!r}")
+            checked.append(MovingObstacle(shape, m.motion, np.asarray(m.params, np.float64), m.kind))
         return cls(name=name, obstacles=polys, obstacle_kinds=kinds, start_low=lo, start_high=hi,
                    target=tgt, target_radius=float(target_radius), bounds=b,
-                   segments=segments_of(list(polys)), info=dict(info or {}))
+                   segments=segments_of(list(polys)), moving=tuple(checked), info=dict(info or {}))
+
+    def obstacles_at(self, t: float) -> tuple[np.ndarray, ...]:
+        """Every obstacle polygon at time ``t`` (s): the fixed ones, then the moving ones where they are."""
+        return self.obstacles + tuple(m.polygon_at(t) for m in self.moving)
 
     def edge_grid(self, reach: float) -> EdgeGrid:
         """The edges near each cell of the arena, for queries of radius ``reach`` (built once)."""
@@ -116,6 +130,10 @@ class Scenario:
         for arr in (self.start_low, self.start_high, self.target,
                     np.array([self.target_radius, *self.bounds], dtype=np.float64)):
             h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        for m in self.moving:
+            h.update(m.motion.encode())
+            h.update(np.ascontiguousarray(m.shape, dtype=np.float64).tobytes())
+            h.update(np.ascontiguousarray(m.params, dtype=np.float64).tobytes())
         h.update(self.name.encode())
         return h.hexdigest()
 
@@ -305,6 +323,31 @@ def open_field(n_agents: int, config: SimConfig, rng: np.random.Generator | None
                                   bounds=base.bounds)
 
 
+def _regular(n: int, radius: float, angle: float = 0.0) -> np.ndarray:
+    a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False) + angle
+    return np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
+
+
+def moving(n_agents: int, config: SimConfig, rng: np.random.Generator | None = None) -> Scenario:
+    """The paper's map (``tunnel``) plus three moving convex obstacles crossing the route.
+
+    A 3 m square going up and down between the tunnel exit and the C-shape (x = 70,
+    y -14..14, 1.2 m/s), a pentagon of radius 2.5 going up and down between the C-shape
+    and the hexagon (x = 98.5, y -15..10, 1 m/s), and a triangle of radius 1.5 circling
+    (127, 0) at radius 5 before the target (1 m/s). ``rng`` is unused (fixed motions).
+    """
+    base = tunnel(n_agents, config)
+    movers = (
+        MovingObstacle.line(_regular(4, 1.5 * math.sqrt(2.0), math.pi / 4), (70.0, -14.0), (70.0, 14.0),
+                            speed=1.2, phase=0.25),
+        MovingObstacle.line(_regular(5, 2.5, math.pi / 2), (98.5, -15.0), (98.5, 10.0), speed=1.0, phase=0.6),
+        MovingObstacle.circle(_regular(3, 1.5), (127.0, 0.0), 5.0, speed=1.0, phase=0.0),
+    )
+    return Scenario.from_polygons("moving", base.obstacles, base.start_low, base.start_high, base.target,
+                                  base.target_radius, kinds=base.obstacle_kinds, bounds=base.bounds,
+                                  moving=movers)
+
+
 def random_family(n_agents: int, config: SimConfig, rng: np.random.Generator | None = None) -> Scenario:
     """The ``random`` family: a solvable procedural map per generator
     (:func:`flock_envs.procedural.random_layout`)."""
@@ -320,7 +363,8 @@ ScenarioSpec = Union[str, Scenario, ScenarioBuilder]
 
 #: Registered scenario builders: ``name -> f(n_agents, config, rng) -> Scenario``. (Older
 #: two-argument builders ``f(n_agents, config)`` placed here still work.)
-SCENARIOS: dict[str, Callable[..., Scenario]] = {"tunnel": tunnel, "open": open_field, "random": random_family}
+SCENARIOS: dict[str, Callable[..., Scenario]] = {"tunnel": tunnel, "open": open_field, "random": random_family,
+                                                 "moving": moving}
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -488,6 +532,14 @@ class LayoutBatch:
     grid_start: np.ndarray  # (sum_l (C_l + 1),) int64: into grid_edges
     grid_edges: np.ndarray  # (K,) int64: global edge indices
     reach: float
+    mv_a: np.ndarray  # (E, 2) float64: edges of every moving obstacle, in its own frame
+    mv_b: np.ndarray  # (E, 2) float64
+    mv_normal: np.ndarray  # (E, 2) float64
+    mv_start: np.ndarray  # (M + 1,) int64: edges of moving obstacle m are mv_start[m]:mv_start[m + 1]
+    mv_bbox: np.ndarray  # (M, 4) float64: its bounding box in its own frame
+    mv_kind: np.ndarray  # (M,) int64: index into geometry.MOTIONS
+    mv_par: np.ndarray  # (M, 6) float64: motion parameters (MovingObstacle.params)
+    layout_mv: np.ndarray  # (L + 1,) int64: moving obstacles of layout l are layout_mv[l]:layout_mv[l + 1]
 
     @classmethod
     def of(cls, layouts: "Scenario | Sequence[Scenario]", batch_size: int | None = None,
@@ -527,7 +579,16 @@ class LayoutBatch:
             poly_off += seg.n_polygons
             lpoly.append(poly_off)
         cat = np.concatenate
+        movers = [m for sc in distinct for m in sc.moving]
+        mseg = segments_of([m.shape for m in movers])
+        layout_mv = np.cumsum([0] + [len(sc.moving) for sc in distinct]).astype(np.int64)
         return cls(layouts=tuple(distinct), member=member,
+                   mv_a=np.ascontiguousarray(mseg.a.reshape(-1, 2)), mv_b=np.ascontiguousarray(mseg.b.reshape(-1, 2)),
+                   mv_normal=np.ascontiguousarray(mseg.normal.reshape(-1, 2)), mv_start=mseg.start.astype(np.int64),
+                   mv_bbox=np.ascontiguousarray(mseg.bbox.reshape(-1, 4)),
+                   mv_kind=np.array([m.motion_index for m in movers], dtype=np.int64),
+                   mv_par=np.array([m.params for m in movers], dtype=np.float64).reshape(-1, 6),
+                   layout_mv=layout_mv,
                    seg_a=np.ascontiguousarray(cat(a).reshape(-1, 2)), seg_b=np.ascontiguousarray(cat(bb).reshape(-1, 2)),
                    normal=np.ascontiguousarray(cat(nrm).reshape(-1, 2)), seg_poly=cat(spoly).astype(np.int64),
                    poly_start=cat(pstart).astype(np.int64), bbox=np.ascontiguousarray(cat(bbox)),

@@ -32,7 +32,7 @@ from typing import Sequence
 import numba as nb
 import numpy as np
 
-from .geometry import nearest_on_segments, seg_nearest
+from .geometry import motion_offset, nearest_on_segments, seg_nearest, segments_of
 from .params import RULES, SimConfig
 from .scenarios import LayoutBatch, Scenario
 
@@ -215,8 +215,9 @@ def _sort_by_x(b, pos, mask, index, count, xs):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _sense_kernel(pos, vel, active, member, seg_a, seg_b, normal, seg_poly,
+def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_poly,
                   g_origin, g_cell, g_nx, g_ny, g_first, g_start, g_edges, target,
+                  mv_a, mv_b, mv_normal, mv_start, mv_bbox, mv_kind, mv_par, layout_mv,
                   r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
                   index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance):
     B, N = active.shape
@@ -327,6 +328,50 @@ def _sense_kernel(pos, vel, active, member, seg_a, seg_b, normal, seg_poly,
                     else:
                         obx += r3 * normal[bs, 0]
                         oby += r3 * normal[bs, 1]
+        # Moving obstacles of the layout, where they are at t_sense: the same terms, in each
+        # obstacle's own frame (a translation), every edge tested (they are few).
+        for mp in range(layout_mv[lay], layout_mv[lay + 1]):
+            ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_sense)
+            lx = px - ox
+            ly = py - oy
+            if (lx < mv_bbox[mp, 0] - r3 or lx > mv_bbox[mp, 2] + r3
+                    or ly < mv_bbox[mp, 1] - r3 or ly > mv_bbox[mp, 3] + r3):
+                continue
+            best = np.inf
+            bqx = 0.0
+            bqy = 0.0
+            bs = 0
+            for s_ in range(mv_start[mp], mv_start[mp + 1]):
+                qx, qy = seg_nearest(lx, ly, mv_a[s_, 0], mv_a[s_, 1], mv_b[s_, 0], mv_b[s_, 1])
+                ex = lx - qx
+                ey = ly - qy
+                dsq = ex * ex + ey * ey
+                if dsq < r3sq:
+                    n_near += 1
+                    if dsq > 0.0:
+                        d = math.sqrt(dsq)
+                        clear = min(clear, d)
+                        sumx += ex / d
+                        sumy += ey / d
+                    else:
+                        clear = 0.0
+                        sumx += mv_normal[s_, 0]
+                        sumy += mv_normal[s_, 1]
+                if dsq < best:
+                    best = dsq
+                    bqx = qx
+                    bqy = qy
+                    bs = s_
+            if best < r3sq:
+                near_any = True
+                if best > 0.0:
+                    d = math.sqrt(best)
+                    g = (r3 - d) / d
+                    obx += g * (lx - bqx)
+                    oby += g * (ly - bqy)
+                else:
+                    obx += r3 * mv_normal[bs, 0]
+                    oby += r3 * mv_normal[bs, 1]
         tx = target[lay, 0] - px
         ty = target[lay, 1] - py
         rt = math.sqrt(tx * tx + ty * ty)
@@ -359,7 +404,8 @@ def _sense_kernel(pos, vel, active, member, seg_a, seg_b, normal, seg_poly,
 
 def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
           scenario: Scenario | Sequence[Scenario] | LayoutBatch,
-          config: SimConfig, out: Sensing | None = None, order: SortedSwarm | None = None) -> Sensing:
+          config: SimConfig, out: Sensing | None = None, order: SortedSwarm | None = None,
+          time: float = 0.0) -> Sensing:
     """Run the sensing layer on ``(B, N, 2)`` positions/velocities and a ``(B, N)`` active mask.
 
     Args:
@@ -367,13 +413,14 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
         out: arrays to write into (fresh ones when None).
         order: the x-order kept from the previous step (updated in place); None sorts
             from scratch. It changes the speed, never the result.
+        time: the simulated time (s): where the moving obstacles are.
     """
     B, N, _ = pos.shape
     if out is None:
         out = Sensing.empty(B, N)
     if order is None:
         order = SortedSwarm.empty(B, N)
-    _sense_kernel(pos, vel, active, *sense_constants(layout_batch(scenario, B, config), config), *order.rows(),
+    _sense_kernel(float(time), pos, vel, active, *sense_constants(layout_batch(scenario, B, config), config), *order.rows(),
                   out.features, out.context, out.clearance)
     return out
 
@@ -395,16 +442,18 @@ def sense_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
     """The arguments of ``_sense_kernel`` fixed by the layouts and the config, in its order."""
     L = layouts
     return (L.member, L.seg_a, L.seg_b, L.normal, L.seg_poly, L.grid_origin, L.grid_cell, L.grid_nx,
-            L.grid_ny, L.grid_first, L.grid_start, L.grid_edges, L.target, config.r_repulsion,
+            L.grid_ny, L.grid_first, L.grid_start, L.grid_edges, L.target, L.mv_a, L.mv_b, L.mv_normal,
+            L.mv_start, L.mv_bbox, L.mv_kind, L.mv_par, L.layout_mv, config.r_repulsion,
             config.r_alignment, config.r_attraction, config.r_obstacle, config.r_near_target,
             config.confined_cos_half, config.heading_min_speed)
 
 
 def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
-                    scenario: Scenario | Sequence[Scenario], config: SimConfig) -> Sensing:
+                    scenario: Scenario | Sequence[Scenario], config: SimConfig, time: float = 0.0) -> Sensing:
     """Pure-numpy version of :func:`sense` (slow, readable; the kernel is tested against it).
 
-    ``scenario`` is every member's layout or one per member."""
+    ``scenario`` is every member's layout or one per member; moving obstacles are where
+    they are at ``time``."""
     B, N, _ = pos.shape
     feats = np.zeros((B, N, 5, 2))
     ctx = np.zeros((B, N), dtype=np.int64)
@@ -412,7 +461,7 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
     R0, R1, R2, R3 = config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle
     layouts = (scenario,) * B if isinstance(scenario, Scenario) else tuple(scenario)
     for b in range(B):
-        seg = layouts[b].segments
+        seg = layouts[b].segments if not layouts[b].moving else segments_of(list(layouts[b].obstacles_at(time)))
         target = layouts[b].target
         idx = np.flatnonzero(active[b])
         if len(idx) == 0:

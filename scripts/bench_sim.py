@@ -10,9 +10,10 @@ compiled loop (the path of ``evaluate``, the optimizers and both Gymnasium envs)
 robots still in the flock (alive, not arrived) count as agent-steps. Each cell is measured
 ``--repeats`` times (fresh episodes each time) and reported as the median with the range,
 since a shared machine's speed drifts from run to run. Then the run loop on each of
-``--scenarios`` (default ``tunnel random``) at ``--compare-at N B`` (default 100 32), the
+``--scenarios`` (default ``tunnel random moving``) at ``--compare-at N B`` (default 100 32), the
 scenarios measured in turn within each repeat so that they meet the same machine speed;
-``random`` flies a different procedural map in every episode of the batch. The last line
+``random`` flies a different procedural map in every episode of the batch, ``moving`` the paper's map
+with three moving obstacles. The last line
 reads ``agent_steps_per_s N=100 B=32: <median of the run loop>``.
 """
 
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="measurements per cell (median reported)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[20, 60, 100, 1000], help="swarm sizes N")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 32, 256], help="batch sizes B")
-    parser.add_argument("--scenarios", nargs="+", default=["tunnel", "random"],
+    parser.add_argument("--scenarios", nargs="+", default=["tunnel", "random", "moving"],
                         help="scenarios compared with the run loop at --compare-at")
     parser.add_argument("--compare-at", type=int, nargs=2, default=[100, 32], metavar=("N", "B"),
                         help="swarm and batch size of the scenario comparison")

@@ -27,7 +27,7 @@ def test_bench_script_prints_both_loops(capsys):
     for r in rows:  # step loop and run loop, each a positive rate
         assert float(r[2].replace(",", "")) > 0 and float(r[5].replace(",", "")) > 0
     assert any("evaluate 32 weight vectors" in line for line in lines)
-    assert [line.split()[1] for line in lines if line.startswith("scenario ")] == ["tunnel", "random"]
+    assert [line.split()[1] for line in lines if line.startswith("scenario ")] == ["tunnel", "random", "moving"]
     assert bench.agent_steps_per_second(6, 2, 5, compiled_loop=True) > 0
 
 

@@ -222,7 +222,7 @@ class GFlockParallelEnv(ParallelEnv):
     def _make_renderer(self):
         from .render import Renderer
         width, trail = self._render_size
-        return Renderer(self.scenario, width=width, trail=trail)
+        return Renderer(self.scenario, width=width, trail=trail, config=self.config)
 
     # Spaces ----------------------------------------------------------------------
     def robot_index(self, agent: str) -> int:
@@ -386,7 +386,7 @@ class GFlockParallelEnv(ParallelEnv):
             return None
         s = self.simulator.state
         trail = list(self._trail)[:-1]
-        frame = self._renderer.frame(s.pos[0], s.alive[0], s.arrived[0], trail=trail)
+        frame = self._renderer.frame(s.pos[0], s.alive[0], s.arrived[0], trail=trail, time=s.steps * self.config.dt)
         if self.render_mode == "rgb_array":
             return frame
         if self._viewer is None:

@@ -174,7 +174,7 @@ class ParamEpisodes:
         if key not in self._renderers:
             if len(self._renderers) >= 8:
                 self._renderers.clear()
-            self._renderers[key] = Renderer(layout)
+            self._renderers[key] = Renderer(layout, config=self.config)
         return self._renderers[key]
 
     def frame(self, k: int, pending_seed: int | None) -> np.ndarray:

@@ -25,6 +25,7 @@ from ..scenarios import Scenario, ScenarioSpec, resolve_scenario
 BACKGROUND = (255, 255, 255)
 OBSTACLE_FILL = (150, 150, 150)
 OBSTACLE_EDGE = (90, 90, 90)
+MOVING_FILL = (230, 150, 60)
 TARGET_FILL = (200, 240, 200)
 TARGET_EDGE = (40, 160, 40)
 START_EDGE = (120, 140, 220)
@@ -57,7 +58,8 @@ class Renderer:
         trail: how many past positions :meth:`frame_at` / :meth:`frames_from_trajectory`
             draw behind each robot (0: no trails).
         dot_radius: robot dot radius in pixels.
-        n_agents, config: what a name or builder is resolved with (default 20 robots, ``SimConfig()``).
+        n_agents, config: what a name or builder is resolved with (default 20 robots, ``SimConfig()``);
+            ``config.dt`` also times the moving obstacles of a recorded trajectory.
     """
 
     def __init__(self, scenario: ScenarioSpec, width: int = 720, trail: int = 20, dot_radius: int = 2,
@@ -65,7 +67,9 @@ class Renderer:
         self.width = check_int("width (pixels)", width, 16)
         trail = check_int("trail", trail, 0)
         dot_radius = check_int("dot_radius", dot_radius, 0)
-        self.scenario = resolve_scenario(scenario, n_agents, SimConfig() if config is None else config)
+        config = SimConfig() if config is None else config
+        self.scenario = resolve_scenario(scenario, n_agents, config)
+        self.dt = config.dt
         xmin, ymin, xmax, ymax = self.scenario.bounds
         self.scale = self.width / (xmax - xmin)  # pixels per metre
         self.height = max(16, int(round((ymax - ymin) * self.scale)))
@@ -111,8 +115,17 @@ class Renderer:
         arrived = np.asarray(arrived, dtype=bool)
         return np.where(arrived, ARRIVED, np.where(alive, FLYING, DEAD))
 
+    def _draw_moving(self, img: np.ndarray, time: float) -> np.ndarray:
+        """``img`` with the scenario's moving obstacles drawn where they are at ``time`` (s)."""
+        canvas = Image.fromarray(img)
+        draw = ImageDraw.Draw(canvas)
+        for m in self.scenario.moving:  # a handful of polygons, not a hot loop
+            draw.polygon([tuple(p) for p in self.to_pixels(m.polygon_at(time))], fill=MOVING_FILL,
+                         outline=OBSTACLE_EDGE)
+        return np.asarray(canvas, dtype=np.uint8).copy()
+
     def frame(self, pos: np.ndarray, alive: np.ndarray, arrived: np.ndarray,
-              trail: Sequence[np.ndarray] | None = None) -> np.ndarray:
+              trail: Sequence[np.ndarray] | None = None, time: float = 0.0) -> np.ndarray:
         """One RGB frame of the swarm.
 
         Args:
@@ -121,6 +134,7 @@ class Renderer:
             arrived: ``(N,)`` bool.
             trail: past positions, oldest first, each ``(N, 2)``; consecutive entries
                 are joined by thin lines ending at ``pos``.
+            time: the simulated time (s): where the moving obstacles are drawn.
 
         Returns:
             ``(H, W, 3)`` uint8 image.
@@ -136,7 +150,7 @@ class Renderer:
         if not np.isfinite(pos).all():
             raise ValueError("pos contains non-finite values")
         status = self.status(alive, arrived)
-        img = self._background.copy()
+        img = self._draw_moving(self._background, time) if self.scenario.moving else self._background.copy()
         if trail is not None and len(trail) > 0:
             self._draw_trails(img, [*trail, pos], status)
         px = np.rint(self.to_pixels(pos)).astype(np.int64)  # (N, 2) (col, row)
@@ -176,7 +190,7 @@ class Renderer:
             raise ValueError(f"batch index b={b!r} is outside [0, {batch})")
         pos, alive, arrived = trajectory[k]
         past = [trajectory[j][0][b] for j in range(max(0, k - self.trail), k)]
-        return self.frame(pos[b], alive[b], arrived[b], trail=past)
+        return self.frame(pos[b], alive[b], arrived[b], trail=past, time=k * self.dt)
 
     def frames_from_trajectory(self, trajectory: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
                                b: int = 0, every: int = 1) -> list[np.ndarray]:
