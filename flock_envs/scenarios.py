@@ -5,8 +5,12 @@ target: a tunnel obstacle, a non-convex obstacle and a convex obstacle. The
 ``tunnel`` scenario lays them out left to right; its start region grows with the
 number of robots so that any swarm size spawns at the configured density.
 
+Registered: ``tunnel`` (the paper's map), ``open`` (arena walls only), ``random`` (a
+solvable procedural map per layout seed, :mod:`flock_envs.procedural`) and ``moving``
+(the paper's map with moving obstacles, :class:`~flock_envs.geometry.MovingObstacle`).
+
 Every face takes a *scenario spec*: a registered name (``"tunnel"``, ``"open"``,
-``"random"``, or one added with :func:`register_scenario`), a :class:`Scenario`
+``"random"``, ``"moving"``, or one added with :func:`register_scenario`), a :class:`Scenario`
 (plain data, e.g. from :meth:`Scenario.from_polygons`) or a builder
 ``(n_agents, config, rng) -> Scenario``. :func:`resolve_scenario` turns a spec into
 one layout, :func:`resolve_layouts` into the layout of each episode (layout seed

@@ -147,6 +147,9 @@ def test_scenarios_and_builders_pickle_and_reach_spawned_workers():
     back = pickle.loads(pickle.dumps(sc))
     assert back == sc and back._grids == {} and back.fingerprint() == sc.fingerprint()
     assert pickle.loads(pickle.dumps(box_arena)) is box_arena
+    for name in ("random", "moving"):
+        made = make_scenario(name, 6, SimConfig())
+        assert pickle.loads(pickle.dumps(made)) == made
     here = [_fly_in_worker(sc), _fly_in_worker(box_arena), _fly_in_worker("tunnel")]
     with mp.get_context("spawn").Pool(1) as pool:
         there = pool.map(_fly_in_worker, [sc, box_arena, "tunnel"])
