@@ -420,7 +420,8 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
         out = Sensing.empty(B, N)
     if order is None:
         order = SortedSwarm.empty(B, N)
-    _sense_kernel(float(time), pos, vel, active, *sense_constants(layout_batch(scenario, B, config), config), *order.rows(),
+    layouts = layout_batch(scenario, B, config)
+    _sense_kernel(float(time), pos, vel, active, *sense_constants(layouts, config), *order.rows(),
                   out.features, out.context, out.clearance)
     return out
 
