@@ -425,6 +425,13 @@ def _builder_of(spec: Any) -> Callable[..., Scenario]:
                     f"(n_agents, config, rng) -> Scenario, got {type(spec).__name__}: {spec!r}")
 
 
+def _check_n_agents(n_agents: Any) -> None:
+    if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)):
+        raise TypeError(f"n_agents must be an int, got {n_agents!r}")
+    if n_agents < 1:
+        raise ValueError(f"n_agents must be >= 1, got {n_agents}")
+
+
 def resolve_scenario(spec: ScenarioSpec, n_agents: int, config: SimConfig,
                      rng: np.random.Generator | None = None) -> Scenario:
     """One layout of a scenario spec.
@@ -440,10 +447,7 @@ def resolve_scenario(spec: ScenarioSpec, n_agents: int, config: SimConfig,
         ValueError: unknown name, bad ``n_agents``.
         TypeError: a spec of the wrong type, or a builder that returns no Scenario.
     """
-    if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)):
-        raise TypeError(f"n_agents must be an int, got {n_agents!r}")
-    if n_agents < 1:
-        raise ValueError(f"n_agents must be >= 1, got {n_agents}")
+    _check_n_agents(n_agents)
     if isinstance(spec, Scenario):
         return spec
     builder = _builder_of(spec)
@@ -480,13 +484,34 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
     A :class:`Scenario` spec is every episode's layout. Equal layouts (a fixed builder such
     as ``tunnel``) come back as one shared object.
     """
+    _check_n_agents(n_agents)
     if isinstance(spec, Scenario):
-        resolve_scenario(spec, n_agents, config)  # checks n_agents
         return (spec,) * len(seeds)
+    builder = _builder_of(spec)
+    n_agents = int(n_agents)
     out = []
     for s in seeds:
-        out.append(canonical(resolve_scenario(spec, n_agents, config, layout_rng(s))))
+        key = (spec if isinstance(spec, str) else None, builder, n_agents, config, s)
+        try:
+            hit = _BY_SEED.get(key)
+        except TypeError:  # an unhashable builder: no memo
+            key, hit = None, None
+        if hit is None:
+            hit = canonical(resolve_scenario(spec, n_agents, config, layout_rng(s)))
+            if key is not None:
+                _BY_SEED[key] = hit
+                if len(_BY_SEED) > _BY_SEED_SIZE:
+                    _BY_SEED.popitem(last=False)
+        else:
+            _BY_SEED.move_to_end(key)
+        out.append(hit)
     return tuple(out)
+
+
+#: Layouts by (name, builder, n_agents, config, layout seed): a builder is a pure function
+#: of its generator, so a seed flown again (held-out seeds, final selections) is not redrawn.
+_BY_SEED: "OrderedDict[tuple, Scenario]" = OrderedDict()
+_BY_SEED_SIZE = 512
 
 
 def scenario_label(spec: ScenarioSpec) -> str:
