@@ -551,6 +551,7 @@ class LayoutBatch:
     poly_start: np.ndarray  # (P + 1,) int64: edges of global polygon p are poly_start[p]:poly_start[p + 1]
     bbox: np.ndarray  # (P, 4) float64: xmin, ymin, xmax, ymax of each polygon
     layout_poly: np.ndarray  # (L + 1,) int64: polygons of layout l are layout_poly[l]:layout_poly[l + 1]
+    layout_seg: np.ndarray  # (L + 1,) int64: edges of layout l are layout_seg[l]:layout_seg[l + 1]
     target: np.ndarray  # (L, 2) float64
     target_radius: np.ndarray  # (L,) float64
     grid_origin: np.ndarray  # (L, 2) float64: each layout's EdgeGrid ...
@@ -587,7 +588,7 @@ class LayoutBatch:
                 distinct.append(sc)
             member[b] = index[id(sc)]
         seg_off, poly_off, edge_parts, grids = 0, 0, [], []
-        a, bb, nrm, spoly, pstart, bbox, lpoly = [], [], [], [], [np.zeros(1, np.int64)], [], [0]
+        a, bb, nrm, spoly, pstart, bbox, lpoly, lseg = [], [], [], [], [np.zeros(1, np.int64)], [], [0], [0]
         g_first, g_start, g_edges, k_off, c_off = [], [], [], 0, 0
         for sc in distinct:
             seg = sc.segments
@@ -607,6 +608,7 @@ class LayoutBatch:
             seg_off += len(seg.a)
             poly_off += seg.n_polygons
             lpoly.append(poly_off)
+            lseg.append(seg_off)
         cat = np.concatenate
         movers = [m for sc in distinct for m in sc.moving]
         mseg = segments_of([m.shape for m in movers])
@@ -622,7 +624,7 @@ class LayoutBatch:
                    seg_b=np.ascontiguousarray(cat(bb).reshape(-1, 2)),
                    normal=np.ascontiguousarray(cat(nrm).reshape(-1, 2)), seg_poly=cat(spoly).astype(np.int64),
                    poly_start=cat(pstart).astype(np.int64), bbox=np.ascontiguousarray(cat(bbox)),
-                   layout_poly=np.array(lpoly, dtype=np.int64),
+                   layout_poly=np.array(lpoly, dtype=np.int64), layout_seg=np.array(lseg, dtype=np.int64),
                    target=np.array([sc.target for sc in distinct], dtype=np.float64).reshape(-1, 2),
                    target_radius=np.array([sc.target_radius for sc in distinct], dtype=np.float64),
                    grid_origin=np.array([g.origin for g in grids], dtype=np.float64).reshape(-1, 2),

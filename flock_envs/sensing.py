@@ -21,6 +21,13 @@ from the obstacle edges within R3 to the robot spread widely (their mean resulta
 length is at most cos(confined_angle / 2): exactly "two walls at least
 confined_angle apart" for two edges, e.g. in the tunnel or the C-pocket); else
 ``obstacle_side`` if any obstacle is within R3; else ``free_flight``.
+
+With ``blocked_lookahead`` = L > 0 (the *line-of-sight* context model) ``obstacle_side``
+means instead "an obstacle lies between me and the target": some obstacle edge crosses
+the straight segment from the robot towards the target, up to L metres long (or to the
+target if nearer). A robot then learns to steer around an obstacle before it is within
+R3 of it, and one flying beside a wall with a clear line to the target uses
+``free_flight``. The precedence is the same (near_target, confined, obstacle_side).
 """
 
 from __future__ import annotations
@@ -214,11 +221,33 @@ def _sort_by_x(b, pos, mask, index, count, xs):
     return m
 
 
+@nb.njit(cache=True)
+def _line_blocked(px, py, ex, ey, seg_a, seg_b, lo, hi):
+    """Whether the segment ``(px, py) -> (ex, ey)`` crosses or touches any of the edges ``lo:hi``."""
+    dx = ex - px
+    dy = ey - py
+    for s_ in range(lo, hi):
+        ax = seg_a[s_, 0]
+        ay = seg_a[s_, 1]
+        fx = seg_b[s_, 0] - ax
+        fy = seg_b[s_, 1] - ay
+        den = dx * fy - dy * fx
+        if den == 0.0:  # parallel: a grazing edge is seen by the obstacle term anyway
+            continue
+        wx = ax - px
+        wy = ay - py
+        t = (wx * fy - wy * fx) / den  # along the line of sight
+        u = (wx * dy - wy * dx) / den  # along the edge
+        if 0.0 <= t <= 1.0 and 0.0 <= u <= 1.0:
+            return True
+    return False
+
+
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
 def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_poly,
                   g_origin, g_cell, g_nx, g_ny, g_first, g_start, g_edges, target,
-                  mv_a, mv_b, mv_normal, mv_start, mv_bbox, mv_kind, mv_par, layout_mv,
-                  r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed,
+                  mv_a, mv_b, mv_normal, mv_start, mv_bbox, mv_kind, mv_par, layout_mv, layout_seg,
+                  r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed, lookahead,
                   index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance):
     B, N = active.shape
     r3sq = r3 * r3
@@ -396,6 +425,17 @@ def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_p
             context[b, i] = 3
         elif n_near >= 2 and math.sqrt(sumx * sumx + sumy * sumy) <= cos_half_confined * n_near:
             context[b, i] = 2
+        elif lookahead > 0.0:
+            reach = min(lookahead, rt)
+            ex = px + reach * tx
+            ey = py + reach * ty
+            blocked = _line_blocked(px, py, ex, ey, seg_a, seg_b, layout_seg[lay], layout_seg[lay + 1])
+            for mp in range(layout_mv[lay], layout_mv[lay + 1]):  # moving obstacles, in their frames
+                if not blocked:
+                    ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_sense)
+                    blocked = _line_blocked(px - ox, py - oy, ex - ox, ey - oy, mv_a, mv_b,
+                                            mv_start[mp], mv_start[mp + 1])
+            context[b, i] = 1 if blocked else 0
         elif near_any:
             context[b, i] = 1
         else:
@@ -444,9 +484,9 @@ def sense_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
     L = layouts
     return (L.member, L.seg_a, L.seg_b, L.normal, L.seg_poly, L.grid_origin, L.grid_cell, L.grid_nx,
             L.grid_ny, L.grid_first, L.grid_start, L.grid_edges, L.target, L.mv_a, L.mv_b, L.mv_normal,
-            L.mv_start, L.mv_bbox, L.mv_kind, L.mv_par, L.layout_mv, config.r_repulsion,
+            L.mv_start, L.mv_bbox, L.mv_kind, L.mv_par, L.layout_mv, L.layout_seg, config.r_repulsion,
             config.r_alignment, config.r_attraction, config.r_obstacle, config.r_near_target,
-            config.confined_cos_half, config.heading_min_speed)
+            config.confined_cos_half, config.heading_min_speed, config.blocked_lookahead)
 
 
 def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
@@ -513,10 +553,34 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
         to_t = target - p
         rt = np.linalg.norm(to_t, axis=-1)
         feats[b, idx, 4] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
-        c = np.where(near_any, OBSTACLE_SIDE, FREE_FLIGHT)
+        if config.blocked_lookahead > 0:
+            c = np.where(line_blocked_reference(p, to_t, rt, config.blocked_lookahead, seg.a, seg.b),
+                         OBSTACLE_SIDE, FREE_FLIGHT)
+        else:
+            c = np.where(near_any, OBSTACLE_SIDE, FREE_FLIGHT)
         confined = (n_near >= 2) & (resultant <= config.confined_cos_half * n_near)
         c = np.where(confined, CONFINED, c)
         c = np.where(rt < config.r_near_target, NEAR_TARGET, c)
         ctx[b, idx] = c
         clear[b, idx] = np.minimum(dseg.min(axis=1, initial=R3), R3)
     return Sensing(feats, ctx, clear)
+
+
+def line_blocked_reference(p: np.ndarray, to_target: np.ndarray, dist: np.ndarray, lookahead: float,
+                           seg_a: np.ndarray, seg_b: np.ndarray) -> np.ndarray:
+    """``(M,)``: whether an edge crosses the line of sight of each robot (numpy twin of ``_line_blocked``).
+
+    Args:
+        p: ``(M, 2)`` positions; to_target: ``(M, 2)`` target minus position; dist: ``(M,)``
+            its length; lookahead: L; seg_a, seg_b: ``(S, 2)`` edge end points.
+    """
+    unit = np.where(dist[:, None] > 0, to_target / np.where(dist > 0, dist, 1.0)[:, None], 0.0)
+    d = np.minimum(lookahead, dist)[:, None] * unit  # (M, 2) the line of sight
+    f = seg_b - seg_a  # (S, 2)
+    den = d[:, None, 0] * f[None, :, 1] - d[:, None, 1] * f[None, :, 0]  # (M, S)
+    w = seg_a[None, :, :] - p[:, None, :]  # (M, S, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[..., 0] * f[None, :, 1] - w[..., 1] * f[None, :, 0]) / den
+        u = (w[..., 0] * d[:, None, 1] - w[..., 1] * d[:, None, 0]) / den
+    hit = (den != 0) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    return hit.any(axis=1)

@@ -65,9 +65,10 @@ def test_sensing_sees_moving_obstacles_where_they_are():
     pos = rng.uniform([5, -12], [37, 12], size=(2, 40, 2))
     vel = rng.normal(size=pos.shape)
     active = rng.random((2, 40)) < 0.9
-    for t in (0.0, 3.3, 11.0):
-        fast = sense(pos, vel, active, sc, cfg, time=t)
-        ref = sense_reference(pos, vel, active, sc, cfg, time=t)
+    sight = SimConfig(blocked_lookahead=30.0)  # the line-of-sight context model sees them too
+    for t, c in ((0.0, cfg), (3.3, cfg), (11.0, cfg), (3.3, sight)):
+        fast = sense(pos, vel, active, sc, c, time=t)
+        ref = sense_reference(pos, vel, active, sc, c, time=t)
         np.testing.assert_allclose(fast.features, ref.features, rtol=1e-9, atol=1e-9)
         np.testing.assert_array_equal(fast.context, ref.context)
         np.testing.assert_allclose(fast.clearance, ref.clearance, rtol=1e-9, atol=1e-9)

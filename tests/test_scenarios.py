@@ -169,10 +169,11 @@ def test_members_of_one_batch_may_fly_different_layouts_bit_for_bit():
     assert len(sim.layout_batch.layouts) == 3 and sim.layout_batch.member.tolist() == [0, 1, 2]
     # the kernel's sensing of mixed layouts equals the numpy reference, member by member
     s = sim.state
-    fast = sense(s.pos, s.vel, s.active, layouts, cfg)
-    ref = sense_reference(s.pos, s.vel, s.active, layouts, cfg)
-    np.testing.assert_allclose(fast.features, ref.features, rtol=1e-10, atol=1e-10)
-    np.testing.assert_array_equal(fast.context, ref.context)
+    for c in (cfg, cfg.replace(blocked_lookahead=20.0)):  # the line of sight sees the member's layout only
+        fast = sense(s.pos, s.vel, s.active, layouts, c)
+        ref = sense_reference(s.pos, s.vel, s.active, layouts, c)
+        np.testing.assert_allclose(fast.features, ref.features, rtol=1e-10, atol=1e-10)
+        np.testing.assert_array_equal(fast.context, ref.context)
     sim.run(W)
     for b in range(3):
         alone = Simulator(layouts[b], cfg, spawn_batch(layouts[b], 12, cfg, [seeds[b]]))
