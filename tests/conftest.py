@@ -46,5 +46,7 @@ def alive_robots_are_in_free_space(sim):
 @pytest.fixture
 def config():
     # Round radii so the hand computations stay readable.
+    # The R3 context model (blocked_lookahead = 0): its contexts are computed by hand in the tests;
+    # the line-of-sight model has its own in tests/test_contexts.py.
     return SimConfig(r_repulsion=2.0, r_alignment=4.0, r_attraction=8.0, r_obstacle=4.0,
-                     r_near_target=15.0)
+                     r_near_target=15.0, blocked_lookahead=0.0)
