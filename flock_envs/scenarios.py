@@ -504,6 +504,7 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
                     _BY_SEED.popitem(last=False)
         else:
             _BY_SEED.move_to_end(key)
+            hit = canonical(hit)  # the one object of its geometry, even after the cache evicted it
         out.append(hit)
     return tuple(out)
 

@@ -93,6 +93,9 @@ def test_registry_and_resolving():
         assert resolve_scenario(sc, 5, cfg) is sc
         layouts = resolve_layouts("tunnel", 5, cfg, [0, 1, 2])
         assert layouts[0] is layouts[1] is layouts[2]  # a fixed map: one shared object (one edge grid)
+        resolve_layouts("random", 5, cfg, list(range(100, 170)))  # more layouts than the caches hold
+        again = resolve_layouts("tunnel", 5, cfg, [0, 3])
+        assert again[0] is again[1]
         assert resolve_layouts(sc, 5, cfg, [3, 4]) == (sc, sc)
         with pytest.raises(TypeError, match="scenario must be a name"):
             resolve_scenario(3, 5, cfg)
