@@ -3,7 +3,9 @@
 * decision: each robot looks up the five weights of its context rule and combines
   its rule vectors, ``dv = dt * gain * (a f1 + b f2 + c f3 + d f4 + e f5)``;
 * action: ``|dv| <= a_max * dt`` (acceleration limit), ``v <- v + dv``,
-  ``|v| <= v_max`` (speed limit), ``p <- p + v dt``; then deaths (obstacle contact
+  ``|v| <= v_max`` (speed limit), ``p <- p + v dt``; then deaths (obstacle contact,
+  swept over the step: a robot whose path comes within ``robot_radius`` of an edge
+  dies at its first contact, so no ``dt`` or ``v_max`` lets it jump through a wall;
   or inside an obstacle; two robots closer than ``collision_distance`` both die)
   and arrivals (inside the target circle), then the per-step series.
 
@@ -25,13 +27,14 @@ from __future__ import annotations
 
 import contextlib
 import math
+from typing import Sequence
 
 import numba as nb
 import numpy as np
 
-from .geometry import ray_crosses, seg_nearest
+from .geometry import motion_offset, path_contact, ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig, as_real_array
-from .scenarios import Scenario
+from .scenarios import LayoutBatch, Scenario
 from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense, sense_constants
 from .state import Series, SwarmState
 
@@ -185,7 +188,8 @@ def _collisions(b, pos, index, xs, m, cd2, dies):
 def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 dv, weights, context, features, clearance, use_clearance, index, count, xs,
                 scale, dt, a_max, v_max, collision_distance, robot_radius,
-                seg_a, seg_b, start, bbox, target, target_radius, min_speed,
+                member, seg_a, seg_b, start, bbox, layout_poly,
+                mv_a, mv_b, mv_start, mv_bbox, mv_kind, mv_par, layout_mv, target, target_radius, min_speed,
                 gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
     """Step ``k`` of the action layer, with the decision layer fused in when ``weights`` has rows.
 
@@ -196,14 +200,16 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
     """
     B, N = alive.shape
     t_now = k * dt
-    n_poly = bbox.shape[0]
     dv_max = a_max * dt
     cd2 = collision_distance * collision_distance
     rr2 = robot_radius * robot_radius
-    tr2 = target_radius * target_radius
     for b in nb.prange(B):
+        lay = member[b]  # the member's layout: its polygons and target
+        tr2 = target_radius[lay] * target_radius[lay]
         was_active = np.empty(N, dtype=np.bool_)
         dies = np.zeros(N, dtype=np.bool_)
+        x0 = np.empty(N)  # (N,) position before the step: the contact test sweeps x0 -> pos
+        y0 = np.empty(N)
         for i in range(N):
             was_active[i] = alive[b, i] and not arrived[b, i]
             if not was_active[i]:
@@ -230,12 +236,17 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 vy *= v_max / sp
             vel[b, i, 0] = vx
             vel[b, i, 1] = vy
+            x0[i] = pos[b, i, 0]
+            y0[i] = pos[b, i, 1]
             pos[b, i, 0] += vx * dt
             pos[b, i, 1] += vy * dt
-        # obstacle contact: too close to an edge, or inside a polygon (even-odd per polygon);
-        # polygons whose bounding box is out of reach are skipped whole, and so is every
-        # robot whose clearance before the step exceeds robot_radius plus its step length
-        # (it was outside every polygon, so it cannot have reached or crossed an edge).
+        # obstacle contact, swept over the step: the robot dies if its path x0 -> pos comes
+        # within robot_radius of an edge (so no step, however long, jumps over an edge), if it
+        # ends within robot_radius of one or inside a polygon (even-odd per polygon); a robot
+        # that dies on an edge stops at its first contact. Polygons whose bounding box is
+        # out of reach of the path are skipped whole, and so is every robot whose clearance
+        # before the step exceeds robot_radius plus its step length (it was outside every
+        # polygon, so its path cannot reach or cross an edge).
         for i in range(N):
             if not was_active[i]:
                 continue
@@ -245,9 +256,15 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                     continue
             px = pos[b, i, 0]
             py = pos[b, i, 1]
-            for p in range(n_poly):
-                if (px < bbox[p, 0] - robot_radius or px > bbox[p, 2] + robot_radius
-                        or py < bbox[p, 1] - robot_radius or py > bbox[p, 3] + robot_radius):
+            sx = x0[i]
+            sy = y0[i]
+            lo_x = min(px, sx) - robot_radius
+            hi_x = max(px, sx) + robot_radius
+            lo_y = min(py, sy) - robot_radius
+            hi_y = max(py, sy) + robot_radius
+            t_hit = 2.0
+            for p in range(layout_poly[lay], layout_poly[lay + 1]):
+                if (hi_x < bbox[p, 0] or lo_x > bbox[p, 2] or hi_y < bbox[p, 1] or lo_y > bbox[p, 3]):
                     continue
                 parity = False
                 for s_ in range(start[p], start[p + 1]):
@@ -257,11 +274,64 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                     by = seg_b[s_, 1]
                     qx, qy = seg_nearest(px, py, ax, ay, bx, by)
                     if (px - qx) ** 2 + (py - qy) ** 2 < rr2:
-                        dies[i] = True
+                        t_hit = min(t_hit, 1.0)
+                    t_hit = min(t_hit, path_contact(sx, sy, px, py, ax, ay, bx, by, robot_radius))
                     if ray_crosses(px, py, ax, ay, bx, by):
                         parity = not parity
                 if parity:
+                    t_hit = min(t_hit, 1.0)
+            if t_hit <= 1.0:
+                dies[i] = True
+                if t_hit < 1.0:  # stopped at the first contact
+                    pos[b, i, 0] = sx + t_hit * (px - sx)
+                    pos[b, i, 1] = sy + t_hit * (py - sy)
+        # moving obstacles: the same swept test in each obstacle's own frame, where the
+        # robot moves from x0 - o(t_prev) to pos - o(t_now) (both move linearly within the
+        # step), so a robot dies whether it runs into the obstacle or the obstacle into it.
+        # No clearance shortcut: the obstacle moves too (and there are few of them).
+        m_lo = layout_mv[lay]
+        m_hi = layout_mv[lay + 1]
+        if m_hi > m_lo:
+            o0 = np.empty((m_hi - m_lo, 2))
+            o1 = np.empty((m_hi - m_lo, 2))
+            for mp in range(m_lo, m_hi):
+                ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_now - dt)
+                o0[mp - m_lo, 0] = ox
+                o0[mp - m_lo, 1] = oy
+                ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_now)
+                o1[mp - m_lo, 0] = ox
+                o1[mp - m_lo, 1] = oy
+            for i in range(N):
+                if not was_active[i] or dies[i]:
+                    continue
+                px = pos[b, i, 0]
+                py = pos[b, i, 1]
+                t_hit = 2.0
+                for mp in range(m_lo, m_hi):
+                    sx = x0[i] - o0[mp - m_lo, 0]
+                    sy = y0[i] - o0[mp - m_lo, 1]
+                    ex = px - o1[mp - m_lo, 0]
+                    ey = py - o1[mp - m_lo, 1]
+                    if (max(sx, ex) + robot_radius < mv_bbox[mp, 0] or min(sx, ex) - robot_radius > mv_bbox[mp, 2]
+                            or max(sy, ey) + robot_radius < mv_bbox[mp, 1]
+                            or min(sy, ey) - robot_radius > mv_bbox[mp, 3]):
+                        continue
+                    parity = False
+                    for s_ in range(mv_start[mp], mv_start[mp + 1]):
+                        ax = mv_a[s_, 0]
+                        ay = mv_a[s_, 1]
+                        bx = mv_b[s_, 0]
+                        by = mv_b[s_, 1]
+                        t_hit = min(t_hit, path_contact(sx, sy, ex, ey, ax, ay, bx, by, robot_radius))
+                        if ray_crosses(ex, ey, ax, ay, bx, by):
+                            parity = not parity
+                    if parity:
+                        t_hit = min(t_hit, 1.0)
+                if t_hit <= 1.0:
                     dies[i] = True
+                    if t_hit < 1.0:
+                        pos[b, i, 0] = x0[i] + t_hit * (px - x0[i])
+                        pos[b, i, 1] = y0[i] + t_hit * (py - y0[i])
         # robot-robot collisions among the robots that moved this step, swept in x order
         # (last step's order, re-sorted: the robots moved little)
         if cd2 > 0.0:
@@ -276,8 +346,8 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 vel[b, i, 0] = 0.0
                 vel[b, i, 1] = 0.0
             else:
-                dx = pos[b, i, 0] - target[0]
-                dy = pos[b, i, 1] - target[1]
+                dx = pos[b, i, 0] - target[lay, 0]
+                dy = pos[b, i, 1] - target[lay, 1]
                 if dx * dx + dy * dy <= tr2:
                     arrived[b, i] = True
                     arrival_time[b, i] = t_now
@@ -308,18 +378,19 @@ def _run_kernel(k, max_steps, weights, pos, vel, alive, arrived, death_time, arr
         for b in range(B):
             for i in range(N):
                 active[b, i] = alive[b, i] and not arrived[b, i]
-        _sense_kernel(pos, vel, active, *sense_consts, *rows, features, context, clearance)
+        _sense_kernel(k * act_consts[1], pos, vel, active, *sense_consts, *rows, features, context, clearance)
         k += 1
         _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time, no_dv, weights, context,
                     features, clearance, True, rows[0], rows[1], rows[2], *act_consts, *series)
     return k
 
 
-def act_constants(scenario: Scenario, config: SimConfig) -> tuple:
-    """The arguments of ``_act_kernel`` fixed by the scenario and the config, in its order."""
-    c, seg = config, scenario.segments
+def act_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
+    """The arguments of ``_act_kernel`` fixed by the layouts and the config, in its order."""
+    c, L = config, layouts
     return (c.dt * c.gain, c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
-            seg.a, seg.b, seg.start, seg.bbox, scenario.target, scenario.target_radius, c.heading_min_speed)
+            L.member, L.seg_a, L.seg_b, L.poly_start, L.bbox, L.layout_poly, L.mv_a, L.mv_b, L.mv_start,
+            L.mv_bbox, L.mv_kind, L.mv_par, L.layout_mv, L.target, L.target_radius, c.heading_min_speed)
 
 
 def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -375,21 +446,35 @@ class Simulator:
     """Steps a batch of episodes of one scenario; the engine behind every face.
 
     Args:
-        scenario: the arena.
+        scenario: the arena of every episode, or a sequence of ``B`` arenas (one per batch
+            member, e.g. from :func:`~flock_envs.scenarios.resolve_layouts`).
         config: physical constants.
         state: the initial batched state.
         record_trajectory: keep every position (for traces and GIFs).
 
     Attributes:
+        scenario: the arena of batch member 0.
+        layouts: ``(B,)`` tuple, the arena of each batch member.
         state: the batched state, advanced in place.
         series: the per-step order-parameter series (column k = after k steps).
         max_steps: the truncation step, ``config.max_steps``.
         trajectory: ``(pos, alive, arrived)`` per step when recorded, else None.
     """
 
-    def __init__(self, scenario: Scenario, config: SimConfig, state: SwarmState,
+    def __init__(self, scenario: Scenario | Sequence[Scenario], config: SimConfig, state: SwarmState,
                  record_trajectory: bool = False):
-        self.scenario = scenario
+        if isinstance(scenario, Scenario):
+            layouts = (scenario,) * state.batch_size
+        else:
+            layouts = tuple(scenario)
+            if len(layouts) != state.batch_size:
+                raise ValueError(f"Simulator: {len(layouts)} layouts for a batch of {state.batch_size}")
+            for b, sc in enumerate(layouts):
+                if not isinstance(sc, Scenario):
+                    raise TypeError(f"Simulator: layout {b} is a {type(sc).__name__}, not a Scenario")
+        self.layouts = layouts
+        self.scenario = layouts[0]
+        self.layout_batch = LayoutBatch.of(layouts, reach=config.r_obstacle)
         self.config = config
         self.state = state
         self.max_steps = config.max_steps
@@ -399,7 +484,8 @@ class Simulator:
         self._sensing: Sensing | None = None  # what sensing() returned for this step
         self._scratch: Sensing | None = None  # arrays reused by steps nobody sensed from outside
         self._order = SortedSwarm.empty(state.batch_size, state.n_agents)
-        self._act_constants = act_constants(scenario, config)
+        self._act_constants = act_constants(self.layout_batch, config)
+        self._sense_constants = sense_constants(self.layout_batch, config)
         # Robots are known to be outside every polygon once one step checked them all;
         # from then on the clearance may let the action layer skip the contact test.
         self._checked_outside = False
@@ -437,7 +523,8 @@ class Simulator:
     def _sense(self, out: Sensing | None) -> Sensing:
         """The sensing layer into ``out`` (the caller has set the thread count)."""
         s = self.state
-        return sense(s.pos, s.vel, s.active, self.scenario, self.config, out=out, order=self._order)
+        return sense(s.pos, s.vel, s.active, self.layout_batch, self.config, out=out, order=self._order,
+                     time=s.steps * self.config.dt)
 
     def step(self, weights: np.ndarray | None = None, dv: np.ndarray | None = None) -> None:
         """Advance every episode by ``dt``: with rule ``weights (B, 20)`` or a raw ``dv (B, N, 2)``."""
@@ -467,7 +554,7 @@ class Simulator:
             k = _run_kernel(s.steps, self.max_steps, weights, s.pos, s.vel, s.alive, s.arrived,
                             s.death_time, s.arrival_time, np.empty(s.alive.shape, dtype=np.bool_),
                             out.features, out.context, out.clearance, self._order.rows(),
-                            sense_constants(self.scenario, c), self._act_constants, se.columns())
+                            self._sense_constants, self._act_constants, se.columns())
             s.steps = k
             se.length = k + 1
             self._sensing = None

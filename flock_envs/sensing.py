@@ -34,13 +34,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numba as nb
 import numpy as np
 
-from .geometry import nearest_on_segments, seg_nearest
+from .geometry import motion_offset, nearest_on_segments, seg_nearest, segments_of
 from .params import RULES, SimConfig
-from .scenarios import Scenario
+from .scenarios import LayoutBatch, Scenario
 
 FREE_FLIGHT, OBSTACLE_SIDE, CONFINED, NEAR_TARGET = range(4)
 assert RULES[NEAR_TARGET] == "near_target" and RULES[CONFINED] == "confined"
@@ -221,11 +222,11 @@ def _sort_by_x(b, pos, mask, index, count, xs):
 
 
 @nb.njit(cache=True)
-def _line_blocked(px, py, ex, ey, seg_a, seg_b):
-    """Whether the segment ``(px, py) -> (ex, ey)`` crosses or touches any obstacle edge."""
+def _line_blocked(px, py, ex, ey, seg_a, seg_b, lo, hi):
+    """Whether the segment ``(px, py) -> (ex, ey)`` crosses or touches any of the edges ``lo:hi``."""
     dx = ex - px
     dy = ey - py
-    for s_ in range(seg_a.shape[0]):
+    for s_ in range(lo, hi):
         ax = seg_a[s_, 0]
         ay = seg_a[s_, 1]
         fx = seg_b[s_, 0] - ax
@@ -243,8 +244,9 @@ def _line_blocked(px, py, ex, ey, seg_a, seg_b):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
-                  g_origin, g_cell, g_nx, g_ny, g_start, g_edges, target,
+def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_poly,
+                  g_origin, g_cell, g_nx, g_ny, g_first, g_start, g_edges, target,
+                  mv_a, mv_b, mv_normal, mv_start, mv_bbox, mv_kind, mv_par, layout_mv, layout_seg,
                   r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed, lookahead,
                   index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance):
     B, N = active.shape
@@ -299,8 +301,10 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
         if n_ali > 0:
             alx /= n_ali
             aly /= n_ali
-        # Obstacles: nearest boundary point per polygon, among the edges the grid lists for
-        # the robot's cell (every edge within R3 is listed; they come grouped by polygon).
+        # Obstacles: nearest boundary point per polygon, among the edges the grid of the
+        # member's layout lists for the robot's cell (every edge within R3 is listed; they
+        # come grouped by polygon).
+        lay = member[b]
         obx = 0.0
         oby = 0.0
         near_any = False
@@ -308,10 +312,10 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
         sumy = 0.0
         n_near = 0
         clear = r3
-        fx = (px - g_origin[0]) / g_cell
-        fy = (py - g_origin[1]) / g_cell
-        if fx >= 0.0 and fy >= 0.0 and fx < g_nx and fy < g_ny:
-            c = int(fx) * g_ny + int(fy)
+        fx = (px - g_origin[lay, 0]) / g_cell[lay]
+        fy = (py - g_origin[lay, 1]) / g_cell[lay]
+        if fx >= 0.0 and fy >= 0.0 and fx < g_nx[lay] and fy < g_ny[lay]:
+            c = g_first[lay] + int(fx) * g_ny[lay] + int(fy)
             q = g_start[c]
             q_end = g_start[c + 1]
             while q < q_end:  # one run of listed edges per polygon
@@ -353,8 +357,52 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
                     else:
                         obx += r3 * normal[bs, 0]
                         oby += r3 * normal[bs, 1]
-        tx = target[0] - px
-        ty = target[1] - py
+        # Moving obstacles of the layout, where they are at t_sense: the same terms, in each
+        # obstacle's own frame (a translation), every edge tested (they are few).
+        for mp in range(layout_mv[lay], layout_mv[lay + 1]):
+            ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_sense)
+            lx = px - ox
+            ly = py - oy
+            if (lx < mv_bbox[mp, 0] - r3 or lx > mv_bbox[mp, 2] + r3
+                    or ly < mv_bbox[mp, 1] - r3 or ly > mv_bbox[mp, 3] + r3):
+                continue
+            best = np.inf
+            bqx = 0.0
+            bqy = 0.0
+            bs = 0
+            for s_ in range(mv_start[mp], mv_start[mp + 1]):
+                qx, qy = seg_nearest(lx, ly, mv_a[s_, 0], mv_a[s_, 1], mv_b[s_, 0], mv_b[s_, 1])
+                ex = lx - qx
+                ey = ly - qy
+                dsq = ex * ex + ey * ey
+                if dsq < r3sq:
+                    n_near += 1
+                    if dsq > 0.0:
+                        d = math.sqrt(dsq)
+                        clear = min(clear, d)
+                        sumx += ex / d
+                        sumy += ey / d
+                    else:
+                        clear = 0.0
+                        sumx += mv_normal[s_, 0]
+                        sumy += mv_normal[s_, 1]
+                if dsq < best:
+                    best = dsq
+                    bqx = qx
+                    bqy = qy
+                    bs = s_
+            if best < r3sq:
+                near_any = True
+                if best > 0.0:
+                    d = math.sqrt(best)
+                    g = (r3 - d) / d
+                    obx += g * (lx - bqx)
+                    oby += g * (ly - bqy)
+                else:
+                    obx += r3 * mv_normal[bs, 0]
+                    oby += r3 * mv_normal[bs, 1]
+        tx = target[lay, 0] - px
+        ty = target[lay, 1] - py
         rt = math.sqrt(tx * tx + ty * ty)
         if rt > 0.0:
             tx /= rt
@@ -379,52 +427,83 @@ def _sense_kernel(pos, vel, active, seg_a, seg_b, normal, seg_poly,
             context[b, i] = 2
         elif lookahead > 0.0:
             reach = min(lookahead, rt)
-            context[b, i] = 1 if _line_blocked(px, py, px + reach * tx, py + reach * ty, seg_a, seg_b) else 0
+            ex = px + reach * tx
+            ey = py + reach * ty
+            blocked = _line_blocked(px, py, ex, ey, seg_a, seg_b, layout_seg[lay], layout_seg[lay + 1])
+            for mp in range(layout_mv[lay], layout_mv[lay + 1]):  # moving obstacles, in their frames
+                if not blocked:
+                    ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_sense)
+                    blocked = _line_blocked(px - ox, py - oy, ex - ox, ey - oy, mv_a, mv_b,
+                                            mv_start[mp], mv_start[mp + 1])
+            context[b, i] = 1 if blocked else 0
         elif near_any:
             context[b, i] = 1
         else:
             context[b, i] = 0
 
 
-def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,
-          config: SimConfig, out: Sensing | None = None, order: SortedSwarm | None = None) -> Sensing:
+def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
+          scenario: Scenario | Sequence[Scenario] | LayoutBatch,
+          config: SimConfig, out: Sensing | None = None, order: SortedSwarm | None = None,
+          time: float = 0.0) -> Sensing:
     """Run the sensing layer on ``(B, N, 2)`` positions/velocities and a ``(B, N)`` active mask.
 
     Args:
+        scenario: the layout of every member, one per member, or their :class:`LayoutBatch`.
         out: arrays to write into (fresh ones when None).
         order: the x-order kept from the previous step (updated in place); None sorts
             from scratch. It changes the speed, never the result.
+        time: the simulated time (s): where the moving obstacles are.
     """
     B, N, _ = pos.shape
     if out is None:
         out = Sensing.empty(B, N)
     if order is None:
         order = SortedSwarm.empty(B, N)
-    _sense_kernel(pos, vel, active, *sense_constants(scenario, config), *order.rows(),
+    layouts = layout_batch(scenario, B, config)
+    _sense_kernel(float(time), pos, vel, active, *sense_constants(layouts, config), *order.rows(),
                   out.features, out.context, out.clearance)
     return out
 
 
-def sense_constants(scenario: Scenario, config: SimConfig) -> tuple:
-    """The arguments of ``_sense_kernel`` fixed by the scenario and the config, in its order."""
-    seg = scenario.segments
-    grid = scenario.edge_grid(config.r_obstacle)
-    return (seg.a, seg.b, seg.normal, seg.poly, grid.origin, grid.cell, grid.nx, grid.ny, grid.start,
-            grid.edges, scenario.target, config.r_repulsion, config.r_alignment, config.r_attraction,
-            config.r_obstacle, config.r_near_target, config.confined_cos_half, config.heading_min_speed,
-            config.blocked_lookahead)
+def layout_batch(scenario: Scenario | Sequence[Scenario] | LayoutBatch, batch_size: int,
+                 config: SimConfig) -> LayoutBatch:
+    """The :class:`LayoutBatch` of ``batch_size`` members (edge grids of reach ``r_obstacle``)."""
+    if isinstance(scenario, LayoutBatch):
+        if len(scenario.member) != batch_size or scenario.reach != config.r_obstacle:
+            raise ValueError(f"layout batch of {len(scenario.member)} members (reach {scenario.reach}) "
+                             f"for a batch of {batch_size} (r_obstacle {config.r_obstacle})")
+        return scenario
+    if not isinstance(scenario, Scenario) and len(scenario) != batch_size:
+        raise ValueError(f"{len(scenario)} layouts for a batch of {batch_size}")
+    return LayoutBatch.of(scenario, batch_size, config.r_obstacle)
 
 
-def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenario: Scenario,
-                    config: SimConfig) -> Sensing:
-    """Pure-numpy version of :func:`sense` (slow, readable; the kernel is tested against it)."""
+def sense_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
+    """The arguments of ``_sense_kernel`` fixed by the layouts and the config, in its order."""
+    L = layouts
+    return (L.member, L.seg_a, L.seg_b, L.normal, L.seg_poly, L.grid_origin, L.grid_cell, L.grid_nx,
+            L.grid_ny, L.grid_first, L.grid_start, L.grid_edges, L.target, L.mv_a, L.mv_b, L.mv_normal,
+            L.mv_start, L.mv_bbox, L.mv_kind, L.mv_par, L.layout_mv, L.layout_seg, config.r_repulsion,
+            config.r_alignment, config.r_attraction, config.r_obstacle, config.r_near_target,
+            config.confined_cos_half, config.heading_min_speed, config.blocked_lookahead)
+
+
+def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
+                    scenario: Scenario | Sequence[Scenario], config: SimConfig, time: float = 0.0) -> Sensing:
+    """Pure-numpy version of :func:`sense` (slow, readable; the kernel is tested against it).
+
+    ``scenario`` is every member's layout or one per member; moving obstacles are where
+    they are at ``time``."""
     B, N, _ = pos.shape
     feats = np.zeros((B, N, 5, 2))
     ctx = np.zeros((B, N), dtype=np.int64)
     clear = np.full((B, N), config.r_obstacle)
     R0, R1, R2, R3 = config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle
-    seg = scenario.segments
+    layouts = (scenario,) * B if isinstance(scenario, Scenario) else tuple(scenario)
     for b in range(B):
+        seg = layouts[b].segments if not layouts[b].moving else segments_of(list(layouts[b].obstacles_at(time)))
+        target = layouts[b].target
         idx = np.flatnonzero(active[b])
         if len(idx) == 0:
             continue
@@ -471,7 +550,7 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, scenar
             near_any |= hit
             obs += hit[:, None] * (R3 - d)[:, None] * dirs[rows, best]
         feats[b, idx, 3] = obs
-        to_t = scenario.target - p
+        to_t = target - p
         rt = np.linalg.norm(to_t, axis=-1)
         feats[b, idx, 4] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
         if config.blocked_lookahead > 0:
