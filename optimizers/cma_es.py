@@ -60,7 +60,7 @@ class CMAConfig:
 
     Attributes:
         sizes: swarm sizes; every candidate flies each of them on the same layouts.
-        scenario: scenario name (``flock_envs.SCENARIOS``).
+        scenario: scenario name, ``flock_envs.Scenario`` or builder (as :class:`optimizers.ga.GAConfig`).
         generations: ask/tell generations.
         population: candidates per generation (cma's ``popsize``).
         sigma0: initial step size, in weight units.
@@ -75,7 +75,7 @@ class CMAConfig:
     """
 
     sizes: tuple[int, ...] = (20,)
-    scenario: str = "tunnel"
+    scenario: Any = "tunnel"
     generations: int = 100
     population: int = 16
     sigma0: float = 0.05

@@ -23,7 +23,7 @@ import numpy as np
 from flock_envs import evaluate
 from flock_envs.metrics import Fitness
 from flock_envs.params import SimConfig, check_int, validate_weights
-from flock_envs.scenarios import SCENARIOS
+from flock_envs.scenarios import resolve_scenario, scenario_label
 
 from .objectives import SizeScores, describe, make_objective, score
 
@@ -48,8 +48,8 @@ class EpisodeSpec:
     objective: Any = "fitness"
 
     def __post_init__(self) -> None:
-        if isinstance(self.scenario, str) and self.scenario not in SCENARIOS:
-            raise ValueError(f"unknown scenario {self.scenario!r}; choose from {sorted(SCENARIOS)}")
+        # A name, a Scenario or a builder: fail here, not in a worker (resolving builds layout 0).
+        resolve_scenario(self.scenario, 1, SimConfig.from_kwargs(**self.config))
         sizes = (self.sizes,) if isinstance(self.sizes, (int, np.integer)) else tuple(self.sizes)
         if not sizes:
             raise ValueError("sizes must name at least one swarm size")
@@ -70,7 +70,8 @@ class EpisodeSpec:
 
     @property
     def scenario_name(self) -> str:
-        return self.scenario if isinstance(self.scenario, str) else str(getattr(self.scenario, "name", self.scenario))
+        """The scenario's name, or a file-name label of a Scenario / builder."""
+        return scenario_label(self.scenario)
 
     @property
     def label(self) -> str:

@@ -39,6 +39,7 @@ from flock_envs import BREAM, WEIGHT_NAMES, SimConfig, make_scenario, weight_bou
 from flock_envs.evaluate import resolve_seeds
 from flock_envs.metrics import Fitness
 from flock_envs.params import check_int
+from flock_envs.scenarios import scenario_label
 
 from . import results
 from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator
@@ -297,7 +298,7 @@ def write_outputs(out_dir: str | Path, best_weights: Any, best_fitness: float, *
         held = results.write_report(out_dir, best_weights, n_agents=n_agents, scenario=scenario,
                                     config=config, method=method, run_config=run_config,
                                     best_fitness=best_fitness, command=command)
-    meta = {"method": method, "command": command, "seed": seed, "scenario": scenario, "n_agents": n_agents,
+    meta = {"method": method, "command": command, "seed": seed, "scenario": scenario_label(scenario), "n_agents": n_agents,
             "config": dict(config), "run_config": dict(run_config), "best_fitness": best_fitness,
             **dict(extra_meta or {})}
     if held:

@@ -95,7 +95,9 @@ class GAConfig:
 
     Attributes:
         n_agents: robots per episode.
-        scenario: scenario name (``flock_envs.SCENARIOS``).
+        scenario: scenario name (``flock_envs.SCENARIOS``), a ``flock_envs.Scenario`` or a
+            builder ``(n_agents, config, rng) -> Scenario`` (it travels to the workers; run
+            files record its label, so resume a run with an object after registering it).
         generations: generations to evolve [M]; the initial population is generation 0.
         population: individuals per generation [N_p]; one is BREAM, the rest random.
         parents_mating: parents selected to breed each generation [N_s]; default half
@@ -134,7 +136,7 @@ class GAConfig:
     """
 
     n_agents: int = 20
-    scenario: str = "tunnel"
+    scenario: Any = "tunnel"
     generations: int = 40
     population: int = 32
     parents_mating: int | None = None

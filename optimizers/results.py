@@ -31,6 +31,7 @@ from flock_envs.fileio import atomic_write_text  # noqa: F401 -- re-exported for
 from flock_envs import BREAM, METRIC_NAMES, evaluate
 from flock_envs.params import WEIGHT_NAMES, validate_weights
 from flock_envs.rulesets import load_rules, save_rules
+from flock_envs.scenarios import scenario_label
 
 from .stats import Comparison, paired_comparison
 
@@ -284,8 +285,8 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
     summary["metrics"] = {k: float(np.mean([v["metrics"][k] for v in per_size])) for k in METRIC_NAMES}
     summary["bream_metrics"] = {k: float(np.mean([v["bream_metrics"][k] for v in per_size])) for k in METRIC_NAMES}
     size_text = ", ".join(map(str, sizes))
-    lines = [f"# Tuning report ({method}, {scenario if isinstance(scenario, str) else getattr(scenario, 'name', scenario)}, "
-             f"{size_text} robots)", ""]
+    where = scenario_label(scenario)
+    lines = [f"# Tuning report ({method}, {where}, {size_text} robots)", ""]
     for n in sizes:
         s = summary["sizes"][str(n)]
         wins = s["beats_bream_on"]
@@ -304,7 +305,7 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
               "by a paired sign-flip test (p < 0.05), (✓) / (✗) not significant.", "",
               "## Best weights", "", "| weight | value |", "|---|---|"]
     lines += [f"| {name} | {vec[i]:.6f} |" for i, name in enumerate(WEIGHT_NAMES)]
-    lines += ["", "## Setting", "", f"- scenario: {scenario}", f"- robots: {size_text}",
+    lines += ["", "## Setting", "", f"- scenario: {where}", f"- robots: {size_text}",
               f"- simulation config overrides: {json.dumps(dict(config or {}))}"]
     if objective is not None:
         lines.append(f"- objective: {objective}")

@@ -117,11 +117,11 @@ def make_tuning_env(*, scenario: str = "tunnel", n_agents: int = 20,
     """The param env as the SB3 tuners see it: actions in ``[-1, 1]``, rewards ``-log F``
     (the ``fitness`` / ``log_fitness`` objectives at ``n_agents``) or ``-objective``
     (any other objective, or several ``sizes``: :class:`ObjectiveReward`)."""
-    if scenario not in ENV_IDS:
-        raise ValueError(f"unknown scenario {scenario!r}; choose from {sorted(ENV_IDS)}")
     spec = EpisodeSpec(scenario=scenario, sizes=tuple(sizes) if sizes else (n_agents,), config=dict(config or {}),
-                       objective=objective)
-    env = gym.make(ENV_IDS[scenario], n_agents=spec.sizes[0], reward_mode="neg_log", **dict(config or {}))
+                       objective=objective)  # checks the scenario: a name, a Scenario or a builder
+    # Any scenario flies in the tunnel env's class (the id only picks the default scenario).
+    env_id = ENV_IDS.get(scenario, ENV_IDS["tunnel"]) if isinstance(scenario, str) else ENV_IDS["tunnel"]
+    env = gym.make(env_id, n_agents=spec.sizes[0], reward_mode="neg_log", scenario=scenario, **dict(config or {}))
     env = WeightsInInfo(env)
     if len(spec.sizes) > 1 or not isinstance(spec.objective, (FitnessObjective, LogFitnessObjective)):
         env = ObjectiveReward(env, spec)

@@ -25,6 +25,8 @@ import numpy as np
 
 from . import results
 from .evaluators import BatchResult, EpisodeSpec
+from flock_envs.scenarios import scenario_label
+
 from .objectives import describe, objective_from_description
 from .results import training_seeds
 
@@ -33,6 +35,8 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     """A method's frozen config dataclass as JSON (its objective described, see :func:`config_from_dict`)."""
     d = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
     d["objective"] = describe(config.objective)
+    if not isinstance(d["scenario"], str):  # a Scenario or a builder: its label (resume needs it registered)
+        d["scenario"] = scenario_label(d["scenario"])
     return results.to_jsonable(d)
 
 
