@@ -92,7 +92,7 @@ UNSEEN_SIZES: tuple[int, ...] = (40, 80, 150)
 #: How the shipped BRIAN rules are made (``gflock reproduce --optimize``): CMA-ES from BREAM
 #: on the dominance objective; generations per run (per size, and the generalist on all sizes).
 SHIPPED_METHOD = "cma"
-SHIPPED_GENERATIONS: dict[Any, int] = {20: 150, 60: 120, 100: 120, GENERALIST: 150}
+SHIPPED_GENERATIONS: dict[Any, int] = {20: 150, 60: 100, 100: 100, GENERALIST: 100}
 #: Generations of every run of ``--quick --optimize`` (a first look, not a result).
 QUICK_GENERATIONS = 3
 
