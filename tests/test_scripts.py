@@ -55,3 +55,22 @@ def test_context_models_script_tiny_run(tmp_path, capsys):
     assert [r["blocked_lookahead"] for r in rows] == [0.0, 10.0]
     meta = json.loads((out / "los10_n5" / "best_rules.json").read_text())["meta"]
     assert meta["episode"]["config"]["blocked_lookahead"] == 10.0  # the run flew its context model
+
+
+def test_generalization_script_tiny_run(tmp_path, capsys):
+    gen = script("generalization")
+    out = tmp_path / "gen"
+    assert gen.main(["--n-agents", "5", "--generations", "2", "--population", "4", "--eval-seeds", "1",
+                     "--final-seeds", "2", "--seeds", "3", "--time-limit", "15", "--no-progress", "--out", str(out)]) == 0
+    rows = [r.split("|")[1:3] for r in (out / "generalization.md").read_text().splitlines()[2:]]
+    assert [(a.strip(), b.strip()) for a, b in rows] == [(s, m) for s in ("tunnel", "random")
+                                                         for m in ("BREAM", "BRIAN(tunnel)", "BRIAN(random)")]
+    import json
+    doc = json.loads((out / "generalization.json").read_text())
+    # the random rows flew the random maps: BREAM's held-out fitness differs between the two scenarios
+    assert doc["tunnel"]["BREAM"]["fitness"] != doc["random"]["BREAM"]["fitness"]
+    meta = json.loads((out / "random_cma" / "best_rules.json").read_text())["meta"]
+    assert meta["scenario"] == "random"
+    from PIL import Image
+    with Image.open(out / "random_traces.png") as img:
+        assert img.format == "PNG"
