@@ -36,7 +36,7 @@ from flock_envs.params import SimConfig, check_int, check_number, validate_weigh
 
 from .evaluators import EpisodeSpec, make_evaluator
 from .objectives import make_objective
-from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar, progress_postfix,
+from .results import (BEST_RULES_FILE, HISTORY_FILE, REPORT_FILE, History, atomic_write_text, command_line, progress_bar, progress_postfix,
                       read_json, training_seeds)
 from .tuning import config_from_dict, config_to_dict, generation_record, select_champion, write_outputs
 
@@ -206,10 +206,10 @@ def run_cma(config: CMAConfig, out_dir: str | os.PathLike, *, progress: bool = T
         raise TypeError(f"config must be a CMAConfig, got {type(config).__name__}")
     require_cma()
     out = Path(out_dir)
-    for name in (RUN_FILE, HISTORY_FILE):
+    for name in (RUN_FILE, HISTORY_FILE, REPORT_FILE, BEST_RULES_FILE):
         if (out / name).exists():
-            raise ValueError(f"{out} already holds a run ({name}); resume it with "
-                             f"`gflock optimize --resume {out}` or choose another --out")
+            raise ValueError(f"{out} already holds {name} (a run, or a file of yours); resume a run with "
+                             f"`gflock optimize --resume {out}` or choose another --out (nothing was touched)")
     out.mkdir(parents=True, exist_ok=True)
     run_info = {"format": RUN_FORMAT, "method": "cma", "command": command or command_line(),
                 "config": config.to_dict(), "flock_envs_version": flock_envs.__version__,

@@ -243,13 +243,18 @@ def batches(args: argparse.Namespace) -> int:
 
 
 def history_for(args: argparse.Namespace) -> results.History | None:
-    """A fresh ``history.jsonl`` in ``--out`` (an old one is replaced), or None without ``--out``."""
+    """A fresh ``history.jsonl`` in ``--out``, or None without ``--out``.
+
+    Raises:
+        ValueError: ``--out`` already holds a run's files (nothing is replaced or deleted).
+    """
     if args.out is None:
         return None
+    for name in (results.HISTORY_FILE, results.REPORT_FILE, results.BEST_RULES_FILE):
+        if (Path(args.out) / name).exists():
+            raise ValueError(f"{args.out} already holds {name}; choose another --out (nothing was touched)")
     path = Path(args.out) / results.HISTORY_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists():
-        path.unlink()
     return results.History(path)
 
 

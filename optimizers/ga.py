@@ -35,22 +35,25 @@ Choices worth knowing:
   still disjoint from the held-out seeds) and the lowest value of the run's objective
   wins (:func:`optimizers.tuning.select_champion`, shared with CMA-ES). With
   ``final_seeds = 0`` the result is the best individual of the final generation.
-* **Checkpoints.** After each generation (generation 0 = the initial population) a
-  history line is appended and fsync'ed, then the GA is saved with PyGAD's ``save``
-  to ``checkpoint_gNNNN.pkl`` (temporary file, fsync, rename) and the sidecar
-  ``checkpoint.json`` (generation, file name, sha256, config, seeds) is replaced
-  atomically; renaming the sidecar commits the checkpoint. The RNG state that matters
-  for resume (PyGAD's ``numpy`` ``RandomState`` and ``random.Random``) lives inside the
-  pickle; the initial population (``np.random.default_rng(seed)``) and the evaluation
-  seeds are pure functions of the seed.
+* **Checkpoints without pickles.** After each generation (generation 0 = the initial
+  population) a history line is appended and fsync'ed; it holds the whole population
+  and the values PyGAD saw. That line *is* the checkpoint: the GA's state after generation
+  ``g`` is a pure function of its seed (PyGAD's operators draw from the generators its
+  ``random_seed`` seeds; the initial population and the layouts are pure functions of the
+  seed) and of the values told so far. So :func:`resume_ga` rebuilds the GA from the run's
+  config, lets PyGAD re-walk the recorded generations with their recorded values (no
+  episode is flown again), checking that every re-walked population is exactly the recorded
+  one, and flies only the generations still owed. A run killed anywhere resumes to the
+  result of an uninterrupted one, no file the resume reads can run code, and a history
+  line that is not this run's (seeds, population, best) is refused, naming the line.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,7 +68,7 @@ from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig, check
 
 from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, make_evaluator
 from .objectives import FitnessObjective, make_objective
-from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar,
+from .results import (BEST_RULES_FILE, HISTORY_FILE, REPORT_FILE, History, atomic_write_text, command_line, progress_bar,
                       progress_postfix, read_json, training_seeds)
 from .tuning import config_from_dict, config_to_dict, generation_record, select_champion, write_outputs
 
@@ -79,9 +82,7 @@ SELECTION_TYPES = ("tournament", "sss", "rank", "rws", "sus", "random", "nsga2",
 PARETO_SELECTIONS = ("nsga2", "tournament_nsga2")
 
 RUN_FILE = "run.json"
-CHECKPOINT_FILE = "checkpoint.json"
-CHECKPOINT_FORMAT = "optimizers.ga.checkpoint/1"
-RUN_FORMAT = "optimizers.ga.run/1"
+RUN_FORMAT = "optimizers.ga.run/2"  # /2: the history is the checkpoint (no pickles)
 
 # PyGAD logs every exception it re-raises with a traceback; the caller reports errors.
 _PYGAD_LOGGER = logging.getLogger("optimizers.ga.pygad")
@@ -283,18 +284,8 @@ class GFlockGA(pygad.GA):
     """``pygad.GA`` that re-evaluates every individual each generation (see module doc)."""
 
     def cal_pop_fitness(self) -> np.ndarray:
-        if getattr(self, "_gflock_restored", False):
-            # Just loaded: this population's fitness was measured on its own seeds.
-            self._gflock_restored = False
-            return np.array(self.last_generation_fitness, dtype=np.float64)
         return np.array(self._evaluate_fitness(self.population, list(range(len(self.population)))),
                         dtype=np.float64)
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = super().__getstate__()
-        state.pop("_gflock", None)  # the run context: evaluator, progress bar, files
-        state.pop("_gflock_restored", None)
-        return state
 
 
 def initial_population(config: GAConfig) -> np.ndarray:
@@ -353,91 +344,31 @@ def build_ga(config: GAConfig) -> GFlockGA:
     )
 
 
-# --------------------------------------------------------------------------- checkpoints
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def save_checkpoint(ga: GFlockGA, out_dir: Path, config: GAConfig, seeds: tuple[int, ...]) -> Path:
-    """PyGAD ``save`` to a temporary file, fsync, rename; then commit the sidecar."""
-    g = int(ga.generations_completed)
-    name = f"checkpoint_g{g:04d}.pkl"
-    tmp_base = out_dir / f".{name}.tmp"
-    ga.save(str(tmp_base))  # PyGAD appends ".pkl"
-    tmp = Path(f"{tmp_base}.pkl")
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    final = out_dir / name
-    os.replace(tmp, final)
-    sidecar = {
-        "format": CHECKPOINT_FORMAT,
-        "generation": g,
-        "generations": config.generations,
-        "checkpoint": name,
-        "sha256": _sha256(final),
-        "eval_seeds": list(seeds),
-        "rng": {"initial_population": f"np.random.default_rng({config.seed})",
-                "eval_seeds": f"SeedSequence({config.seed}, spawn_key=(generation,))",
-                "pygad": "RandomState and random.Random states inside the pickle"},
-        "config": config.to_dict(),
-        "pygad_version": pygad.__version__,
-        "flock_envs_version": flock_envs.__version__,
-    }
-    atomic_write_text(out_dir / CHECKPOINT_FILE, json.dumps(sidecar, indent=2) + "\n")
-    for old in out_dir.glob("checkpoint_g*.pkl"):
-        if old.name != name:
-            old.unlink()
-    return final
-
-
-def load_checkpoint(out_dir: str | os.PathLike) -> tuple[GFlockGA, dict[str, Any]]:
-    """The GA and sidecar of a run's last checkpoint; any damage -> ValueError naming the file."""
-    out = Path(out_dir)
-    side_path = out / CHECKPOINT_FILE
-    side = read_json(side_path, what="checkpoint sidecar")
-    if side.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{side_path}: 'format' must be {CHECKPOINT_FORMAT!r}, got {side.get('format')!r}")
-    for key in ("generation", "checkpoint", "sha256", "config"):
-        if key not in side:
-            raise ValueError(f"{side_path}: checkpoint sidecar is missing {key!r}")
-    path = out / str(side["checkpoint"])
-    if path.parent != out or not path.name.endswith(".pkl"):
-        raise ValueError(f"{side_path}: bad checkpoint file name {side['checkpoint']!r}")
-    if not path.is_file():
-        raise ValueError(f"{path}: checkpoint file named by {side_path} is missing")
-    if _sha256(path) != side["sha256"]:
-        raise ValueError(f"{path}: checkpoint is corrupt or truncated (its sha256 does not match {side_path})")
-    try:
-        ga = pygad.load(str(path)[: -len(".pkl")])
-    except (KeyboardInterrupt, SystemExit):
-        raise
-    except BaseException as exc:  # pygad.load raises a bare BaseException on unpickling errors
-        raise ValueError(f"{path}: cannot load the PyGAD checkpoint ({exc})") from None
-    if not isinstance(ga, GFlockGA) or int(ga.generations_completed) != side["generation"]:
-        raise ValueError(f"{path}: not the G-flocking GA of generation {side['generation']} that {side_path} names")
-    return ga, side
-
-
 # --------------------------------------------------------------------------- the run
 
 class _Run:
-    """What a running GA needs besides PyGAD's state: never pickled."""
+    """What a running GA needs besides PyGAD's state: the evaluator, the files, the replay."""
 
     def __init__(self, config: GAConfig, out_dir: Path, evaluator: InProcessEvaluator, bar: Any,
-                 recorded_through: int):
+                 replay: list[dict[str, Any]]):
         self.config = config
         self.out_dir = out_dir
         self.evaluator = evaluator
         self.bar = bar
         self.history = History(out_dir / HISTORY_FILE)
-        self.recorded_through = recorded_through
+        self.replay = replay  # the recorded generations 0..len-1 of a resumed run
         self.last: tuple[int, BatchResult] | None = None
         self.clock = time.perf_counter()
-        self.started = self.clock
+        self.started = self.clock - (replay[-1]["elapsed_s"] if replay else 0.0)
 
     def evaluate(self, ga: GFlockGA, solutions: np.ndarray) -> np.ndarray:
         g = int(ga.generations_completed)
+        if g < len(self.replay):  # resumed: PyGAD re-walks this generation; tell it what it scored
+            record = self.replay[g]
+            if not np.array_equal(solutions, np.asarray(record["population"], dtype=np.float64)):
+                raise ValueError(f"{self.history.path}: generation {g} does not match this run's GA "
+                                 "(another run, seed or PyGAD version); cannot resume it")
+            return np.asarray(record["pygad_fitness"], dtype=np.float64)
         seeds = training_seeds(self.config.seed, g, self.config.eval_seeds)
         result = self.evaluator(solutions, seeds)
         self.last = (g, result)
@@ -448,11 +379,11 @@ class _Run:
         return to_pygad_value(self.config.objective, result.objective)
 
     def record(self, ga: GFlockGA) -> None:
-        """History line, then checkpoint, then progress, for the generation just evaluated."""
+        """History line (the checkpoint: population and PyGAD's values), then progress."""
         g = int(ga.generations_completed)
-        if g <= self.recorded_through:  # resumed: this generation is already on disk
+        if g < len(self.replay):  # resumed: this generation is already on disk
             return
-        if self.last is None or self.last[0] != g or len(self.last[1].fitness) != len(ga.population):
+        if self.last is None or self.last[0] != g or len(self.last[1].objective) != len(ga.population):
             raise RuntimeError(f"generation {g} was not evaluated as one batch")
         result = self.last[1]
         if self.config.selection_type in PARETO_SELECTIONS:  # a front has no single best: the scalar objective's
@@ -461,28 +392,26 @@ class _Run:
             best = int(np.argmax(ga.last_generation_fitness))  # PyGAD's best_solution() choice
         now = time.perf_counter()
         record = generation_record(g, result, ga.population, wall_s=now - self.clock,
-                                   elapsed_s=now - self.started, best=best)
+                                   elapsed_s=now - self.started, best=best,
+                                   extra={"population": ga.population, "objective": result.objective,
+                                          "pygad_fitness": ga.last_generation_fitness})
         self.clock = now
         self.history.append(record)
-        save_checkpoint(ga, self.out_dir, self.config, result.seeds)
-        self.recorded_through = g
         if g > 0:
             self.bar.update(1)
         progress_postfix(self.bar, g, record["best_objective"], record["mean_objective"])
 
 
-def _drive(ga: GFlockGA, config: GAConfig, out: Path, *, recorded_through: int, run_info: dict[str, Any],
+def _drive(config: GAConfig, out: Path, *, replay: list[dict[str, Any]], run_info: dict[str, Any],
            progress: bool) -> GAResult:
-    owed = config.generations - max(recorded_through, 0)
-    ga.num_generations = owed  # PyGAD's run() after load runs num_generations *more*
+    ga = build_ga(config)  # from the seed: a resume re-walks the recorded generations without flying them
     spec = config.episode
     with make_evaluator(spec, config.workers) as evaluator, \
-            progress_bar(config.generations, initial=max(recorded_through, 0),
+            progress_bar(config.generations, initial=max(len(replay) - 1, 0),
                          desc=f"GA {spec.label}", enabled=progress) as bar:
-        ga._gflock = _Run(config, out, evaluator, bar, recorded_through)
+        ga._gflock = _Run(config, out, evaluator, bar, replay)
         try:
-            if recorded_through < 0 or owed > 0:
-                ga.run()
+            ga.run()
         finally:
             ga._gflock = None
         history = History(out / HISTORY_FILE).read()
@@ -500,6 +429,27 @@ def _drive(ga: GFlockGA, config: GAConfig, out: Path, *, recorded_through: int, 
                                    "selection": selection})
     return GAResult(best_weights=best, best_fitness=best_objective, history=history,
                     out_dir=out, held_out=held_out)
+
+
+def check_history(history: list[dict[str, Any]], config: GAConfig, path: Path) -> None:
+    """Every line is generation g of this run: its seeds, a population of the right shape, its best in it.
+
+    Raises:
+        ValueError: naming the file and the first bad line.
+    """
+    for g, record in enumerate(history):
+        where = f"{path}: line {g + 1}"
+        if record.get("generation") != g:
+            raise ValueError(f"{where} is not generation {g} (it says {record.get('generation')!r})")
+        pop = np.asarray(record.get("population", []), dtype=np.float64)
+        if pop.shape != (config.population, len(WEIGHTS)) or "pygad_fitness" not in record:
+            raise ValueError(f"{where}: no population of shape ({config.population}, {len(WEIGHTS)}) and its "
+                             "PyGAD values (a history of another run, or of an older version)")
+        if list(record.get("eval_seeds", [])) != list(training_seeds(config.seed, g, config.eval_seeds)):
+            raise ValueError(f"{where}: its eval_seeds are not this run's training layouts of generation {g}")
+        best = np.asarray(record.get("best_weights", []), dtype=np.float64)
+        if best.shape != (len(WEIGHTS),) or not (pop == best).all(axis=1).any():
+            raise ValueError(f"{where}: best_weights is not a member of the generation's population")
 
 
 def run_ga(config: GAConfig, out_dir: str | os.PathLike, *, progress: bool = True,
@@ -521,26 +471,26 @@ def run_ga(config: GAConfig, out_dir: str | os.PathLike, *, progress: bool = Tru
     if not isinstance(config, GAConfig):
         raise TypeError(f"config must be a GAConfig, got {type(config).__name__}")
     out = Path(out_dir)
-    for name in (RUN_FILE, CHECKPOINT_FILE, HISTORY_FILE):
+    for name in (RUN_FILE, HISTORY_FILE, REPORT_FILE, BEST_RULES_FILE):
         if (out / name).exists():
-            raise ValueError(f"{out} already holds a run ({name}); resume it with "
-                             f"`gflock optimize --resume {out}` or choose another --out")
+            raise ValueError(f"{out} already holds {name} (a run, or a file of yours); resume a run with "
+                             f"`gflock optimize --resume {out}` or choose another --out (nothing was touched)")
     out.mkdir(parents=True, exist_ok=True)
     run_info = {"format": RUN_FORMAT, "command": command or command_line(), "config": config.to_dict(),
                 "flock_envs_version": flock_envs.__version__, "pygad_version": pygad.__version__}
     atomic_write_text(out / RUN_FILE, json.dumps(run_info, indent=2) + "\n")
-    return _drive(build_ga(config), config, out, recorded_through=-1, run_info=run_info, progress=progress)
+    return _drive(config, out, replay=[], run_info=run_info, progress=progress)
 
 
 def resume_ga(out_dir: str | os.PathLike, *, progress: bool = True, command: str | None = None) -> GAResult:
-    """Continue a killed run from its last checkpoint, running only the generations still owed.
+    """Continue a killed run: re-walk its recorded generations, fly only the ones still owed.
 
-    A run killed before its first checkpoint starts over (same seed, same result); a
-    finished run is only re-finalised (report and best rules rewritten).
+    A run killed before its first history line starts over (same seed, same result, and
+    it says so); a finished run is only re-finalised (report and best rules rewritten).
 
     Raises:
         FileNotFoundError: ``out_dir`` holds no run.
-        ValueError: a damaged run description, sidecar or checkpoint (the message names the file).
+        ValueError: a damaged run description or history (the message names the file and line).
     """
     out = Path(out_dir)
     if not out.is_dir():
@@ -554,21 +504,17 @@ def resume_ga(out_dir: str | os.PathLike, *, progress: bool = True, command: str
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{run_path}: bad config ({exc})") from None
     run_info["resumed_with"] = command or command_line()
-    history = History(out / HISTORY_FILE)
-    if not (out / CHECKPOINT_FILE).exists():
-        history.truncate(-1)
-        return _drive(build_ga(config), config, out, recorded_through=-1, run_info=run_info, progress=progress)
-    ga, side = load_checkpoint(out)
-    if side["config"] != config.to_dict():
-        raise ValueError(f"{out / CHECKPOINT_FILE}: config differs from {run_path}")
-    generation = int(side["generation"])
-    if len(history.truncate(generation)) != generation + 1:
-        raise ValueError(f"{history.path}: does not hold generations 0..{generation} of checkpoint "
-                         f"{side['checkpoint']}")
-    ga._gflock_restored = True
-    return _drive(ga, config, out, recorded_through=generation, run_info=run_info, progress=progress)
+    log = History(out / HISTORY_FILE)
+    history = log.read()
+    check_history(history, config, log.path)
+    if len(history) > config.generations + 1:
+        raise ValueError(f"{log.path}: holds {len(history)} generations, the run has {config.generations + 1}")
+    if not history:
+        print(f"{log.path}: no generation recorded yet; the run starts from generation 0", file=sys.stderr)
+    log.truncate(len(history) - 1)  # drop a torn last line for good
+    return _drive(config, out, replay=history, run_info=run_info, progress=progress)
 
 
 __all__ = ["CROSSOVER_TYPES", "INIT_TYPES", "SELECTION_TYPES", "GAConfig", "GAResult", "GFlockGA", "build_ga",
-           "fitness_func", "initial_population", "load_checkpoint", "resume_ga", "run_ga",
-           "save_checkpoint", "to_pygad_fitness", "to_pygad_value"]
+           "check_history", "fitness_func", "initial_population", "resume_ga", "run_ga", "to_pygad_fitness",
+           "to_pygad_value"]

@@ -367,11 +367,11 @@ def run_sb3(*, method: str = "ars", generations: int = 40, population: int = 32,
     SimConfig.from_kwargs(**config)  # unknown keys fail before anything is built
     require_sb3()
     out = Path(out_dir)
+    for name in (results.HISTORY_FILE, results.REPORT_FILE, results.BEST_RULES_FILE, MODEL_FILE):
+        if (out / name).exists():  # never replace or delete a file this run did not write
+            raise ValueError(f"{out} already holds {name}; choose another --out (nothing was touched)")
     out.mkdir(parents=True, exist_ok=True)
-    history_path = out / results.HISTORY_FILE
-    if history_path.exists():
-        history_path.unlink()  # a fresh run, not an append to an old one
-    history = results.History(history_path)
+    history = results.History(out / results.HISTORY_FILE)
 
     env = make_tuning_env(scenario=scenario, n_agents=n_agents, config=config, objective=objective, sizes=sizes)
     sizes = tuple(sizes) if sizes else (n_agents,)

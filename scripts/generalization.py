@@ -35,6 +35,11 @@ from optimizers.stats import paired_comparison
 SCENARIOS = ("tunnel", "random")
 
 
+def _pct(x: float) -> str:
+    """A relative change in %, above +900 % as a factor (x12.3) to stay readable."""
+    return f"{100 * x:+.0f} %" if x < 9.0 else f"x{1 + x:.3g}"
+
+
 def tuned_on_random(args: argparse.Namespace, config: dict) -> np.ndarray:
     run_dir = args.out / "random_cma"
     if (run_dir / "run.json").exists():  # a killed study picks up where it stopped
@@ -85,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 c = paired_comparison(ev.per_seed[m][0], ev.per_seed[m][i], rng=np.random.default_rng(0))
                 cells.append(f"{c.brian_mean - c.bream_mean:+.3g} (abs.)" if c.bream_mean == 0 else
-                             f"{100 * c.change:+.0f} % [{100 * c.ci_low:+.0f}, {100 * c.ci_high:+.0f}] {c.verdict}")
+                             f"{_pct(c.change)} [{_pct(c.ci_low)}, {_pct(c.ci_high)}] {c.verdict}")
             rows.append(f"| {scenario} | {name} | " + " | ".join(cells) + " |")
     header = ("| held-out maps | rules | " + " | ".join(METRIC_NAMES)
               + " | fitness vs BREAM | death rate vs BREAM |")

@@ -133,7 +133,7 @@ def test_cma_resume_refuses_a_history_from_another_run(tmp_path):
     (out / "history.jsonl").write_text('{"generation": 1}\n')
     with pytest.raises(ValueError, match="record 1 is not generation 0"):
         resume_cma(out, progress=False)
-    with pytest.raises(ValueError, match="already holds a run"):
+    with pytest.raises(ValueError, match="already holds run.json"):
         run_cma(cfg, out, progress=False)
 
 
@@ -170,3 +170,22 @@ def test_sb3_tuner_takes_the_objective(objective, tmp_path):
     spec = EpisodeSpec(sizes=(5, 6), config=SIM, objective=objective)
     expect = InProcessEvaluator(spec)(np.full(20, 0.5), [info["layout_seed"]]).objective[0]
     assert reward == pytest.approx(-expect, rel=1e-12) and info["objective"] == pytest.approx(expect, rel=1e-12)
+
+
+@pytest.mark.parametrize("method", ["ga", "cma"])
+def test_optimize_never_overwrites_or_deletes_a_users_files(method, tmp_path):
+    from optimizers.cli import main
+
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "report.md").write_text("my notes")
+    (out / "checkpoint_g9999.pkl").write_bytes(b"my checkpoint")
+    assert main(["optimize", "--method", method, "--n-agents", "5", "--generations", "1", "--population", "4",
+                 "--time-limit", "10", "--no-progress", "--out", str(out)]) == 2
+    assert (out / "report.md").read_text() == "my notes"
+    assert (out / "checkpoint_g9999.pkl").read_bytes() == b"my checkpoint"
+    (out / "report.md").unlink()  # a folder holding only unrelated files is fine, and they stay
+    assert main(["optimize", "--method", method, "--n-agents", "5", "--generations", "1", "--population", "4",
+                 "--eval-seeds", "1", "--final-seeds", "0", "--time-limit", "10", "--no-progress",
+                 "--out", str(out)]) == 0
+    assert (out / "checkpoint_g9999.pkl").read_bytes() == b"my checkpoint"

@@ -22,7 +22,7 @@ from flock_envs.rulesets import RulesFileError, load_rules
 from optimizers import ga as ga_module
 from optimizers.commands import optimize
 from optimizers.evaluators import EpisodeSpec, InProcessEvaluator, PoolEvaluator
-from optimizers.ga import GAConfig, build_ga, load_checkpoint, resume_ga, run_ga, to_pygad_fitness
+from optimizers.ga import GAConfig, build_ga, resume_ga, run_ga, to_pygad_fitness
 from optimizers.results import HELD_OUT_SEEDS, TRAIN_SEED_LOW, History, load_results, write_best_rules
 
 TINY = dict(n_agents=5, generations=2, population=5, parents_mating=2, eval_seeds=2, final_seeds=3,
@@ -70,8 +70,9 @@ def test_config_rejects_unknown_keys_and_bad_values():
 
 def test_tiny_run_end_to_end(tiny_run):
     out = tiny_run.out_dir
-    for name in ("best_rules.json", "history.jsonl", "report.md", "run.json", "checkpoint.json"):
+    for name in ("best_rules.json", "history.jsonl", "report.md", "run.json"):
         assert (out / name).is_file(), name
+    assert not list(out.glob("*.pkl"))  # no pickles: the history is the checkpoint
     hist = tiny_run.history
     assert [r["generation"] for r in hist] == [0, 1, 2]
     seen = set()
@@ -102,10 +103,9 @@ def test_tiny_run_end_to_end(tiny_run):
 
 def test_every_individual_is_rescored_on_the_generation_seeds(tiny_run, tmp_path):
     # PyGAD would reuse the elites' fitness from the previous generation's seeds; ours may not.
-    ga, side = load_checkpoint(tiny_run.out_dir)
-    assert ga.generations_completed == 2 and ga.keep_elitism == 2
-    fresh = evaluate(ga.population, n_agents=5, seeds=side["eval_seeds"], time_limit=20.0)
-    np.testing.assert_allclose(ga.last_generation_fitness, to_pygad_fitness(fresh.fitness), rtol=1e-12)
+    for record in tiny_run.history:
+        fresh = evaluate(record["population"], n_agents=5, seeds=record["eval_seeds"], time_limit=20.0)
+        np.testing.assert_allclose(record["pygad_fitness"], to_pygad_fitness(fresh.fitness), rtol=1e-12)
 
 
 def test_best_rules_round_trip_with_provenance(tiny_run, tmp_path):
@@ -160,27 +160,51 @@ def test_out_of_range_gene_is_a_clear_error(tmp_path, monkeypatch):
         run_ga(GAConfig(**TINY), tmp_path / "run", progress=False)
 
 
-def test_corrupt_checkpoint_is_a_clear_error(tiny_run, tmp_path):
+def test_a_history_that_is_not_this_runs_is_refused_naming_the_line(tiny_run, tmp_path):
     run = copy_run(tiny_run, tmp_path)
-    pkl = run / json.loads((run / "checkpoint.json").read_text())["checkpoint"]
-    data = pkl.read_bytes()
-    pkl.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match=f"{pkl.name}: checkpoint is corrupt or truncated"):
+    path = run / "history.jsonl"
+    lines = path.read_text().splitlines()
+
+    def resume_with(changed_line: int, change) -> None:
+        rec = json.loads(lines[changed_line])
+        change(rec)
+        path.write_text("\n".join([*lines[:changed_line], json.dumps(rec), *lines[changed_line + 1:]]) + "\n")
         resume_ga(run, progress=False)
-    # Damaged pickle whose hash was updated as well: PyGAD's load fails, the file is named.
-    pkl.write_bytes(b"not a pickle")
-    side = json.loads((run / "checkpoint.json").read_text())
-    side["sha256"] = ga_module._sha256(pkl)
-    (run / "checkpoint.json").write_text(json.dumps(side))
-    with pytest.raises(ValueError, match=f"{pkl.name}: cannot load the PyGAD checkpoint"):
-        resume_ga(run, progress=False)
-    (run / "checkpoint.json").write_text('{"format": ')
-    with pytest.raises(ValueError, match="checkpoint.json: checkpoint sidecar is corrupt"):
-        resume_ga(run, progress=False)
+
+    with pytest.raises(ValueError, match="line 2: best_weights is not a member"):
+        resume_with(1, lambda r: r.update(best_weights=[0.5] * 20))
+    with pytest.raises(ValueError, match="line 1: its eval_seeds are not this run's"):
+        resume_with(0, lambda r: r.update(eval_seeds=[10001, 10002]))
+    with pytest.raises(ValueError, match="line 3 is not generation 2"):
+        resume_with(2, lambda r: r.update(generation=7))
+    with pytest.raises(ValueError, match="generation 1 does not match this run's GA"):
+        def tamper(r):
+            r["population"][3][0] = 0.123
+        resume_with(1, tamper)
+    with pytest.raises(ValueError, match="line 1: no population"):
+        resume_with(0, lambda r: r.pop("population"))
+
+
+def test_a_crafted_file_cannot_run_code_on_resume(tiny_run, tmp_path):
+    # Nothing a resume reads is unpickled: a pickle dropped into the run folder is never opened.
+    run = copy_run(tiny_run, tmp_path)
+    (run / "checkpoint_g0002.pkl").write_bytes(b"cos\nsystem\n(S'touch /tmp/pwned'\ntR.")
+    (run / "checkpoint.json").write_text(json.dumps({"checkpoint": "checkpoint_g0002.pkl"}))
+    res = resume_ga(run, progress=False)
+    np.testing.assert_array_equal(res.best_weights, tiny_run.best_weights)
+    assert (run / "checkpoint_g0002.pkl").exists()  # a file the run did not write is left alone
+
+
+def test_resume_without_any_recorded_generation_says_so(tiny_run, tmp_path, capsys):
+    run = copy_run(tiny_run, tmp_path)
+    (run / "history.jsonl").unlink()
+    res = resume_ga(run, progress=False)
+    assert "no generation recorded yet" in capsys.readouterr().err
+    np.testing.assert_array_equal(res.best_weights, tiny_run.best_weights)  # same seed, same result
 
 
 def test_out_dir_holding_a_run_is_refused(tiny_run):
-    with pytest.raises(ValueError, match="already holds a run"):
+    with pytest.raises(ValueError, match="already holds run.json"):
         run_ga(GAConfig(**TINY), tiny_run.out_dir, progress=False)
 
 
@@ -252,7 +276,7 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
         time.sleep(0.002)
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
-    assert json.loads((killed / "checkpoint.json").read_text())["generation"] < 8
+    assert len(History(killed / "history.jsonl").read()) < 9
     assert not (killed / "best_rules.json").exists()
 
     done = subprocess.run(_gflock("--resume", str(killed), "--no-progress"), cwd=ROOT, env=env,
