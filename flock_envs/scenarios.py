@@ -32,7 +32,7 @@ from typing import Any, Callable, Mapping, Sequence, Union
 import numpy as np
 
 from .geometry import EdgeGrid, MovingObstacle, Segments, as_polygon, segments_of
-from .params import SimConfig, check_int
+from .params import MAX_AGENTS, SimConfig, check_int
 
 
 @dataclass(frozen=True)
@@ -428,8 +428,8 @@ def _builder_of(spec: Any) -> Callable[..., Scenario]:
 def _check_n_agents(n_agents: Any) -> None:
     if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)):
         raise TypeError(f"n_agents must be an int, got {n_agents!r}")
-    if n_agents < 1:
-        raise ValueError(f"n_agents must be >= 1, got {n_agents}")
+    if not 1 <= n_agents <= MAX_AGENTS:
+        raise ValueError(f"n_agents must be in 1..{MAX_AGENTS} (flock_envs.params.MAX_AGENTS), got {n_agents}")
 
 
 def resolve_scenario(spec: ScenarioSpec, n_agents: int, config: SimConfig,

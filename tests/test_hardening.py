@@ -533,3 +533,9 @@ def test_change_table_reports_the_absolute_change_where_bream_lost_nobody():
     assert "-50.0 % (1 size(s) with BREAM 0 left out)" in table
     assert _pct(float("inf")) == "n/a" and _pct(0.25) == "+25.0 %"
     assert isinstance(c, Comparison)
+
+
+@pytest.mark.parametrize("n", [10**30, 2**63, 0])
+def test_absurd_swarm_sizes_are_named_from_python_too(n):
+    with pytest.raises(ValueError, match=f"n_agents must be in 1..100000.*got {n}"):
+        flock_envs.evaluate(flock_envs.BREAM, n_agents=n)
