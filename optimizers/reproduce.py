@@ -448,7 +448,7 @@ def plot_traces(results: Sequence[SizeResult], path: Path) -> None:
         seed = r.traces.seeds[0]
         for i, model in enumerate(MODELS):
             fit = r.traces.per_seed["fitness"][i, 0]
-            draw_traces(axes[i, j], r.traces.scenario, r.traces.trajectory, b=i,
+            draw_traces(axes[i, j], r.traces.layout(i), r.traces.trajectory, b=i,
                         title=f"({chr(ord('a') + 2 * j + i)}) {model}, {r.n_agents} robots, "
                               f"seed {seed}: F = {fit:.3g}")
     fig.suptitle("Fig. 3: traces of BREAM and BRIAN swarms", fontsize=11)

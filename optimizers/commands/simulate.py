@@ -82,7 +82,8 @@ def _write_gif(ev, path: str, args: argparse.Namespace) -> str:
 
     # Frames 0, every, 2 * every, ... plus the last step: at most max_frames in all.
     every = max(1, math.ceil((len(ev.trajectory) - 1) / (args.max_frames - 1)))
-    frames = Renderer(ev.scenario, width=args.width, trail=args.trail).frames_from_trajectory(
+    # the first seed's own map (a family draws one per seed) and the config's dt (moving obstacles)
+    frames = Renderer(ev.layout(0), width=args.width, trail=args.trail, config=ev.config).frames_from_trajectory(
         ev.trajectory, b=0, every=every)
     write_gif(frames, path, fps=args.fps)
     return f"{len(frames)} frames, every {every} steps, {Path(path).stat().st_size / 1e6:.2f} MB"
@@ -91,9 +92,10 @@ def _write_gif(ev, path: str, args: argparse.Namespace) -> str:
 def _write_png(ev, path: str, label: str, seed: int) -> None:
     import matplotlib.pyplot as plt  # lazy: only --png needs matplotlib
 
-    xmin, ymin, xmax, ymax = ev.scenario.bounds
+    layout = ev.layout(0)  # the first seed's own map
+    xmin, ymin, xmax, ymax = layout.bounds
     fig, ax = plt.subplots(figsize=(10, 10 * (ymax - ymin) / (xmax - xmin) + 0.6))
-    draw_traces(ax, ev.scenario, ev.trajectory, b=0,
+    draw_traces(ax, layout, ev.trajectory, b=0,
                 title=f"{label}, {ev.trajectory[0][0].shape[1]} robots, seed {seed}")
     fig.tight_layout()
     try:
