@@ -23,7 +23,10 @@ import numpy as np
 from flock_envs import evaluate
 from flock_envs.metrics import Fitness
 from flock_envs.params import SimConfig, check_int, validate_weights
-from flock_envs.scenarios import resolve_scenario, scenario_label
+from flock_envs.scenarios import SCENARIOS, resolve_scenario, scenario_label
+
+#: The scenarios every process knows by name (the package registers them on import).
+BUILT_IN_SCENARIOS = frozenset(SCENARIOS)
 
 from .objectives import SizeScores, describe, make_objective, score
 
@@ -50,6 +53,10 @@ class EpisodeSpec:
     def __post_init__(self) -> None:
         # A name, a Scenario or a builder: fail here, not in a worker (resolving builds layout 0).
         resolve_scenario(self.scenario, 1, SimConfig.from_kwargs(**self.config))
+        if isinstance(self.scenario, str) and self.scenario not in BUILT_IN_SCENARIOS:
+            # A name the user registered in this process: carry the builder itself, so that spawned
+            # workers (which never ran the registration) fly it too; files still show the name.
+            object.__setattr__(self, "scenario", SCENARIOS[self.scenario])
         sizes = (self.sizes,) if isinstance(self.sizes, (int, np.integer)) else tuple(self.sizes)
         if not sizes:
             raise ValueError("sizes must name at least one swarm size")

@@ -57,3 +57,18 @@ def test_sb3_tuner_takes_a_users_scenario(tmp_path):
     res = run_sb3(method="ars", generations=1, population=4, out_dir=tmp_path / "ars", scenario=pillars,
                   n_agents=6, config=SIM, progress=False)
     assert load_results(res.out_dir).meta["scenario"] == "pillars"
+
+
+def test_a_name_registered_in_this_process_reaches_spawned_workers():
+    from flock_envs.scenarios import SCENARIOS, register_scenario
+
+    register_scenario("pillars-test", pillars, overwrite=True)
+    try:
+        spec = EpisodeSpec(scenario="pillars-test", sizes=(6,), config=SIM)
+        assert spec.scenario is pillars and spec.scenario_name == "pillars-test"
+        with PoolEvaluator(spec, workers=2) as pool:  # the workers never ran register_scenario
+            res = pool(np.vstack([BREAM, BREAM]), (1,))
+        np.testing.assert_array_equal(res.per_seed["fitness"][0],
+                                      evaluate(BREAM, scenario=pillars, n_agents=6, seeds=[1], **SIM).per_seed["fitness"][0])
+    finally:
+        SCENARIOS.pop("pillars-test", None)
