@@ -34,7 +34,7 @@ import flock_envs
 from flock_envs import BREAM
 from flock_envs.params import SimConfig, check_int, check_number, validate_weights
 
-from .evaluators import EpisodeSpec, make_evaluator
+from .evaluators import EpisodeSpec, check_backend, make_evaluator
 from .objectives import make_objective
 from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar, progress_postfix,
                       read_json, training_seeds)
@@ -68,7 +68,9 @@ class CMAConfig:
         eval_seeds: layouts per candidate and generation, common to the generation.
         final_seeds: layouts of the final selection of the generation champions (0: off).
         seed: seed of the run (cma's sampling, the layouts).
-        workers: evaluation processes (1 = in this process).
+        workers: evaluation processes (1 = in this process); Ray actors with ``backend="ray"``.
+        backend: ``"local"`` or ``"ray"`` (as :class:`optimizers.ga.GAConfig`; never changes a result).
+        ray_address: the Ray cluster of ``backend="ray"``; ``None`` starts Ray on this machine.
         objective: what is minimised: a name of :data:`optimizers.objectives.OBJECTIVES`
             (``"dominance"`` by default) or an objective object.
         sim: :class:`flock_envs.SimConfig` keyword overrides.
@@ -86,6 +88,8 @@ class CMAConfig:
     workers: int = 1
     objective: Any = "dominance"
     sim: Mapping[str, Any] = field(default_factory=dict)
+    backend: str = "local"
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         check_int("generations", self.generations, 1)
@@ -97,6 +101,7 @@ class CMAConfig:
         if check_int("seed", self.seed, 0) >= 2**31:
             raise ValueError(f"seed must be < 2**31, got {self.seed}")
         check_int("workers", self.workers, 1)
+        check_backend(self.backend, self.ray_address)
         if isinstance(self.x0, str):
             if self.x0 != "bream":
                 raise ValueError(f"x0 must be 'bream' or a 20-vector, got {self.x0!r}")
@@ -167,7 +172,7 @@ def _run(config: CMAConfig, out: Path, history: list[dict[str, Any]], run_info: 
     es = _strategy(config)
     _replay(es, history, log.path)
     started = time.perf_counter() - (history[-1]["elapsed_s"] if history else 0.0)
-    with make_evaluator(config.episode, config.workers) as evaluator, \
+    with make_evaluator(config.episode, config.workers, config.backend, config.ray_address) as evaluator, \
             progress_bar(config.generations, initial=len(history), desc=f"CMA-ES {config.episode.label}",
                          enabled=progress) as bar:
         for g in range(len(history), config.generations):

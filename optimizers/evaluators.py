@@ -6,8 +6,10 @@ layouts) at every size and returns a :class:`BatchResult` with the objective app
 Both evaluators go through :func:`flock_envs.evaluate` (the one physics kernel).
 :class:`InProcessEvaluator` flies the whole batch at once (the numba kernels are
 already parallel over episodes); :class:`PoolEvaluator` splits the rows over worker
-processes, for machines with more cores than one process keeps busy. Episodes of a
-batch are independent, so both give the same numbers.
+processes, for machines with more cores than one process keeps busy;
+:class:`RayEvaluator` splits them the same way over long-lived Ray actors, on this
+machine or a cluster (``pip install "flock-envs[ray]"``). Episodes of a batch are
+independent, so all of them give the same numbers.
 """
 
 from __future__ import annotations
@@ -198,15 +200,165 @@ class PoolEvaluator(InProcessEvaluator):
                                          initializer=_init_worker, initargs=(threads,))
 
     def fly(self, rows: np.ndarray, seeds: tuple[int, ...]) -> dict[int, dict[str, np.ndarray]]:
-        chunks = [c for c in np.array_split(rows, min(self.workers, len(rows))) if len(c)]
+        chunks = split_rows(rows, self.workers)
         parts = list(self._pool.map(fly_rows, [self.spec] * len(chunks), chunks, [seeds] * len(chunks)))
-        return {n: {k: np.concatenate([p[n][k] for p in parts]) for k in parts[0][n]} for n in self.spec.sizes}
+        return join_parts(self.spec, parts)
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
-def make_evaluator(spec: EpisodeSpec, workers: int = 1) -> InProcessEvaluator:
-    """In-process for ``workers == 1``, else a :class:`PoolEvaluator`."""
+def split_rows(rows: np.ndarray, parts: int) -> list[np.ndarray]:
+    """The row split of the parallel evaluators: at most ``parts`` non-empty, consecutive chunks."""
+    return [c for c in np.array_split(rows, min(parts, len(rows))) if len(c)]
+
+
+def join_parts(spec: EpisodeSpec, parts: Sequence[Mapping[int, Mapping[str, np.ndarray]]]
+               ) -> dict[int, dict[str, np.ndarray]]:
+    """The chunks' per-seed metrics, concatenated back in row order."""
+    return {n: {k: np.concatenate([p[n][k] for p in parts]) for k in parts[0][n]} for n in spec.sizes}
+
+
+#: The evaluation backends of :func:`make_evaluator` (``gflock optimize --backend``).
+BACKENDS = ("local", "ray")
+RAY_HINT = 'pip install "flock-envs[ray]"'
+
+
+def import_ray():
+    """Ray, or an ``ImportError`` that says how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(f"the Ray backend needs Ray, which is not installed: {RAY_HINT}") from None
+    return ray
+
+
+class _FlyActor:
+    """A Ray actor: keeps one process (its compiled kernels loaded) and flies sub-batches of rows."""
+
+    def __init__(self, spec: EpisodeSpec, threads: int):
+        import numba
+
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+        self.spec = spec
+
+    def warm(self) -> int:
+        """Load (or compile) the kernels with a two-robot, five-step episode; returns the pid."""
+        from flock_envs import BREAM
+
+        evaluate(BREAM, scenario="tunnel", n_agents=2, seeds=[0], time_limit=1.0)
+        return os.getpid()
+
+    def fly(self, rows: np.ndarray, seeds: tuple[int, ...]) -> dict[int, dict[str, np.ndarray]]:
+        return fly_rows(self.spec, rows, seeds)
+
+
+class RayEvaluator(InProcessEvaluator):
+    """Split each population over ``num_actors`` long-lived Ray actors (one sub-batch per actor).
+
+    The rows are split as :class:`PoolEvaluator` splits them and each actor flies its
+    sub-batch with :func:`fly_rows`, so the numbers are those of
+    :class:`InProcessEvaluator`; the objective is applied once, here. The actors live
+    as long as the evaluator (their kernels stay loaded from one generation to the
+    next). An actor that dies (a lost node, ``ray.kill``) is replaced and its
+    sub-batch flown again, so the call still returns the same result; after
+    ``max_restarts`` replacements within one call it gives up with ``RuntimeError``.
+
+    Args:
+        spec: what every candidate flies.
+        address: the Ray cluster to join (``"auto"``, ``"ray://host:10001"``, ``"host:6379"``);
+            ``None`` joins the Ray instance this process already started, or starts a
+            local one (stopped again by :meth:`close`).
+        num_actors: actors (and sub-batches per generation), >= 1.
+        cpus_per_actor: CPUs each actor reserves, and its numba thread count.
+        max_restarts: replacements of lost actors allowed within one call.
+
+    Raises:
+        ImportError: Ray is not installed (the message says ``pip install "flock-envs[ray]"``).
+    """
+
+    def __init__(self, spec: EpisodeSpec, address: str | None = None, num_actors: int = 2,
+                 cpus_per_actor: int = 1, max_restarts: int = 3):
+        super().__init__(spec)
+        self.num_actors = check_int("num_actors", num_actors, 1)
+        self.cpus_per_actor = check_int("cpus_per_actor", cpus_per_actor, 1)
+        self.max_restarts = check_int("max_restarts", max_restarts, 0)
+        if address is not None and (not isinstance(address, str) or not address):
+            raise ValueError(f"address must be a Ray address such as 'auto' or 'host:6379', got {address!r}")
+        ray = self._ray = import_ray()
+        self._owns_ray = not ray.is_initialized()
+        if self._owns_ray:
+            # a local instance quietly (no dashboard); a cluster is joined as it is
+            ray.init(address=address, **({"include_dashboard": False} if address is None else {}),
+                     log_to_driver=False)
+        self._actor_class = ray.remote(_FlyActor).options(num_cpus=self.cpus_per_actor)
+        self._spec_ref = ray.put(spec)
+        self._actors = [self._new_actor() for _ in range(self.num_actors)]
+        self.restarts = 0  # lost actors replaced so far
+        ray.get([a.warm.remote() for a in self._actors])
+
+    def _new_actor(self):
+        return self._actor_class.remote(self._spec_ref, self.cpus_per_actor)
+
+    def fly(self, rows: np.ndarray, seeds: tuple[int, ...]) -> dict[int, dict[str, np.ndarray]]:
+        ray = self._ray
+        lost = ray.exceptions.RayActorError
+        chunks = split_rows(rows, self.num_actors)
+        parts: list[Any] = [None] * len(chunks)
+        pending = {self._actors[i].fly.remote(c, seeds): i for i, c in enumerate(chunks)}
+        replaced = 0
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            i = pending.pop(ref)
+            try:
+                parts[i] = ray.get(ref)
+            except lost as exc:
+                replaced += 1
+                if replaced > self.max_restarts:
+                    raise RuntimeError(f"RayEvaluator: {replaced} actors lost within one call "
+                                       f"(max_restarts = {self.max_restarts}); last: {exc}") from exc
+                self._actors[i] = self._new_actor()
+                self.restarts += 1
+                pending[self._actors[i].fly.remote(chunks[i], seeds)] = i
+        return join_parts(self.spec, parts)
+
+    def close(self) -> None:
+        ray = getattr(self, "_ray", None)
+        if ray is None:
+            return
+        for a in getattr(self, "_actors", []):
+            ray.kill(a)
+        self._actors = []
+        if self._owns_ray and ray.is_initialized():
+            ray.shutdown()
+        self._ray = None
+
+
+def make_evaluator(spec: EpisodeSpec, workers: int = 1, backend: str = "local",
+                   address: str | None = None) -> InProcessEvaluator:
+    """The evaluator of ``workers`` processes on ``backend``.
+
+    Args:
+        spec: what every candidate flies.
+        workers: ``"local"``: 1 = in this process, more = a :class:`PoolEvaluator`;
+            ``"ray"``: the number of :class:`RayEvaluator` actors.
+        backend: ``"local"`` or ``"ray"`` (:data:`BACKENDS`).
+        address: the Ray cluster (``"ray"`` only; ``None`` = this machine).
+    """
     check_int("workers", workers, 1)
+    check_backend(backend, address)
+    if backend == "ray":
+        return RayEvaluator(spec, address=address, num_actors=int(workers))
     return InProcessEvaluator(spec) if workers == 1 else PoolEvaluator(spec, int(workers))
+
+
+def check_backend(backend: Any, address: Any) -> str:
+    """Validate a backend name and its Ray address (an address only with ``"ray"``)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {list(BACKENDS)}")
+    if address is not None:
+        if backend != "ray":
+            raise ValueError(f"a Ray address ({address!r}) needs backend 'ray', got backend {backend!r}")
+        if not isinstance(address, str) or not address:
+            raise ValueError(f"the Ray address must be a non-empty string such as 'auto', got {address!r}")
+    return backend

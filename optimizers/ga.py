@@ -63,7 +63,7 @@ import flock_envs
 from flock_envs import BREAM
 from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig, check_int, check_number
 
-from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, make_evaluator
+from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, check_backend, make_evaluator
 from .objectives import FitnessObjective, make_objective
 from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar,
                       progress_postfix, read_json, training_seeds)
@@ -123,7 +123,12 @@ class GAConfig:
             (0: take the final generation's best as it is).
         seed: seed of the run: initial population, evaluation seeds, PyGAD's operators.
         workers: processes evaluating a generation (1 = in this process; > 1 uses a
-            ``spawn`` pool, see :class:`optimizers.evaluators.PoolEvaluator`).
+            ``spawn`` pool, see :class:`optimizers.evaluators.PoolEvaluator`); with
+            ``backend="ray"`` the number of Ray actors.
+        backend: where a generation is flown: ``"local"`` (this machine's processes) or
+            ``"ray"`` (:class:`optimizers.evaluators.RayEvaluator`); never changes a result.
+        ray_address: the Ray cluster of ``backend="ray"`` (``"auto"``, ``"host:6379"``);
+            ``None`` starts Ray on this machine.
         sim: :class:`flock_envs.SimConfig` keyword overrides (e.g. ``time_limit``).
         sizes: swarm sizes flown by every individual (on common layouts); empty means
             ``(n_agents,)``.
@@ -156,6 +161,8 @@ class GAConfig:
     objective: Any = "fitness"
     init: str = "random"
     init_sigma: float = 0.05
+    backend: str = "local"
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         check_int("generations", self.generations, 1)
@@ -195,6 +202,7 @@ class GAConfig:
         if self.selection_type not in SELECTION_TYPES:
             raise ValueError(f"unknown selection_type {self.selection_type!r}; choose from {list(SELECTION_TYPES)}")
         check_int("workers", self.workers, 1)
+        check_backend(self.backend, self.ray_address)
         if self.init not in INIT_TYPES:
             raise ValueError(f"unknown init {self.init!r}; choose from {list(INIT_TYPES)}")
         if not 0.0 < check_number("init_sigma", self.init_sigma, 0.0) <= 1.0:
@@ -476,7 +484,7 @@ def _drive(ga: GFlockGA, config: GAConfig, out: Path, *, recorded_through: int, 
     owed = config.generations - max(recorded_through, 0)
     ga.num_generations = owed  # PyGAD's run() after load runs num_generations *more*
     spec = config.episode
-    with make_evaluator(spec, config.workers) as evaluator, \
+    with make_evaluator(spec, config.workers, config.backend, config.ray_address) as evaluator, \
             progress_bar(config.generations, initial=max(recorded_through, 0),
                          desc=f"GA {spec.label}", enabled=progress) as bar:
         ga._gflock = _Run(config, out, evaluator, bar, recorded_through)

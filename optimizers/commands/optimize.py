@@ -32,7 +32,7 @@ _CMA_DEFAULTS = {f.name: f.default for f in dataclasses.fields(CMAConfig) if f.n
 #: Budget flags every method takes (SB3: iterations x candidates, or episodes = product).
 _BUDGET = ("generations", "population", "seed")
 #: Flags the GA and CMA-ES share (their defaults differ: see --help).
-_POPULATION_METHODS = ("eval_seeds", "final_seeds", "workers", "objective", "sizes")
+_POPULATION_METHODS = ("eval_seeds", "final_seeds", "workers", "objective", "sizes", "backend", "ray_address")
 #: GAConfig fields with their own flag that only the GA uses.
 _GA_ONLY = ("parents_mating", "mutation_rate", "mutation_type", "mutation_eta", "crossover_type", "selection_type",
             "tournament_size", "keep_elitism", "init", "init_sigma")
@@ -73,7 +73,15 @@ def register(subparsers) -> None:
     shared.add_argument("--final-seeds", type=int,
                         help=f"layouts on which the generation champions are compared at the end, 0 = off "
                              f"(default {_DEFAULTS['final_seeds']})")
-    shared.add_argument("--workers", type=int, help=f"evaluation processes (default {_DEFAULTS['workers']})")
+    shared.add_argument("--workers", type=int,
+                        help=f"evaluation processes, or Ray actors with --backend ray (default {_DEFAULTS['workers']})")
+    shared.add_argument("--backend", choices=("local", "ray"),
+                        help="where a generation is flown: this machine's processes (local) or Ray actors, on this "
+                             'machine or a cluster (ray; pip install "flock-envs[ray]"); results are the same '
+                             f"(default {_DEFAULTS['backend']})")
+    shared.add_argument("--ray-address", metavar="ADDR",
+                        help="the Ray cluster of --backend ray: auto (the cluster `ray start` joined this machine to) "
+                             "or HOST:PORT (default: start Ray on this machine)")
     ga = p.add_argument_group("GA")
     ga.add_argument("--init", choices=INIT_TYPES,
                     help=f"initial population: BREAM + uniform random (random, the paper's) or BREAM + "
@@ -149,7 +157,10 @@ def run(args: argparse.Namespace) -> int:
         settings.update(_sizes(args))
         config = GAConfig(**settings, scenario=args.scenario or "tunnel", n_agents=args.n_agents or 20,
                           sim=sim_config(args))
-        out = run_ga(config, args.out, progress=progress, command=command).out_dir
+        try:
+            out = run_ga(config, args.out, progress=progress, command=command).out_dir
+        except ImportError as exc:  # --backend ray without Ray: one line with the install hint
+            raise ValueError(str(exc)) from None
     elif args.method == "cma":
         _refuse(args, _GA_ONLY, "cma")
         settings = _settings(args, (*_BUDGET, *_POPULATION_METHODS, *_CMA_ONLY), _CMA_DEFAULTS)
@@ -160,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
         except ImportError as exc:
             raise ValueError(str(exc)) from None
     else:
-        _refuse(args, (*_GA_ONLY, *_CMA_ONLY, "final_seeds", "workers"), args.method)
+        _refuse(args, (*_GA_ONLY, *_CMA_ONLY, "final_seeds", "workers", "backend", "ray_address"), args.method)
         try:
             from ..sb3_tuner import run_sb3  # lazy: Stable-Baselines3 is an optional extra
 
