@@ -33,7 +33,7 @@ import numba as nb
 import numpy as np
 
 from .geometry import motion_offset, path_contact, ray_crosses, seg_nearest
-from .params import N_RULES, N_TERMS, SimConfig, as_real_array
+from .params import N_RULES, N_TERMS, SimConfig, as_real_array, check_memory
 from .scenarios import LayoutBatch, Scenario
 from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense, sense_constants
 from .state import Series, SwarmState
@@ -434,6 +434,29 @@ def _threads_for(n_robots: int):
         nb.set_num_threads(previous)
 
 
+#: Steps the per-step series hold at first; they double (up to the time limit) when an
+#: episode goes on longer, so their memory follows the steps really taken.
+SERIES_CHUNK = 1024
+#: Bytes per robot of the state, the sensing output (twice: scratch and one handed out),
+#: the x-order and the kernels' scratch rows: the fixed part of a simulation's memory.
+BYTES_PER_ROBOT = 400
+#: Bytes per robot and step of a recorded trajectory: position (2 float64), alive, arrived.
+TRAJECTORY_BYTES_PER_ROBOT_STEP = 2 * 8 + 2
+
+
+def memory_estimate(batch_size: int, n_agents: int, steps: int, record_trajectory: bool = False) -> int:
+    """Bytes a simulation of ``batch_size x n_agents`` robots needs to keep ``steps`` steps.
+
+    The fixed part (state, scratch) plus ``steps + 1`` series columns, plus, when the
+    trajectory is recorded, ``T x B x N`` positions and flags (``T = steps + 1``).
+    """
+    robots = batch_size * n_agents
+    total = robots * BYTES_PER_ROBOT + (steps + 1) * batch_size * Series.BYTES_PER_COLUMN
+    if record_trajectory:
+        total += (steps + 1) * robots * TRAJECTORY_BYTES_PER_ROBOT_STEP
+    return total
+
+
 # Typed placeholders for the arguments a step does not use (one compiled signature).
 _NO_CLEARANCE = np.zeros((0, 0))
 _NO_DV = np.zeros((0, 0, 2))
@@ -456,7 +479,10 @@ class Simulator:
         scenario: the arena of batch member 0.
         layouts: ``(B,)`` tuple, the arena of each batch member.
         state: the batched state, advanced in place.
-        series: the per-step order-parameter series (column k = after k steps).
+        series: the per-step order-parameter series (column k = after k steps); they start
+            with ``SERIES_CHUNK`` steps and double as the episode goes on (the compiled loop
+            runs chunk by chunk), so memory follows the steps taken, within
+            ``flock_envs.params.memory_limit()`` (else :class:`~flock_envs.params.MemoryLimitError`).
         max_steps: the truncation step, ``config.max_steps``.
         trajectory: ``(pos, alive, arrived)`` per step when recorded, else None.
     """
@@ -478,7 +504,15 @@ class Simulator:
         self.config = config
         self.state = state
         self.max_steps = config.max_steps
-        self.series = Series.empty(state.batch_size, self.max_steps)
+        B, N = state.batch_size, state.n_agents
+        shape = f"{B} episode(s) x {N} robot(s)"
+        if record_trajectory:  # every step is kept: the worst case must fit at once
+            check_memory(f"recording the trajectory of {shape} for up to {self.max_steps} steps "
+                         f"(T x B x N x 2 floats and 2 flags)",
+                         memory_estimate(B, N, self.max_steps, record_trajectory=True))
+        first = min(self.max_steps, SERIES_CHUNK)
+        check_memory(f"simulating {shape}", memory_estimate(B, N, first))
+        self.series = Series.empty(B, first)
         self.trajectory: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = \
             [] if record_trajectory else None
         self._sensing: Sensing | None = None  # what sensing() returned for this step
@@ -551,13 +585,30 @@ class Simulator:
             if self.done:
                 return
             out = self._scratch_sensing()
-            k = _run_kernel(s.steps, self.max_steps, weights, s.pos, s.vel, s.alive, s.arrived,
-                            s.death_time, s.arrival_time, np.empty(s.alive.shape, dtype=np.bool_),
-                            out.features, out.context, out.clearance, self._order.rows(),
-                            self._sense_constants, self._act_constants, se.columns())
-            s.steps = k
-            se.length = k + 1
-            self._sensing = None
+            active = np.empty(s.alive.shape, dtype=np.bool_)
+            rows = self._order.rows()
+            while True:  # the compiled loop, chunk by chunk: the series grow in between
+                self._reserve(s.steps + 1)
+                limit = min(self.max_steps, se.capacity - 1)
+                k = _run_kernel(s.steps, limit, weights, s.pos, s.vel, s.alive, s.arrived,
+                                s.death_time, s.arrival_time, active, out.features, out.context,
+                                out.clearance, rows, self._sense_constants, self._act_constants, se.columns())
+                s.steps = k
+                se.length = k + 1
+                self._sensing = None
+                if k < limit or k >= self.max_steps:  # every robot stopped, or the time limit
+                    return
+
+    def _reserve(self, steps: int) -> None:
+        """Grow the series (doubling, up to the time limit) so that step ``steps`` fits."""
+        se = self.series
+        if steps < se.capacity:
+            return
+        columns = min(self.max_steps + 1, max(2 * se.capacity - 1, steps + 1))
+        B, N = self.state.batch_size, self.state.n_agents
+        check_memory(f"keeping {columns - 1} steps of the series of {B} episode(s) x {N} robot(s)",
+                     memory_estimate(B, N, columns - 1))
+        se.grow(columns)
 
     def _rule_weights(self, weights: np.ndarray) -> np.ndarray:
         arr = np.ascontiguousarray(weights, dtype=np.float64)
@@ -572,6 +623,7 @@ class Simulator:
             raise RuntimeError(f"episode already truncated at {self.max_steps} steps")
         s, o = self.state, self._order
         k = s.steps + 1
+        self._reserve(k)
         if dv is None:  # decide inside the action kernel
             sensing = self._sensing
             if sensing is None:  # nobody looked at this step's sensing: reuse scratch arrays

@@ -7,9 +7,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .dynamics import Simulator
+from .dynamics import SERIES_CHUNK, Simulator, memory_estimate
 from .metrics import METRIC_NAMES, Fitness, episode_metrics
-from .params import SimConfig, validate_weights
+from .params import SimConfig, check_memory, validate_weights
 from .scenarios import Scenario, ScenarioSpec, resolve_layouts
 from .state import Series, SwarmState
 
@@ -118,16 +118,33 @@ def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int =
             weight vector meets the same layouts (common random numbers).
         fitness: fitness object (default :class:`~flock_envs.metrics.ProductFitness`).
         return_series: keep the per-step series (gamma_t, heading, counts) for plots.
-        record_trajectory: keep every step's positions (memory: T x P*S x N x 2 floats).
+        record_trajectory: keep every step's positions (memory: T x P*S x N x 2 floats,
+            checked against ``flock_envs.params.memory_limit()`` for T = the time limit
+            before anything is flown).
         **config: any :class:`~flock_envs.params.SimConfig` field, e.g. ``time_limit``, ``dt``.
 
     Returns:
         An :class:`Evaluation`; ``result.fitness`` is the ``(P,)`` seed-mean fitness.
+
+    Raises:
+        flock_envs.params.MemoryLimitError: (a ``MemoryError`` and a ``ValueError``) the
+            batch, or its recorded trajectory, would need more memory than the limit
+            (``flock_envs.params.MEMORY_LIMIT_BYTES``, env ``FLOCK_ENVS_MEMORY_LIMIT``);
+            the message names the estimate. The per-step series grow with the steps
+            really flown, so a long time limit alone costs nothing up front.
     """
     w = validate_weights(weights)
     cfg = SimConfig.from_kwargs(**config)
     seed_list = resolve_seeds(seeds)
     layouts = resolve_layouts(scenario, n_agents, cfg, seed_list)
+    # before any robot is spawned: fail at once, naming the memory needed
+    B = w.shape[0] * len(seed_list)
+    shape = f"{w.shape[0]} weight vector(s) x {len(seed_list)} seed(s) x {n_agents} robot(s)"
+    if record_trajectory:
+        check_memory(f"recording the trajectory of {shape} for up to {cfg.max_steps} steps "
+                     "(T x B x N x 2 floats and 2 flags)",
+                     memory_estimate(B, n_agents, cfg.max_steps, record_trajectory=True))
+    check_memory(f"simulating {shape}", memory_estimate(B, n_agents, min(cfg.max_steps, SERIES_CHUNK)))
     P, S = w.shape[0], len(seed_list)
     state = spawn_batch(layouts, n_agents, cfg, seed_list, repeat=P)
     sim = Simulator(layouts * P, cfg, state, record_trajectory=record_trajectory)

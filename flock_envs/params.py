@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -58,6 +59,54 @@ MAX_AGENTS = 100_000
 #: Longest episode in steps (``time_limit / dt``): the per-step series of one episode
 #: then take at most about 60 MB.
 MAX_STEPS = 1_000_000
+#: Most memory one simulation may allocate (state, scratch, per-step series, a recorded
+#: trajectory), in bytes; the environment variable ``FLOCK_ENVS_MEMORY_LIMIT`` (bytes, or
+#: with a suffix ``K``/``M``/``G``/``T``: ``"16G"``) overrides it. A request above it fails
+#: with :class:`MemoryLimitError` naming the memory it would need.
+MEMORY_LIMIT_BYTES = 8 * 2**30
+MEMORY_LIMIT_ENV = "FLOCK_ENVS_MEMORY_LIMIT"
+_MEMORY_SUFFIX = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+
+
+class MemoryLimitError(MemoryError, ValueError):
+    """A simulation would need more memory than :func:`memory_limit` allows."""
+
+
+def memory_limit() -> int:
+    """The memory limit in force: ``FLOCK_ENVS_MEMORY_LIMIT`` if set, else ``MEMORY_LIMIT_BYTES``."""
+    text = os.environ.get(MEMORY_LIMIT_ENV, "").strip()
+    if not text:
+        return int(MEMORY_LIMIT_BYTES)
+    unit = text[-1:].upper() if text[-1:].isalpha() else ""
+    try:
+        number = float(text[:-1] if unit else text)
+        factor = _MEMORY_SUFFIX[unit]
+    except (ValueError, KeyError):
+        number, factor = math.nan, 1
+    if not (math.isfinite(number) and number > 0):
+        raise ValueError(f"{MEMORY_LIMIT_ENV} = {text!r} is not a memory size (bytes, or e.g. '512M', '16G')")
+    return int(number * factor)
+
+
+def format_bytes(n: float) -> str:
+    """``1.5 GiB``-style size."""
+    if n < 1024:
+        return f"{n:.0f} B"
+    for unit in ("KiB", "MiB", "GiB"):
+        n /= 1024
+        if n < 1024 or unit == "GiB":
+            break
+    return f"{n:.3g} {unit}"
+
+
+def check_memory(what: str, nbytes: float) -> None:
+    """Raise :class:`MemoryLimitError` if ``what`` needs more than :func:`memory_limit` bytes."""
+    limit = memory_limit()
+    if nbytes > limit:
+        raise MemoryLimitError(
+            f"{what} would need {format_bytes(nbytes)} ({int(nbytes):,} bytes), above the memory limit of "
+            f"{format_bytes(limit)} (flock_envs.params.MEMORY_LIMIT_BYTES, or the environment variable "
+            f"{MEMORY_LIMIT_ENV}); fly fewer robots, a smaller batch or a shorter episode, or raise the limit")
 
 
 def check_int(name: str, value: Any, minimum: int, maximum: int | None = None) -> int:
@@ -267,7 +316,10 @@ class SimConfig:
                 f"{self.r_repulsion}, {self.r_alignment}, {self.r_attraction}")
         if self.max_steps > MAX_STEPS:
             raise ValueError(f"config time_limit / dt = {self.time_limit:g} / {self.dt:g} = {self.max_steps} "
-                             f"steps exceeds the maximum of {MAX_STEPS} steps per episode")
+                             f"steps exceeds the maximum of {MAX_STEPS} steps per episode (its per-step "
+                             f"series alone, seven 8-byte numbers a step, would need up to "
+                             f"{format_bytes(7 * 8 * (self.max_steps + 1))} per "
+                             "episode); raise dt or lower time_limit")
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> "SimConfig":

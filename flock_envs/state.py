@@ -59,7 +59,10 @@ class Series:
     """Per-step order-parameter series, column ``k`` = state after ``k`` steps.
 
     Written by the dynamics kernel; the metrics only read it (they never recompute
-    physics). Columns past a batch member's end are left at their fill values.
+    physics). Columns past a batch member's end are left at their fill values. The
+    arrays hold :attr:`capacity` columns, at least ``length``: the simulator starts
+    with a few and grows them (:meth:`grow`) as an episode goes on, so memory follows
+    the steps really taken, not the time limit.
     """
 
     gamma: np.ndarray  # (B, T+1) float64: mean distance of active robots to their centroid, m (eq. 4)
@@ -77,6 +80,25 @@ class Series:
         return cls(gamma=np.zeros(shape), heading=np.zeros(shape), anisotropy=np.zeros(shape),
                    n_active=np.zeros(shape, dtype=np.int64), n_moving=np.zeros(shape, dtype=np.int64),
                    n_alive=np.zeros(shape, dtype=np.int64), n_arrived=np.zeros(shape, dtype=np.int64))
+
+    #: Bytes per column and batch member: four float64 and four int64 entries.
+    BYTES_PER_COLUMN = 7 * 8
+
+    @property
+    def capacity(self) -> int:
+        """Columns allocated (steps that fit: ``capacity - 1``)."""
+        return self.gamma.shape[1]
+
+    def grow(self, columns: int) -> None:
+        """Enlarge every array to ``columns`` columns (in place; written columns kept, new ones zero)."""
+        old = self.capacity
+        if columns <= old:
+            return
+        for name in ("gamma", "heading", "anisotropy", "n_active", "n_moving", "n_alive", "n_arrived"):
+            a = getattr(self, name)
+            new = np.zeros((a.shape[0], columns), dtype=a.dtype)
+            new[:, :old] = a
+            setattr(self, name, new)
 
     def columns(self) -> tuple[np.ndarray, ...]:
         """The seven arrays in the order the dynamics kernels take them."""

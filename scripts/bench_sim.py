@@ -1,7 +1,7 @@
 """Throughput of the batched simulator (agent-steps per second) and of ``evaluate``.
 
 Usage: python scripts/bench_sim.py [--quick] [--repeats K] [--sizes N ...] [--batches B ...]
-                                   [--scenarios NAME ...] [--compare-at N B]
+                                   [--scenarios NAME ...] [--compare-at N B] [--big-swarms N ...]
 
 Each (N, B) cell steps B episodes of N robots flying BREAM from their start layout for a
 fixed number of steps after one warm-up step, twice: as a Python loop of
@@ -14,13 +14,22 @@ since a shared machine's speed drifts from run to run. Then the run loop on each
 scenarios measured in turn within each repeat so that they meet the same machine speed;
 ``random`` flies a different procedural map in every episode of the batch, ``moving`` the paper's map
 with three moving obstacles. The last line
-reads ``agent_steps_per_s N=100 B=32: <median of the run loop>``.
+reads ``agent_steps_per_s N=100 B=32: <median of the run loop>``. Before it, one swarm of each
+``--big-swarms`` size (default 1,000 and 100,000 robots) flies 100 steps (``--quick``: 20) of
+the run loop in a fresh subprocess, which reports the cost per agent-step and its peak
+resident memory (``resource.getrusage``), so the memory is that of one swarm alone.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -57,6 +66,26 @@ def agent_steps_per_second(n_agents: int, batch: int, steps: int, compiled_loop:
     return float(active) / elapsed
 
 
+def one_swarm(n_agents: int, steps: int) -> dict[str, float]:
+    """Fly one swarm of ``n_agents`` for ``steps`` run-loop steps (after a warm-up step) in this process.
+
+    Returns the nanoseconds per agent-step (robots in the flock only) and this process's
+    peak resident memory in MiB.
+    """
+    rate = agent_steps_per_second(n_agents, 1, steps, compiled_loop=True)
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    return {"n_agents": n_agents, "steps": steps, "ns_per_agent_step": 1e9 / rate, "peak_rss_mib": peak_kib / 1024}
+
+
+def big_swarm(n_agents: int, steps: int) -> dict[str, float]:
+    """:func:`one_swarm` in a fresh subprocess (its peak memory is that swarm's alone)."""
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+    out = subprocess.run([sys.executable, __file__, "--one-swarm", str(n_agents), str(steps)], env=env,
+                         check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps per cell")
@@ -67,7 +96,14 @@ def main(argv: list[str] | None = None) -> int:
                         help="scenarios compared with the run loop at --compare-at")
     parser.add_argument("--compare-at", type=int, nargs=2, default=[100, 32], metavar=("N", "B"),
                         help="swarm and batch size of the scenario comparison")
+    parser.add_argument("--big-swarms", type=int, nargs="*", default=[1000, 100_000], metavar="N",
+                        help="swarms flown alone in a subprocess: cost per agent-step and peak memory "
+                             "(none: skip)")
+    parser.add_argument("--one-swarm", type=int, nargs=2, metavar=("N", "STEPS"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.one_swarm:  # the subprocess of big_swarm
+        print(json.dumps(one_swarm(*args.one_swarm)))
+        return 0
     budget = 2e6 if args.quick else 1e7  # agent-steps per measurement
     agent_steps_per_second(5, 2, 5, compiled_loop=True)  # compile / load the kernels once
     print(f"{'N':>6} {'B':>5} {'step loop':>12} {'(range)':>13} {'run loop':>12} {'(range)':>13}   "
@@ -109,6 +145,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"scenario {name:<8} N={n} B={b} (run loop): {med:,.0f} agent-steps/s "
               f"({min(rates[name]) / 1e6:.2f}-{max(rates[name]) / 1e6:.2f} M), "
               f"{base / med:.2f}x the time of {args.scenarios[0]}")
+    for n in args.big_swarms:
+        r = big_swarm(n, 20 if args.quick else 100)
+        print(f"big swarm N={n:,} B=1, {r['steps']} steps (run loop, own process): "
+              f"{r['ns_per_agent_step']:.0f} ns per agent-step, peak RSS {r['peak_rss_mib']:,.0f} MiB")
     if (100, 32, True) in results:
         print(f"agent_steps_per_s N=100 B=32 (step loop): {results[(100, 32, False)]:.0f}")
         print(f"agent_steps_per_s N=100 B=32: {results[(100, 32, True)]:.0f}")

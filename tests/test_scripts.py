@@ -20,7 +20,7 @@ def script(name: str):
 def test_bench_script_prints_both_loops(capsys):
     bench = script("bench_sim")
     assert bench.main(["--quick", "--repeats", "1", "--sizes", "6", "--batches", "1", "3",
-                       "--compare-at", "6", "2"]) == 0
+                       "--compare-at", "6", "2", "--big-swarms", "50"]) == 0
     lines = capsys.readouterr().out.splitlines()
     rows = [line.split() for line in lines if line.split()[:1] == ["6"]]
     assert [r[1] for r in rows] == ["1", "3"]
@@ -29,6 +29,8 @@ def test_bench_script_prints_both_loops(capsys):
     assert any("evaluate 32 weight vectors" in line for line in lines)
     assert [line.split()[1] for line in lines if line.startswith("scenario ")] == ["tunnel", "random", "moving"]
     assert bench.agent_steps_per_second(6, 2, 5, compiled_loop=True) > 0
+    big = [line for line in lines if line.startswith("big swarm N=50 B=1, 20 steps")]
+    assert len(big) == 1 and "ns per agent-step, peak RSS" in big[0]
 
 
 def test_bream_grid_script_picks_bream(capsys):

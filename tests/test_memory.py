@@ -1,0 +1,92 @@
+"""Memory follows what an episode keeps: growing series (bit-identical), a limit with clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import flock_envs.dynamics as dynamics
+from flock_envs import BREAM, evaluate
+from flock_envs.dynamics import SERIES_CHUNK, Simulator
+from flock_envs.evaluate import spawn_batch
+from flock_envs.params import MEMORY_LIMIT_ENV, MemoryLimitError, SimConfig, memory_limit
+from flock_envs.scenarios import resolve_layouts
+
+W = np.vstack([BREAM, np.random.default_rng(3).uniform(0, 1, (2, 20))])
+
+
+def flown(**kw):
+    ev = evaluate(W, n_agents=6, seeds=[0, 1], return_series=True, time_limit=40.0, **kw)
+    return ev.per_seed, ev.series, ev.final_state
+
+
+def assert_same(a, b) -> None:
+    (ma, sa, fa), (mb, sb, fb) = a, b
+    for k in ma:
+        np.testing.assert_array_equal(ma[k], mb[k])
+    assert sa.length == sb.length
+    for x, y in zip(sa.columns(), sb.columns()):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(fa.pos, fb.pos)
+    np.testing.assert_array_equal(fa.death_time, fb.death_time)
+
+
+def test_growing_series_change_no_number(monkeypatch):
+    whole = flown()  # 200 steps: one chunk
+    assert whole[1].length > 20
+    monkeypatch.setattr(dynamics, "SERIES_CHUNK", 3)  # grown many times, in the run loop
+    assert_same(flown(), whole)
+
+
+def test_python_steps_grow_the_series_too(monkeypatch):
+    monkeypatch.setattr(dynamics, "SERIES_CHUNK", 2)
+    cfg = SimConfig(time_limit=4.0)
+    layouts = resolve_layouts("tunnel", 5, cfg, [0])
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, 5, cfg, [0]))
+    assert sim.series.capacity == 3
+    for _ in range(cfg.max_steps):
+        sim.step(weights=BREAM[None])
+    assert sim.series.length == cfg.max_steps + 1 and sim.series.capacity == cfg.max_steps + 1
+    monkeypatch.setattr(dynamics, "SERIES_CHUNK", SERIES_CHUNK)
+    ref = Simulator(layouts, cfg, spawn_batch(layouts, 5, cfg, [0]))
+    ref.run(BREAM[None])
+    for x, y in zip(sim.series.view().columns(), ref.series.view().columns()):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_a_long_time_limit_allocates_nothing_up_front():
+    cfg = SimConfig(time_limit=1e5, dt=0.1)  # 10**6 steps: 56 MB of series per episode if preallocated
+    layouts = resolve_layouts("tunnel", 3, cfg, list(range(64)))
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, 3, cfg, list(range(64))))
+    assert sim.series.capacity == SERIES_CHUNK + 1
+    assert sum(a.nbytes for a in sim.series.columns()) < 4e6  # not 64 x 56 MB
+
+
+def test_requests_above_the_limit_fail_at_once_naming_the_memory(monkeypatch):
+    with pytest.raises(ValueError, match=r"steps exceeds the maximum.*would need up to 5.22 GiB"):
+        evaluate(BREAM, n_agents=1, time_limit=1e5, dt=1e-3)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "1M")
+    assert memory_limit() == 2**20
+    # 1001 steps x 100 robots x (2 floats + 2 flags) = 1.72 MiB, plus the state and series
+    with pytest.raises(MemoryLimitError, match=r"trajectory of 1 weight vector\(s\) x 1 seed\(s\) x 100 robot\(s\)"
+                                               r".*would need 1.8\d MiB .*above the memory limit of 1 MiB"):
+        evaluate(BREAM, n_agents=100, record_trajectory=True)
+    with pytest.raises(MemoryError, match="FLOCK_ENVS_MEMORY_LIMIT"):  # a MemoryError and a ValueError
+        evaluate(np.tile(BREAM, (40, 1)), n_agents=100, seeds=3)
+    evaluate(BREAM, n_agents=100)  # the same swarm without the trajectory fits
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "lots")
+    with pytest.raises(ValueError, match="FLOCK_ENVS_MEMORY_LIMIT = 'lots' is not a memory size"):
+        memory_limit()
+    monkeypatch.delenv(MEMORY_LIMIT_ENV)
+    monkeypatch.setattr("flock_envs.params.MEMORY_LIMIT_BYTES", 10**9)
+    assert memory_limit() == 10**9
+
+
+def test_series_that_outgrow_the_limit_stop_with_the_estimate(monkeypatch):
+    monkeypatch.setattr(dynamics, "SERIES_CHUNK", 4)
+    cfg = SimConfig(time_limit=1e5, dt=0.1)
+    layouts = resolve_layouts("tunnel", 2, cfg, [0])
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "4K")  # the state and 5 columns fit, 2000 columns do not
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, 2, cfg, [0]))
+    with pytest.raises(MemoryLimitError, match=r"keeping \d+ steps of the series of 1 episode\(s\) x 2 robot\(s\)"):
+        sim.run(np.zeros((1, 20)))  # zero weights: the robots never reach the target
