@@ -57,3 +57,35 @@ def test_context_models_script_tiny_run(tmp_path, capsys):
     assert [r["blocked_lookahead"] for r in rows] == [0.0, 10.0]
     meta = json.loads((out / "los10_n5" / "best_rules.json").read_text())["meta"]
     assert meta["episode"]["config"]["blocked_lookahead"] == 10.0  # the run flew its context model
+
+
+def _vmas_rows(lines):
+    return [line.split() for line in lines if line.split()[:1] == ["6"]]
+
+
+def test_bench_vs_vmas_quick_without_vmas(capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "vmas", None)  # as if VMAS were not installed
+    bench = script("bench_vs_vmas")
+    assert bench.main(["--quick", "--sizes", "6", "--batches", "1", "--ratio-at", "6", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "pip install vmas" in lines[0]
+    rows = _vmas_rows(lines)
+    assert [r[1] for r in rows] == ["1", "2"]  # the --ratio-at cell is added
+    for r in rows:
+        assert float(r[3].replace(",", "")) > 0 and r[4] == "-"
+    assert lines[-1].startswith("ratio N=6 B=2: n/a") and "pip install vmas" in lines[-1]
+
+
+def test_bench_vs_vmas_quick_with_vmas(capsys):
+    import pytest
+
+    pytest.importorskip("vmas")
+    bench = script("bench_vs_vmas")
+    assert bench.main(["--quick", "--sizes", "6", "--batches", "2", "--steps", "5", "--vmas-budget", "2",
+                       "--ratio-at", "6", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    (row,) = _vmas_rows(lines)
+    assert float(row[3].replace(",", "")) > 0 and float(row[4].replace(",", "")) > 0
+    assert lines[-1].startswith("ratio N=6 B=2: ") and float(lines[-1].split(": ")[1].replace(",", "")) > 0
