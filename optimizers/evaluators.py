@@ -291,6 +291,12 @@ class RayEvaluator(InProcessEvaluator):
             # a local instance quietly (no dashboard); a cluster is joined as it is
             ray.init(address=address, **({"include_dashboard": False} if address is None else {}),
                      log_to_driver=False)
+        cpus = ray.cluster_resources().get("CPU", 0)
+        if self.num_actors * self.cpus_per_actor > cpus:  # the surplus actors would wait forever
+            self.close()
+            raise ValueError(f"{self.num_actors} Ray actors x {self.cpus_per_actor} CPU need "
+                             f"{self.num_actors * self.cpus_per_actor} CPUs, but the Ray cluster has {cpus:g}; "
+                             "use fewer workers or add nodes (ray start --address=...)")
         self._actor_class = ray.remote(_FlyActor).options(num_cpus=self.cpus_per_actor)
         self._spec_ref = ray.put(spec)
         self._actors = [self._new_actor() for _ in range(self.num_actors)]

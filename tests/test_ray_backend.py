@@ -82,6 +82,12 @@ def test_too_many_lost_actors_fail_with_a_clear_error(local_ray):
             ev(population(2), [0])
 
 
+def test_more_actors_than_cpus_are_refused(local_ray):
+    with pytest.raises(ValueError, match="3 Ray actors x 1 CPU need 3 CPUs, but the Ray cluster has 2"):
+        RayEvaluator(SPEC, num_actors=3)
+    assert ray.is_initialized()
+
+
 def test_backend_arguments_are_checked():
     with pytest.raises(ValueError, match="unknown backend 'dask'"):
         check_backend("dask", None)
