@@ -24,7 +24,7 @@ import numpy as np
 
 from flock_envs import evaluate
 from flock_envs.metrics import Fitness
-from flock_envs.params import SimConfig, check_int, validate_weights
+from flock_envs.params import SimConfig, check_int, check_number, validate_weights
 from flock_envs.scenarios import resolve_scenario, scenario_label
 
 from .objectives import SizeScores, describe, make_objective, score
@@ -272,17 +272,19 @@ class RayEvaluator(InProcessEvaluator):
         num_actors: actors (and sub-batches per generation), >= 1.
         cpus_per_actor: CPUs each actor reserves, and its numba thread count.
         max_restarts: replacements of lost actors allowed within one call.
+        start_timeout_s: how long the actors may take to start and load the kernels.
 
     Raises:
         ImportError: Ray is not installed (the message says ``pip install "flock-envs[ray]"``).
     """
 
     def __init__(self, spec: EpisodeSpec, address: str | None = None, num_actors: int = 2,
-                 cpus_per_actor: int = 1, max_restarts: int = 3):
+                 cpus_per_actor: int = 1, max_restarts: int = 3, start_timeout_s: float = 300.0):
         super().__init__(spec)
         self.num_actors = check_int("num_actors", num_actors, 1)
         self.cpus_per_actor = check_int("cpus_per_actor", cpus_per_actor, 1)
         self.max_restarts = check_int("max_restarts", max_restarts, 0)
+        start_timeout_s = check_number("start_timeout_s", start_timeout_s, 0.0)
         if address is not None and (not isinstance(address, str) or not address):
             raise ValueError(f"address must be a Ray address such as 'auto' or 'host:6379', got {address!r}")
         ray = self._ray = import_ray()
@@ -301,7 +303,14 @@ class RayEvaluator(InProcessEvaluator):
         self._spec_ref = ray.put(spec)
         self._actors = [self._new_actor() for _ in range(self.num_actors)]
         self.restarts = 0  # lost actors replaced so far
-        ray.get([a.warm.remote() for a in self._actors])
+        try:
+            ray.get([a.warm.remote() for a in self._actors], timeout=start_timeout_s)
+        except ray.exceptions.GetTimeoutError:
+            free = ray.available_resources().get("CPU", 0)
+            self.close()
+            raise RuntimeError(f"{self.num_actors} Ray actors did not start within {start_timeout_s:g} s; "
+                               f"the cluster has {free:g} of {cpus:g} CPUs free (other actors hold the "
+                               "rest?)") from None
 
     def _new_actor(self):
         return self._actor_class.remote(self._spec_ref, self.cpus_per_actor)

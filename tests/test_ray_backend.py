@@ -85,6 +85,9 @@ def test_too_many_lost_actors_fail_with_a_clear_error(local_ray):
 def test_more_actors_than_cpus_are_refused(local_ray):
     with pytest.raises(ValueError, match="3 Ray actors x 1 CPU need 3 CPUs, but the Ray cluster has 2"):
         RayEvaluator(SPEC, num_actors=3)
+    with RayEvaluator(SPEC, num_actors=1):  # holds one of the two CPUs
+        with pytest.raises(RuntimeError, match="did not start within 3 s; the cluster has 0 of 2 CPUs free"):
+            RayEvaluator(SPEC, num_actors=2, start_timeout_s=3)
     assert ray.is_initialized()
 
 
