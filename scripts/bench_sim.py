@@ -2,6 +2,7 @@
 
 Usage: python scripts/bench_sim.py [--quick] [--repeats K] [--sizes N ...] [--batches B ...]
                                    [--scenarios NAME ...] [--compare-at N B] [--big-swarms N ...]
+                                   [--load K]
 
 Each (N, B) cell steps B episodes of N robots flying BREAM from their start layout for a
 fixed number of steps after one warm-up step, twice: as a Python loop of
@@ -18,6 +19,11 @@ reads ``agent_steps_per_s N=100 B=32: <median of the run loop>``. Before it, one
 ``--big-swarms`` size (default 1,000 and 100,000 robots) flies 100 steps (``--quick``: 20) of
 the run loop in a fresh subprocess, which reports the cost per agent-step and its peak
 resident memory (``resource.getrusage``), so the memory is that of one swarm alone.
+
+``--load K`` starts K busy competitor processes (one spinning Python loop each) for the
+whole run, to see how the threads degrade under contention; the first line names the
+numba threading layer (``NUMBA_THREADING_LAYER``: ``workqueue``, ``omp``, ``tbb``) and the
+thread count in use.
 """
 
 from __future__ import annotations
@@ -99,13 +105,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--big-swarms", type=int, nargs="*", default=[1000, 100_000], metavar="N",
                         help="swarms flown alone in a subprocess: cost per agent-step and peak memory "
                              "(none: skip)")
+    parser.add_argument("--load", type=int, default=0, metavar="K",
+                        help="busy competitor processes running during the measurements (default 0)")
     parser.add_argument("--one-swarm", type=int, nargs=2, metavar=("N", "STEPS"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.one_swarm:  # the subprocess of big_swarm
         print(json.dumps(one_swarm(*args.one_swarm)))
         return 0
+    if args.load < 0:
+        parser.error(f"--load must be >= 0, got {args.load}")
+    competitors = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]
+    try:
+        return _measure(args)
+    finally:
+        for p in competitors:
+            p.kill()
+            p.wait()
+
+
+def _measure(args: argparse.Namespace) -> int:
+    import numba
+
     budget = 2e6 if args.quick else 1e7  # agent-steps per measurement
-    agent_steps_per_second(5, 2, 5, compiled_loop=True)  # compile / load the kernels once
+    agent_steps_per_second(600, 2, 5, compiled_loop=True)  # compile / load the kernels, start the threads
+    print(f"threading layer {numba.threading_layer()}, {numba.get_num_threads()} threads, "
+          f"{args.load} busy competitor process(es)")
     print(f"{'N':>6} {'B':>5} {'step loop':>12} {'(range)':>13} {'run loop':>12} {'(range)':>13}   "
           f"agent-steps/s, median of {args.repeats}")
     results = {}

@@ -20,8 +20,9 @@ def script(name: str):
 def test_bench_script_prints_both_loops(capsys):
     bench = script("bench_sim")
     assert bench.main(["--quick", "--repeats", "1", "--sizes", "6", "--batches", "1", "3",
-                       "--compare-at", "6", "2", "--big-swarms", "50"]) == 0
+                       "--compare-at", "6", "2", "--big-swarms", "50", "--load", "1"]) == 0
     lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("threading layer ") and lines[0].endswith("1 busy competitor process(es)")
     rows = [line.split() for line in lines if line.split()[:1] == ["6"]]
     assert [r[1] for r in rows] == ["1", "3"]
     for r in rows:  # step loop and run loop, each a positive rate
