@@ -20,8 +20,9 @@ def script(name: str):
 def test_bench_script_prints_both_loops(capsys):
     bench = script("bench_sim")
     assert bench.main(["--quick", "--repeats", "1", "--sizes", "6", "--batches", "1", "3",
-                       "--compare-at", "6", "2"]) == 0
+                       "--compare-at", "6", "2", "--big-swarms", "50", "--load", "1"]) == 0
     lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("threading layer ") and lines[0].endswith("1 busy competitor process(es)")
     rows = [line.split() for line in lines if line.split()[:1] == ["6"]]
     assert [r[1] for r in rows] == ["1", "3"]
     for r in rows:  # step loop and run loop, each a positive rate
@@ -29,6 +30,8 @@ def test_bench_script_prints_both_loops(capsys):
     assert any("evaluate 32 weight vectors" in line for line in lines)
     assert [line.split()[1] for line in lines if line.startswith("scenario ")] == ["tunnel", "random", "moving"]
     assert bench.agent_steps_per_second(6, 2, 5, compiled_loop=True) > 0
+    big = [line for line in lines if line.startswith("big swarm N=50 B=1, 20 steps")]
+    assert len(big) == 1 and "ns per agent-step, peak RSS" in big[0]
 
 
 def test_bream_grid_script_picks_bream(capsys):
@@ -74,3 +77,34 @@ def test_generalization_script_tiny_run(tmp_path, capsys):
     from PIL import Image
     with Image.open(out / "random_traces.png") as img:
         assert img.format == "PNG"
+
+def _vmas_rows(lines):
+    return [line.split() for line in lines if line.split()[:1] == ["6"]]
+
+
+def test_bench_vs_vmas_quick_without_vmas(capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "vmas", None)  # as if VMAS were not installed
+    bench = script("bench_vs_vmas")
+    assert bench.main(["--quick", "--sizes", "6", "--batches", "1", "--ratio-at", "6", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "pip install vmas" in lines[0]
+    rows = _vmas_rows(lines)
+    assert [r[1] for r in rows] == ["1", "2"]  # the --ratio-at cell is added
+    for r in rows:
+        assert float(r[3].replace(",", "")) > 0 and r[4] == "-"
+    assert lines[-1].startswith("ratio N=6 B=2: n/a") and "pip install vmas" in lines[-1]
+
+
+def test_bench_vs_vmas_quick_with_vmas(capsys):
+    import pytest
+
+    pytest.importorskip("vmas")
+    bench = script("bench_vs_vmas")
+    assert bench.main(["--quick", "--sizes", "6", "--batches", "2", "--steps", "5", "--vmas-budget", "2",
+                       "--ratio-at", "6", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    (row,) = _vmas_rows(lines)
+    assert float(row[3].replace(",", "")) > 0 and float(row[4].replace(",", "")) > 0
+    assert lines[-1].startswith("ratio N=6 B=2: ") and float(lines[-1].split(": ")[1].replace(",", "")) > 0
