@@ -147,9 +147,8 @@ def test_nsga2_tiny_run_ranks_fronts_of_the_six_metrics(tmp_path):
     assert meta["config"]["selection_type"] == "nsga2" and meta["objective"] == "dominance"
     assert meta["config"]["init"] == "bream"
     # PyGAD saw one objective per (size, metric): 2 x 6 values per individual.
-    from optimizers.ga import load_checkpoint
-    ga, _ = load_checkpoint(out)
-    assert np.asarray(ga.last_generation_fitness).shape == (6, 12)
+    for record in load_results(out).history:
+        assert np.asarray(record["pygad_fitness"]).shape == (6, 12)
     with pytest.raises(ValueError, match="NSGA-II"):
         GAConfig(selection_type="nsga2", objective="fitness")
 
