@@ -133,6 +133,25 @@ def _barriers(rng: np.random.Generator, half_h: float) -> tuple[list[np.ndarray]
     return polys, {"element": "barriers", "count": len(polys)}
 
 
+def flood_fill(free: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """The cells of ``free`` (a 2-D bool grid) 4-connected to a free cell of ``seeds``.
+
+    Grows the reached set one ring of neighbours at a time with whole-grid shifts (a few
+    hundred passes over a grid of ~10^4 cells: milliseconds, no dependency).
+    """
+    reached = seeds & free
+    frontier = reached.copy()
+    while frontier.any():
+        grow = np.zeros_like(frontier)
+        grow[1:, :] |= frontier[:-1, :]
+        grow[:-1, :] |= frontier[1:, :]
+        grow[:, 1:] |= frontier[:, :-1]
+        grow[:, :-1] |= frontier[:, 1:]
+        frontier = grow & free & ~reached
+        reached |= frontier
+    return reached
+
+
 def solvable(scenario: Scenario, clearance: float, cell: float = GRID_CELL) -> tuple[bool, str]:
     """Is there a path from the start region to the target keeping ``clearance`` from every edge?
 
@@ -143,8 +162,6 @@ def solvable(scenario: Scenario, clearance: float, cell: float = GRID_CELL) -> t
     Returns:
         ``(ok, reason)``; ``reason`` says what failed.
     """
-    from scipy import ndimage
-
     xmin, ymin, xmax, ymax = scenario.bounds
     xs = np.arange(xmin + cell / 2.0, xmax, cell)
     ys = np.arange(ymin + cell / 2.0, ymax, cell)
@@ -160,17 +177,14 @@ def solvable(scenario: Scenario, clearance: float, cell: float = GRID_CELL) -> t
         d = np.linalg.norm(nearest_on_segments(pts[chunk], seg.a, seg.b) - pts[chunk, None, :], axis=-1)
         free[chunk] = d.min(axis=1, initial=np.inf) > need
     free = free.reshape(gx.shape)
-    labels, _ = ndimage.label(free)  # 4-connectivity
     in_start = (gx >= scenario.start_low[0]) & (gx <= scenario.start_high[0]) \
         & (gy >= scenario.start_low[1]) & (gy <= scenario.start_high[1])
     in_target = (gx - scenario.target[0]) ** 2 + (gy - scenario.target[1]) ** 2 <= scenario.target_radius ** 2
-    start_labels = set(np.unique(labels[in_start & free])) - {0}
-    target_labels = set(np.unique(labels[in_target & free])) - {0}
-    if not start_labels:
+    if not (in_start & free).any():
         return False, "no free cell in the start region"
-    if not target_labels:
+    if not (in_target & free).any():
         return False, "no free cell in the target"
-    if not start_labels & target_labels:
+    if not (flood_fill(free, in_start) & in_target).any():
         return False, "no path from the start region to the target"
     blocked = in_start & ~free
     if blocked.any():

@@ -145,3 +145,21 @@ def test_random_parallel_env_passes_pettingzoo_tests():
     assert env.scenario != first
     env.reset(seed=4)
     assert env.scenario == first
+
+
+def test_flood_fill_by_hand():
+    from flock_envs.procedural import flood_fill
+
+    free = np.array([[1, 1, 0, 1],
+                     [0, 1, 0, 1],
+                     [1, 1, 0, 1],
+                     [1, 0, 0, 1]], dtype=bool)
+    seeds = np.zeros_like(free)
+    seeds[0, 0] = True
+    expect = np.array([[1, 1, 0, 0],
+                       [0, 1, 0, 0],
+                       [1, 1, 0, 0],
+                       [1, 0, 0, 0]], dtype=bool)  # 4-connected: the wall column 2 keeps column 3 apart
+    np.testing.assert_array_equal(flood_fill(free, seeds), expect)
+    seeds[0, 0], seeds[1, 0] = False, True  # a seed on a blocked cell reaches nothing
+    assert not flood_fill(free, seeds).any()
