@@ -47,7 +47,7 @@ import os
 import time
 import types
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -70,12 +70,12 @@ except ImportError as exc:  # the sb3 extra is optional
 from flock_envs import __version__
 from flock_envs.dynamics import Simulator, validate_dv
 from flock_envs.envs.parallel_env import (OBS_SIZE, OBS_SLICES, RewardConfig, robot_observation_space,
-                                          robot_observations, target_distance)
+                                          robot_observations)
 from flock_envs.evaluate import Evaluation, resolve_seeds, spawn_batch
 from flock_envs.metrics import METRIC_NAMES, Fitness, episode_metrics
 from flock_envs.fileio import atomic_write
 from flock_envs.params import MAX_AGENTS, SimConfig, check_int
-from flock_envs.scenarios import make_scenario
+from flock_envs.scenarios import Scenario, make_scenario, resolve_layouts
 from flock_envs.sensing import Sensing
 from flock_envs.state import SwarmState
 
@@ -139,8 +139,11 @@ class SwarmVecEnv(VecEnv):
         check_int("n_swarms", n_swarms, 1, MAX_AGENTS)
         if n_agents * n_swarms > MAX_AGENTS:
             raise ValueError(f"n_swarms x n_agents = {n_swarms} x {n_agents} robots exceeds {MAX_AGENTS}")
-        self.scenario = make_scenario(scenario, n_agents, self.config)
+        self.scenario_spec = scenario  # a name, a Scenario or a builder: a family draws a map per swarm
+        self.scenario = make_scenario(scenario, n_agents, self.config)  # layout seed 0 (checks the spec)
         self.n_agents, self.n_swarms = int(n_agents), int(n_swarms)
+        self._layouts: tuple = (self.scenario,) * self.n_swarms
+        self._targets = np.stack([self.scenario.target] * self.n_swarms)[:, None, :]  # (B, 1, 2)
         self.reward = RewardConfig() if reward is None else reward
         self.fitness = fitness
         self.render_mode = None
@@ -166,13 +169,19 @@ class SwarmVecEnv(VecEnv):
             self._rng = np.random.default_rng(self._seeds[0])
             self._reset_seeds()
         seeds = self._rng.integers(2**31 - 1, size=self.n_swarms).tolist()
-        return self.reset_to(spawn_batch(self.scenario, self.n_agents, self.config, seeds))
+        layouts = resolve_layouts(self.scenario_spec, self.n_agents, self.config, seeds)  # swarm b: map seeds[b]
+        return self.reset_to(spawn_batch(layouts, self.n_agents, self.config, seeds), layouts)
 
-    def reset_to(self, state: SwarmState) -> np.ndarray:
-        """Start a generation from a given ``(n_swarms, n_agents)`` state (e.g. a hand-made layout)."""
+    def reset_to(self, state: SwarmState, layouts: Sequence[Scenario] | None = None) -> np.ndarray:
+        """Start a generation from a given ``(n_swarms, n_agents)`` state (e.g. a hand-made layout).
+
+        ``layouts``: the map of each swarm (default: the scenario's layout seed 0 for all).
+        """
         if state.alive.shape != (self.n_swarms, self.n_agents):
             raise ValueError(f"state must hold ({self.n_swarms}, {self.n_agents}) robots, got {state.alive.shape}")
-        self._sim = Simulator(self.scenario, self.config, state.copy())  # the caller's arrays stay as given
+        self._layouts = (self.scenario,) * self.n_swarms if layouts is None else tuple(layouts)
+        self._targets = np.stack([sc.target for sc in self._layouts])[:, None, :]  # (B, 1, 2)
+        self._sim = Simulator(self._layouts, self.config, state.copy())  # the caller's arrays stay as given
         self._returns = np.zeros((self.n_swarms, self.n_agents))
         self._t0 = time.perf_counter()
         return self._observations()
@@ -193,11 +202,12 @@ class SwarmVecEnv(VecEnv):
             actions = np.asarray(actions)
         a = validate_dv(actions.reshape(B, N, 2) if actions.size == B * N * 2 else actions, (B, N, 2))
         was_active = s.active.copy()
-        d_before = target_distance(s.pos, self.scenario)
+        d_before = np.linalg.norm(s.pos - self._targets, axis=-1)  # (B, N): each swarm's own target
         sim.step(dv=action_to_dv(a, self.config))
         died = was_active & ~s.alive
         arrived = was_active & s.arrived
-        reward = np.where(was_active, self.reward(d_before, target_distance(s.pos, self.scenario), died, arrived), 0.0)
+        d_after = np.linalg.norm(s.pos - self._targets, axis=-1)
+        reward = np.where(was_active, self.reward(d_before, d_after, died, arrived), 0.0)
         self._returns += reward
         cut = was_active & s.active & sim.truncated  # still flying at the time limit
         ending = (died | arrived | cut).ravel()
@@ -510,8 +520,8 @@ def evaluate_policy(policy: str | os.PathLike | PPO, *, scenario: str = "tunnel"
     model = policy if isinstance(policy, PPO) else load_policy(policy)
     cfg = SimConfig.from_kwargs(**config)
     seed_list = resolve_seeds(seeds)
-    sc = make_scenario(scenario, n_agents, cfg)
-    sim = Simulator(sc, cfg, spawn_batch(sc, n_agents, cfg, seed_list), record_trajectory=record_trajectory)
+    layouts = resolve_layouts(scenario, n_agents, cfg, seed_list)  # a family: map s in episode s, as evaluate
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, n_agents, cfg, seed_list), record_trajectory=record_trajectory)
     dv = np.zeros((len(seed_list), n_agents, 2))
     with single_threaded():
         while not sim.done:

@@ -221,3 +221,21 @@ def test_training_is_reproducible(tmp_path):
     a = load_policy(train_ppo(out_path=tmp_path / "a.zip", **kw)).policy.state_dict()
     b = load_policy(train_ppo(out_path=tmp_path / "b.zip", **kw)).policy.state_dict()
     assert all(th.equal(a[k], b[k]) for k in a)
+
+
+def test_a_scenario_family_flies_one_map_per_swarm_in_training_and_evaluation(tmp_path):
+    # The PPO adapter and evaluate_policy fly map s of a family in swarm / episode s, as evaluate does.
+    from flock_envs.scenarios import resolve_layouts
+
+    env = SwarmVecEnv(n_agents=4, n_swarms=3, scenario="random", seed=0, time_limit=10.0)
+    env.reset()
+    layouts = env.simulator.layouts
+    assert len({id(sc) for sc in layouts}) == 3  # three different maps
+    np.testing.assert_array_equal(env._targets[:, 0], np.stack([sc.target for sc in layouts]))
+    env.step(np.zeros((env.num_envs, 2), dtype=np.float32))
+    seeds = [5, 6]
+    policy = train_ppo(n_agents=4, timesteps=32, seed=0, out_path=tmp_path / "p", n_swarms=2, time_limit=4.0,
+                       progress=False, ppo_kwargs=dict(n_steps=8, batch_size=16, n_epochs=1))
+    ev = evaluate_policy(policy, scenario="random", n_agents=4, seeds=seeds, time_limit=5.0)
+    expected = resolve_layouts("random", 4, flock_envs.SimConfig(time_limit=5.0), seeds)
+    assert [sc.target.tolist() for sc in ev.layouts] == [sc.target.tolist() for sc in expected]
