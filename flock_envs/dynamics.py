@@ -26,6 +26,7 @@ sensed clearance exceeds ``robot_radius`` plus their step length
 from __future__ import annotations
 
 import contextlib
+import os
 import math
 from typing import Sequence
 
@@ -413,21 +414,77 @@ def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 SERIAL_BELOW = 512
 
 
+#: ``FLOCK_ENVS_THREADS``: ``auto`` (default) picks the thread count from the cores other
+#: processes leave free at the start of each run; an int N >= 1 always uses N (at most numba's).
+THREADS_ENV = "FLOCK_ENVS_THREADS"
+
+
+def _own_running_threads() -> int:
+    """Threads of this process that are runnable now (``/proc/self/task/*/stat`` state ``R``)."""
+    count = 0
+    for task in os.scandir("/proc/self/task"):
+        try:
+            with open(f"{task.path}/stat") as fh:
+                count += fh.read().rsplit(")", 1)[1].split()[0] == "R"
+        except (OSError, IndexError):
+            continue
+    return max(1, count)
+
+
+def free_cores() -> int | None:
+    """Cores not taken by other processes' runnable threads right now (Linux), or None elsewhere.
+
+    The fourth field of ``/proc/loadavg`` counts the runnable threads of the whole machine
+    at this instant; this process's own (the caller, numba workers still spinning from the
+    last run) are taken off, so only other work counts.
+    """
+    try:
+        with open("/proc/loadavg") as fh:
+            running = int(fh.read().split()[3].split("/")[0])
+        others = running - _own_running_threads()
+    except (OSError, ValueError, IndexError):
+        return None
+    return max(1, (os.cpu_count() or 1) - max(0, others))
+
+
+def threads_wanted(n_robots: int) -> int:
+    """The numba threads a run of ``n_robots`` (all episodes) should use.
+
+    Small batches run on one thread (waking workers costs more than it saves). Larger ones
+    use numba's configured count, capped in ``auto`` mode by the cores other processes leave
+    free: numba's workers spin-wait on each other at every parallel region, so a thread that
+    must share its core with another process stalls all of them (measured here: 10-150x
+    slower than one thread on a 2-core machine with other work running).
+    """
+    configured = nb.get_num_threads()
+    if n_robots < SERIAL_BELOW or configured == 1:
+        return 1
+    setting = os.environ.get(THREADS_ENV, "auto").strip().lower()
+    if setting != "auto":
+        try:
+            wanted = int(setting)
+        except ValueError:
+            raise ValueError(f"{THREADS_ENV} must be 'auto' or an int >= 1, got {setting!r}") from None
+        if wanted < 1:
+            raise ValueError(f"{THREADS_ENV} must be 'auto' or an int >= 1, got {setting!r}")
+        return min(wanted, nb.config.NUMBA_NUM_THREADS)
+    free = free_cores()
+    return configured if free is None else max(1, min(configured, free))
+
+
 @contextlib.contextmanager
 def _threads_for(n_robots: int):
-    """Run small batches on one thread; otherwise keep the caller's numba thread count.
+    """Run with :func:`threads_wanted` numba threads, restoring the caller's count after.
 
     Changing numba's thread count costs microseconds, so it is changed (and restored)
-    only when a small batch meets a multi-threaded setting.
+    only when the wanted count differs from the current one.
     """
-    if n_robots >= SERIAL_BELOW:
-        yield
-        return
     previous = nb.get_num_threads()
-    if previous == 1:
+    wanted = threads_wanted(n_robots)
+    if wanted == previous:
         yield
         return
-    nb.set_num_threads(1)
+    nb.set_num_threads(wanted)
     try:
         yield
     finally:

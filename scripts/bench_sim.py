@@ -42,7 +42,7 @@ import numpy as np
 from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator
 from flock_envs.evaluate import spawn_batch
-from flock_envs.params import SimConfig
+from flock_envs.params import SimConfig, check_int
 from flock_envs.scenarios import resolve_layouts
 
 
@@ -92,6 +92,62 @@ def big_swarm(n_agents: int, steps: int) -> dict[str, float]:
     return json.loads(out.strip().splitlines()[-1])
 
 
+def contention(k: int, repeats: int = 5) -> int:
+    """Print the wall time of one ``evaluate`` (32 x 3 episodes, N = 20) idle and with ``k`` busy competitors.
+
+    Once with ``FLOCK_ENVS_THREADS=auto`` (the default: threads capped by the cores other
+    processes leave free) and once with all of numba's threads (the old behaviour), each
+    as the median of ``repeats`` calls, idle and loaded measured back to back.
+    """
+    import numba
+
+    from flock_envs.dynamics import THREADS_ENV
+
+    rng = np.random.default_rng(0)
+    weights = np.clip(BREAM + rng.normal(0.0, 0.05, (32, 20)), 0.0, 1.0)
+    evaluate(weights[:2], n_agents=20, seeds=3)  # compile / load the kernels
+
+    def timed() -> float:
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            evaluate(weights, n_agents=20, seeds=3)
+            times.append(time.perf_counter() - start)
+        return float(np.median(times))
+
+    saved = os.environ.get(THREADS_ENV)
+    # Competitors: a spinning Python loop, or another simulation on all of numba's threads
+    # (two experiments at once: the case that collapses numba's spinning workers).
+    kinds = {"spin": "while True: pass",
+             "numba": "import numpy as np\nfrom flock_envs import BREAM, evaluate\nW = np.tile(BREAM, (32, 1))\n"
+                      "while True: evaluate(W, n_agents=60, seeds=3)"}
+    print(f"evaluate 32 weight vectors x 3 seeds, N=20; numba {numba.threading_layer()} layer, "
+          f"{numba.config.NUMBA_NUM_THREADS} threads configured; {k} competitor process(es) when loaded")
+    try:
+        for kind, code in kinds.items():
+            for mode in ("auto", str(numba.config.NUMBA_NUM_THREADS)):
+                os.environ[THREADS_ENV] = mode
+                idle = timed()
+                env = {**os.environ, THREADS_ENV: str(numba.config.NUMBA_NUM_THREADS)}
+                competitors = [subprocess.Popen([sys.executable, "-c", code], env=env) for _ in range(k)]
+                try:
+                    time.sleep(0.5 if kind == "spin" else 4.0)  # the simulations compile / load first
+                    loaded = timed()
+                finally:
+                    for p in competitors:
+                        p.kill()
+                        p.wait()
+                label = "auto" if mode == "auto" else f"{mode} (all)"
+                print(f"{kind:5} competitors, {THREADS_ENV}={label:8} idle {idle:.3f} s, loaded {loaded:.3f} s: "
+                      f"{loaded / idle:.1f}x", flush=True)
+    finally:
+        if saved is None:
+            os.environ.pop(THREADS_ENV, None)
+        else:
+            os.environ[THREADS_ENV] = saved
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps per cell")
@@ -107,11 +163,17 @@ def main(argv: list[str] | None = None) -> int:
                              "(none: skip)")
     parser.add_argument("--load", type=int, default=0, metavar="K",
                         help="busy competitor processes running during the measurements (default 0)")
+    parser.add_argument("--contention", type=int, nargs="?", const=2, default=None, metavar="K",
+                        help="only the contention figure: evaluate 32 weight vectors x 3 seeds at N=20, idle "
+                             "and with K (default 2) busy competitor processes, for FLOCK_ENVS_THREADS=auto "
+                             "and for all of numba's threads, in one run")
     parser.add_argument("--one-swarm", type=int, nargs=2, metavar=("N", "STEPS"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.one_swarm:  # the subprocess of big_swarm
         print(json.dumps(one_swarm(*args.one_swarm)))
         return 0
+    if args.contention is not None:
+        return contention(check_int("--contention", args.contention, 1), repeats=max(3, args.repeats))
     if args.load < 0:
         parser.error(f"--load must be >= 0, got {args.load}")
     competitors = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(args.load)]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -90,3 +92,35 @@ def test_series_that_outgrow_the_limit_stop_with_the_estimate(monkeypatch):
     sim = Simulator(layouts, cfg, spawn_batch(layouts, 2, cfg, [0]))
     with pytest.raises(MemoryLimitError, match=r"keeping \d+ steps of the series of 1 episode\(s\) x 2 robot\(s\)"):
         sim.run(np.zeros((1, 20)))  # zero weights: the robots never reach the target
+
+
+def test_thread_count_follows_the_setting_and_the_free_cores(monkeypatch):
+    import numba
+
+    from flock_envs import dynamics
+
+    monkeypatch.setattr(numba, "get_num_threads", lambda: 4)
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 4)
+    assert dynamics.threads_wanted(dynamics.SERIAL_BELOW - 1) == 1  # small batches: one thread
+    monkeypatch.setenv(dynamics.THREADS_ENV, "auto")
+    monkeypatch.setattr(dynamics, "free_cores", lambda: 1)  # other work holds all cores but one
+    assert dynamics.threads_wanted(10_000) == 1
+    monkeypatch.setattr(dynamics, "free_cores", lambda: 3)
+    assert dynamics.threads_wanted(10_000) == 3
+    monkeypatch.setattr(dynamics, "free_cores", lambda: None)  # not Linux: numba's count
+    assert dynamics.threads_wanted(10_000) == 4
+    monkeypatch.setenv(dynamics.THREADS_ENV, "2")
+    assert dynamics.threads_wanted(10_000) == 2
+    monkeypatch.setenv(dynamics.THREADS_ENV, "64")
+    assert dynamics.threads_wanted(10_000) == 4  # never above numba's configured maximum
+    for bad in ("0", "many"):
+        monkeypatch.setenv(dynamics.THREADS_ENV, bad)
+        with pytest.raises(ValueError, match="FLOCK_ENVS_THREADS must be 'auto' or an int >= 1"):
+            dynamics.threads_wanted(10_000)
+
+
+def test_free_cores_reads_this_machine():
+    from flock_envs.dynamics import free_cores
+
+    free = free_cores()
+    assert free is None or 1 <= free <= (os.cpu_count() or 1)
