@@ -36,12 +36,12 @@ from flock_envs.params import SimConfig, check_int, check_number, validate_weigh
 
 from .evaluators import EpisodeSpec, check_backend, make_evaluator
 from .objectives import make_objective
-from .results import (BEST_RULES_FILE, HISTORY_FILE, REPORT_FILE, History, atomic_write_text, command_line, progress_bar, progress_postfix,
-                      read_json, training_seeds)
-from .tuning import config_from_dict, config_to_dict, generation_record, select_champion, write_outputs
+from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar, progress_postfix,
+                      training_seeds)
+from .tuning import (RUN_FILE, check_new_run_dir, config_from_dict, config_to_dict, generation_record, read_run,
+                     select_champion, write_outputs)
 
 INSTALL_HINT = 'pip install "flock-envs[cma]"  (or: pip install cma)'
-RUN_FILE = "run.json"
 RUN_FORMAT = "optimizers.cma_es.run/1"
 
 
@@ -211,10 +211,7 @@ def run_cma(config: CMAConfig, out_dir: str | os.PathLike, *, progress: bool = T
         raise TypeError(f"config must be a CMAConfig, got {type(config).__name__}")
     require_cma()
     out = Path(out_dir)
-    for name in (RUN_FILE, HISTORY_FILE, REPORT_FILE, BEST_RULES_FILE):
-        if (out / name).exists():
-            raise ValueError(f"{out} already holds {name} (a run, or a file of yours); resume a run with "
-                             f"`gflock optimize --resume {out}` or choose another --out (nothing was touched)")
+    check_new_run_dir(out)
     out.mkdir(parents=True, exist_ok=True)
     run_info = {"format": RUN_FORMAT, "method": "cma", "command": command or command_line(),
                 "config": config.to_dict(), "flock_envs_version": flock_envs.__version__,
@@ -230,17 +227,7 @@ def resume_cma(out_dir: str | os.PathLike, *, progress: bool = True, command: st
         FileNotFoundError: ``out_dir`` holds no run.
         ValueError: a damaged run description or history (the message names the file).
     """
-    out = Path(out_dir)
-    if not out.is_dir():
-        raise FileNotFoundError(f"{out}: no such run directory")
-    run_path = out / RUN_FILE
-    run_info = read_json(run_path, what="run description")
-    if run_info.get("format") != RUN_FORMAT or not isinstance(run_info.get("config"), dict):
-        raise ValueError(f"{run_path}: not a CMA-ES run description")
-    try:
-        config = CMAConfig.from_dict(run_info["config"])
-    except (TypeError, ValueError, KeyError) as exc:
-        raise ValueError(f"{run_path}: bad config ({exc})") from None
+    out, run_info, config = read_run(out_dir, run_format=RUN_FORMAT, config_cls=CMAConfig, what="CMA-ES")
     run_info["resumed_with"] = command or command_line()
     log = History(out / HISTORY_FILE)
     history = log.read()

@@ -68,9 +68,10 @@ from flock_envs.params import WEIGHT_HIGH, WEIGHT_LOW, WEIGHTS, SimConfig, check
 
 from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator, check_backend, make_evaluator
 from .objectives import FitnessObjective, make_objective
-from .results import (BEST_RULES_FILE, HISTORY_FILE, REPORT_FILE, History, atomic_write_text, command_line, progress_bar,
-                      progress_postfix, read_json, training_seeds)
-from .tuning import config_from_dict, config_to_dict, generation_record, select_champion, write_outputs
+from .results import (HISTORY_FILE, History, atomic_write_text, command_line, progress_bar, progress_postfix,
+                      training_seeds)
+from .tuning import (RUN_FILE, check_new_run_dir, config_from_dict, config_to_dict, generation_record, read_run,
+                     select_champion, write_outputs)
 
 #: PyGAD operators that make sense for a real-valued 20-gene chromosome.
 CROSSOVER_TYPES = ("single_point", "two_points", "uniform", "scattered", "sbx")
@@ -81,7 +82,6 @@ SELECTION_TYPES = ("tournament", "sss", "rank", "rws", "sus", "random", "nsga2",
 #: Multi-objective selections (NSGA-II): PyGAD sees one value per size and metric.
 PARETO_SELECTIONS = ("nsga2", "tournament_nsga2")
 
-RUN_FILE = "run.json"
 RUN_FORMAT = "optimizers.ga.run/2"  # /2: the history is the checkpoint (no pickles)
 
 # PyGAD logs every exception it re-raises with a traceback; the caller reports errors.
@@ -479,10 +479,7 @@ def run_ga(config: GAConfig, out_dir: str | os.PathLike, *, progress: bool = Tru
     if not isinstance(config, GAConfig):
         raise TypeError(f"config must be a GAConfig, got {type(config).__name__}")
     out = Path(out_dir)
-    for name in (RUN_FILE, HISTORY_FILE, REPORT_FILE, BEST_RULES_FILE):
-        if (out / name).exists():
-            raise ValueError(f"{out} already holds {name} (a run, or a file of yours); resume a run with "
-                             f"`gflock optimize --resume {out}` or choose another --out (nothing was touched)")
+    check_new_run_dir(out)
     out.mkdir(parents=True, exist_ok=True)
     run_info = {"format": RUN_FORMAT, "command": command or command_line(), "config": config.to_dict(),
                 "flock_envs_version": flock_envs.__version__, "pygad_version": pygad.__version__}
@@ -500,17 +497,7 @@ def resume_ga(out_dir: str | os.PathLike, *, progress: bool = True, command: str
         FileNotFoundError: ``out_dir`` holds no run.
         ValueError: a damaged run description or history (the message names the file and line).
     """
-    out = Path(out_dir)
-    if not out.is_dir():
-        raise FileNotFoundError(f"{out}: no such run directory")
-    run_path = out / RUN_FILE
-    run_info = read_json(run_path, what="run description")
-    if run_info.get("format") != RUN_FORMAT or not isinstance(run_info.get("config"), dict):
-        raise ValueError(f"{run_path}: not a G-flocking GA run description")
-    try:
-        config = GAConfig.from_dict(run_info["config"])
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{run_path}: bad config ({exc})") from None
+    out, run_info, config = read_run(out_dir, run_format=RUN_FORMAT, config_cls=GAConfig, what="G-flocking GA")
     run_info["resumed_with"] = command or command_line()
     log = History(out / HISTORY_FILE)
     history = log.read()

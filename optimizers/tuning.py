@@ -55,6 +55,40 @@ def config_from_dict(cls: type, values: Mapping[str, Any], what: str) -> Any:
     return cls(**values)
 
 
+#: The files of a run: a new run refuses a folder that holds any of them.
+RUN_FILE = "run.json"
+RUN_FILES = (RUN_FILE, results.HISTORY_FILE, results.REPORT_FILE, results.BEST_RULES_FILE)
+
+
+def check_new_run_dir(out: Path) -> None:
+    """Refuse an ``--out`` that holds a run's file (a run, or a user's file of that name): nothing is touched."""
+    for name in RUN_FILES:
+        if (out / name).exists():
+            raise ValueError(f"{out} already holds {name} (a run, or a file of yours); resume a run with "
+                             f"`gflock optimize --resume {out}` or choose another --out (nothing was touched)")
+
+
+def read_run(out_dir: Any, *, run_format: str, config_cls: type, what: str) -> tuple[Path, dict[str, Any], Any]:
+    """``(folder, run description, config)`` of a run to resume; damage -> an error naming the file.
+
+    Raises:
+        FileNotFoundError: ``out_dir`` holds no run.
+        ValueError: ``run.json`` is not a ``what`` run of this format, or its config is bad.
+    """
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise FileNotFoundError(f"{out}: no such run directory")
+    run_path = out / RUN_FILE
+    run_info = results.read_json(run_path, what="run description")
+    if run_info.get("format") != run_format or not isinstance(run_info.get("config"), dict):
+        raise ValueError(f"{run_path}: not a {what} run description")
+    try:
+        config = config_cls.from_dict(run_info["config"])
+    except (TypeError, ValueError, KeyError) as exc:
+        raise ValueError(f"{run_path}: bad config ({exc})") from None
+    return out, run_info, config
+
+
 def generation_record(generation: int, result: BatchResult, weights: np.ndarray, *, wall_s: float,
                       elapsed_s: float, best: int | None = None, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """One ``history.jsonl`` line for a generation of ``P`` candidates.
