@@ -149,3 +149,13 @@ def test_moving_env_faces_pass_the_checkers():
     parallel_seed_test(lambda: GFlockParallelEnv(scenario="moving", **SMALL), num_cycles=30)
     render_test(lambda render_mode=None: parallel_to_aec(
         GFlockParallelEnv(scenario="moving", render_mode=render_mode, **SMALL)))
+
+
+def test_moving_env_passes_sb3s_checker():
+    from gymnasium.wrappers import RescaleAction
+
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    env = RescaleAction(gym.make("GFlock-Moving-v0", **SMALL), np.float32(-1), np.float32(1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        sb3_checker.check_env(env, warn=True)
