@@ -28,20 +28,39 @@ from __future__ import annotations
 import contextlib
 import os
 import math
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numba as nb
 import numpy as np
 
 from .geometry import motion_offset, path_contact, ray_crosses, seg_nearest
-from .params import N_RULES, N_TERMS, SimConfig, as_real_array, check_memory
-from .scenarios import LayoutBatch, Scenario
-from .sensing import Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense, sense_constants
-from .state import Series, SwarmState
+from .params import N_RULES, N_TERMS, N_WEIGHTS, SimConfig, as_real_array, check_memory
+from .scenarios import LayoutArrays, LayoutBatch, Scenario
+from .sensing import SenseParams, Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense
+from .state import Series, SeriesColumns, SwarmState
+
+
+class ActParams(NamedTuple):
+    """The constants of the action kernel, by name (a numba-compatible named tuple)."""
+
+    scale: float  # dt * gain: the factor of the decision layer's weighted sum
+    dt: float  # time step (s)
+    a_max: float  # acceleration limit (m/s^2)
+    v_max: float  # speed limit (m/s)
+    collision_distance: float  # two robots closer than this both die (m)
+    robot_radius: float  # a robot whose path comes this close to an edge dies (m)
+    min_speed: float  # a robot slower than this has no heading in the series (m/s)
+
+    @classmethod
+    def of(cls, config: SimConfig) -> "ActParams":
+        """The action constants of ``config``."""
+        c = config
+        return cls(float(c.dt * c.gain), float(c.dt), float(c.a_max), float(c.v_max),
+                   float(c.collision_distance), float(c.robot_radius), float(c.heading_min_speed))
 
 
 def rule_weights(weights: np.ndarray, context: np.ndarray) -> np.ndarray:
-    """The gather of the decision layer: ``(B, 20), (B, N) -> (B, N, 5)`` weights in use.
+    """The gather of the decision layer: ``(B, N_WEIGHTS), (B, N) -> (B, N, N_TERMS)`` weights in use.
 
     With :func:`combine`, the readable numpy statement of what :func:`decide` compiles
     (the tests hold the two to bit-for-bit agreement).
@@ -65,10 +84,10 @@ def combine(w: np.ndarray, features: np.ndarray, config: SimConfig) -> np.ndarra
 @nb.njit(cache=True, inline="always")
 def _rule_dv(weights, context, features, scale, b, i, c):
     """Component ``c`` of robot ``i``'s velocity change: its context rule's weighted sum."""
-    base = context[b, i] * 5
+    base = context[b, i] * N_TERMS  # the rule's row of the (N_RULES, N_TERMS) table
     # same operation order as ``combine``: w0 f0 + w1 f1 + ... then * scale
     total = weights[b, base] * features[b, i, 0, c]
-    for k in range(1, 5):
+    for k in range(1, N_TERMS):
         total = total + weights[b, base + k] * features[b, i, k, c]
     return scale * total
 
@@ -97,9 +116,8 @@ def decide(weights: np.ndarray, sensing: Sensing, config: SimConfig) -> np.ndarr
 
 
 @nb.njit(cache=True)
-def _record(b, k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
-            n_active, n_moving, n_alive, n_arrived):
-    """Series column ``k`` of batch member ``b`` from the current state."""
+def _record(b, k, pos, vel, alive, arrived, min_speed, series):
+    """Series column ``k`` of batch member ``b`` from the current state (``series``: ``SeriesColumns``)."""
     N = pos.shape[1]
     cx = 0.0
     cy = 0.0
@@ -144,21 +162,22 @@ def _record(b, k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
         g /= n
         if nm > 0:
             dev2 /= nm
-    gamma[b, k] = g
-    heading[b, k] = delta
-    aniso[b, k] = dev2
-    n_active[b, k] = n
-    n_moving[b, k] = nm
-    n_alive[b, k] = na
-    n_arrived[b, k] = nr
+    series.gamma[b, k] = g
+    series.heading[b, k] = delta
+    series.anisotropy[b, k] = dev2
+    series.n_active[b, k] = n
+    series.n_moving[b, k] = nm
+    series.n_alive[b, k] = na
+    series.n_arrived[b, k] = nr
 
 
 @nb.njit(parallel=True, cache=True)
-def _record_all(k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
+def _record_all(k, pos, vel, alive, arrived, min_speed, gamma, heading, anisotropy,
                 n_active, n_moving, n_alive, n_arrived):
+    """Series column ``k`` of every batch member (the columns in ``Series.columns()`` order)."""
+    series = SeriesColumns(gamma, heading, anisotropy, n_active, n_moving, n_alive, n_arrived)
     for b in nb.prange(pos.shape[0]):
-        _record(b, k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
-                n_active, n_moving, n_alive, n_arrived)
+        _record(b, k, pos, vel, alive, arrived, min_speed, series)
 
 
 @nb.njit(cache=True)
@@ -186,27 +205,51 @@ def _collisions(b, pos, index, xs, m, cd2, dies):
 
 
 @nb.njit(parallel=True, cache=True)
-def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
-                dv, weights, context, features, clearance, use_clearance, index, count, xs,
-                scale, dt, a_max, v_max, collision_distance, robot_radius,
-                member, seg_a, seg_b, start, bbox, layout_poly,
-                mv_a, mv_b, mv_start, mv_bbox, mv_kind, mv_par, layout_mv, target, target_radius, min_speed,
-                gamma, heading, aniso, n_active, n_moving, n_alive, n_arrived):
+def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, order, P, L, series):
     """Step ``k`` of the action layer, with the decision layer fused in when ``weights`` has rows.
 
-    The velocity change of robot i is ``dv[b, i]``, or, when ``weights`` is a (B, 20)
-    array, its rule's weighted sum of ``features`` computed here (as ``decide`` would).
-    The arguments from ``scale`` to ``min_speed`` are ``act_constants``, the last seven
-    ``Series.columns()``.
+    Args:
+        k: the step being taken (the series column it writes).
+        S: the :class:`~flock_envs.state.StateArrays`, updated in place.
+        dv: (B, N, 2) the velocity change of each robot, used when ``weights`` has no rows.
+        weights: (B, N_WEIGHTS) rule weights, or (0, N_WEIGHTS): then the velocity change
+            of robot i is its rule's weighted sum of ``features`` (as ``decide`` would).
+        context: (B, N) int64, features: (B, N, N_TERMS, 2), clearance: (B, N): the sensing
+            output of the current positions.
+        use_clearance: whether ``clearance`` may skip the contact test of far robots.
+        order: the :class:`~flock_envs.sensing.SortRows` (its index, count and x rows).
+        P: the :class:`ActParams`; L: the :class:`~flock_envs.scenarios.LayoutArrays`.
+        series: the :class:`~flock_envs.state.SeriesColumns`, column ``k`` written.
     """
+    # The arrays are bound to locals: numba 0.68's parfors drop writes made through a named
+    # tuple's field inside prange (``t.b[i] = x`` is lost), so every array written below is a
+    # local name; the read-only ones used in the inner loops are bound too, for brevity.
+    pos = S.pos
+    vel = S.vel
+    alive = S.alive
+    arrived = S.arrived
+    death_time = S.death_time
+    arrival_time = S.arrival_time
+    index = order.index
+    count = order.count
+    xs = order.x
+    scale = P.scale
+    dt = P.dt
+    robot_radius = P.robot_radius
+    seg_a = L.seg_a
+    seg_b = L.seg_b
+    bbox = L.bbox
+    mv_a = L.mv_a
+    mv_b = L.mv_b
+    mv_bbox = L.mv_bbox
     B, N = alive.shape
     t_now = k * dt
-    dv_max = a_max * dt
-    cd2 = collision_distance * collision_distance
+    dv_max = P.a_max * dt
+    cd2 = P.collision_distance * P.collision_distance
     rr2 = robot_radius * robot_radius
     for b in nb.prange(B):
-        lay = member[b]  # the member's layout: its polygons and target
-        tr2 = target_radius[lay] * target_radius[lay]
+        lay = L.member[b]  # the member's layout: its polygons and target
+        tr2 = L.target_radius[lay] * L.target_radius[lay]
         was_active = np.empty(N, dtype=np.bool_)
         dies = np.zeros(N, dtype=np.bool_)
         x0 = np.empty(N)  # (N,) position before the step: the contact test sweeps x0 -> pos
@@ -232,9 +275,9 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
             vx = vel[b, i, 0] + ddx
             vy = vel[b, i, 1] + ddy
             sp = math.sqrt(vx * vx + vy * vy)
-            if sp > v_max:
-                vx *= v_max / sp
-                vy *= v_max / sp
+            if sp > P.v_max:
+                vx *= P.v_max / sp
+                vy *= P.v_max / sp
             vel[b, i, 0] = vx
             vel[b, i, 1] = vy
             x0[i] = pos[b, i, 0]
@@ -264,11 +307,11 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
             lo_y = min(py, sy) - robot_radius
             hi_y = max(py, sy) + robot_radius
             t_hit = 2.0
-            for p in range(layout_poly[lay], layout_poly[lay + 1]):
+            for p in range(L.layout_poly[lay], L.layout_poly[lay + 1]):
                 if (hi_x < bbox[p, 0] or lo_x > bbox[p, 2] or hi_y < bbox[p, 1] or lo_y > bbox[p, 3]):
                     continue
                 parity = False
-                for s_ in range(start[p], start[p + 1]):
+                for s_ in range(L.poly_start[p], L.poly_start[p + 1]):
                     ax = seg_a[s_, 0]
                     ay = seg_a[s_, 1]
                     bx = seg_b[s_, 0]
@@ -290,16 +333,16 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
         # robot moves from x0 - o(t_prev) to pos - o(t_now) (both move linearly within the
         # step), so a robot dies whether it runs into the obstacle or the obstacle into it.
         # No clearance shortcut: the obstacle moves too (and there are few of them).
-        m_lo = layout_mv[lay]
-        m_hi = layout_mv[lay + 1]
+        m_lo = L.layout_mv[lay]
+        m_hi = L.layout_mv[lay + 1]
         if m_hi > m_lo:
             o0 = np.empty((m_hi - m_lo, 2))
             o1 = np.empty((m_hi - m_lo, 2))
             for mp in range(m_lo, m_hi):
-                ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_now - dt)
+                ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_now - dt)
                 o0[mp - m_lo, 0] = ox
                 o0[mp - m_lo, 1] = oy
-                ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_now)
+                ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_now)
                 o1[mp - m_lo, 0] = ox
                 o1[mp - m_lo, 1] = oy
             for i in range(N):
@@ -318,7 +361,7 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                             or min(sy, ey) - robot_radius > mv_bbox[mp, 3]):
                         continue
                     parity = False
-                    for s_ in range(mv_start[mp], mv_start[mp + 1]):
+                    for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
                         ax = mv_a[s_, 0]
                         ay = mv_a[s_, 1]
                         bx = mv_b[s_, 0]
@@ -347,29 +390,31 @@ def _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time,
                 vel[b, i, 0] = 0.0
                 vel[b, i, 1] = 0.0
             else:
-                dx = pos[b, i, 0] - target[lay, 0]
-                dy = pos[b, i, 1] - target[lay, 1]
+                dx = pos[b, i, 0] - L.target[lay, 0]
+                dy = pos[b, i, 1] - L.target[lay, 1]
                 if dx * dx + dy * dy <= tr2:
                     arrived[b, i] = True
                     arrival_time[b, i] = t_now
                     vel[b, i, 0] = 0.0
                     vel[b, i, 1] = 0.0
-        _record(b, k, pos, vel, alive, arrived, min_speed, gamma, heading, aniso,
-                n_active, n_moving, n_alive, n_arrived)
+        _record(b, k, pos, vel, alive, arrived, P.min_speed, series)
 
 
 @nb.njit(cache=True)
-def _run_kernel(k, max_steps, weights, pos, vel, alive, arrived, death_time, arrival_time,
-                active, features, context, clearance, rows, sense_consts, act_consts, series):
+def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, order,
+                sense_params, act_params, L, series):
     """``Simulator.run`` without Python in the loop: the same two kernels, step after step.
 
     Steps from column ``k`` until no robot is left in any episode or ``max_steps``;
-    returns the last column written. ``rows`` is ``SortedSwarm.rows()``, the constants
-    ``sense_constants`` and ``act_constants``, ``series`` ``Series.columns()``.
+    returns the last column written. ``S`` is ``SwarmState.arrays()``, ``active`` (B, N)
+    scratch, ``features, context, clearance`` the sensing arrays, ``order``
+    ``SortedSwarm.rows()``, ``L`` the ``LayoutArrays``, ``series`` ``Series.columns()``.
     """
+    alive = S.alive
+    arrived = S.arrived
     B, N = alive.shape
     no_dv = np.zeros((0, 0, 2))
-    n_active = series[3]
+    n_active = series.n_active
     while k < max_steps:
         left = 0
         for b in range(B):
@@ -379,19 +424,11 @@ def _run_kernel(k, max_steps, weights, pos, vel, alive, arrived, death_time, arr
         for b in range(B):
             for i in range(N):
                 active[b, i] = alive[b, i] and not arrived[b, i]
-        _sense_kernel(k * act_consts[1], pos, vel, active, *sense_consts, *rows, features, context, clearance)
+        _sense_kernel(k * act_params.dt, S.pos, S.vel, active, L, sense_params, order, features, context,
+                      clearance)
         k += 1
-        _act_kernel(k, pos, vel, alive, arrived, death_time, arrival_time, no_dv, weights, context,
-                    features, clearance, True, rows[0], rows[1], rows[2], *act_consts, *series)
+        _act_kernel(k, S, no_dv, weights, context, features, clearance, True, order, act_params, L, series)
     return k
-
-
-def act_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
-    """The arguments of ``_act_kernel`` fixed by the layouts and the config, in its order."""
-    c, L = config, layouts
-    return (c.dt * c.gain, c.dt, c.a_max, c.v_max, c.collision_distance, c.robot_radius,
-            L.member, L.seg_a, L.seg_b, L.poly_start, L.bbox, L.layout_poly, L.mv_a, L.mv_b, L.mv_start,
-            L.mv_bbox, L.mv_kind, L.mv_par, L.layout_mv, L.target, L.target_radius, c.heading_min_speed)
 
 
 def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -517,8 +554,8 @@ def memory_estimate(batch_size: int, n_agents: int, steps: int, record_trajector
 # Typed placeholders for the arguments a step does not use (one compiled signature).
 _NO_CLEARANCE = np.zeros((0, 0))
 _NO_DV = np.zeros((0, 0, 2))
-_NO_WEIGHTS = np.zeros((0, 20))
-_NO_FEATURES = np.zeros((0, 0, 5, 2))
+_NO_WEIGHTS = np.zeros((0, N_WEIGHTS))
+_NO_FEATURES = np.zeros((0, 0, N_TERMS, 2))
 _NO_CONTEXT = np.zeros((0, 0), dtype=np.int64)
 
 
@@ -575,8 +612,9 @@ class Simulator:
         self._sensing: Sensing | None = None  # what sensing() returned for this step
         self._scratch: Sensing | None = None  # arrays reused by steps nobody sensed from outside
         self._order = SortedSwarm.empty(state.batch_size, state.n_agents)
-        self._act_constants = act_constants(self.layout_batch, config)
-        self._sense_constants = sense_constants(self.layout_batch, config)
+        self._layout_arrays = LayoutArrays.of(self.layout_batch)
+        self._sense_params = SenseParams.of(config)
+        self._act_params = ActParams.of(config)
         # Robots are known to be outside every polygon once one step checked them all;
         # from then on the clearance may let the action layer skip the contact test.
         self._checked_outside = False
@@ -647,9 +685,9 @@ class Simulator:
             while True:  # the compiled loop, chunk by chunk: the series grow in between
                 self._reserve(s.steps + 1)
                 limit = min(self.max_steps, se.capacity - 1)
-                k = _run_kernel(s.steps, limit, weights, s.pos, s.vel, s.alive, s.arrived,
-                                s.death_time, s.arrival_time, active, out.features, out.context,
-                                out.clearance, rows, self._sense_constants, self._act_constants, se.columns())
+                k = _run_kernel(s.steps, limit, weights, s.arrays(), active, out.features, out.context,
+                                out.clearance, rows, self._sense_params, self._act_params, self._layout_arrays,
+                                se.columns())
                 s.steps = k
                 se.length = k + 1
                 self._sensing = None
@@ -693,9 +731,8 @@ class Simulator:
         use_clearance = sensing is not None and self._checked_outside
         features, context, clearance = (sensing.features, sensing.context, sensing.clearance) \
             if sensing is not None else (_NO_FEATURES, _NO_CONTEXT, _NO_CLEARANCE)
-        _act_kernel(k, s.pos, s.vel, s.alive, s.arrived, s.death_time, s.arrival_time, dv, weights,
-                    context, features, clearance, use_clearance, o.index, o.count, o.x,
-                    *self._act_constants, *self.series.columns())
+        _act_kernel(k, s.arrays(), dv, weights, context, features, clearance, use_clearance, o.rows(),
+                    self._act_params, self._layout_arrays, self.series.columns())
         self._checked_outside = True
         s.steps = k
         self._sensing = None

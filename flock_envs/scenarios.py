@@ -27,7 +27,7 @@ import math
 import re
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence, Union
+from typing import Any, Callable, Mapping, NamedTuple, Sequence, Union
 
 import numpy as np
 
@@ -634,3 +634,43 @@ class LayoutBatch:
                    grid_ny=np.array([g.ny for g in grids], dtype=np.int64),
                    grid_first=np.array(g_first, dtype=np.int64), grid_start=cat(g_start).astype(np.int64),
                    grid_edges=cat(g_edges).astype(np.int64), reach=float(reach))
+
+
+class LayoutArrays(NamedTuple):
+    """The arrays of a :class:`LayoutBatch` as one argument of the compiled kernels.
+
+    A numba-compatible named tuple: the kernels read each array by name. The fields and
+    their shapes are the :class:`LayoutBatch` attributes of the same names.
+    """
+
+    member: np.ndarray  # (B,) int64: layout of each batch member
+    seg_a: np.ndarray  # (S, 2) float64: the static edges
+    seg_b: np.ndarray  # (S, 2) float64
+    normal: np.ndarray  # (S, 2) float64: unit outward normals
+    seg_poly: np.ndarray  # (S,) int64: global polygon of each edge
+    poly_start: np.ndarray  # (P + 1,) int64: edges of each polygon
+    bbox: np.ndarray  # (P, 4) float64: bounding box of each polygon
+    layout_poly: np.ndarray  # (L + 1,) int64: polygons of each layout
+    layout_seg: np.ndarray  # (L + 1,) int64: edges of each layout
+    target: np.ndarray  # (L, 2) float64
+    target_radius: np.ndarray  # (L,) float64
+    grid_origin: np.ndarray  # (L, 2) float64: each layout's edge grid ...
+    grid_cell: np.ndarray  # (L,) float64
+    grid_nx: np.ndarray  # (L,) int64
+    grid_ny: np.ndarray  # (L,) int64
+    grid_first: np.ndarray  # (L,) int64
+    grid_start: np.ndarray  # (sum_l (C_l + 1),) int64
+    grid_edges: np.ndarray  # (K,) int64
+    mv_a: np.ndarray  # (E, 2) float64: moving-obstacle edges, in their own frames
+    mv_b: np.ndarray  # (E, 2) float64
+    mv_normal: np.ndarray  # (E, 2) float64
+    mv_start: np.ndarray  # (M + 1,) int64: edges of each moving obstacle
+    mv_bbox: np.ndarray  # (M, 4) float64
+    mv_kind: np.ndarray  # (M,) int64: index into geometry.MOTIONS
+    mv_par: np.ndarray  # (M, 6) float64: motion parameters
+    layout_mv: np.ndarray  # (L + 1,) int64: moving obstacles of each layout
+
+    @classmethod
+    def of(cls, layouts: LayoutBatch) -> "LayoutArrays":
+        """The arrays of ``layouts``, by field name."""
+        return cls(*(getattr(layouts, name) for name in cls._fields))

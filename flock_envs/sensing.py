@@ -34,17 +34,57 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numba as nb
 import numpy as np
 
 from .geometry import motion_offset, nearest_on_segments, seg_nearest, segments_of
-from .params import RULES, SimConfig
-from .scenarios import LayoutBatch, Scenario
+from .params import N_RULES, N_TERMS, RULES, TERMS, SimConfig
+from .scenarios import LayoutArrays, LayoutBatch, Scenario
 
-FREE_FLIGHT, OBSTACLE_SIDE, CONFINED, NEAR_TARGET = range(4)
-assert RULES[NEAR_TARGET] == "near_target" and RULES[CONFINED] == "confined"
+#: The context codes: indices into ``params.RULES``.
+FREE_FLIGHT, OBSTACLE_SIDE, CONFINED, NEAR_TARGET = (RULES.index(name) for name in
+                                                     ("free_flight", "obstacle_side", "confined", "near_target"))
+assert N_RULES == 4
+#: The rule vectors: indices into ``params.TERMS`` (the third axis of ``Sensing.features``).
+REPULSION, ALIGNMENT, ATTRACTION, OBSTACLE_AVOIDANCE, TARGET = (TERMS.index(name) for name in (
+    "repulsion", "alignment", "attraction", "obstacle_avoidance", "target"))
+assert N_TERMS == 5
+
+
+class SenseParams(NamedTuple):
+    """The constants of the sensing kernel, by name (a numba-compatible named tuple)."""
+
+    r0: float  # R0, repulsion radius (m)
+    r1: float  # R1, outer radius of the alignment ring (m)
+    r2: float  # R2, outer radius of the attraction ring (m): the neighbour window
+    r3: float  # R3, obstacle sensing radius (m)
+    r_near_target: float  # near_target within this distance of the target centre (m)
+    cos_half_confined: float  # cos(confined_angle / 2)
+    min_speed: float  # a robot slower than this has no heading (m/s)
+    lookahead: float  # L of the line-of-sight context model; 0 = off (m)
+
+    @classmethod
+    def of(cls, config: SimConfig) -> "SenseParams":
+        """The sensing constants of ``config``."""
+        c = config
+        return cls(float(c.r_repulsion), float(c.r_alignment), float(c.r_attraction), float(c.r_obstacle),
+                   float(c.r_near_target), float(c.confined_cos_half), float(c.heading_min_speed),
+                   float(c.blocked_lookahead))
+
+
+class SortRows(NamedTuple):
+    """The arrays of a :class:`SortedSwarm`, by name, as one argument of the kernels."""
+
+    index: np.ndarray  # (B, N) int64
+    count: np.ndarray  # (B,) int64
+    x: np.ndarray  # (B, N) float64
+    y: np.ndarray  # (B, N) float64
+    hx: np.ndarray  # (B, N) float64
+    hy: np.ndarray  # (B, N) float64
+    lo: np.ndarray  # (B, N) int64
+    hi: np.ndarray  # (B, N) int64
 
 
 @dataclass
@@ -66,9 +106,9 @@ class SortedSwarm:
     lo: np.ndarray  # (B, N) int64: ... and its neighbour window: the robots with
     hi: np.ndarray  # (B, N) int64    |x_j - x_i| <= R2 are index[b, lo:hi]
 
-    def rows(self) -> tuple[np.ndarray, ...]:
-        """The eight arrays in the order ``_sense_kernel`` takes them."""
-        return self.index, self.count, self.x, self.y, self.hx, self.hy, self.lo, self.hi
+    def rows(self) -> SortRows:
+        """The eight arrays, named, for the kernels (the same arrays: updated in place)."""
+        return SortRows(self.index, self.count, self.x, self.y, self.hx, self.hy, self.lo, self.hi)
 
     @classmethod
     def empty(cls, batch_size: int, n_agents: int) -> "SortedSwarm":
@@ -82,7 +122,7 @@ class SortedSwarm:
 class Sensing:
     """Output of the sensing layer for a batch."""
 
-    features: np.ndarray  # (B, N, 5, 2) float64: the five rule vectors, in params.TERMS order
+    features: np.ndarray  # (B, N, N_TERMS, 2) float64: the five rule vectors, in params.TERMS order
     context: np.ndarray  # (B, N) int64: index into params.RULES (0 for inactive robots)
     # (B, N) float64: a lower bound on the distance to the nearest obstacle edge, capped
     # at R3 (R3 for inactive robots). The action layer skips the contact test of robots
@@ -92,32 +132,31 @@ class Sensing:
     @classmethod
     def empty(cls, batch_size: int, n_agents: int) -> "Sensing":
         B, N = batch_size, n_agents
-        return cls(np.empty((B, N, 5, 2)), np.empty((B, N), dtype=np.int64), np.empty((B, N)))
+        return cls(np.empty((B, N, N_TERMS, 2)), np.empty((B, N), dtype=np.int64), np.empty((B, N)))
 
     # Each rule's term as a named (B, N, 2) view, for inspection.
     @property
     def repulsion(self) -> np.ndarray:
-        return self.features[:, :, 0]
+        return self.features[:, :, REPULSION]
 
     @property
     def alignment(self) -> np.ndarray:
-        return self.features[:, :, 1]
+        return self.features[:, :, ALIGNMENT]
 
     @property
     def attraction(self) -> np.ndarray:
-        return self.features[:, :, 2]
+        return self.features[:, :, ATTRACTION]
 
     @property
     def obstacle_avoidance(self) -> np.ndarray:
-        return self.features[:, :, 3]
+        return self.features[:, :, OBSTACLE_AVOIDANCE]
 
     @property
     def target(self) -> np.ndarray:
-        return self.features[:, :, 4]
+        return self.features[:, :, TARGET]
 
     def terms(self) -> dict[str, np.ndarray]:
         """``{term name: (B, N, 2)}``, like VMAS' ``info()``."""
-        from .params import TERMS
         return {name: self.features[:, :, k] for k, name in enumerate(TERMS)}
 
 
@@ -243,13 +282,78 @@ def _line_blocked(px, py, ex, ey, seg_a, seg_b, lo, hi):
     return False
 
 
+@nb.njit(cache=True, inline="always")
+def classify_context(near_target, confined, obstacle_side):
+    """The context rule of a robot from its three tests, in precedence order.
+
+    Args:
+        near_target: within ``r_near_target`` of the target centre.
+        confined: the edges within R3 surround it (see the module docstring).
+        obstacle_side: an obstacle within R3, or (line-of-sight model) across its line
+            of sight; only consulted when the first two are false.
+
+    Returns:
+        The context code: ``NEAR_TARGET``, ``CONFINED``, ``OBSTACLE_SIDE`` or ``FREE_FLIGHT``.
+    """
+    if near_target:
+        return NEAR_TARGET
+    if confined:
+        return CONFINED
+    if obstacle_side:
+        return OBSTACLE_SIDE
+    return FREE_FLIGHT
+
+
+@nb.njit(cache=True, inline="always")
+def _sight_blocked(px, py, ex, ey, lay, t_sense, L):
+    """Whether a static or moving obstacle edge of layout ``lay`` crosses ``(px, py) -> (ex, ey)``.
+
+    Moving obstacles are tested in their own frames, where they are at ``t_sense``.
+    """
+    blocked = _line_blocked(px, py, ex, ey, L.seg_a, L.seg_b, L.layout_seg[lay], L.layout_seg[lay + 1])
+    for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):
+        if not blocked:
+            ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
+            blocked = _line_blocked(px - ox, py - oy, ex - ox, ey - oy, L.mv_a, L.mv_b,
+                                    L.mv_start[mp], L.mv_start[mp + 1])
+    return blocked
+
+
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_poly,
-                  g_origin, g_cell, g_nx, g_ny, g_first, g_start, g_edges, target,
-                  mv_a, mv_b, mv_normal, mv_start, mv_bbox, mv_kind, mv_par, layout_mv, layout_seg,
-                  r0, r1, r2, r3, r_near_target, cos_half_confined, min_speed, lookahead,
-                  index, count, cx, cy, hx, hy, wlo, whi, features, context, clearance):
+def _sense_kernel(t_sense, pos, vel, active, L, P, order, features, context, clearance):
+    """The sensing layer of a batch at time ``t_sense``, written into ``features, context, clearance``.
+
+    Args:
+        t_sense: simulated time (s): where the moving obstacles are.
+        pos, vel: (B, N, 2) float64; active: (B, N) bool.
+        L: the :class:`~flock_envs.scenarios.LayoutArrays`.
+        P: the :class:`SenseParams`.
+        order: the :class:`SortRows` of the x-order kept between steps (updated in place).
+        features: (B, N, N_TERMS, 2); context: (B, N) int64; clearance: (B, N), the outputs.
+    """
     B, N = active.shape
+    r0 = P.r0
+    r1 = P.r1
+    r2 = P.r2
+    r3 = P.r3
+    # the sorted rows (scratch between the two passes), bound to locals: numba 0.68's parfors
+    # drop writes made through a named tuple's field inside prange
+    index = order.index
+    count = order.count
+    cx = order.x
+    cy = order.y
+    hx = order.hx
+    hy = order.hy
+    wlo = order.lo
+    whi = order.hi
+    seg_a = L.seg_a
+    seg_b = L.seg_b
+    normal = L.normal
+    seg_poly = L.seg_poly
+    g_edges = L.grid_edges
+    mv_a = L.mv_a
+    mv_b = L.mv_b
+    mv_normal = L.mv_normal
     r3sq = r3 * r3
     # Pass 1: the active robots of each episode, compacted into contiguous rows sorted by
     # x, with their unit headings computed once instead of once per neighbour pair, and
@@ -263,7 +367,7 @@ def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_p
             vx = vel[b, j, 0]
             vy = vel[b, j, 1]
             sp = math.sqrt(vx * vx + vy * vy)
-            if sp > min_speed:
+            if sp > P.min_speed:
                 hx[b, m] = vx / sp
                 hy[b, m] = vy / sp
             else:  # no heading: counts in N_ali, adds nothing
@@ -280,10 +384,10 @@ def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_p
             whi[b, m] = hi
         for j in range(N):
             if not active[b, j]:
-                for k in range(5):
+                for k in range(N_TERMS):
                     features[b, j, k, 0] = 0.0
                     features[b, j, k, 1] = 0.0
-                context[b, j] = 0
+                context[b, j] = FREE_FLIGHT
                 clearance[b, j] = r3
     # Pass 2: every active robot against the active robots of its episode.
     for flat in nb.prange(B * N):
@@ -304,7 +408,7 @@ def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_p
         # Obstacles: nearest boundary point per polygon, among the edges the grid of the
         # member's layout lists for the robot's cell (every edge within R3 is listed; they
         # come grouped by polygon).
-        lay = member[b]
+        lay = L.member[b]
         obx = 0.0
         oby = 0.0
         near_any = False
@@ -312,12 +416,12 @@ def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_p
         sumy = 0.0
         n_near = 0
         clear = r3
-        fx = (px - g_origin[lay, 0]) / g_cell[lay]
-        fy = (py - g_origin[lay, 1]) / g_cell[lay]
-        if fx >= 0.0 and fy >= 0.0 and fx < g_nx[lay] and fy < g_ny[lay]:
-            c = g_first[lay] + int(fx) * g_ny[lay] + int(fy)
-            q = g_start[c]
-            q_end = g_start[c + 1]
+        fx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
+        fy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
+        if fx >= 0.0 and fy >= 0.0 and fx < L.grid_nx[lay] and fy < L.grid_ny[lay]:
+            c = L.grid_first[lay] + int(fx) * L.grid_ny[lay] + int(fy)
+            q = L.grid_start[c]
+            q_end = L.grid_start[c + 1]
             while q < q_end:  # one run of listed edges per polygon
                 poly = seg_poly[g_edges[q]]
                 best = np.inf
@@ -359,18 +463,18 @@ def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_p
                         oby += r3 * normal[bs, 1]
         # Moving obstacles of the layout, where they are at t_sense: the same terms, in each
         # obstacle's own frame (a translation), every edge tested (they are few).
-        for mp in range(layout_mv[lay], layout_mv[lay + 1]):
-            ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_sense)
+        for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):
+            ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
             lx = px - ox
             ly = py - oy
-            if (lx < mv_bbox[mp, 0] - r3 or lx > mv_bbox[mp, 2] + r3
-                    or ly < mv_bbox[mp, 1] - r3 or ly > mv_bbox[mp, 3] + r3):
+            if (lx < L.mv_bbox[mp, 0] - r3 or lx > L.mv_bbox[mp, 2] + r3
+                    or ly < L.mv_bbox[mp, 1] - r3 or ly > L.mv_bbox[mp, 3] + r3):
                 continue
             best = np.inf
             bqx = 0.0
             bqy = 0.0
             bs = 0
-            for s_ in range(mv_start[mp], mv_start[mp + 1]):
+            for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
                 qx, qy = seg_nearest(lx, ly, mv_a[s_, 0], mv_a[s_, 1], mv_b[s_, 0], mv_b[s_, 1])
                 ex = lx - qx
                 ey = ly - qy
@@ -401,8 +505,8 @@ def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_p
                 else:
                     obx += r3 * mv_normal[bs, 0]
                     oby += r3 * mv_normal[bs, 1]
-        tx = target[lay, 0] - px
-        ty = target[lay, 1] - py
+        tx = L.target[lay, 0] - px
+        ty = L.target[lay, 1] - py
         rt = math.sqrt(tx * tx + ty * ty)
         if rt > 0.0:
             tx /= rt
@@ -410,36 +514,27 @@ def _sense_kernel(t_sense, pos, vel, active, member, seg_a, seg_b, normal, seg_p
         else:
             tx = 0.0
             ty = 0.0
-        features[b, i, 0, 0] = repx
-        features[b, i, 0, 1] = repy
-        features[b, i, 1, 0] = alx
-        features[b, i, 1, 1] = aly
-        features[b, i, 2, 0] = atx
-        features[b, i, 2, 1] = aty
-        features[b, i, 3, 0] = obx
-        features[b, i, 3, 1] = oby
-        features[b, i, 4, 0] = tx
-        features[b, i, 4, 1] = ty
+        features[b, i, REPULSION, 0] = repx
+        features[b, i, REPULSION, 1] = repy
+        features[b, i, ALIGNMENT, 0] = alx
+        features[b, i, ALIGNMENT, 1] = aly
+        features[b, i, ATTRACTION, 0] = atx
+        features[b, i, ATTRACTION, 1] = aty
+        features[b, i, OBSTACLE_AVOIDANCE, 0] = obx
+        features[b, i, OBSTACLE_AVOIDANCE, 1] = oby
+        features[b, i, TARGET, 0] = tx
+        features[b, i, TARGET, 1] = ty
         clearance[b, i] = clear
-        if rt < r_near_target:
-            context[b, i] = 3
-        elif n_near >= 2 and math.sqrt(sumx * sumx + sumy * sumy) <= cos_half_confined * n_near:
-            context[b, i] = 2
-        elif lookahead > 0.0:
-            reach = min(lookahead, rt)
-            ex = px + reach * tx
-            ey = py + reach * ty
-            blocked = _line_blocked(px, py, ex, ey, seg_a, seg_b, layout_seg[lay], layout_seg[lay + 1])
-            for mp in range(layout_mv[lay], layout_mv[lay + 1]):  # moving obstacles, in their frames
-                if not blocked:
-                    ox, oy = motion_offset(mv_kind[mp], mv_par[mp], t_sense)
-                    blocked = _line_blocked(px - ox, py - oy, ex - ox, ey - oy, mv_a, mv_b,
-                                            mv_start[mp], mv_start[mp + 1])
-            context[b, i] = 1 if blocked else 0
-        elif near_any:
-            context[b, i] = 1
+        near_target = rt < P.r_near_target
+        confined = n_near >= 2 and math.sqrt(sumx * sumx + sumy * sumy) <= P.cos_half_confined * n_near
+        if near_target or confined:  # the obstacle test is not needed (the line of sight costs)
+            obstacle_side = False
+        elif P.lookahead > 0.0:
+            reach = min(P.lookahead, rt)
+            obstacle_side = _sight_blocked(px, py, px + reach * tx, py + reach * ty, lay, t_sense, L)
         else:
-            context[b, i] = 0
+            obstacle_side = near_any
+        context[b, i] = classify_context(near_target, confined, obstacle_side)
 
 
 def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
@@ -461,8 +556,8 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
     if order is None:
         order = SortedSwarm.empty(B, N)
     layouts = layout_batch(scenario, B, config)
-    _sense_kernel(float(time), pos, vel, active, *sense_constants(layouts, config), *order.rows(),
-                  out.features, out.context, out.clearance)
+    _sense_kernel(float(time), pos, vel, active, LayoutArrays.of(layouts), SenseParams.of(config),
+                  order.rows(), out.features, out.context, out.clearance)
     return out
 
 
@@ -479,16 +574,6 @@ def layout_batch(scenario: Scenario | Sequence[Scenario] | LayoutBatch, batch_si
     return LayoutBatch.of(scenario, batch_size, config.r_obstacle)
 
 
-def sense_constants(layouts: LayoutBatch, config: SimConfig) -> tuple:
-    """The arguments of ``_sense_kernel`` fixed by the layouts and the config, in its order."""
-    L = layouts
-    return (L.member, L.seg_a, L.seg_b, L.normal, L.seg_poly, L.grid_origin, L.grid_cell, L.grid_nx,
-            L.grid_ny, L.grid_first, L.grid_start, L.grid_edges, L.target, L.mv_a, L.mv_b, L.mv_normal,
-            L.mv_start, L.mv_bbox, L.mv_kind, L.mv_par, L.layout_mv, L.layout_seg, config.r_repulsion,
-            config.r_alignment, config.r_attraction, config.r_obstacle, config.r_near_target,
-            config.confined_cos_half, config.heading_min_speed, config.blocked_lookahead)
-
-
 def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
                     scenario: Scenario | Sequence[Scenario], config: SimConfig, time: float = 0.0) -> Sensing:
     """Pure-numpy version of :func:`sense` (slow, readable; the kernel is tested against it).
@@ -496,7 +581,7 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
     ``scenario`` is every member's layout or one per member; moving obstacles are where
     they are at ``time``."""
     B, N, _ = pos.shape
-    feats = np.zeros((B, N, 5, 2))
+    feats = np.zeros((B, N, N_TERMS, 2))
     ctx = np.zeros((B, N), dtype=np.int64)
     clear = np.full((B, N), config.r_obstacle)
     R0, R1, R2, R3 = config.r_repulsion, config.r_alignment, config.r_attraction, config.r_obstacle
@@ -525,9 +610,9 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
         ali = (in_ali[..., None] * heading[None, :, :]).sum(axis=1) / np.maximum(n_ali, 1)[:, None]
         in_att = (r >= R1) & (r < R2)
         att = (in_att[..., None] * (R2 - np.where(in_att, r, 0))[..., None] * unit).sum(axis=1)
-        feats[b, idx, 0] = rep.sum(axis=1)
-        feats[b, idx, 1] = ali
-        feats[b, idx, 2] = att
+        feats[b, idx, REPULSION] = rep.sum(axis=1)
+        feats[b, idx, ALIGNMENT] = ali
+        feats[b, idx, ATTRACTION] = att
         # obstacles
         near = nearest_on_segments(p, seg.a, seg.b)  # (M, S, 2)
         away = p[:, None, :] - near
@@ -549,10 +634,10 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
             hit = d < R3
             near_any |= hit
             obs += hit[:, None] * (R3 - d)[:, None] * dirs[rows, best]
-        feats[b, idx, 3] = obs
+        feats[b, idx, OBSTACLE_AVOIDANCE] = obs
         to_t = target - p
         rt = np.linalg.norm(to_t, axis=-1)
-        feats[b, idx, 4] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
+        feats[b, idx, TARGET] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
         if config.blocked_lookahead > 0:
             c = np.where(line_blocked_reference(p, to_t, rt, config.blocked_lookahead, seg.a, seg.b),
                          OBSTACLE_SIDE, FREE_FLIGHT)

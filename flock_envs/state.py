@@ -3,8 +3,32 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
+
+
+class StateArrays(NamedTuple):
+    """The arrays of a :class:`SwarmState` as one argument of the compiled kernels (by name)."""
+
+    pos: np.ndarray  # (B, N, 2) float64, metres
+    vel: np.ndarray  # (B, N, 2) float64, m/s
+    alive: np.ndarray  # (B, N) bool
+    arrived: np.ndarray  # (B, N) bool
+    death_time: np.ndarray  # (B, N) float64, s
+    arrival_time: np.ndarray  # (B, N) float64, s
+
+
+class SeriesColumns(NamedTuple):
+    """The arrays of a :class:`Series` as one argument of the compiled kernels (by name)."""
+
+    gamma: np.ndarray  # (B, T+1) float64
+    heading: np.ndarray  # (B, T+1) float64
+    anisotropy: np.ndarray  # (B, T+1) float64
+    n_active: np.ndarray  # (B, T+1) int64
+    n_moving: np.ndarray  # (B, T+1) int64
+    n_alive: np.ndarray  # (B, T+1) int64
+    n_arrived: np.ndarray  # (B, T+1) int64
 
 
 @dataclass
@@ -38,6 +62,10 @@ class SwarmState:
     @property
     def finished(self) -> np.ndarray:  # (B,) bool: every robot arrived or died
         return ~self.active.any(axis=1)
+
+    def arrays(self) -> StateArrays:
+        """The six arrays, for the kernels (the same arrays: the kernels update them in place)."""
+        return StateArrays(self.pos, self.vel, self.alive, self.arrived, self.death_time, self.arrival_time)
 
     def copy(self) -> "SwarmState":
         return SwarmState(self.pos.copy(), self.vel.copy(), self.alive.copy(), self.arrived.copy(),
@@ -100,9 +128,9 @@ class Series:
             new[:, :old] = a
             setattr(self, name, new)
 
-    def columns(self) -> tuple[np.ndarray, ...]:
-        """The seven arrays in the order the dynamics kernels take them."""
-        return (self.gamma, self.heading, self.anisotropy, self.n_active, self.n_moving,
+    def columns(self) -> SeriesColumns:
+        """The seven arrays, named, for the kernels (a tuple: ``*columns()`` keeps this order)."""
+        return SeriesColumns(self.gamma, self.heading, self.anisotropy, self.n_active, self.n_moving,
                 self.n_alive, self.n_arrived)
 
     def view(self) -> "Series":
