@@ -1,4 +1,9 @@
 import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -50,3 +55,29 @@ def config():
     # the line-of-sight model has its own in tests/test_contexts.py.
     return SimConfig(r_repulsion=2.0, r_alignment=4.0, r_attraction=8.0, r_obstacle=4.0,
                      r_near_target=15.0, blocked_lookahead=0.0)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def kill_then_resume(flags: list[str], out: Path, *, after_lines: int = 2) -> subprocess.CompletedProcess:
+    """Run ``gflock optimize FLAGS --out OUT``, SIGKILL it once its history holds ``after_lines``
+    generations, check it died before finishing, then ``--resume`` it; returns the resume's result."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    gflock = [sys.executable, "-m", "optimizers.cli", "optimize"]
+    history = out / "history.jsonl"
+    proc = subprocess.Popen([*gflock, *flags, "--out", str(out)], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if history.exists() and history.read_text().count("\n") >= after_lines:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
+    assert not (out / "best_rules.json").exists()
+    done = subprocess.run([*gflock, "--resume", str(out), "--no-progress"], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return done

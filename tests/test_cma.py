@@ -3,11 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +13,8 @@ from optimizers.cma_es import CMAConfig, resume_cma, run_cma
 from optimizers.evaluators import EpisodeSpec, InProcessEvaluator
 from optimizers.ga import GAConfig, initial_population, run_ga
 from optimizers.results import HELD_OUT_SEEDS, TRAIN_SEED_LOW, load_results
+
+from conftest import kill_then_resume
 
 SIM = {"time_limit": 15.0}
 ROOT = Path(__file__).resolve().parents[1]
@@ -89,30 +86,11 @@ def test_default_parents_mating_fits_every_population():
     assert (small.parents_mating, small.keep_elitism, small.tournament_size) == (2, 1, 2)
 
 
-def _gflock(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "optimizers.cli", "optimize", *argv]
-
-
 def test_cma_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     flags = ["--method", "cma", "--sizes", "6", "8", "--generations", "6", "--population", "5", "--eval-seeds", "2",
              "--final-seeds", "2", "--time-limit", "20", "--seed", "4", "--no-progress"]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     killed = tmp_path / "killed"
-    history = killed / "history.jsonl"
-    proc = subprocess.Popen(_gflock(*flags, "--out", str(killed)), cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 120
-    while proc.poll() is None and time.monotonic() < deadline:
-        if history.exists() and history.read_text().count("\n") >= 2:
-            proc.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.002)
-    proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
-    assert not (killed / "best_rules.json").exists()
-    done = subprocess.run(_gflock("--resume", str(killed), "--no-progress"), cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
+    kill_then_resume(flags, killed)
     reference = run_cma(CMAConfig(sizes=(6, 8), generations=6, population=5, eval_seeds=2, final_seeds=2, seed=4,
                                   sim={"time_limit": 20}), tmp_path / "reference", progress=False)
     resumed = load_results(killed)

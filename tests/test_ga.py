@@ -4,12 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,9 +20,10 @@ from optimizers.evaluators import EpisodeSpec, InProcessEvaluator, PoolEvaluator
 from optimizers.ga import GAConfig, build_ga, resume_ga, run_ga, to_pygad_fitness
 from optimizers.results import HELD_OUT_SEEDS, TRAIN_SEED_LOW, History, load_results, write_best_rules
 
+from conftest import kill_then_resume
+
 TINY = dict(n_agents=5, generations=2, population=5, parents_mating=2, eval_seeds=2, final_seeds=3,
             sim={"time_limit": 20.0})
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -256,32 +252,11 @@ def test_cli_refuses_flags_it_would_ignore(tiny_run):
         _parse(["optimize", "--out", "x", "--resume", "y"])
 
 
-def _gflock(*argv: str) -> list[str]:
-    return [sys.executable, "-m", "optimizers.cli", "optimize", *argv]
-
-
 def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path):
     flags = ["--n-agents", "10", "--generations", "8", "--population", "6", "--parents-mating", "3",
              "--eval-seeds", "2", "--time-limit", "40", "--seed", "3", "--no-progress"]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     killed = tmp_path / "killed"
-    history = killed / "history.jsonl"
-    proc = subprocess.Popen(_gflock(*flags, "--out", str(killed)), cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 120
-    while proc.poll() is None and time.monotonic() < deadline:
-        if history.exists() and history.read_text().count("\n") >= 2:  # generations 0 and 1 are done
-            proc.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.002)
-    proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
-    assert len(History(killed / "history.jsonl").read()) < 9
-    assert not (killed / "best_rules.json").exists()
-
-    done = subprocess.run(_gflock("--resume", str(killed), "--no-progress"), cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
+    done = kill_then_resume(flags, killed)
     assert "selected rules: fitness" in done.stdout and str(killed) in done.stdout
 
     reference = run_ga(GAConfig(n_agents=10, generations=8, population=6, parents_mating=3, eval_seeds=2,
