@@ -295,6 +295,42 @@ class SimConfig:
                                   "context model: > 0 = obstacle_side (R2) when an obstacle edge crosses the "
                                   "straight line to the target within this distance (line of sight, the "
                                   "default); 0 = when an obstacle is within R3 (the first model)")
+    # Realism options (robotsim-like imperfections). Every one is off at its default, and with
+    # all of them off an episode is bit for bit the ideal one. See the README, "Realism options".
+    position_noise: float = _p(0.0, "m", 0.0, 100.0,
+                               "sd of the Gaussian error of each robot's position fix (GPS), per axis; the robot "
+                               "uses it for itself and broadcasts it, so every neighbour perceives the same error")
+    velocity_noise: float = _p(0.0, "m/s", 0.0, 100.0,
+                               "sd of the Gaussian error of each robot's velocity fix, per axis (as position_noise)")
+    latency: float = _p(0.0, "s", 0.0, 100.0,
+                        "a robot acts on what it perceived this long ago (rounded to whole steps of dt)")
+    sense_period: float = _p(0.0, "s", 0.0, 100.0,
+                             "perception is refreshed every this many seconds (rounded to whole steps, at least "
+                             "one) and held in between; 0 = every step")
+    comm_range: float = _p(0.0, "m", 0.0, 1000.0,
+                           "neighbours farther than this are not perceived at all; 0 = unlimited")
+    packet_loss: float = _p(0.0, "1", 0.0, 1.0,
+                            "chance that a neighbour's message is lost at a refresh, at the reference distance "
+                            "(comm_range if set, else r_attraction); it grows as (distance / reference)^2, "
+                            "capped at 1")
+    accel_noise: float = _p(0.0, "m/s^2", 0.0, 100.0,
+                            "sd of a random acceleration on every robot, per axis, drawn anew every step "
+                            "(robotsim's outer noise)")
+    wind_speed: float = _p(0.0, "m/s", 0.0, 100.0,
+                           "mean speed of a uniform wind that carries every robot (ground velocity = own velocity "
+                           "+ wind)")
+    wind_angle: float = _p(0.0, "rad", -2 * math.pi, 2 * math.pi, "direction the wind blows towards (0 = +x)")
+    wind_gust: float = _p(0.0, "m/s", 0.0, 100.0,
+                          "sd of the gust, per axis: a correlated (Ornstein-Uhlenbeck) process added to the wind, "
+                          "the same for every robot of an episode")
+    wind_gust_time: float = _p(5.0, "s", 1e-3, 1e4, "correlation time of the gust process")
+    relaxation_time: float = _p(0.0, "s", 0.0, 100.0,
+                                "velocity follows the commanded velocity with this time constant (inertia); "
+                                "0 = at once")
+    failure_rate: float = _p(0.0, "1/s", 0.0, 10.0,
+                             "hardware failures per robot and second: a failed robot stops where it is, counts as "
+                             "dead (reported apart as failure_rate) and becomes an obstacle the others sense and "
+                             "die on")
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -341,6 +377,28 @@ class SimConfig:
     def max_steps(self) -> int:
         """Number of steps until truncation."""
         return int(math.ceil(self.time_limit / self.dt - 1e-9))
+
+    @property
+    def latency_steps(self) -> int:
+        """``latency`` in whole steps: the sensing of step k reads the state of step k - latency_steps."""
+        return int(round(self.latency / self.dt))
+
+    @property
+    def sense_period_steps(self) -> int:
+        """``sense_period`` in whole steps (at least 1): perception is refreshed at multiples of it."""
+        return max(1, int(round(self.sense_period / self.dt)))
+
+    @property
+    def perception_ideal(self) -> bool:
+        """Whether robots perceive the exact current state (no noise, delay, hold, range or loss)."""
+        return (self.position_noise == 0 and self.velocity_noise == 0 and self.latency_steps == 0
+                and self.sense_period_steps == 1 and self.comm_range == 0 and self.packet_loss == 0)
+
+    @property
+    def ideal(self) -> bool:
+        """Whether every realism option is off (the episode is the ideal one, bit for bit)."""
+        return (self.perception_ideal and self.accel_noise == 0 and self.wind_speed == 0
+                and self.wind_gust == 0 and self.relaxation_time == 0 and self.failure_rate == 0)
 
     @property
     def confined_cos_half(self) -> float:
