@@ -407,6 +407,25 @@ class SimConfig:
         return math.cos(math.radians(self.confined_angle) / 2.0)
 
 
+#: Robotsim-like levels of every realism option (Vasarhelyi et al.'s unit model, scaled to this
+#: model's 2 m/s robots): ``evaluate(w, **ROBOTSIM_LIKE)``, ``SimConfig(**ROBOTSIM_LIKE)``. The
+#: robustness sweep (``scripts/robustness.py``) goes from 0 to these levels and beyond.
+ROBOTSIM_LIKE: dict[str, float] = {
+    "position_noise": 0.5,  # GPS error sd (m)
+    "velocity_noise": 0.1,  # velocity fix error sd (m/s)
+    "latency": 1.0,  # robotsim's communication delay (s)
+    "sense_period": 0.4,  # fix refresh (s); robotsim's 0.2 s is this model's dt already
+    "comm_range": 0.0,  # robotsim's 80 m is far beyond r_attraction: unlimited
+    "packet_loss": 0.1,  # at r_attraction, growing with distance squared
+    "accel_noise": 0.2,  # outer noise (m/s^2)
+    "wind_speed": 0.3,  # mean wind (m/s), 15 % of v_max
+    "wind_angle": 1.5707963267948966,  # across the route (+y)
+    "wind_gust": 0.2,  # gust sd (m/s)
+    "relaxation_time": 1.0,  # velocity response time (s)
+    "failure_rate": 2e-4,  # per robot and second: about one failure in 12 episodes of 20 robots
+}
+
+
 def config_table() -> list[dict[str, Any]]:
     """Name, unit, bounds, default and meaning of every SimConfig field (for documentation)."""
     return [{"name": f.name, "unit": f.metadata["unit"], "low": f.metadata["low"],
