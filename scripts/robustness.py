@@ -1,0 +1,444 @@
+"""How do the models cope with imperfect robots? Each realism option alone, from off to beyond robotsim.
+
+Every realism option of :class:`flock_envs.SimConfig` (``flock_envs.params.ROBOTSIM_LIKE`` holds
+its robotsim-like level) is swept on its own from off (0) through the robotsim-like level to
+twice it (``--multipliers``, default 0 0.5 1 2); ``comm_range``, off (0 = unlimited) in the
+preset, is swept over a shrinking range instead (``--comm-ranges``, default off 16 8 4 m);
+``wind_angle`` and ``wind_gust_time`` are never swept (they shape ``wind_speed`` and
+``wind_gust``: the wind blows at the preset's angle). A last panel, ``all``, scales every option
+of the preset together. The models:
+
+* BREAM (``flock_envs.BREAM``), the expert rules;
+* BRIAN, the shipped rules tuned under ideal conditions (``flock_envs.brian(n)``; the generalist
+  for sizes without their own rules);
+* robust BRIAN (``--robust``, default the shipped ``flock_envs/rules/brian_robust_n20.json`` at 20
+  robots): BRIAN tuned with the same pipeline under ``ROBOTSIM_LIKE``;
+* PPO: a shared per-robot policy (``--policy PATH``, a zip of ``gflock train-rl``; without it one
+  is trained here with ``optimizers.rl.train_ppo``, ``--ppo-timesteps``; skipped, with a message,
+  when Stable-Baselines3 is not installed).
+
+All models fly the held-out layouts 1000..1029 (``--seeds``), paired: the same start layouts
+and the same noise draws (each episode's noise comes from its own generator keyed by its seed).
+With a robust model, the script also compares robust BRIAN with BRIAN (and BREAM, PPO) under
+ideal and under robotsim-like conditions: every metric's mean ± sd, and the paired change vs
+BRIAN with a bootstrap 95 % interval and a sign-flip test (``optimizers.results.comparison_table``).
+
+Usage::
+
+    python scripts/robustness.py --policy runs/ppo20.zip --out runs/robustness   # the README section
+    python scripts/robustness.py --quick --out /tmp/rob                          # a tiny try (< 1 min)
+
+Outputs in ``--out`` (refused if one of them exists, unless ``--force``; other files are never
+touched): ``robustness.png`` (fitness on a log scale, death rate and arrival rate against the level
+of each option, mean and bootstrap 95 % interval of the mean over the layouts), ``robustness.csv``
+(one row per option, level and model), ``robustness.json`` (every per-layout value and each
+condition's config), ``robustness.md`` (the tables printed at the end), ``robust.md`` (robust vs
+ideal, with a robust model), ``ppo.zip`` (when a policy is trained here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import numpy as np
+
+from flock_envs import BREAM, SimConfig, evaluate, load_rules
+from flock_envs.fileio import atomic_savefig
+from flock_envs.metrics import METRIC_NAMES
+from flock_envs.params import ROBOTSIM_LIKE
+from flock_envs.rulesets import resolve_rules
+from optimizers.commands.common import add_config_arguments, check_output_folder, sim_config
+from optimizers.reproduce import held_out_seeds
+from optimizers.results import atomic_write_text, comparison_table
+from tqdm import tqdm
+
+#: Options that only shape another one and are never swept alone.
+NOT_SWEPT = ("wind_angle", "wind_gust_time")
+#: Options swept by value rather than by a multiple of the preset (0 in ROBOTSIM_LIKE).
+COMM_RANGES = (0.0, 16.0, 8.0, 4.0)
+MULTIPLIERS = (0.0, 0.5, 1.0, 2.0)
+QUICK = {"multipliers": (0.0, 1.0), "comm_ranges": (0.0, 8.0), "seeds": 3, "n_agents": 5, "ppo_timesteps": 2560}
+#: Metrics plotted (rows of the figure), and the death split that the realism options add.
+PLOTTED = ("fitness", "death_rate", "arrival_rate")
+DEATH_SPLIT = ("collision_rate", "failure_rate")
+#: Metrics kept per layout in the JSON and summarised in the CSV (a missing one is left empty).
+KEPT = (*METRIC_NAMES, "arrival_rate", *DEATH_SPLIT)
+ALL = "all"
+OUTPUTS = ("robustness.png", "robustness.csv", "robustness.json", "robustness.md")
+ROBUST_OUTPUT = "robust.md"
+PPO_FILE = "ppo.zip"
+COLORS = {"BREAM": "tab:red", "BRIAN": "tab:blue", "robust BRIAN": "tab:green", "PPO": "tab:purple"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """One point of the sweep: ``option`` at ``level`` (``multiplier`` x the preset, or a value)."""
+
+    option: str  # a SimConfig field, or ALL
+    level: float  # the option's value (for ALL: the multiplier)
+    multiplier: float | None  # level / preset, None for comm_range
+    config: dict[str, float]  # the realism keywords of this point (empty: ideal)
+
+    @property
+    def key(self) -> tuple[str, float]:
+        return (self.option, self.level)
+
+
+def swept_options() -> list[str]:
+    """Every option of the preset that is swept alone, in the preset's order."""
+    return [k for k in ROBOTSIM_LIKE if k not in NOT_SWEPT]
+
+
+def option_config(option: str, level: float) -> dict[str, float]:
+    """The realism keywords that set ``option`` to ``level`` alone (the wind keeps the preset's angle)."""
+    if level == 0:
+        return {}
+    config = {option: float(level)}
+    if option == "wind_speed" and "wind_angle" in ROBOTSIM_LIKE:
+        config["wind_angle"] = float(ROBOTSIM_LIKE["wind_angle"])
+    return config
+
+
+def all_config(multiplier: float) -> dict[str, float]:
+    """Every option of the preset at ``multiplier`` x its level (the angle unscaled)."""
+    if multiplier == 0:
+        return {}
+    return {k: (float(v) if k in NOT_SWEPT else float(v) * multiplier)
+            for k, v in ROBOTSIM_LIKE.items() if v != 0 or k in NOT_SWEPT}
+
+
+def conditions(options: list[str], multipliers: tuple[float, ...], comm_ranges: tuple[float, ...]) -> list[Condition]:
+    """The sweep, option by option; the ideal point (level 0) is one shared condition."""
+    out: list[Condition] = []
+    for option in options:
+        if option == ALL:
+            out += [Condition(ALL, m, m, all_config(m)) for m in multipliers]
+        elif ROBOTSIM_LIKE.get(option, 0) == 0:  # off in the preset (comm_range): swept by value
+            out += [Condition(option, r, None, option_config(option, r)) for r in comm_ranges]
+        else:
+            base = float(ROBOTSIM_LIKE[option])
+            out += [Condition(option, m * base, m, option_config(option, m * base)) for m in multipliers]
+    return out
+
+
+def unit(option: str) -> str:
+    if option == ALL:
+        return "x preset"
+    return next(f.metadata["unit"] for f in dataclasses.fields(SimConfig) if f.name == option)
+
+
+def level_label(c: Condition) -> str:
+    if c.option == ALL:
+        return f"{c.level:g}x"
+    if c.level == 0:
+        return "off"
+    return f"{c.level:g}"
+
+
+def mean_ci(values: np.ndarray, rng: np.random.Generator, n_boot: int = 2000) -> tuple[float, float, float]:
+    """Mean and percentile-bootstrap 95 % interval of the mean over the layouts."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 1:
+        return float(values[0]), float(values[0]), float(values[0])
+    means = values[rng.integers(0, values.size, size=(n_boot, values.size))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(values.mean()), float(low), float(high)
+
+
+# --------------------------------------------------------------------------- models
+def load_ppo(args: argparse.Namespace, out: Path, base: dict[str, Any]):
+    """The PPO policy (a loaded model) or None, with a printed reason."""
+    if args.no_ppo:
+        return None, "PPO left out (--no-ppo)"
+    try:
+        from optimizers import rl
+    except ImportError as exc:
+        return None, f"PPO skipped: {exc}"
+    if args.policy is not None:
+        return rl.load_policy(args.policy), f"PPO policy {args.policy}"
+    start = time.perf_counter()
+    path = rl.train_ppo(args.n_agents, args.ppo_timesteps, seed=args.ppo_seed, out_path=out / PPO_FILE,
+                        progress=not args.no_progress, **base)
+    return rl.load_policy(path), (f"PPO trained here: {args.ppo_timesteps} timesteps, seed {args.ppo_seed}, "
+                                  f"{time.perf_counter() - start:.0f} s -> {path}")
+
+
+def robust_rules(args: argparse.Namespace) -> tuple[np.ndarray | None, str]:
+    if args.robust == "none":
+        return None, "no robust BRIAN (--robust none)"
+    if args.robust == "shipped":
+        from flock_envs.rulesets import brian_robust
+
+        try:
+            return brian_robust(args.n_agents), f"robust BRIAN: shipped brian_robust_n{args.n_agents}.json"
+        except ValueError as exc:
+            return None, f"no robust BRIAN ({exc})"
+    return load_rules(args.robust)[0], f"robust BRIAN: {args.robust}"
+
+
+def fly(models: dict[str, Any], cond: Condition, args: argparse.Namespace, base: dict[str, Any],
+        seeds: tuple[int, ...]) -> dict[str, dict[str, np.ndarray]]:
+    """``{model: {metric: (S,) per-layout values}}`` of every model under ``cond``, paired."""
+    config = {**base, **cond.config}
+    rules = {k: v for k, v in models.items() if isinstance(v, np.ndarray)}
+    ev = evaluate(np.vstack(list(rules.values())), n_agents=args.n_agents, seeds=list(seeds), **config)
+    out = {name: {m: np.asarray(ev.per_seed[m][i]) for m in KEPT if m in ev.per_seed}
+           for i, name in enumerate(rules)}
+    for name, model in models.items():
+        if name not in rules:  # a policy
+            from optimizers.rl import evaluate_policy
+
+            pev = evaluate_policy(model, n_agents=args.n_agents, seeds=list(seeds), **config)
+            out[name] = {m: np.asarray(pev.per_seed[m][0]) for m in KEPT if m in pev.per_seed}
+    return {name: out[name] for name in models}
+
+
+# --------------------------------------------------------------------------- outputs
+def summary_rows(conds: list[Condition], results: dict, models: list[str]) -> list[dict[str, Any]]:
+    rows = []
+    for c in conds:
+        for name in models:
+            per_seed = results[c.key][name]
+            row: dict[str, Any] = {"option": c.option, "level": c.level, "unit": unit(c.option),
+                                   "multiplier": "" if c.multiplier is None else c.multiplier, "model": name,
+                                   "n_seeds": len(next(iter(per_seed.values())))}
+            rng = np.random.default_rng(0)  # the same resamples of the layouts for every model: paired
+            for m in KEPT:
+                mean, low, high = mean_ci(per_seed[m], rng) if m in per_seed else ("", "", "")
+                row[m], row[f"{m}_ci_low"], row[f"{m}_ci_high"] = mean, low, high
+            rows.append(row)
+    return rows
+
+
+def csv_text(rows: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    return buf.getvalue()
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.3g} %"
+
+
+def sweep_table(conds: list[Condition], results: dict, models: list[str]) -> str:
+    """Markdown: one row per option and level, ``fitness / death rate / arrival rate`` per model."""
+    has_split = all(m in results[conds[0].key][models[0]] for m in DEATH_SPLIT)
+    lines = ["| option | level | " + " | ".join(models) + " |", "|---|---|" + "---|" * len(models)]
+    for c in conds:
+        cells = []
+        for name in models:
+            r = results[c.key][name]
+            cell = f"{np.mean(r['fitness']):.3g} / {_pct(np.mean(r['death_rate']))} / {_pct(np.mean(r['arrival_rate']))}"
+            if has_split:
+                cell += f" ({_pct(np.mean(r['collision_rate']))} coll., {_pct(np.mean(r['failure_rate']))} fail.)"
+            cells.append(cell)
+        u = "" if c.level == 0 or c.option == ALL or unit(c.option) == "1" else f" {unit(c.option)}"
+        lines.append(f"| {c.option} | {level_label(c)}{u} | " + " | ".join(cells) + " |")
+    note = ("Cells: mean fitness / death rate / arrival rate over the layouts"
+            + (" (deaths by collision or contact, and by hardware failure)" if has_split else "") + ".")
+    return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def robust_section(results: dict, models: list[str], ideal: Condition, preset: Condition) -> str:
+    """Robust BRIAN vs BRIAN (and the others), ideal and robotsim-like, paired, with intervals."""
+    parts = []
+    metrics = [m for m in (*METRIC_NAMES, *DEATH_SPLIT) if m in results[ideal.key]["BRIAN"]]
+    for title, cond in (("ideal conditions", ideal), ("all options at the robotsim-like level (ROBOTSIM_LIKE)", preset)):
+        per_seed = results[cond.key]
+        table = comparison_table(per_seed, baseline="BRIAN", metrics=metrics, rng=np.random.default_rng(0))
+        others = [m for m in models if m != "BRIAN"]
+        arrival = " | ".join(f"{np.mean(per_seed[m]['arrival_rate']):.4g} ± {np.std(per_seed[m]['arrival_rate'], ddof=1) if len(per_seed[m]['arrival_rate']) > 1 else 0:.2g}"
+                             for m in models)
+        table += f"\n| arrival_rate (larger is better) | {arrival} | " + " | ".join("–" for _ in others) + " |"
+        from optimizers.stats import paired_comparison
+
+        verdicts = {m: paired_comparison(per_seed["BRIAN"][m], per_seed["robust BRIAN"][m],
+                                         rng=np.random.default_rng(0)).verdict for m in metrics}
+        better = [m for m, v in verdicts.items() if v == "better"]
+        worse = [m for m, v in verdicts.items() if v == "worse"]
+        unclear = [m for m, v in verdicts.items() if v not in ("better", "worse")]
+        summary = (f"Robust BRIAN vs BRIAN under {title}: significantly better on {', '.join(better) or 'no metric'}; "
+                   f"significantly worse on {', '.join(worse) or 'no metric'}; no significant difference on "
+                   f"{', '.join(unclear) or 'no metric'} (paired sign-flip test, p < 0.05).")
+        parts.append(f"#### {title[0].upper() + title[1:]}\n\n{table}\n\n{summary}\n")
+    return "\n".join(parts)
+
+
+def plot(conds: list[Condition], results: dict, models: list[str], options: list[str], path: Path,
+         title: str) -> None:
+    import matplotlib.pyplot as plt
+
+    ncols = min(len(options), 6)
+    blocks = math.ceil(len(options) / ncols)
+    fig, axes = plt.subplots(len(PLOTTED) * blocks, ncols, figsize=(3.0 * ncols, 2.3 * len(PLOTTED) * blocks),
+                             squeeze=False)
+    labels = {"fitness": "fitness (log)", "death_rate": "death rate", "arrival_rate": "arrival rate"}
+    for k, option in enumerate(options):
+        cs = [c for c in conds if c.option == option]
+        x = np.arange(len(cs))
+        for r, metric in enumerate(PLOTTED):
+            ax = axes[(k // ncols) * len(PLOTTED) + r, k % ncols]
+            for j, name in enumerate(models):
+                rng = np.random.default_rng(0)
+                stats = np.array([mean_ci(results[c.key][name][metric], rng) for c in cs])
+                dx = (j - (len(models) - 1) / 2) * 0.06
+                ax.plot(x + dx, stats[:, 0], "o-", color=COLORS.get(name), label=name, ms=3, lw=1.2)
+                ax.fill_between(x + dx, stats[:, 1], stats[:, 2], color=COLORS.get(name), alpha=0.18, lw=0)
+            preset = [i for i, c in enumerate(cs) if c.multiplier == 1.0]
+            for i in preset:
+                ax.axvline(i, color="0.6", ls=":", lw=1)
+            if metric == "fitness":
+                ax.set_yscale("log")
+                ax.set_title(f"{option} [{unit(option)}]", fontsize=9)
+            else:
+                ax.set_ylim(-0.03, 1.03)
+            ax.set_xticks(x)
+            ax.set_xticklabels([level_label(c) for c in cs], fontsize=7)
+            ax.tick_params(axis="y", labelsize=7)
+            if k % ncols == 0:
+                ax.set_ylabel(labels[metric], fontsize=8)
+    for k in range(len(options), blocks * ncols):  # unused panels of the last block
+        for r in range(len(PLOTTED)):
+            axes[(k // ncols) * len(PLOTTED) + r, k % ncols].axis("off")
+    axes[0, 0].legend(fontsize=7, loc="best")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    try:
+        atomic_savefig(fig, path, dpi=100)
+    finally:
+        plt.close(fig)
+
+
+# --------------------------------------------------------------------------- main
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true",
+                   help=f"a tiny try: {QUICK['n_agents']} robots, {QUICK['seeds']} layouts, levels "
+                        f"{QUICK['multipliers']} x preset, comm ranges {QUICK['comm_ranges']}, a "
+                        f"{QUICK['ppo_timesteps']}-timestep PPO (each overridable)")
+    p.add_argument("--n-agents", type=int, default=None, help="robots (default 20)")
+    p.add_argument("--seeds", type=int, default=None, help="held-out layouts from 1000 (default 30)")
+    p.add_argument("--multipliers", type=float, nargs="+", default=None,
+                   help=f"levels as multiples of ROBOTSIM_LIKE (default {MULTIPLIERS})")
+    p.add_argument("--comm-ranges", type=float, nargs="+", default=None,
+                   help=f"comm_range levels in m, 0 = unlimited (default {COMM_RANGES})")
+    p.add_argument("--options", nargs="+", default=None,
+                   help=f"options to sweep (default: all of them and {ALL!r}: {' '.join(swept_options())} {ALL})")
+    p.add_argument("--policy", type=Path, default=None, help="a PPO policy zip of gflock train-rl (default: train one)")
+    p.add_argument("--ppo-timesteps", type=int, default=None, help="timesteps of the PPO trained here (default 3000000)")
+    p.add_argument("--ppo-seed", type=int, default=2, help="seed of the PPO trained here (default: %(default)s)")
+    p.add_argument("--no-ppo", action="store_true", help="leave the PPO policy out")
+    p.add_argument("--robust", default="shipped",
+                   help="robust BRIAN: a rules file, 'shipped' (flock_envs/rules/brian_robust_n<N>.json, if it "
+                        "ships) or 'none' (default: %(default)s)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--force", action="store_true", help="overwrite this script's outputs in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_config_arguments(p)
+    args = p.parse_args(argv)
+    defaults = QUICK if args.quick else {"multipliers": MULTIPLIERS, "comm_ranges": COMM_RANGES, "seeds": 30,
+                                         "n_agents": 20, "ppo_timesteps": 3_000_000}
+    for name, value in defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    args.multipliers, args.comm_ranges = tuple(args.multipliers), tuple(args.comm_ranges)
+    if 0.0 not in args.multipliers or 0.0 not in args.comm_ranges:
+        p.error("the levels must include 0 (off): the ideal point every curve starts from")
+    if args.options is None:
+        args.options = [*swept_options(), ALL]
+    unknown = sorted(set(args.options) - {*swept_options(), ALL})
+    if unknown:
+        p.error(f"unknown option(s) {unknown}; choose from {swept_options() + [ALL]}")
+    base = sim_config(args)
+    clash = sorted(set(base) & {*ROBOTSIM_LIKE, "comm_range"})
+    if clash:
+        p.error(f"{', '.join('--' + k.replace('_', '-') for k in clash)}: the sweep sets the realism options itself")
+    args.base = base
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    out: Path = args.out
+    names = [*OUTPUTS, ROBUST_OUTPUT, *(() if args.no_ppo or args.policy is not None else (PPO_FILE,))]
+    try:
+        check_output_folder(out, names, args.force)
+    except (FileExistsError, NotADirectoryError, PermissionError) as exc:
+        print(f"robustness.py: error: {exc}", file=sys.stderr)
+        return 2
+    start = time.perf_counter()
+    seeds = held_out_seeds(args.seeds)
+    base = args.base
+    brian_vec, brian_label = resolve_rules("brian", args.n_agents)
+    models: dict[str, Any] = {"BREAM": np.array(BREAM), "BRIAN": brian_vec}
+    robust, robust_note = robust_rules(args)
+    if robust is not None:
+        models["robust BRIAN"] = robust
+    out.mkdir(parents=True, exist_ok=True)
+    policy, ppo_note = load_ppo(args, out, base)
+    if policy is not None:
+        models["PPO"] = policy
+    for note in (f"BRIAN: {brian_label}", robust_note, ppo_note):
+        print(note, flush=True)
+    conds = conditions(args.options, args.multipliers, args.comm_ranges)
+    unique = {tuple(sorted(c.config.items())) for c in conds}
+    results: dict[tuple[str, float], dict[str, dict[str, np.ndarray]]] = {}
+    flown: dict[tuple, dict] = {}
+    bar = tqdm(total=len(unique), desc="conditions", unit="cond", disable=args.no_progress, dynamic_ncols=True)
+    for c in conds:
+        key = tuple(sorted(c.config.items()))  # the ideal point, shared by every option, flies once
+        if key not in flown:
+            flown[key] = fly(models, c, args, base, seeds)
+            bar.update(1)
+        results[c.key] = flown[key]
+    bar.close()
+    names_ = list(models)
+    rows = summary_rows(conds, results, names_)
+    title = (f"{args.n_agents} robots, {len(seeds)} held-out layouts {seeds[0]}..{seeds[-1]}: mean and "
+             "bootstrap 95 % interval; dotted line = the robotsim-like level")
+    plot(conds, results, names_, args.options, out / "robustness.png", title)
+    text = "### Each option alone, from off to beyond robotsim\n\n" + sweep_table(conds, results, names_)
+    robust_text = ""
+    ideal = next((c for c in conds if not c.config), None)
+    preset = next((c for c in conds if c.option == ALL and c.multiplier == 1.0), None)
+    if "robust BRIAN" in models and ideal is not None and preset is not None:
+        robust_text = ("### Robust BRIAN vs BRIAN (tuned under ideal conditions)\n\n"
+                       + robust_section(results, names_, ideal, preset))
+        atomic_write_text(out / ROBUST_OUTPUT, robust_text)
+    elif "robust BRIAN" in models:
+        print(f"(no robust-vs-ideal table: it needs the option {ALL!r} at multiplier 1 and level 0)")
+    doc = {"n_agents": args.n_agents, "seeds": list(seeds), "base_config": base, "robotsim_like": ROBOTSIM_LIKE,
+           "models": {"BRIAN": brian_label, "robust BRIAN": robust_note, "PPO": ppo_note},
+           "rules": {k: v.tolist() for k, v in models.items() if isinstance(v, np.ndarray)},
+           "conditions": [{"option": c.option, "level": c.level, "multiplier": c.multiplier, "config": c.config,
+                           "per_seed": {name: {m: v.tolist() for m, v in results[c.key][name].items()}
+                                        for name in names_}} for c in conds],
+           "seconds": time.perf_counter() - start}
+    atomic_write_text(out / "robustness.csv", csv_text(rows))
+    atomic_write_text(out / "robustness.json", json.dumps(doc) + "\n")
+    atomic_write_text(out / "robustness.md", text + ("\n" + robust_text if robust_text else ""))
+    print(text)
+    if robust_text:
+        print(robust_text)
+    written = [out / n for n in (*OUTPUTS, *((ROBUST_OUTPUT,) if robust_text else ()))]
+    print(f"wrote {', '.join(str(p) for p in written)} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
