@@ -61,7 +61,8 @@ from flock_envs.params import ROBOTSIM_LIKE
 from flock_envs.rulesets import resolve_rules
 from optimizers.commands.common import add_config_arguments, check_output_folder, sim_config
 from optimizers.reproduce import held_out_seeds
-from optimizers.results import atomic_write_text, comparison_table
+from optimizers.results import atomic_write_text
+from optimizers.stats import Comparison, paired_comparison, sample_sd
 from tqdm import tqdm
 
 #: Options that only shape another one and are never swept alone.
@@ -76,6 +77,8 @@ DEATH_SPLIT = ("collision_rate", "failure_rate")
 #: Metrics kept per layout in the JSON and summarised in the CSV (a missing one is left empty).
 KEPT = (*METRIC_NAMES, "arrival_rate", *DEATH_SPLIT)
 ALL = "all"
+#: Metrics of the "ideal -> robotsim-like" table of each model.
+DEGRADATION = ("fitness", "death_rate", "aggregation", "average_time")
 OUTPUTS = ("robustness.png", "robustness.csv", "robustness.json", "robustness.md")
 ROBUST_OUTPUT = "robust.md"
 PPO_FILE = "ppo.zip"
@@ -254,29 +257,63 @@ def sweep_table(conds: list[Condition], results: dict, models: list[str]) -> str
     return "\n".join(lines) + "\n\n" + note + "\n"
 
 
+def _change(x: float) -> str:
+    """A relative change in %, above +900 % as a factor (x12.3) to stay readable."""
+    return f"{100 * x:+.3g} %" if x < 9.0 else f"x{1 + x:.3g}"
+
+
+_MARK = {"better": "✓", "better, n.s.": "(✓)", "worse": "✗", "worse, n.s.": "(✗)", "equal": "="}
+
+
+def comparison_cell(c: Comparison) -> str:
+    """Paired change vs the baseline with its bootstrap 95 % interval and the sign-flip verdict."""
+    if c.bream_mean == 0:  # the baseline's mean is 0: the absolute change
+        return f"{c.brian_mean - c.bream_mean:+.3g} (abs.) {_MARK[c.verdict]}"
+    return f"{_change(c.change)} [{_change(c.ci_low)}, {_change(c.ci_high)}] {_MARK[c.verdict]}"
+
+
 def robust_section(results: dict, models: list[str], ideal: Condition, preset: Condition) -> str:
-    """Robust BRIAN vs BRIAN (and the others), ideal and robotsim-like, paired, with intervals."""
+    """Robust BRIAN vs BRIAN (and the others vs BRIAN), ideal and robotsim-like, paired, with intervals."""
     parts = []
     metrics = [m for m in (*METRIC_NAMES, *DEATH_SPLIT) if m in results[ideal.key]["BRIAN"]]
+    others = [m for m in models if m != "BRIAN"]
     for title, cond in (("ideal conditions", ideal), ("all options at the robotsim-like level (ROBOTSIM_LIKE)", preset)):
         per_seed = results[cond.key]
-        table = comparison_table(per_seed, baseline="BRIAN", metrics=metrics, rng=np.random.default_rng(0))
-        others = [m for m in models if m != "BRIAN"]
-        arrival = " | ".join(f"{np.mean(per_seed[m]['arrival_rate']):.4g} ± {np.std(per_seed[m]['arrival_rate'], ddof=1) if len(per_seed[m]['arrival_rate']) > 1 else 0:.2g}"
-                             for m in models)
-        table += f"\n| arrival_rate (larger is better) | {arrival} | " + " | ".join("–" for _ in others) + " |"
-        from optimizers.stats import paired_comparison
-
-        verdicts = {m: paired_comparison(per_seed["BRIAN"][m], per_seed["robust BRIAN"][m],
-                                         rng=np.random.default_rng(0)).verdict for m in metrics}
+        lines = ["| metric | " + " | ".join(models) + " | " + " | ".join(f"{m} vs BRIAN" for m in others) + " |",
+                 "|---" * (1 + len(models) + len(others)) + "|"]
+        verdicts = {}
+        for metric in (*metrics, "arrival_rate"):
+            cells = [f"{np.mean(per_seed[m][metric]):.4g} ± {sample_sd(per_seed[m][metric]):.2g}" for m in models]
+            if metric == "arrival_rate":  # larger is better: no smaller-is-better verdict
+                lines.append(f"| arrival_rate (larger is better) | " + " | ".join(cells) + " |" + " – |" * len(others))
+                continue
+            comps = {m: paired_comparison(per_seed["BRIAN"][metric], per_seed[m][metric], rng=np.random.default_rng(0))
+                     for m in others}
+            verdicts[metric] = comps["robust BRIAN"].verdict
+            lines.append(f"| {metric} | " + " | ".join(cells) + " | "
+                         + " | ".join(comparison_cell(comps[m]) for m in others) + " |")
         better = [m for m, v in verdicts.items() if v == "better"]
         worse = [m for m, v in verdicts.items() if v == "worse"]
         unclear = [m for m, v in verdicts.items() if v not in ("better", "worse")]
         summary = (f"Robust BRIAN vs BRIAN under {title}: significantly better on {', '.join(better) or 'no metric'}; "
                    f"significantly worse on {', '.join(worse) or 'no metric'}; no significant difference on "
                    f"{', '.join(unclear) or 'no metric'} (paired sign-flip test, p < 0.05).")
-        parts.append(f"#### {title[0].upper() + title[1:]}\n\n{table}\n\n{summary}\n")
-    return "\n".join(parts)
+        parts.append(f"#### {title[0].upper() + title[1:]}\n\n" + "\n".join(lines) + f"\n\n{summary}\n")
+    lines = ["| model | " + " | ".join(f"{m}: ideal → robotsim-like" for m in DEGRADATION) + " |",
+             "|---" * (1 + len(DEGRADATION)) + "|"]
+    for name in models:
+        cells = []
+        for metric in DEGRADATION:
+            a, b = results[ideal.key][name][metric], results[preset.key][name][metric]
+            c = paired_comparison(a, b, rng=np.random.default_rng(0))
+            cells.append(f"{np.mean(a):.3g} → {np.mean(b):.3g}: {comparison_cell(c)}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    parts.append("#### What the imperfections cost each model (paired over the same layouts; ✗ = worse under "
+                 "robotsim-like)\n\n" + "\n".join(lines) + "\n")
+    note = ("Mean ± sd over the layouts; change = mean / mean(BRIAN) - 1 with a paired-bootstrap 95 % interval; "
+            "✓/✗ better/worse than BRIAN (smaller is better), paired sign-flip test p < 0.05, (✓)/(✗) not "
+            "significant, = the same mean.\n")
+    return note + "\n" + "\n".join(parts)
 
 
 def plot(conds: list[Condition], results: dict, models: list[str], options: list[str], path: Path,
