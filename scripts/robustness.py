@@ -285,7 +285,7 @@ def robust_section(results: dict, models: list[str], ideal: Condition, preset: C
         for metric in (*metrics, "arrival_rate"):
             cells = [f"{np.mean(per_seed[m][metric]):.4g} ± {sample_sd(per_seed[m][metric]):.2g}" for m in models]
             if metric == "arrival_rate":  # larger is better: no smaller-is-better verdict
-                lines.append(f"| arrival_rate (larger is better) | " + " | ".join(cells) + " |" + " – |" * len(others))
+                lines.append("| arrival_rate (larger is better) | " + " | ".join(cells) + " |" + " – |" * len(others))
                 continue
             comps = {m: paired_comparison(per_seed["BRIAN"][metric], per_seed[m][metric], rng=np.random.default_rng(0))
                      for m in others}
