@@ -27,7 +27,7 @@ __all__ = [
 
 #: Gymnasium ids registered on import: one per scenario.
 ENV_IDS = {"tunnel": "GFlock-Tunnel-v0", "open": "GFlock-Open-v0", "random": "GFlock-Random-v0",
-           "moving": "GFlock-Moving-v0"}
+           "moving": "GFlock-Moving-v0", "channel": "GFlock-Channel-v0"}
 
 for _scenario, _env_id in ENV_IDS.items():
     if _env_id not in registry:

@@ -35,6 +35,8 @@ import numpy as np
 
 from .geometry import motion_offset, path_contact, ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, N_WEIGHTS, SimConfig, as_real_array, check_memory
+from .realism import (STREAM_ACCEL, STREAM_FAILURE, Percept, RealParams, flow_at, gust_step, initial_gust, normal2,
+                      perceive, uniform)
 from .scenarios import LayoutArrays, LayoutBatch, Scenario
 from .sensing import SenseParams, Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense
 from .state import Series, SeriesColumns, SwarmState
@@ -204,8 +206,38 @@ def _collisions(b, pos, index, xs, m, cd2, dies):
                 dies[c] = True
 
 
+@nb.njit(cache=True, inline="always")
+def _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R):
+    """Robot ``i``'s new velocity under the realism options, from its limited velocity change.
+
+    The change goes to the *commanded* velocity (speed-limited); the velocity follows the
+    command with the relaxation share ``R.relax`` (1 = at once), gets the random kick of
+    ``accel_noise`` and is speed-limited again (the motors saturate).
+    """
+    cx = cmd[b, i, 0] + ddx if R.relax < 1.0 else vel[b, i, 0] + ddx
+    cy = cmd[b, i, 1] + ddy if R.relax < 1.0 else vel[b, i, 1] + ddy
+    sp = math.sqrt(cx * cx + cy * cy)
+    if sp > P.v_max:
+        cx *= P.v_max / sp
+        cy *= P.v_max / sp
+    cmd[b, i, 0] = cx
+    cmd[b, i, 1] = cy
+    vx = vel[b, i, 0] + R.relax * (cx - vel[b, i, 0]) if R.relax < 1.0 else cx
+    vy = vel[b, i, 1] + R.relax * (cy - vel[b, i, 1]) if R.relax < 1.0 else cy
+    if R.vel_kick_sd > 0.0:
+        zx, zy = normal2(keys[b], STREAM_ACCEL, k, i)
+        vx += R.vel_kick_sd * zx
+        vy += R.vel_kick_sd * zy
+        sp = math.sqrt(vx * vx + vy * vy)
+        if sp > P.v_max:
+            vx *= P.v_max / sp
+            vy *= P.v_max / sp
+    return vx, vy
+
+
 @nb.njit(parallel=True, cache=True)
-def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, order, P, L, series):
+def _act_kernel(k, S, dv, weights, context, features, clearance, sensed_pos, use_clearance, order, P, R, L,
+                series):
     """Step ``k`` of the action layer, with the decision layer fused in when ``weights`` has rows.
 
     Args:
@@ -215,10 +247,15 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, 
         weights: (B, N_WEIGHTS) rule weights, or (0, N_WEIGHTS): then the velocity change
             of robot i is its rule's weighted sum of ``features`` (as ``decide`` would).
         context: (B, N) int64, features: (B, N, N_TERMS, 2), clearance: (B, N): the sensing
-            output of the current positions.
+            output (of the current positions, unless the perception options are on).
+        sensed_pos: (B, N, 2) the positions the clearance was sensed at (with ``R.on``).
         use_clearance: whether ``clearance`` may skip the contact test of far robots.
         order: the :class:`~flock_envs.sensing.SortRows` (its index, count and x rows).
         P: the :class:`ActParams`; L: the :class:`~flock_envs.scenarios.LayoutArrays`.
+        R: the :class:`~flock_envs.realism.RealParams`; when ``R.on``, robots may fail (and
+            stop) before moving, their velocity follows the command with inertia and a random
+            kick, the air carries them, and a robot that comes within the collision distance
+            of a failed one dies. Otherwise none of this code runs (the ideal step, bit for bit).
         series: the :class:`~flock_envs.state.SeriesColumns`, column ``k`` written.
     """
     # The arrays are bound to locals: numba 0.68's parfors drop writes made through a named
@@ -230,6 +267,12 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, 
     arrived = S.arrived
     death_time = S.death_time
     arrival_time = S.arrival_time
+    failed = S.failed
+    fail_index = S.fail_index
+    fail_count = S.fail_count
+    cmd = S.cmd
+    gust = S.gust
+    keys = S.key
     index = order.index
     count = order.count
     xs = order.x
@@ -254,9 +297,22 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, 
         dies = np.zeros(N, dtype=np.bool_)
         x0 = np.empty(N)  # (N,) position before the step: the contact test sweeps x0 -> pos
         y0 = np.empty(N)
+        if R.on and R.gust_sd > 0.0:
+            gust_step(b, k, keys, gust, R)
         for i in range(N):
             was_active[i] = alive[b, i] and not arrived[b, i]
             if not was_active[i]:
+                continue
+            if R.on and R.fail_p > 0.0 and uniform(keys[b], STREAM_FAILURE, k, i, 0) < R.fail_p:
+                # a hardware failure: the robot stops where it is and is an obstacle from now on
+                was_active[i] = False
+                alive[b, i] = False
+                failed[b, i] = True
+                death_time[b, i] = t_now
+                vel[b, i, 0] = 0.0
+                vel[b, i, 1] = 0.0
+                fail_index[b, fail_count[b]] = i
+                fail_count[b] += 1
                 continue
             if weights.shape[0] > 0:
                 ddx = _rule_dv(weights, context, features, scale, b, i, 0)
@@ -272,6 +328,16 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, 
                     m = math.sqrt(ddx * ddx + ddy * ddy)
                 ddx *= dv_max / m
                 ddy *= dv_max / m
+            x0[i] = pos[b, i, 0]
+            y0[i] = pos[b, i, 1]
+            if R.on:
+                vx, vy = _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R)
+                wx, wy = flow_at(x0[i], y0[i], b, lay, gust, R, L)
+                vel[b, i, 0] = vx
+                vel[b, i, 1] = vy
+                pos[b, i, 0] += (vx + wx) * dt  # the air carries the robot
+                pos[b, i, 1] += (vy + wy) * dt
+                continue
             vx = vel[b, i, 0] + ddx
             vy = vel[b, i, 1] + ddy
             sp = math.sqrt(vx * vx + vy * vy)
@@ -280,8 +346,6 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, 
                 vy *= P.v_max / sp
             vel[b, i, 0] = vx
             vel[b, i, 1] = vy
-            x0[i] = pos[b, i, 0]
-            y0[i] = pos[b, i, 1]
             pos[b, i, 0] += vx * dt
             pos[b, i, 1] += vy * dt
         # obstacle contact, swept over the step: the robot dies if its path x0 -> pos comes
@@ -294,7 +358,16 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, 
         for i in range(N):
             if not was_active[i]:
                 continue
-            if use_clearance:
+            if use_clearance and R.on:
+                # the clearance was sensed at sensed_pos (what the robot perceived, maybe long
+                # ago): a lower bound here is it minus the distance from there; the step is the
+                # real displacement (the air carries the robot too)
+                gap = clearance[b, i] - math.sqrt((x0[i] - sensed_pos[b, i, 0]) ** 2
+                                                  + (y0[i] - sensed_pos[b, i, 1]) ** 2)
+                step = math.sqrt((pos[b, i, 0] - x0[i]) ** 2 + (pos[b, i, 1] - y0[i]) ** 2)
+                if gap > robot_radius + step + 1e-6:
+                    continue
+            elif use_clearance:
                 step = math.sqrt(vel[b, i, 0] ** 2 + vel[b, i, 1] ** 2) * dt
                 if clearance[b, i] > robot_radius + step + 1e-6:
                     continue
@@ -381,6 +454,14 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, 
         if cd2 > 0.0:
             m = _sort_by_x(b, pos, was_active, index, count, xs)
             _collisions(b, pos, index, xs, m, cd2, dies)
+        if R.on:  # running into a failed robot
+            for i in range(N):
+                if was_active[i] and not dies[i]:
+                    for q in range(fail_count[b]):
+                        f = fail_index[b, q]
+                        if (pos[b, i, 0] - pos[b, f, 0]) ** 2 + (pos[b, i, 1] - pos[b, f, 1]) ** 2 < cd2:
+                            dies[i] = True
+                            break
         for i in range(N):
             if not was_active[i]:
                 continue
@@ -401,14 +482,35 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, use_clearance, 
 
 
 @nb.njit(cache=True)
+def _sense_step(k, dt, S, active, features, context, clearance, order, sense_params, real_params, Q, L):
+    """The sensing of step ``k``'s state (``active``: its (B, N) mask; ``dt`` the time step), as every face does it.
+
+    With ideal perception, the kernel senses the true state; otherwise it senses what
+    :func:`~flock_envs.realism.perceive` makes of it, only at refresh steps (the outputs
+    are held in between). Returns whether the outputs were written.
+    """
+    if not real_params.perceive:
+        _sense_kernel(k * dt, k, S.pos, S.vel, active, L, sense_params,
+                      real_params, S, order, features, context, clearance)
+        return True
+    s = perceive(k, S.pos, S.vel, active, S.key, real_params, Q)
+    if s < 0:
+        return False
+    _sense_kernel(s * dt, s, Q.pos, Q.vel, Q.active, L, sense_params,
+                  real_params, S, order, features, context, clearance)
+    return True
+
+
+@nb.njit(cache=True)
 def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, order,
-                sense_params, act_params, L, series):
+                sense_params, act_params, real_params, Q, L, series):
     """``Simulator.run`` without Python in the loop: the same two kernels, step after step.
 
     Steps from column ``k`` until no robot is left in any episode or ``max_steps``;
     returns the last column written. ``S`` is ``SwarmState.arrays()``, ``active`` (B, N)
     scratch, ``features, context, clearance`` the sensing arrays, ``order``
-    ``SortedSwarm.rows()``, ``L`` the ``LayoutArrays``, ``series`` ``Series.columns()``.
+    ``SortedSwarm.rows()``, ``Q`` the :class:`~flock_envs.realism.Percept`, ``L`` the
+    ``LayoutArrays``, ``series`` ``Series.columns()``.
     """
     alive = S.alive
     arrived = S.arrived
@@ -424,10 +526,10 @@ def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, 
         for b in range(B):
             for i in range(N):
                 active[b, i] = alive[b, i] and not arrived[b, i]
-        _sense_kernel(k * act_params.dt, S.pos, S.vel, active, L, sense_params, order, features, context,
-                      clearance)
+        _sense_step(k, act_params.dt, S, active, features, context, clearance, order, sense_params, real_params, Q, L)
         k += 1
-        _act_kernel(k, S, no_dv, weights, context, features, clearance, True, order, act_params, L, series)
+        _act_kernel(k, S, no_dv, weights, context, features, clearance, Q.pos if real_params.perceive else S.pos,
+                    True, order, act_params, real_params, L, series)
     return k
 
 
@@ -533,7 +635,10 @@ def _threads_for(n_robots: int):
 SERIES_CHUNK = 1024
 #: Bytes per robot of the state, the sensing output (twice: scratch and one handed out),
 #: the x-order and the kernels' scratch rows: the fixed part of a simulation's memory.
-BYTES_PER_ROBOT = 400
+BYTES_PER_ROBOT = 440
+#: Bytes per robot and step of perception history (realism options latency/noise/hold):
+#: position and velocity (4 float64) and the active flag.
+PERCEPT_BYTES_PER_ROBOT_STEP = 4 * 8 + 1
 #: Bytes per robot and step of a recorded trajectory: position (2 float64), alive, arrived.
 TRAJECTORY_BYTES_PER_ROBOT_STEP = 2 * 8 + 2
 
@@ -549,6 +654,16 @@ def memory_estimate(batch_size: int, n_agents: int, steps: int, record_trajector
     if record_trajectory:
         total += (steps + 1) * robots * TRAJECTORY_BYTES_PER_ROBOT_STEP
     return total
+
+
+def _copy_sensing(src: Sensing, dst: Sensing | None) -> Sensing:
+    """Copy ``src`` into ``dst`` (a fresh Sensing when None); returns ``dst``."""
+    if dst is None:
+        return Sensing(src.features.copy(), src.context.copy(), src.clearance.copy())
+    np.copyto(dst.features, src.features)
+    np.copyto(dst.context, src.context)
+    np.copyto(dst.clearance, src.clearance)
+    return dst
 
 
 # Typed placeholders for the arguments a step does not use (one compiled signature).
@@ -604,8 +719,11 @@ class Simulator:
             check_memory(f"recording the trajectory of {shape} for up to {self.max_steps} steps "
                          f"(T x B x N x 2 floats and 2 flags)",
                          memory_estimate(B, N, self.max_steps, record_trajectory=True))
+        self._real_params = RealParams.of(config, flows=len(self.layout_batch.flow_par) > 0)
+        history = self._real_params.lag + 1 if self._real_params.perceive else 0
         first = min(self.max_steps, SERIES_CHUNK)
-        check_memory(f"simulating {shape}", memory_estimate(B, N, first))
+        check_memory(f"simulating {shape}" + (f" with {history} steps of perception history" if history else ""),
+                     memory_estimate(B, N, first) + history * B * N * PERCEPT_BYTES_PER_ROBOT_STEP)
         self.series = Series.empty(B, first)
         self.trajectory: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = \
             [] if record_trajectory else None
@@ -615,6 +733,10 @@ class Simulator:
         self._layout_arrays = LayoutArrays.of(self.layout_batch)
         self._sense_params = SenseParams.of(config)
         self._act_params = ActParams.of(config)
+        self._percept = Percept.empty(B, N, self._real_params)
+        self._held: Sensing | None = None  # the last refresh's sensing, while perception is held
+        if state.steps == 0 and self._real_params.gust_sd > 0:
+            state.gust[:] = initial_gust(state.key, self._real_params)
         # Robots are known to be outside every polygon once one step checked them all;
         # from then on the clearance may let the action layer skip the contact test.
         self._checked_outside = False
@@ -650,10 +772,23 @@ class Simulator:
         return self._scratch
 
     def _sense(self, out: Sensing | None) -> Sensing:
-        """The sensing layer into ``out`` (the caller has set the thread count)."""
+        """The sensing layer into ``out`` (the caller has set the thread count).
+
+        The same compiled :func:`_sense_step` as the compiled loop's: the true state, or
+        what the robots perceive of it (held between refreshes).
+        """
         s = self.state
-        return sense(s.pos, s.vel, s.active, self.layout_batch, self.config, out=out, order=self._order,
-                     time=s.steps * self.config.dt)
+        if out is None:
+            out = Sensing.empty(s.batch_size, s.n_agents)
+        written = _sense_step(s.steps, self.config.dt, s.arrays(), s.active, out.features, out.context,
+                              out.clearance, self._order.rows(), self._sense_params, self._real_params,
+                              self._percept, self._layout_arrays)
+        if self._real_params.period > 1:  # perception is held between refreshes
+            if written:
+                self._held = _copy_sensing(out, self._held)
+            else:
+                _copy_sensing(self._held, out)
+        return out
 
     def step(self, weights: np.ndarray | None = None, dv: np.ndarray | None = None) -> None:
         """Advance every episode by ``dt``: with rule ``weights (B, 20)`` or a raw ``dv (B, N, 2)``."""
@@ -680,17 +815,21 @@ class Simulator:
             if self.done:
                 return
             out = self._scratch_sensing()
+            if self._held is not None:  # the compiled loop holds perception in its own arrays
+                _copy_sensing(self._held, out)
             active = np.empty(s.alive.shape, dtype=np.bool_)
             rows = self._order.rows()
             while True:  # the compiled loop, chunk by chunk: the series grow in between
                 self._reserve(s.steps + 1)
                 limit = min(self.max_steps, se.capacity - 1)
                 k = _run_kernel(s.steps, limit, weights, s.arrays(), active, out.features, out.context,
-                                out.clearance, rows, self._sense_params, self._act_params, self._layout_arrays,
-                                se.columns())
+                                out.clearance, rows, self._sense_params, self._act_params, self._real_params,
+                                self._percept, self._layout_arrays, se.columns())
                 s.steps = k
                 se.length = k + 1
                 self._sensing = None
+                if self._held is not None:
+                    self._held = _copy_sensing(out, self._held)
                 if k < limit or k >= self.max_steps:  # every robot stopped, or the time limit
                     return
 
@@ -719,6 +858,9 @@ class Simulator:
         s, o = self.state, self._order
         k = s.steps + 1
         self._reserve(k)
+        if self._sensing is None and self._real_params.perceive:
+            # the perception history must see every step, even when nobody senses from outside
+            self._sensing = self._sense(self._scratch_sensing())
         if dv is None:  # decide inside the action kernel
             sensing = self._sensing
             if sensing is None:  # nobody looked at this step's sensing: reuse scratch arrays
@@ -731,8 +873,9 @@ class Simulator:
         use_clearance = sensing is not None and self._checked_outside
         features, context, clearance = (sensing.features, sensing.context, sensing.clearance) \
             if sensing is not None else (_NO_FEATURES, _NO_CONTEXT, _NO_CLEARANCE)
-        _act_kernel(k, s.arrays(), dv, weights, context, features, clearance, use_clearance, o.rows(),
-                    self._act_params, self._layout_arrays, self.series.columns())
+        sensed_pos = self._percept.pos if self._real_params.perceive else s.pos
+        _act_kernel(k, s.arrays(), dv, weights, context, features, clearance, sensed_pos, use_clearance, o.rows(),
+                    self._act_params, self._real_params, self._layout_arrays, self.series.columns())
         self._checked_outside = True
         s.steps = k
         self._sensing = None

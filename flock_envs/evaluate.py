@@ -10,6 +10,7 @@ import numpy as np
 from .dynamics import SERIES_CHUNK, Simulator, memory_estimate
 from .metrics import METRIC_NAMES, Fitness, episode_metrics
 from .params import SimConfig, check_memory, validate_weights
+from .realism import episode_keys
 from .scenarios import Scenario, ScenarioSpec, resolve_layouts
 from .state import Series, SwarmState
 
@@ -36,16 +37,20 @@ def spawn_batch(scenario: Scenario | Sequence[Scenario], n_agents: int, config: 
     """Initial state for ``repeat`` x ``len(seeds)`` episodes; batch index = r * S + s.
 
     Episode ``s`` of every repeat uses ``np.random.default_rng(seeds[s])``: common random
-    numbers, so all weight vectors meet the same start layouts. ``scenario`` is one layout
+    numbers, so all weight vectors meet the same start layouts (and, with the realism
+    options, the same noise: the episode key is that generator's next draw). ``scenario`` is one layout
     for every episode or one per seed (:func:`~flock_envs.scenarios.resolve_layouts`).
     """
     per_seed = (scenario,) * len(seeds) if isinstance(scenario, Scenario) else tuple(scenario)
     if len(per_seed) != len(seeds):
         raise ValueError(f"spawn_batch: {len(per_seed)} layouts for {len(seeds)} seeds")
-    layouts = [sc.spawn(n_agents, config, np.random.default_rng(seed)) for sc, seed in zip(per_seed, seeds)]
+    rngs = [np.random.default_rng(seed) for seed in seeds]
+    layouts = [sc.spawn(n_agents, config, rng) for sc, rng in zip(per_seed, rngs)]
     pos = np.stack([p for p, _ in layouts])
     vel = np.stack([v for _, v in layouts])
-    return SwarmState.initial(np.tile(pos, (repeat, 1, 1)), np.tile(vel, (repeat, 1, 1)))
+    # drawn after the spawn, so the start layouts are those of the ideal model
+    keys = episode_keys(rngs)
+    return SwarmState.initial(np.tile(pos, (repeat, 1, 1)), np.tile(vel, (repeat, 1, 1)), np.tile(keys, repeat))
 
 
 @dataclass

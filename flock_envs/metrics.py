@@ -10,7 +10,9 @@ Per episode (smaller is better for all of them):
   wrap to [-pi, pi); robots without a heading (speed <= heading_min_speed) are left out;
 * ``average_time`` T = mean_j T_j^arrive over all robots, a robot that never arrives
   (died or ran out of time) counting as ``time_limit``;
-* ``death_rate``   d = N_death / N_total;
+* ``death_rate``   d = N_death / N_total, every death; split by cause into
+  ``failure_rate`` (hardware failures, the realism option ``failure_rate``) and
+  ``collision_rate`` (contact with an obstacle, another robot or a failed robot);
 * ``fitness``      F, see :class:`ProductFitness`.
 """
 
@@ -92,7 +94,8 @@ class ProductFitness:
 
 
 #: The names :func:`order_parameters` returns (a fitness must not overwrite them).
-_ORDER_PARAMETERS = ("aggregation", "anisotropy", "average_time", "uniformity", "death_rate",
+_ORDER_PARAMETERS = ("aggregation", "anisotropy", "average_time", "uniformity", "death_rate", "failure_rate",
+                     "collision_rate",
                      "arrival_rate", "episode_steps", "episode_time")
 
 
@@ -129,6 +132,10 @@ def order_parameters(series: Series, state: SwarmState, config: SimConfig) -> di
         "average_time": arrival.mean(axis=1),
         "uniformity": uniformity,
         "death_rate": (~state.alive).sum(axis=1) / n_total,
+        # the death rate split by cause: hardware failures (realism option failure_rate) and
+        # the rest (contact with an obstacle, a robot or a failed robot)
+        "failure_rate": state.failed.sum(axis=1) / n_total,
+        "collision_rate": (~state.alive & ~state.failed).sum(axis=1) / n_total,
         "arrival_rate": state.arrived.sum(axis=1) / n_total,
         "episode_steps": episode_steps,
         "episode_time": episode_steps * config.dt,

@@ -411,7 +411,7 @@ class SimConfig:
 #: model's 2 m/s robots): ``evaluate(w, **ROBOTSIM_LIKE)``, ``SimConfig(**ROBOTSIM_LIKE)``. The
 #: robustness sweep (``scripts/robustness.py``) goes from 0 to these levels and beyond.
 ROBOTSIM_LIKE: dict[str, float] = {
-    "position_noise": 0.5,  # GPS error sd (m)
+    "position_noise": 0.2,  # GPS error sd (m), one independent fix per refresh
     "velocity_noise": 0.1,  # velocity fix error sd (m/s)
     "latency": 1.0,  # robotsim's communication delay (s)
     "sense_period": 0.4,  # fix refresh (s); robotsim's 0.2 s is this model's dt already

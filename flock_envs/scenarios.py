@@ -7,10 +7,11 @@ number of robots so that any swarm size spawns at the configured density.
 
 Registered: ``tunnel`` (the paper's map), ``open`` (arena walls only), ``random`` (a
 solvable procedural map per layout seed, :mod:`flock_envs.procedural`) and ``moving``
-(the paper's map with moving obstacles, :class:`~flock_envs.geometry.MovingObstacle`).
+(the paper's map with moving obstacles, :class:`~flock_envs.geometry.MovingObstacle`) and
+``channel`` (the paper's map with a :class:`FlowChannel` of wind across the route).
 
 Every face takes a *scenario spec*: a registered name (``"tunnel"``, ``"open"``,
-``"random"``, ``"moving"``, or one added with :func:`register_scenario`), a :class:`Scenario`
+``"random"``, ``"moving"``, ``"channel"``, or one added with :func:`register_scenario`), a :class:`Scenario`
 (plain data, e.g. from :meth:`Scenario.from_polygons`) or a builder
 ``(n_agents, config, rng) -> Scenario``. :func:`resolve_scenario` turns a spec into
 one layout, :func:`resolve_layouts` into the layout of each episode (layout seed
@@ -21,6 +22,7 @@ module-level functions or classes.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import inspect
 import math
@@ -33,6 +35,50 @@ import numpy as np
 
 from .geometry import EdgeGrid, MovingObstacle, Segments, as_polygon, segments_of
 from .params import MAX_AGENTS, SimConfig, check_int
+
+
+@dataclass(frozen=True)
+class FlowChannel:
+    """A spatial wind: a straight strip of air flowing along itself (a "fluid barrier").
+
+    Every robot within ``half_width`` of the line through ``point`` in direction
+    ``angle`` is carried at ``speed`` along that direction (on top of the config's
+    uniform wind). Laid across a route, it pushes the swarm sideways while it crosses.
+
+    Args:
+        point: ``(2,)`` a point on the channel's centre line (m).
+        angle: direction of the flow (rad, 0 = +x).
+        half_width: > 0, half the channel's width (m).
+        speed: flow speed (m/s, >= 0).
+    """
+
+    point: tuple[float, float]
+    angle: float
+    half_width: float
+    speed: float
+
+    def __post_init__(self) -> None:
+        pt = _point(self.point, "FlowChannel point")
+        object.__setattr__(self, "point", (float(pt[0]), float(pt[1])))
+        for name, low in (("angle", -math.inf), ("half_width", 1e-9), ("speed", 0.0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(value) or value < low:
+                raise ValueError(f"FlowChannel {name} must be a finite number{'' if low == -math.inf else f' >= {low:g}'},"
+                                 f" got {value!r}")
+            object.__setattr__(self, name, float(value))
+
+    @property
+    def params(self) -> np.ndarray:
+        """``(6,)`` for the kernels: point x, y, unit direction x, y, half width, speed."""
+        return np.array([*self.point, math.cos(self.angle), math.sin(self.angle), self.half_width, self.speed])
+
+    def velocity_at(self, xy: np.ndarray) -> np.ndarray:
+        """``(..., 2)``: the channel's air velocity at positions ``(..., 2)`` (numpy twin of the kernel's)."""
+        px, py, ux, uy, half, speed = self.params
+        across = (xy[..., 0] - px) * -uy + (xy[..., 1] - py) * ux
+        inside = np.abs(across) <= half
+        return inside[..., None] * speed * np.array([ux, uy])
 
 
 @dataclass(frozen=True)
@@ -50,6 +96,8 @@ class Scenario:
     segments: Segments  # all obstacle edges, flattened for the kernels
     #: obstacles whose pose is a pure function of time (sensed and touched where they are at each step)
     moving: tuple[MovingObstacle, ...] = ()
+    #: spatial winds that carry the robots (see :meth:`with_flows`)
+    flows: tuple[FlowChannel, ...] = ()
     #: provenance of a generated layout (e.g. ``layout_seed``, ``rejected_draws``); not compared
     info: Mapping[str, Any] = field(default_factory=dict, compare=False)
     _grids: dict = field(default_factory=dict, compare=False, repr=False)  # reach -> EdgeGrid
@@ -115,6 +163,13 @@ class Scenario:
                    target=tgt, target_radius=float(target_radius), bounds=b,
                    segments=segments_of(list(polys)), moving=tuple(checked), info=dict(info or {}))
 
+    def with_flows(self, *channels: FlowChannel, name: str | None = None) -> "Scenario":
+        """This scenario with ``channels`` added (a new Scenario; the geometry is shared)."""
+        for i, ch in enumerate(channels):
+            if not isinstance(ch, FlowChannel):
+                raise ValueError(f"scenario {self.name!r}: flow {i} must be a FlowChannel, got {ch!r}")
+        return dataclasses.replace(self, name=name or self.name, flows=self.flows + tuple(channels), _grids={})
+
     def obstacles_at(self, t: float) -> tuple[np.ndarray, ...]:
         """Every obstacle polygon at time ``t`` (s): the fixed ones, then the moving ones where they are."""
         return self.obstacles + tuple(m.polygon_at(t) for m in self.moving)
@@ -134,6 +189,9 @@ class Scenario:
         for arr in (self.start_low, self.start_high, self.target,
                     np.array([self.target_radius, *self.bounds], dtype=np.float64)):
             h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        for f in self.flows:
+            h.update(b"flow")
+            h.update(f.params.tobytes())
         for m in self.moving:
             h.update(m.motion.encode())
             h.update(np.ascontiguousarray(m.shape, dtype=np.float64).tobytes())
@@ -352,6 +410,14 @@ def moving(n_agents: int, config: SimConfig, rng: np.random.Generator | None = N
                                   moving=movers)
 
 
+def channel(n_agents: int, config: SimConfig, rng: np.random.Generator | None = None) -> Scenario:
+    """The paper's map (``tunnel``) with a flow channel across the route: a 10 m wide strip
+    between the tunnel exit and the C-shape (centred on x = 70) where the air flows towards
+    +y at 1 m/s (half of ``v_max``). ``rng`` is unused (fixed layout)."""
+    return tunnel(n_agents, config).with_flows(
+        FlowChannel(point=(70.0, 0.0), angle=math.pi / 2, half_width=5.0, speed=1.0), name="channel")
+
+
 def random_family(n_agents: int, config: SimConfig, rng: np.random.Generator | None = None) -> Scenario:
     """The ``random`` family: a solvable procedural map per generator
     (:func:`flock_envs.procedural.random_layout`)."""
@@ -368,7 +434,7 @@ ScenarioSpec = Union[str, Scenario, ScenarioBuilder]
 #: Registered scenario builders: ``name -> f(n_agents, config, rng) -> Scenario``. (Older
 #: two-argument builders ``f(n_agents, config)`` placed here still work.)
 SCENARIOS: dict[str, Callable[..., Scenario]] = {"tunnel": tunnel, "open": open_field, "random": random_family,
-                                                 "moving": moving}
+                                                 "moving": moving, "channel": channel}
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -571,6 +637,8 @@ class LayoutBatch:
     mv_kind: np.ndarray  # (M,) int64: index into geometry.MOTIONS
     mv_par: np.ndarray  # (M, 6) float64: motion parameters (MovingObstacle.params)
     layout_mv: np.ndarray  # (L + 1,) int64: moving obstacles of layout l are layout_mv[l]:layout_mv[l + 1]
+    flow_par: np.ndarray  # (F, 6) float64: every layout's flow channels (FlowChannel.params)
+    layout_flow: np.ndarray  # (L + 1,) int64: flow channels of layout l are layout_flow[l]:layout_flow[l + 1]
 
     @classmethod
     def of(cls, layouts: "Scenario | Sequence[Scenario]", batch_size: int | None = None,
@@ -621,6 +689,8 @@ class LayoutBatch:
                    mv_kind=np.array([m.motion_index for m in movers], dtype=np.int64),
                    mv_par=np.array([m.params for m in movers], dtype=np.float64).reshape(-1, 6),
                    layout_mv=layout_mv,
+                   flow_par=np.array([f.params for sc in distinct for f in sc.flows], dtype=np.float64).reshape(-1, 6),
+                   layout_flow=np.cumsum([0] + [len(sc.flows) for sc in distinct]).astype(np.int64),
                    seg_a=np.ascontiguousarray(cat(a).reshape(-1, 2)),
                    seg_b=np.ascontiguousarray(cat(bb).reshape(-1, 2)),
                    normal=np.ascontiguousarray(cat(nrm).reshape(-1, 2)), seg_poly=cat(spoly).astype(np.int64),
@@ -669,6 +739,8 @@ class LayoutArrays(NamedTuple):
     mv_kind: np.ndarray  # (M,) int64: index into geometry.MOTIONS
     mv_par: np.ndarray  # (M, 6) float64: motion parameters
     layout_mv: np.ndarray  # (L + 1,) int64: moving obstacles of each layout
+    flow_par: np.ndarray  # (F, 6) float64: flow channels (FlowChannel.params)
+    layout_flow: np.ndarray  # (L + 1,) int64: flow channels of each layout
 
     @classmethod
     def of(cls, layouts: LayoutBatch) -> "LayoutArrays":

@@ -41,7 +41,9 @@ import numpy as np
 
 from .geometry import motion_offset, nearest_on_segments, seg_nearest, segments_of
 from .params import N_RULES, N_TERMS, RULES, TERMS, SimConfig
+from .realism import RealParams, link_kept
 from .scenarios import LayoutArrays, LayoutBatch, Scenario
+from .state import SwarmState
 
 #: The context codes: indices into ``params.RULES``.
 FREE_FLIGHT, OBSTACLE_SIDE, CONFINED, NEAR_TARGET = (RULES.index(name) for name in
@@ -166,7 +168,7 @@ FASTMATH = {"reassoc", "nsz", "arcp", "contract"}
 
 
 @nb.njit(cache=True, fastmath=FASTMATH, inline="always")
-def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
+def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2, key, sample, R):
     """Repulsion, alignment (sum and count) and attraction of robot i at (px, py).
 
     Branch-free over the neighbours, with the zones as 0/1 factors, so that LLVM
@@ -175,6 +177,10 @@ def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
     freshly compiled or loaded from numba's cache (a separately compiled fastmath
     callee was not), and a robot's terms depend on its episode only, never on the
     batch around it. (R - r)/r is written R/r - 1 with one reciprocal square root.
+
+    With ``R.links`` (comm range or packet loss, :class:`~flock_envs.realism.RealParams`),
+    a neighbour whose message does not arrive (:func:`~flock_envs.realism.link_kept`,
+    episode ``key``, refresh ``sample``) counts in no zone.
     """
     r0sq = r0 * r0
     r1sq = r1 * r1
@@ -191,6 +197,8 @@ def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2):
         dy = by_[m] - py
         rsq = dx * dx + dy * dy
         other = id_[m] != i
+        if R.links:
+            other = other & link_kept(key, sample, i, id_[m], rsq, R)
         w_rep = 1.0 if (rsq < r0sq) & other else 0.0
         w_ali = 1.0 if (rsq >= r0sq) & (rsq < r1sq) & other else 0.0
         w_att = 1.0 if (rsq >= r1sq) & (rsq < r2sq) & other else 0.0
@@ -319,15 +327,26 @@ def _sight_blocked(px, py, ex, ey, lay, t_sense, L):
     return blocked
 
 
+@nb.njit(cache=True, inline="always")
+def _near_segment(qx, qy, ax, ay, bx, by, radius):
+    """Whether the point ``q`` lies within ``radius`` of the segment ``a -> b``."""
+    nx, ny = seg_nearest(qx, qy, ax, ay, bx, by)
+    return (qx - nx) ** 2 + (qy - ny) ** 2 < radius * radius
+
+
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _sense_kernel(t_sense, pos, vel, active, L, P, order, features, context, clearance):
+def _sense_kernel(t_sense, sample, pos, vel, active, L, P, R, S, order, features, context, clearance):
     """The sensing layer of a batch at time ``t_sense``, written into ``features, context, clearance``.
 
     Args:
         t_sense: simulated time (s): where the moving obstacles are.
-        pos, vel: (B, N, 2) float64; active: (B, N) bool.
+        sample: the step whose state is sensed (the counter of packet-loss draws).
+        pos, vel: (B, N, 2) float64; active: (B, N) bool: the state as the robots perceive it
+            (the true one unless ``R.perceive``).
         L: the :class:`~flock_envs.scenarios.LayoutArrays`.
-        P: the :class:`SenseParams`.
+        P: the :class:`SenseParams`; R: the :class:`~flock_envs.realism.RealParams`.
+        S: the :class:`~flock_envs.state.StateArrays` (episode keys; failed robots, obstacles
+            at their true positions, when ``R.on``).
         order: the :class:`SortRows` of the x-order kept between steps (updated in place).
         features: (B, N, N_TERMS, 2); context: (B, N) int64; clearance: (B, N), the outputs.
     """
@@ -401,7 +420,8 @@ def _sense_kernel(t_sense, pos, vel, active, L, P, order, features, context, cle
         lo = wlo[b, m]
         hi = whi[b, m]
         repx, repy, alx, aly, n_ali, atx, aty = _pair_terms(
-            cx[b, lo:hi], cy[b, lo:hi], hx[b, lo:hi], hy[b, lo:hi], index[b, lo:hi], hi - lo, i, px, py, r0, r1, r2)
+            cx[b, lo:hi], cy[b, lo:hi], hx[b, lo:hi], hy[b, lo:hi], index[b, lo:hi], hi - lo, i, px, py, r0, r1, r2,
+            S.key[b], sample, R)
         if n_ali > 0:
             alx /= n_ali
             aly /= n_ali
@@ -505,6 +525,26 @@ def _sense_kernel(t_sense, pos, vel, active, L, P, order, features, context, cle
                 else:
                     obx += r3 * mv_normal[bs, 0]
                     oby += r3 * mv_normal[bs, 1]
+        # Failed robots (realism option failure_rate): point obstacles where they stopped.
+        if R.on:
+            for q in range(S.fail_count[b]):
+                f = S.fail_index[b, q]
+                ex = px - S.pos[b, f, 0]
+                ey = py - S.pos[b, f, 1]
+                dsq = ex * ex + ey * ey
+                if dsq < r3sq:
+                    n_near += 1
+                    near_any = True
+                    if dsq > 0.0:
+                        d = math.sqrt(dsq)
+                        clear = min(clear, d)
+                        sumx += ex / d
+                        sumy += ey / d
+                        g = (r3 - d) / d
+                        obx += g * ex
+                        oby += g * ey
+                    else:
+                        clear = 0.0
         tx = L.target[lay, 0] - px
         ty = L.target[lay, 1] - py
         rt = math.sqrt(tx * tx + ty * ty)
@@ -532,6 +572,13 @@ def _sense_kernel(t_sense, pos, vel, active, L, P, order, features, context, cle
         elif P.lookahead > 0.0:
             reach = min(P.lookahead, rt)
             obstacle_side = _sight_blocked(px, py, px + reach * tx, py + reach * ty, lay, t_sense, L)
+            if R.on and not obstacle_side:  # a failed robot in the way blocks the line too
+                for q in range(S.fail_count[b]):
+                    f = S.fail_index[b, q]
+                    if _near_segment(S.pos[b, f, 0], S.pos[b, f, 1], px, py, px + reach * tx, py + reach * ty,
+                                     R.fail_block):
+                        obstacle_side = True
+                        break
         else:
             obstacle_side = near_any
         context[b, i] = classify_context(near_target, confined, obstacle_side)
@@ -540,7 +587,7 @@ def _sense_kernel(t_sense, pos, vel, active, L, P, order, features, context, cle
 def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
           scenario: Scenario | Sequence[Scenario] | LayoutBatch,
           config: SimConfig, out: Sensing | None = None, order: SortedSwarm | None = None,
-          time: float = 0.0) -> Sensing:
+          time: float = 0.0, state: SwarmState | None = None, sample: int = 0) -> Sensing:
     """Run the sensing layer on ``(B, N, 2)`` positions/velocities and a ``(B, N)`` active mask.
 
     Args:
@@ -549,15 +596,21 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
         order: the x-order kept from the previous step (updated in place); None sorts
             from scratch. It changes the speed, never the result.
         time: the simulated time (s): where the moving obstacles are.
+        state: the true state, for the realism options (episode keys of the packet-loss
+            draws, failed robots as obstacles); None = no failed robots, key 0.
+        sample: the step sensed (the counter of packet-loss draws).
     """
     B, N, _ = pos.shape
     if out is None:
         out = Sensing.empty(B, N)
     if order is None:
         order = SortedSwarm.empty(B, N)
+    if state is None:
+        state = SwarmState.initial(np.asarray(pos), np.asarray(vel))
     layouts = layout_batch(scenario, B, config)
-    _sense_kernel(float(time), pos, vel, active, LayoutArrays.of(layouts), SenseParams.of(config),
-                  order.rows(), out.features, out.context, out.clearance)
+    _sense_kernel(float(time), int(sample), pos, vel, active, LayoutArrays.of(layouts), SenseParams.of(config),
+                  RealParams.of(config, flows=len(layouts.flow_par) > 0), state.arrays(), order.rows(),
+                  out.features, out.context, out.clearance)
     return out
 
 

@@ -17,6 +17,12 @@ class StateArrays(NamedTuple):
     arrived: np.ndarray  # (B, N) bool
     death_time: np.ndarray  # (B, N) float64, s
     arrival_time: np.ndarray  # (B, N) float64, s
+    key: np.ndarray  # (B,) uint64: each episode's random key (flock_envs.realism)
+    failed: np.ndarray  # (B, N) bool
+    fail_index: np.ndarray  # (B, N) int64: the failed robots of each episode, first fail_count[b]
+    fail_count: np.ndarray  # (B,) int64
+    cmd: np.ndarray  # (B, N, 2) float64, m/s: commanded velocity
+    gust: np.ndarray  # (B, 2) float64, m/s
 
 
 class SeriesColumns(NamedTuple):
@@ -46,6 +52,28 @@ class SwarmState:
     death_time: np.ndarray  # (B, N) float64, s; inf while alive
     arrival_time: np.ndarray  # (B, N) float64, s; inf until arrival
     steps: int = 0  # steps taken so far (shared by the batch)
+    # The realism options' part of the state (flock_envs.realism); inert when every option is off.
+    key: np.ndarray | None = None  # (B,) uint64: each episode's random key, from its own generator
+    failed: np.ndarray | None = None  # (B, N) bool: dead by a hardware failure (failed => not alive)
+    fail_index: np.ndarray | None = None  # (B, N) int64: the failed robots, in failure order ...
+    fail_count: np.ndarray | None = None  # (B,) int64: ... the first fail_count[b] of row b
+    cmd: np.ndarray | None = None  # (B, N, 2) float64, m/s: commanded velocity (relaxation_time)
+    gust: np.ndarray | None = None  # (B, 2) float64, m/s: each episode's current wind gust
+
+    def __post_init__(self) -> None:
+        B, N = self.alive.shape
+        if self.key is None:
+            self.key = np.zeros(B, dtype=np.uint64)
+        if self.failed is None:
+            self.failed = np.zeros((B, N), dtype=bool)
+        if self.fail_index is None:
+            self.fail_index = np.zeros((B, N), dtype=np.int64)
+        if self.fail_count is None:
+            self.fail_count = np.zeros(B, dtype=np.int64)
+        if self.cmd is None:
+            self.cmd = self.vel.copy()
+        if self.gust is None:
+            self.gust = np.zeros((B, 2))
 
     @property
     def batch_size(self) -> int:
@@ -65,21 +93,25 @@ class SwarmState:
 
     def arrays(self) -> StateArrays:
         """The six arrays, for the kernels (the same arrays: the kernels update them in place)."""
-        return StateArrays(self.pos, self.vel, self.alive, self.arrived, self.death_time, self.arrival_time)
+        return StateArrays(self.pos, self.vel, self.alive, self.arrived, self.death_time, self.arrival_time,
+                           self.key, self.failed, self.fail_index, self.fail_count, self.cmd, self.gust)
 
     def copy(self) -> "SwarmState":
         return SwarmState(self.pos.copy(), self.vel.copy(), self.alive.copy(), self.arrived.copy(),
-                          self.death_time.copy(), self.arrival_time.copy(), self.steps)
+                          self.death_time.copy(), self.arrival_time.copy(), self.steps, self.key.copy(),
+                          self.failed.copy(), self.fail_index.copy(), self.fail_count.copy(), self.cmd.copy(),
+                          self.gust.copy())
 
     @classmethod
-    def initial(cls, pos: np.ndarray, vel: np.ndarray) -> "SwarmState":
-        """A fresh state from ``(B, N, 2)`` start positions and velocities."""
+    def initial(cls, pos: np.ndarray, vel: np.ndarray, key: np.ndarray | None = None) -> "SwarmState":
+        """A fresh state from ``(B, N, 2)`` start positions and velocities (and ``(B,)`` episode keys)."""
         B, N, _ = pos.shape
         # copies: the simulator moves robots in place and must not touch the caller's arrays
         return cls(pos=np.array(pos, dtype=np.float64, order="C"),
                    vel=np.array(vel, dtype=np.float64, order="C"),
                    alive=np.ones((B, N), dtype=bool), arrived=np.zeros((B, N), dtype=bool),
-                   death_time=np.full((B, N), np.inf), arrival_time=np.full((B, N), np.inf))
+                   death_time=np.full((B, N), np.inf), arrival_time=np.full((B, N), np.inf),
+                   key=None if key is None else np.array(key, dtype=np.uint64).reshape(B))
 
 
 @dataclass

@@ -42,19 +42,20 @@ import numpy as np
 from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator
 from flock_envs.evaluate import spawn_batch
-from flock_envs.params import SimConfig, check_int
+from flock_envs.params import ROBOTSIM_LIKE, SimConfig, check_int
 from flock_envs.scenarios import resolve_layouts
 
 
 def agent_steps_per_second(n_agents: int, batch: int, steps: int, compiled_loop: bool = False,
-                           scenario: str = "tunnel") -> float:
+                           scenario: str = "tunnel", **config: float) -> float:
     """Agent-steps per second over ``steps`` steps after one warm-up step.
 
     ``compiled_loop=False`` times a Python loop of ``Simulator.step`` (the PettingZoo
     path); True times ``Simulator.run``, the same kernels in a compiled loop (the path of
     ``evaluate`` and both Gymnasium envs), stopped by the time limit after as many steps.
+    ``config``: other SimConfig fields (e.g. the realism options).
     """
-    cfg = SimConfig(time_limit=(steps + 1) * SimConfig().dt)
+    cfg = SimConfig.from_kwargs(time_limit=(steps + 1) * SimConfig().dt, **config)
     seeds = list(range(batch))
     layouts = resolve_layouts(scenario, n_agents, cfg, seeds)  # one per episode (all equal for tunnel)
     sim = Simulator(layouts, cfg, spawn_batch(layouts, n_agents, cfg, seeds))
@@ -185,6 +186,27 @@ def main(argv: list[str] | None = None) -> int:
             p.wait()
 
 
+#: Every realism option on: the robotsim-like levels, plus a communication range (off in
+#: that preset) short enough to cut links inside the attraction zone.
+ALL_REALISM = {**ROBOTSIM_LIKE, "comm_range": 6.0}
+
+
+def realism_comparison(n: int, b: int, steps: int, repeats: int) -> None:
+    """Print the run-loop throughput at ``N=n, B=b`` with every realism option off and on, interleaved.
+
+    Throughput counts the robots still in the flock at each step, so an episode that loses
+    robots faster is not counted as faster.
+    """
+    agent_steps_per_second(n, b, 5, True, **ALL_REALISM)  # compile the realism branches
+    off, on = [], []
+    for _ in range(repeats):
+        off.append(agent_steps_per_second(n, b, steps, True))
+        on.append(agent_steps_per_second(n, b, steps, True, **ALL_REALISM))
+    m_off, m_on = float(np.median(off)), float(np.median(on))
+    print(f"realism N={n} B={b} (run loop): all options off {m_off:,.0f} agent-steps/s, all on {m_on:,.0f} "
+          f"({min(on) / 1e6:.2f}-{max(on) / 1e6:.2f} M): {m_off / m_on:.2f}x the time per agent-step")
+
+
 def _measure(args: argparse.Namespace) -> int:
     import numba
 
@@ -231,6 +253,7 @@ def _measure(args: argparse.Namespace) -> int:
         print(f"scenario {name:<8} N={n} B={b} (run loop): {med:,.0f} agent-steps/s "
               f"({min(rates[name]) / 1e6:.2f}-{max(rates[name]) / 1e6:.2f} M), "
               f"{base / med:.2f}x the time of {args.scenarios[0]}")
+    realism_comparison(n, b, steps, args.repeats)
     for n in args.big_swarms:
         r = big_swarm(n, 20 if args.quick else 100)
         print(f"big swarm N={n:,} B=1, {r['steps']} steps (run loop, own process): "

@@ -27,7 +27,7 @@ ENV_ID = "GFlock-Tunnel-v0"
 SMALL = {"n_agents": 5, "time_limit": 20}
 #: Every key a step's info must carry.
 INFO_KEYS = set(flock_envs.METRIC_NAMES) | {
-    "arrival_rate", "episode_steps", "episode_time", "time_factor", "death_factor",
+    "arrival_rate", "failure_rate", "collision_rate", "episode_steps", "episode_time", "time_factor", "death_factor",
     "aggregation_factor", "uniformity_factor", "anisotropy_factor", "arrival_factor", "layout_seed"}
 
 
