@@ -47,7 +47,8 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("simulation constants (default: SimConfig)")
     for f in dataclasses.fields(SimConfig):
         meta = f.metadata
-        group.add_argument(f"--{f.name.replace('_', '-')}", dest=f"cfg_{f.name}", type=float, default=None,
+        flags = [f"--{f.name.replace('_', '-')}"] + ([f"--{f.name}"] if "_" in f.name else [])  # both spellings
+        group.add_argument(*flags, dest=f"cfg_{f.name}", type=float, default=None,
                            metavar=meta["unit"].upper().replace("/", "_").replace("^", ""),
                            help=f"{meta['doc']} [{meta['unit']}, {meta['low']:g}..{meta['high']:g}, "
                                 f"default {f.default}]")
