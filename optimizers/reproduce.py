@@ -412,6 +412,17 @@ def draw_traces(ax, scenario, trajectory, b: int, title: str) -> None:
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle, Polygon, Rectangle
 
+    xmin, ymin, xmax, ymax = scenario.bounds
+    reach = 2.0 * np.hypot(xmax - xmin, ymax - ymin)  # a strip longer than the arena, clipped by the axes
+    for ch in scenario.flows:  # flow channels: pale blue strips, an arrow along the flow
+        px, py, ux, uy, half, speed = ch.params
+        along, across = np.array([ux, uy]), np.array([-uy, ux])
+        centre = np.array([px, py])
+        ax.add_patch(Polygon([centre + s * reach * along + t * half * across for s, t in ((-1, -1), (1, -1), (1, 1), (-1, 1))],
+                             closed=True, facecolor="#d6e8f8", edgecolor="none", zorder=0))
+        ax.annotate("", xy=centre + 4 * along, xytext=centre - 4 * along,
+                    arrowprops=dict(arrowstyle="->", color="tab:blue", lw=1.0))
+        ax.text(*(centre + 5 * along + 1.5 * across), f"{speed:g} m/s", fontsize=6, color="tab:blue")
     for poly in scenario.obstacles:
         ax.add_patch(Polygon(poly, closed=True, facecolor="0.6", edgecolor="0.35", linewidth=0.5))
     lo, hi = scenario.start_low, scenario.start_high
@@ -428,7 +439,6 @@ def draw_traces(ax, scenario, trajectory, b: int, title: str) -> None:
                label=f"dead {int((~alive).sum())}", zorder=3)
     if flying.any():
         ax.scatter(*end[flying].T, s=6, c="tab:blue", label=f"flying {int(flying.sum())}", zorder=3)
-    xmin, ymin, xmax, ymax = scenario.bounds
     ax.set_xlim(xmin, xmax)
     ax.set_ylim(ymin, ymax)
     ax.set_aspect("equal")

@@ -11,6 +11,8 @@ colour.
 
 from __future__ import annotations
 
+import math
+
 import os
 from typing import Sequence
 
@@ -25,6 +27,7 @@ from ..scenarios import Scenario, ScenarioSpec, resolve_scenario
 BACKGROUND = (255, 255, 255)
 OBSTACLE_FILL = (150, 150, 150)
 OBSTACLE_EDGE = (90, 90, 90)
+FLOW_FILL = (214, 232, 248)  # a flow channel (FlowChannel): pale blue
 MOVING_FILL = (230, 150, 60)
 TARGET_FILL = (200, 240, 200)
 TARGET_EDGE = (40, 160, 40)
@@ -109,6 +112,15 @@ class Renderer:
         r = sc.target_radius * self.scale
         draw.ellipse([centre[0] - r, centre[1] - r, centre[0] + r, centre[1] + r],
                      fill=TARGET_FILL, outline=TARGET_EDGE, width=2)
+        xmin, ymin, xmax, ymax = sc.bounds
+        reach = 2.0 * math.hypot(xmax - xmin, ymax - ymin)  # a strip longer than the arena, clipped
+        for ch in sc.flows:
+            px, py, ux, uy, half, _ = ch.params
+            corners = np.array([[px - reach * ux - half * uy, py - reach * uy + half * ux],
+                                [px + reach * ux - half * uy, py + reach * uy + half * ux],
+                                [px + reach * ux + half * uy, py + reach * uy - half * ux],
+                                [px - reach * ux + half * uy, py - reach * uy - half * ux]])
+            draw.polygon([tuple(p) for p in self.to_pixels(corners)], fill=FLOW_FILL)
         for poly in sc.obstacles:  # a handful of polygons, not a hot loop
             draw.polygon([tuple(p) for p in self.to_pixels(poly)], fill=OBSTACLE_FILL, outline=OBSTACLE_EDGE)
         return np.asarray(img, dtype=np.uint8).copy()
