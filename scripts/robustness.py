@@ -83,6 +83,14 @@ OUTPUTS = ("robustness.png", "robustness.csv", "robustness.json", "robustness.md
 ROBUST_OUTPUT = "robust.md"
 PPO_FILE = "ppo.zip"
 COLORS = {"BREAM": "tab:red", "BRIAN": "tab:blue", "robust BRIAN": "tab:green", "PPO": "tab:purple"}
+EXTRA_COLORS = ("tab:olive", "tab:cyan", "tab:brown", "tab:pink")
+
+
+def color(name: str, models: list[str]) -> str:
+    if name in COLORS:
+        return COLORS[name]
+    extra = [m for m in models if m not in COLORS]
+    return EXTRA_COLORS[extra.index(name) % len(EXTRA_COLORS)]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,17 +186,40 @@ def load_ppo(args: argparse.Namespace, out: Path, base: dict[str, Any]):
                                   f"{time.perf_counter() - start:.0f} s -> {path}")
 
 
-def robust_rules(args: argparse.Namespace) -> tuple[np.ndarray | None, str]:
-    if args.robust == "none":
-        return None, "no robust BRIAN (--robust none)"
-    if args.robust == "shipped":
-        from flock_envs.rulesets import brian_robust
+def _stem(path: str) -> str:
+    p = Path(path)
+    return p.parent.name if p.stem == "best_rules" and p.parent.name else p.stem
 
-        try:
-            return brian_robust(args.n_agents), f"robust BRIAN: shipped brian_robust_n{args.n_agents}.json"
-        except ValueError as exc:
-            return None, f"no robust BRIAN ({exc})"
-    return load_rules(args.robust)[0], f"robust BRIAN: {args.robust}"
+
+def robust_rules(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], list[str]]:
+    """``{label: 20-vector}`` of the ``--robust`` specs and a note on each.
+
+    A spec is ``shipped``, ``none``, a rules file or ``LABEL=FILE``; the first model is
+    ``robust BRIAN``, the others ``robust BRIAN (<file stem>)`` unless labelled.
+    """
+    models: dict[str, np.ndarray] = {}
+    notes = []
+    for spec in args.robust:
+        label, _, path = spec.rpartition("=") if "=" in spec else ("", "", spec)
+        label = label or ("robust BRIAN" if not models else f"robust BRIAN ({_stem(path)})")
+        if path == "none":
+            notes.append("no robust BRIAN (--robust none)")
+            continue
+        if path == "shipped":
+            from flock_envs.rulesets import brian_robust
+
+            try:
+                vec, where = brian_robust(args.n_agents), f"shipped flock_envs/rules/brian_robust_n{args.n_agents}.json"
+            except ValueError as exc:
+                notes.append(f"no robust BRIAN ({exc})")
+                continue
+        else:
+            vec, where = load_rules(path)[0], path
+        if label in models or label in ("BREAM", "BRIAN", "PPO"):
+            raise ValueError(f"--robust: the label {label!r} is taken; name it with LABEL=FILE")
+        models[label] = vec
+        notes.append(f"{label}: {where}")
+    return models, notes
 
 
 def fly(models: dict[str, Any], cond: Condition, args: argparse.Namespace, base: dict[str, Any],
@@ -272,16 +303,18 @@ def comparison_cell(c: Comparison) -> str:
     return f"{_change(c.change)} [{_change(c.ci_low)}, {_change(c.ci_high)}] {_MARK[c.verdict]}"
 
 
-def robust_section(results: dict, models: list[str], ideal: Condition, preset: Condition) -> str:
-    """Robust BRIAN vs BRIAN (and the others vs BRIAN), ideal and robotsim-like, paired, with intervals."""
+def robust_section(results: dict, models: list[str], blocks: list[tuple[str, dict]], ideal: Condition,
+                   preset: Condition) -> str:
+    """Robust BRIAN vs BRIAN (and the others vs BRIAN) under each condition of ``blocks``
+    (``(title, {model: {metric: per-layout values}})``), paired, with intervals."""
     parts = []
     metrics = [m for m in (*METRIC_NAMES, *DEATH_SPLIT) if m in results[ideal.key]["BRIAN"]]
     others = [m for m in models if m != "BRIAN"]
-    for title, cond in (("ideal conditions", ideal), ("all options at the robotsim-like level (ROBOTSIM_LIKE)", preset)):
-        per_seed = results[cond.key]
+    robust = [m for m in models if m.startswith("robust BRIAN")]
+    for title, per_seed in blocks:
         lines = ["| metric | " + " | ".join(models) + " | " + " | ".join(f"{m} vs BRIAN" for m in others) + " |",
                  "|---" * (1 + len(models) + len(others)) + "|"]
-        verdicts = {}
+        verdicts: dict[str, dict[str, str]] = {m: {} for m in robust}
         for metric in (*metrics, "arrival_rate"):
             cells = [f"{np.mean(per_seed[m][metric]):.4g} ± {sample_sd(per_seed[m][metric]):.2g}" for m in models]
             if metric == "arrival_rate":  # larger is better: no smaller-is-better verdict
@@ -289,16 +322,20 @@ def robust_section(results: dict, models: list[str], ideal: Condition, preset: C
                 continue
             comps = {m: paired_comparison(per_seed["BRIAN"][metric], per_seed[m][metric], rng=np.random.default_rng(0))
                      for m in others}
-            verdicts[metric] = comps["robust BRIAN"].verdict
+            for m in robust:
+                verdicts[m][metric] = comps[m].verdict
             lines.append(f"| {metric} | " + " | ".join(cells) + " | "
                          + " | ".join(comparison_cell(comps[m]) for m in others) + " |")
-        better = [m for m, v in verdicts.items() if v == "better"]
-        worse = [m for m, v in verdicts.items() if v == "worse"]
-        unclear = [m for m, v in verdicts.items() if v not in ("better", "worse")]
-        summary = (f"Robust BRIAN vs BRIAN under {title}: significantly better on {', '.join(better) or 'no metric'}; "
-                   f"significantly worse on {', '.join(worse) or 'no metric'}; no significant difference on "
-                   f"{', '.join(unclear) or 'no metric'} (paired sign-flip test, p < 0.05).")
-        parts.append(f"#### {title[0].upper() + title[1:]}\n\n" + "\n".join(lines) + f"\n\n{summary}\n")
+        summary = []
+        for m in robust:
+            better = [k for k, v in verdicts[m].items() if v == "better"]
+            worse = [k for k, v in verdicts[m].items() if v == "worse"]
+            unclear = [k for k, v in verdicts[m].items() if v not in ("better", "worse")]
+            summary.append(f"{m[0].upper() + m[1:]} vs BRIAN under {title}: significantly better on "
+                           f"{', '.join(better) or 'no metric'}; significantly worse on {', '.join(worse) or 'no metric'}; "
+                           f"no significant difference on {', '.join(unclear) or 'no metric'} (paired sign-flip test, "
+                           "p < 0.05).")
+        parts.append(f"#### {title[0].upper() + title[1:]}\n\n" + "\n".join(lines) + "\n\n" + "\n\n".join(summary) + "\n")
     lines = ["| model | " + " | ".join(f"{m}: ideal → robotsim-like" for m in DEGRADATION) + " |",
              "|---" * (1 + len(DEGRADATION)) + "|"]
     for name in models:
@@ -334,8 +371,8 @@ def plot(conds: list[Condition], results: dict, models: list[str], options: list
                 rng = np.random.default_rng(0)
                 stats = np.array([mean_ci(results[c.key][name][metric], rng) for c in cs])
                 dx = (j - (len(models) - 1) / 2) * 0.06
-                ax.plot(x + dx, stats[:, 0], "o-", color=COLORS.get(name), label=name, ms=3, lw=1.2)
-                ax.fill_between(x + dx, stats[:, 1], stats[:, 2], color=COLORS.get(name), alpha=0.18, lw=0)
+                ax.plot(x + dx, stats[:, 0], "o-", color=color(name, models), label=name, ms=3, lw=1.2)
+                ax.fill_between(x + dx, stats[:, 1], stats[:, 2], color=color(name, models), alpha=0.18, lw=0)
             preset = [i for i, c in enumerate(cs) if c.multiplier == 1.0]
             for i in preset:
                 ax.axvline(i, color="0.6", ls=":", lw=1)
@@ -380,9 +417,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--ppo-timesteps", type=int, default=None, help="timesteps of the PPO trained here (default 3000000)")
     p.add_argument("--ppo-seed", type=int, default=2, help="seed of the PPO trained here (default: %(default)s)")
     p.add_argument("--no-ppo", action="store_true", help="leave the PPO policy out")
-    p.add_argument("--robust", default="shipped",
-                   help="robust BRIAN: a rules file, 'shipped' (flock_envs/rules/brian_robust_n<N>.json, if it "
-                        "ships) or 'none' (default: %(default)s)")
+    p.add_argument("--robust", nargs="+", default=["shipped"], metavar="SPEC",
+                   help="robust BRIAN rules: a rules file, LABEL=FILE, 'shipped' (flock_envs/rules/"
+                        "brian_robust_n<N>.json, if it ships) or 'none'; several give several models "
+                        "(default: shipped)")
+    p.add_argument("--robust-without", nargs="+", default=None, metavar="OPTION",
+                   help="also compare the models under ROBOTSIM_LIKE without these options (e.g. latency "
+                        "relaxation_time), in robust.md")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--force", action="store_true", help="overwrite this script's outputs in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -401,6 +442,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     unknown = sorted(set(args.options) - {*swept_options(), ALL})
     if unknown:
         p.error(f"unknown option(s) {unknown}; choose from {swept_options() + [ALL]}")
+    unknown = sorted(set(args.robust_without or ()) - set(swept_options()))
+    if unknown:
+        p.error(f"--robust-without: unknown option(s) {unknown}; choose from {swept_options()}")
     base = sim_config(args)
     clash = sorted(set(base) & {*ROBOTSIM_LIKE, "comm_range"})
     if clash:
@@ -423,14 +467,17 @@ def main(argv: list[str] | None = None) -> int:
     base = args.base
     brian_vec, brian_label = resolve_rules("brian", args.n_agents)
     models: dict[str, Any] = {"BREAM": np.array(BREAM), "BRIAN": brian_vec}
-    robust, robust_note = robust_rules(args)
-    if robust is not None:
-        models["robust BRIAN"] = robust
+    try:
+        robust, robust_notes = robust_rules(args)
+    except ValueError as exc:
+        print(f"robustness.py: error: {exc}", file=sys.stderr)
+        return 2
+    models.update(robust)
     out.mkdir(parents=True, exist_ok=True)
     policy, ppo_note = load_ppo(args, out, base)
     if policy is not None:
         models["PPO"] = policy
-    for note in (f"BRIAN: {brian_label}", robust_note, ppo_note):
+    for note in (f"BRIAN: {brian_label}", *robust_notes, ppo_note):
         print(note, flush=True)
     conds = conditions(args.options, args.multipliers, args.comm_ranges)
     unique = {tuple(sorted(c.config.items())) for c in conds}
@@ -453,14 +500,21 @@ def main(argv: list[str] | None = None) -> int:
     robust_text = ""
     ideal = next((c for c in conds if not c.config), None)
     preset = next((c for c in conds if c.option == ALL and c.multiplier == 1.0), None)
-    if "robust BRIAN" in models and ideal is not None and preset is not None:
+    if robust and ideal is not None and preset is not None:
+        blocks = [("ideal conditions", results[ideal.key]),
+                  ("all options at the robotsim-like level (ROBOTSIM_LIKE)", results[preset.key])]
+        if args.robust_without:
+            drop = set(args.robust_without) | ({"wind_angle"} if "wind_speed" in args.robust_without else set())
+            extra = Condition("without", 1.0, 1.0, {k: v for k, v in all_config(1.0).items() if k not in drop})
+            without = " and ".join(args.robust_without)
+            blocks.append((f"ROBOTSIM_LIKE without {without}", fly(models, extra, args, base, seeds)))
         robust_text = ("### Robust BRIAN vs BRIAN (tuned under ideal conditions)\n\n"
-                       + robust_section(results, names_, ideal, preset))
+                       + robust_section(results, names_, blocks, ideal, preset))
         atomic_write_text(out / ROBUST_OUTPUT, robust_text)
-    elif "robust BRIAN" in models:
+    elif robust:
         print(f"(no robust-vs-ideal table: it needs the option {ALL!r} at multiplier 1 and level 0)")
     doc = {"n_agents": args.n_agents, "seeds": list(seeds), "base_config": base, "robotsim_like": ROBOTSIM_LIKE,
-           "models": {"BRIAN": brian_label, "robust BRIAN": robust_note, "PPO": ppo_note},
+           "models": {"BRIAN": brian_label, "robust": robust_notes, "PPO": ppo_note},
            "rules": {k: v.tolist() for k, v in models.items() if isinstance(v, np.ndarray)},
            "conditions": [{"option": c.option, "level": c.level, "multiplier": c.multiplier, "config": c.config,
                            "per_seed": {name: {m: v.tolist() for m, v in results[c.key][name].items()}

@@ -55,7 +55,8 @@ def test_quick_run_writes_the_figure_and_tables(tmp_path):
     # give it exactly BRIAN's values under every condition.
     rules = save_rules(tmp_path / "same.json", brian(), name="same as BRIAN")
     out = tmp_path / "rob"
-    proc = _run(["--quick", "--no-progress", "--robust", str(rules), "--out", str(out)])
+    proc = _run(["--quick", "--no-progress", "--robust", str(rules), "--robust-without", "latency", "wind_speed",
+                 "--out", str(out)])
     assert proc.returncode == 0, proc.stderr[-3000:]
     from PIL import Image
     with Image.open(out / "robustness.png") as img:
@@ -101,8 +102,9 @@ def test_quick_run_writes_the_figure_and_tables(tmp_path):
         assert c["per_seed"]["BREAM"]["fitness"] != c["per_seed"]["BRIAN"]["fitness"]
 
     robust = (out / "robust.md").read_text()
-    assert robust.count("| metric | ") == 2 and "#### Ideal conditions" in robust
-    assert robust.count("Robust BRIAN vs BRIAN under") == 2
+    assert robust.count("| metric | ") == 3 and "#### Ideal conditions" in robust
+    assert "#### ROBOTSIM_LIKE without latency and wind_speed" in robust
+    assert robust.count("Robust BRIAN vs BRIAN under") == 3
     assert "significantly better on no metric; significantly worse on no metric" in robust
     md = (out / "robustness.md").read_text()
     assert md.count("| position_noise |") == 2 and "| all | 1x |" in md
@@ -118,6 +120,8 @@ def test_quick_run_writes_the_figure_and_tables(tmp_path):
     (["--latency", "1"], "the sweep sets the realism options itself"),
     (["--options", "wind_angle"], "unknown option"),
     (["--multipliers", "1", "2"], "must include 0"),
+    (["--robust-without", "wind_angle"], "--robust-without: unknown option"),
+    (["--robust", "BRIAN=flock_envs/rules/brian_n20.json"], "the label 'BRIAN' is taken"),
 ])
 def test_bad_arguments_are_usage_errors(tmp_path, argv, message):
     proc = _run(["--quick", "--no-ppo", "--out", str(tmp_path / "x"), *argv])
