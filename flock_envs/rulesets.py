@@ -152,20 +152,3 @@ def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np
         vec, meta = load_rules(key)
         return vec, meta.get("name") or Path(key).stem
     return validate_weights(spec)[0], "custom"
-
-
-def brian_robust(n_agents: int = 20) -> np.ndarray:
-    """The shipped robust BRIAN for ``n_agents`` robots: tuned like ``brian(n)`` but under
-    ``flock_envs.params.ROBOTSIM_LIKE`` (``flock_envs/rules/brian_robust_n<N>.json``; see
-    ``scripts/robustness.py``). A ValueError names the sizes that ship."""
-    name = f"brian_robust_n{n_agents}.json"
-    res = resources.files("flock_envs").joinpath("rules", name)
-    if not res.is_file():
-        shipped = sorted(e.name for e in resources.files("flock_envs").joinpath("rules").iterdir()
-                         if e.name.startswith("brian_robust_n"))
-        raise ValueError(f"no shipped robust BRIAN rules for n_agents={n_agents} (shipped: {shipped})")
-    try:
-        doc = json.loads(res.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise RulesFileError(f"{res}: cannot read shipped rules ({exc})") from None
-    return parse_rules(doc, source=str(res))[0]

@@ -11,8 +11,9 @@ of the preset together. The models:
 * BREAM (``flock_envs.BREAM``), the expert rules;
 * BRIAN, the shipped rules tuned under ideal conditions (``flock_envs.brian(n)``; the generalist
   for sizes without their own rules);
-* robust BRIAN (``--robust``, default the shipped ``flock_envs/rules/brian_robust_n20.json`` at 20
-  robots): BRIAN tuned with the same pipeline under ``ROBOTSIM_LIKE``;
+* robust BRIAN (``--robust FILE``; default, at 20 robots, our run's ``scripts/results/robust_brian_n20.json``
+  and ``robust_brian_n20_nolag.json``): BRIAN tuned with the same pipeline under ``ROBOTSIM_LIKE``
+  (and under it without ``latency`` and ``relaxation_time``), with ``gflock optimize --method cma``;
 * PPO: a shared per-robot policy (``--policy PATH``, a zip of ``gflock train-rl``; without it one
   is trained here with ``optimizers.rl.train_ppo``, ``--ppo-timesteps``; skipped, with a message,
   when Stable-Baselines3 is not installed).
@@ -82,6 +83,10 @@ DEGRADATION = ("fitness", "death_rate", "aggregation", "average_time")
 OUTPUTS = ("robustness.png", "robustness.csv", "robustness.json", "robustness.md")
 ROBUST_OUTPUT = "robust.md"
 PPO_FILE = "ppo.zip"
+#: Our robust-BRIAN runs' rules (``{n}`` = the swarm size): the README's "Robustness" section.
+RESULTS = Path(__file__).resolve().parent / "results"
+DEFAULT_ROBUST = (("robust BRIAN", str(RESULTS / "robust_brian_n{n}.json")),
+                  ("robust BRIAN (no latency/inertia)", str(RESULTS / "robust_brian_n{n}_nolag.json")))
 COLORS = {"BREAM": "tab:red", "BRIAN": "tab:blue", "robust BRIAN": "tab:green", "PPO": "tab:purple"}
 EXTRA_COLORS = ("tab:olive", "tab:cyan", "tab:brown", "tab:pink")
 
@@ -194,27 +199,25 @@ def _stem(path: str) -> str:
 def robust_rules(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], list[str]]:
     """``{label: 20-vector}`` of the ``--robust`` specs and a note on each.
 
-    A spec is ``shipped``, ``none``, a rules file or ``LABEL=FILE``; the first model is
-    ``robust BRIAN``, the others ``robust BRIAN (<file stem>)`` unless labelled.
+    A spec is ``none``, a rules file or ``LABEL=FILE``; the first model is ``robust BRIAN``,
+    the others ``robust BRIAN (<file stem>)`` unless labelled. Without ``--robust``: the
+    rules of our run in ``scripts/results/`` (:data:`DEFAULT_ROBUST`) that exist for this size.
     """
     models: dict[str, np.ndarray] = {}
     notes = []
-    for spec in args.robust:
+    specs = args.robust
+    if specs is None:
+        specs = [f"{label}={path}".replace("{n}", str(args.n_agents)) for label, path in DEFAULT_ROBUST
+                 if Path(path.replace("{n}", str(args.n_agents))).is_file()]
+        if not specs:
+            notes.append(f"no robust BRIAN: none of our runs' rules in {RESULTS} is for {args.n_agents} robots")
+    for spec in specs:
         label, _, path = spec.rpartition("=") if "=" in spec else ("", "", spec)
         label = label or ("robust BRIAN" if not models else f"robust BRIAN ({_stem(path)})")
         if path == "none":
             notes.append("no robust BRIAN (--robust none)")
             continue
-        if path == "shipped":
-            from flock_envs.rulesets import brian_robust
-
-            try:
-                vec, where = brian_robust(args.n_agents), f"shipped flock_envs/rules/brian_robust_n{args.n_agents}.json"
-            except ValueError as exc:
-                notes.append(f"no robust BRIAN ({exc})")
-                continue
-        else:
-            vec, where = load_rules(path)[0], path
+        vec, where = load_rules(path)[0], path
         if label in models or label in ("BREAM", "BRIAN", "PPO"):
             raise ValueError(f"--robust: the label {label!r} is taken; name it with LABEL=FILE")
         models[label] = vec
@@ -389,9 +392,11 @@ def plot(conds: list[Condition], results: dict, models: list[str], options: list
     for k in range(len(options), blocks * ncols):  # unused panels of the last block
         for r in range(len(PLOTTED)):
             axes[(k // ncols) * len(PLOTTED) + r, k % ncols].axis("off")
-    axes[0, 0].legend(fontsize=7, loc="best")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="upper center", ncol=len(models), fontsize=9, frameon=False,
+               bbox_to_anchor=(0.5, 0.985))
+    fig.suptitle(title, fontsize=10, y=0.999)
+    fig.tight_layout(rect=(0, 0, 1, 0.965))
     try:
         atomic_savefig(fig, path, dpi=100)
     finally:
@@ -417,10 +422,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--ppo-timesteps", type=int, default=None, help="timesteps of the PPO trained here (default 3000000)")
     p.add_argument("--ppo-seed", type=int, default=2, help="seed of the PPO trained here (default: %(default)s)")
     p.add_argument("--no-ppo", action="store_true", help="leave the PPO policy out")
-    p.add_argument("--robust", nargs="+", default=["shipped"], metavar="SPEC",
-                   help="robust BRIAN rules: a rules file, LABEL=FILE, 'shipped' (flock_envs/rules/"
-                        "brian_robust_n<N>.json, if it ships) or 'none'; several give several models "
-                        "(default: shipped)")
+    p.add_argument("--robust", nargs="+", default=None, metavar="SPEC",
+                   help="robust BRIAN rules: a rules file, LABEL=FILE or 'none'; several give several models "
+                        "(default: our runs' scripts/results/robust_brian_n<N>.json and "
+                        "robust_brian_n<N>_nolag.json, where they exist)")
     p.add_argument("--robust-without", nargs="+", default=None, metavar="OPTION",
                    help="also compare the models under ROBOTSIM_LIKE without these options (e.g. latency "
                         "relaxation_time), in robust.md")
