@@ -38,7 +38,7 @@ from .params import N_RULES, N_TERMS, N_WEIGHTS, SimConfig, as_real_array, check
 from .realism import (STREAM_ACCEL, STREAM_FAILURE, Percept, RealParams, flow_at, gust_step, initial_gust, normal2,
                       perceive, uniform)
 from .scenarios import LayoutArrays, LayoutBatch, Scenario
-from .sensing import SenseParams, Sensing, SortedSwarm, _sense_kernel, _sort_by_x, sense
+from .sensing import SenseParams, Sensing, SortedSwarm, _sense_kernel, _sort_by_x
 from .state import Series, SeriesColumns, SwarmState
 
 
@@ -207,6 +207,16 @@ def _collisions(b, pos, index, xs, m, cd2, dies):
 
 
 @nb.njit(cache=True, inline="always")
+def _speed_limited(vx, vy, v_max):
+    """``(vx, vy)`` scaled down to speed ``v_max`` if faster."""
+    sp = math.sqrt(vx * vx + vy * vy)
+    if sp > v_max:
+        vx *= v_max / sp
+        vy *= v_max / sp
+    return vx, vy
+
+
+@nb.njit(cache=True, inline="always")
 def _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R):
     """Robot ``i``'s new velocity under the realism options, from its limited velocity change.
 
@@ -216,22 +226,14 @@ def _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R):
     """
     cx = cmd[b, i, 0] + ddx if R.relax < 1.0 else vel[b, i, 0] + ddx
     cy = cmd[b, i, 1] + ddy if R.relax < 1.0 else vel[b, i, 1] + ddy
-    sp = math.sqrt(cx * cx + cy * cy)
-    if sp > P.v_max:
-        cx *= P.v_max / sp
-        cy *= P.v_max / sp
+    cx, cy = _speed_limited(cx, cy, P.v_max)
     cmd[b, i, 0] = cx
     cmd[b, i, 1] = cy
     vx = vel[b, i, 0] + R.relax * (cx - vel[b, i, 0]) if R.relax < 1.0 else cx
     vy = vel[b, i, 1] + R.relax * (cy - vel[b, i, 1]) if R.relax < 1.0 else cy
     if R.vel_kick_sd > 0.0:
         zx, zy = normal2(keys[b], STREAM_ACCEL, k, i)
-        vx += R.vel_kick_sd * zx
-        vy += R.vel_kick_sd * zy
-        sp = math.sqrt(vx * vx + vy * vy)
-        if sp > P.v_max:
-            vx *= P.v_max / sp
-            vy *= P.v_max / sp
+        vx, vy = _speed_limited(vx + R.vel_kick_sd * zx, vy + R.vel_kick_sd * zy, P.v_max)
     return vx, vy
 
 
@@ -338,12 +340,7 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, sensed_pos, use
                 pos[b, i, 0] += (vx + wx) * dt  # the air carries the robot
                 pos[b, i, 1] += (vy + wy) * dt
                 continue
-            vx = vel[b, i, 0] + ddx
-            vy = vel[b, i, 1] + ddy
-            sp = math.sqrt(vx * vx + vy * vy)
-            if sp > P.v_max:
-                vx *= P.v_max / sp
-                vy *= P.v_max / sp
+            vx, vy = _speed_limited(vel[b, i, 0] + ddx, vel[b, i, 1] + ddy, P.v_max)
             vel[b, i, 0] = vx
             vel[b, i, 1] = vy
             pos[b, i, 0] += vx * dt
@@ -808,7 +805,7 @@ class Simulator:
         itself runs compiled (``_run_kernel``) after a first step from Python.
         """
         weights = self._rule_weights(weights)
-        s, c, se = self.state, self.config, self.series
+        s, se = self.state, self.series
         with _threads_for(s.batch_size * s.n_agents):
             while not self.done and (self.trajectory is not None or not self._checked_outside):
                 self._advance(weights, None)

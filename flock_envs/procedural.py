@@ -27,7 +27,7 @@ import numpy as np
 
 from .geometry import inside_polygon, nearest_on_segments, segment_distance, segments_of
 from .params import SimConfig
-from .scenarios import Scenario, _rect, check_polygon, layout_rng, start_region
+from .scenarios import Scenario, _rect, layout_rng, start_region
 
 #: Slots along x for the three elements (m): [SLOT_X0 + k * SLOT_W, SLOT_X0 + (k + 1) * SLOT_W].
 SLOT_X0, SLOT_W = 35.0, 30.0

@@ -656,7 +656,7 @@ class LayoutBatch:
                 index[id(sc)] = len(distinct)
                 distinct.append(sc)
             member[b] = index[id(sc)]
-        seg_off, poly_off, edge_parts, grids = 0, 0, [], []
+        seg_off, poly_off, grids = 0, 0, []
         a, bb, nrm, spoly, pstart, bbox, lpoly, lseg = [], [], [], [], [np.zeros(1, np.int64)], [], [0], [0]
         g_first, g_start, g_edges, k_off, c_off = [], [], [], 0, 0
         for sc in distinct:

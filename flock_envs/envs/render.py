@@ -22,7 +22,7 @@ from PIL import Image, ImageDraw
 from ..fileio import atomic_write
 from ..params import check_int
 from ..params import SimConfig
-from ..scenarios import Scenario, ScenarioSpec, resolve_scenario
+from ..scenarios import ScenarioSpec, resolve_scenario
 
 BACKGROUND = (255, 255, 255)
 OBSTACLE_FILL = (150, 150, 150)
