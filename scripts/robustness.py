@@ -217,7 +217,7 @@ def robust_rules(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], list[
         if path == "none":
             notes.append("no robust BRIAN (--robust none)")
             continue
-        vec, where = load_rules(path)[0], path
+        vec, where = load_rules(path)[0], os.path.relpath(path) if os.path.isabs(path) else path
         if label in models or label in ("BREAM", "BRIAN", "PPO"):
             raise ValueError(f"--robust: the label {label!r} is taken; name it with LABEL=FILE")
         models[label] = vec

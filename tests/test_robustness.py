@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "robustness.py"
 
 
-def _run(args, timeout=120):
+def _run(args, timeout=600):  # generous: a cold numba cache compiles the kernels first
     env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg", "NUMBA_NUM_THREADS": "1"}
     return subprocess.run([sys.executable, str(SCRIPT), *args], env=env, cwd=ROOT, capture_output=True,
                           text=True, timeout=timeout)
