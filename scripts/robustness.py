@@ -11,9 +11,11 @@ of the preset together. The models:
 * BREAM (``flock_envs.BREAM``), the expert rules;
 * BRIAN, the shipped rules tuned under ideal conditions (``flock_envs.brian(n)``; the generalist
   for sizes without their own rules);
-* robust BRIAN (``--robust FILE``; default, at 20 robots, our run's ``scripts/results/robust_brian_n20.json``
-  and ``robust_brian_n20_nolag.json``): BRIAN tuned with the same pipeline under ``ROBOTSIM_LIKE``
-  (and under it without ``latency`` and ``relaxation_time``), with ``gflock optimize --method cma``;
+* robust BRIAN (``--robust FILE ...``; default, at 20 robots, our runs' rules in ``scripts/results/``):
+  ``robust_brian_n20.json``, BRIAN's recipe (``gflock optimize --method cma``, as ``gflock reproduce
+  --optimize``) under ``ROBOTSIM_LIKE``; ``robust_brian_n20_nolag.json``, the same under it without
+  ``latency`` and ``relaxation_time`` ("no lag"); ``robust_brian_n20_nolag_vsbrian.json``, started at
+  BRIAN and tuned to beat BRIAN itself on every metric, no lag (each file's ``meta`` has its command);
 * PPO: a shared per-robot policy (``--policy PATH``, a zip of ``gflock train-rl``; without it one
   is trained here with ``optimizers.rl.train_ppo``, ``--ppo-timesteps``; skipped, with a message,
   when Stable-Baselines3 is not installed).
@@ -86,7 +88,8 @@ PPO_FILE = "ppo.zip"
 #: Our robust-BRIAN runs' rules (``{n}`` = the swarm size): the README's "Robustness" section.
 RESULTS = Path(__file__).resolve().parent / "results"
 DEFAULT_ROBUST = (("robust BRIAN", str(RESULTS / "robust_brian_n{n}.json")),
-                  ("robust BRIAN (no latency/inertia)", str(RESULTS / "robust_brian_n{n}_nolag.json")))
+                  ("robust BRIAN (no lag)", str(RESULTS / "robust_brian_n{n}_nolag.json")),
+                  ("robust BRIAN (no lag, vs BRIAN)", str(RESULTS / "robust_brian_n{n}_nolag_vsbrian.json")))
 COLORS = {"BREAM": "tab:red", "BRIAN": "tab:blue", "robust BRIAN": "tab:green", "PPO": "tab:purple"}
 EXTRA_COLORS = ("tab:olive", "tab:cyan", "tab:brown", "tab:pink")
 
@@ -424,8 +427,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-ppo", action="store_true", help="leave the PPO policy out")
     p.add_argument("--robust", nargs="+", default=None, metavar="SPEC",
                    help="robust BRIAN rules: a rules file, LABEL=FILE or 'none'; several give several models "
-                        "(default: our runs' scripts/results/robust_brian_n<N>.json and "
-                        "robust_brian_n<N>_nolag.json, where they exist)")
+                        "(default: our runs' scripts/results/robust_brian_n<N>.json, "
+                        "robust_brian_n<N>_nolag.json and robust_brian_n<N>_nolag_vsbrian.json, where they exist)")
     p.add_argument("--robust-without", nargs="+", default=None, metavar="OPTION",
                    help="also compare the models under ROBOTSIM_LIKE without these options (e.g. latency "
                         "relaxation_time), in robust.md")
