@@ -97,6 +97,8 @@ def test_quick_run_writes_the_figure_and_tables(tmp_path):
     conds = {(c["option"], c["level"]): c for c in doc["conditions"]}
     assert conds[("all", 1.0)]["config"] == {k: v for k, v in ROBOTSIM_LIKE.items() if v != 0}
     assert conds[("wind_speed", ROBOTSIM_LIKE["wind_speed"])]["config"]["wind_angle"] == ROBOTSIM_LIKE["wind_angle"]
+    # the options reach the simulator: all of them at the preset level change BREAM's episodes
+    assert conds[("all", 1.0)]["per_seed"]["BREAM"] != conds[("all", 0.0)]["per_seed"]["BREAM"]
     for c in doc["conditions"]:
         assert c["per_seed"]["robust BRIAN"] == c["per_seed"]["BRIAN"], c["option"]
         assert c["per_seed"]["BREAM"]["fitness"] != c["per_seed"]["BRIAN"]["fitness"]
