@@ -28,15 +28,22 @@ BRIAN with a bootstrap 95 % interval and a sign-flip test (``optimizers.results.
 
 Usage::
 
-    python scripts/robustness.py --policy runs/ppo20.zip --out runs/robustness   # the README section
+    # the README section: tune the three robust BRIANs (about 2-7 min), then the sweep (30 s)
+    python scripts/robustness.py --tune --policy runs/ppo20.zip --robust-without latency relaxation_time \
+        --out runs/robustness
+    # the same sweep with our runs' rules (scripts/results/robust_brian_n20*.json, copies of OUT/tune/*/best_rules.json)
+    python scripts/robustness.py --policy runs/ppo20.zip --robust-without latency relaxation_time --out runs/rob2
     python scripts/robustness.py --quick --out /tmp/rob                          # a tiny try (< 1 min)
+    python scripts/robustness.py --quick --tune --out /tmp/rob-tune              # with tiny robust runs
 
 Outputs in ``--out`` (refused if one of them exists, unless ``--force``; other files are never
 touched): ``robustness.png`` (fitness on a log scale, death rate and arrival rate against the level
 of each option, mean and bootstrap 95 % interval of the mean over the layouts), ``robustness.csv``
 (one row per option, level and model), ``robustness.json`` (every per-layout value and each
 condition's config), ``robustness.md`` (the tables printed at the end), ``robust.md`` (robust vs
-ideal, with a robust model), ``ppo.zip`` (when a policy is trained here).
+ideal, with a robust model), ``ppo.zip`` (when a policy is trained here), ``tune/`` (the CMA-ES
+runs of ``--tune``, each with ``best_rules.json``, ``history.jsonl``, ``report.md``; a killed one
+is resumed by the next ``--tune`` into the same folder).
 """
 
 from __future__ import annotations
@@ -225,6 +232,61 @@ def robust_rules(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], list[
             raise ValueError(f"--robust: the label {label!r} is taken; name it with LABEL=FILE")
         models[label] = vec
         notes.append(f"{label}: {where}")
+    return models, notes
+
+
+#: ``--tune``: the robust runs, as (label, run folder, what differs from BRIAN's recipe).
+TUNE_RUNS = (("robust BRIAN", "robust_brian", "preset"),
+             ("robust BRIAN (no lag)", "robust_brian_nolag", "nolag"),
+             ("robust BRIAN (no lag, vs BRIAN)", "robust_brian_nolag_vsbrian", "vsbrian"))
+#: Options left out of the "no lag" runs.
+NO_LAG = ("latency", "relaxation_time")
+TUNE_DIR = "tune"
+
+
+def tune_configs(args: argparse.Namespace, base: dict[str, Any], brian_vec: np.ndarray) -> list[tuple[str, str, Any]]:
+    """The CMA-ES configs of ``--tune``: BRIAN's recipe (``gflock reproduce --optimize``: CMA-ES from
+    BREAM on the dominance objective, 16 x 8, final selection on 30 layouts, seed 0, the shipped
+    generations for this size) under ROBOTSIM_LIKE, and under it without latency and inertia; and,
+    without them too, a run from BRIAN that must beat BRIAN itself on every metric (pure max)."""
+    from optimizers.cma_es import CMAConfig
+    from optimizers.objectives import DominanceObjective
+    from optimizers.reproduce import SHIPPED_GENERATIONS
+
+    preset = {**base, **all_config(1.0)}
+    nolag = {k: v for k, v in preset.items() if k not in NO_LAG}
+    budget = dict(sizes=(args.n_agents,), generations=args.generations or SHIPPED_GENERATIONS.get(args.n_agents, 100),
+                  population=16, eval_seeds=8, final_seeds=30, seed=0)
+    if args.quick:
+        budget.update(generations=args.generations or 2, population=4, eval_seeds=1, final_seeds=2)
+    out = []
+    for label, folder, kind in TUNE_RUNS:
+        if kind == "preset":
+            cfg = CMAConfig(objective="dominance", sim=preset, **budget)
+        elif kind == "nolag":
+            cfg = CMAConfig(objective="dominance", sim=nolag, **budget)
+        else:
+            cfg = CMAConfig(objective=DominanceObjective(reference=brian_vec, mean_weight=0.0), x0=list(brian_vec),
+                            sim=nolag, **budget)
+        out.append((label, folder, cfg))
+    return out
+
+
+def tune_robust(args: argparse.Namespace, out: Path, base: dict[str, Any],
+                brian_vec: np.ndarray) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Run (or resume, or re-read) the ``--tune`` runs into ``out/tune/``; their rules by label."""
+    from optimizers.cma_es import resume_cma, run_cma
+
+    models, notes = {}, []
+    for label, folder, cfg in tune_configs(args, base, brian_vec):
+        run_dir = out / TUNE_DIR / folder
+        start = time.perf_counter()
+        if (run_dir / "run.json").exists():  # a killed or finished study picks up where it stopped
+            res = resume_cma(run_dir, progress=not args.no_progress)
+        else:
+            res = run_cma(cfg, run_dir, progress=not args.no_progress)
+        models[label] = np.asarray(res.best_weights, dtype=np.float64)
+        notes.append(f"{label}: tuned here in {time.perf_counter() - start:.0f} s -> {run_dir / 'best_rules.json'}")
     return models, notes
 
 
@@ -429,6 +491,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                    help="robust BRIAN rules: a rules file, LABEL=FILE or 'none'; several give several models "
                         "(default: our runs' scripts/results/robust_brian_n<N>.json, "
                         "robust_brian_n<N>_nolag.json and robust_brian_n<N>_nolag_vsbrian.json, where they exist)")
+    p.add_argument("--tune", action="store_true",
+                   help="tune the robust BRIAN rules here (three CMA-ES runs into OUT/tune/, resumed if there: "
+                        "BRIAN's recipe under ROBOTSIM_LIKE, the same without latency and relaxation_time, and "
+                        "a run from BRIAN that must beat BRIAN, without them too) instead of --robust")
+    p.add_argument("--generations", type=int, default=None,
+                   help="CMA-ES generations of --tune (default: the shipped BRIAN's for this size, 150 at 20 "
+                        "robots; --quick: 2)")
     p.add_argument("--robust-without", nargs="+", default=None, metavar="OPTION",
                    help="also compare the models under ROBOTSIM_LIKE without these options (e.g. latency "
                         "relaxation_time), in robust.md")
@@ -457,6 +526,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     clash = sorted(set(base) & {*ROBOTSIM_LIKE, "comm_range"})
     if clash:
         p.error(f"{', '.join('--' + k.replace('_', '-') for k in clash)}: the sweep sets the realism options itself")
+    if args.tune and args.robust is not None:
+        p.error("give either --tune or --robust")
     args.base = base
     return args
 
@@ -476,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
     brian_vec, brian_label = resolve_rules("brian", args.n_agents)
     models: dict[str, Any] = {"BREAM": np.array(BREAM), "BRIAN": brian_vec}
     try:
-        robust, robust_notes = robust_rules(args)
+        robust, robust_notes = tune_robust(args, out, base, brian_vec) if args.tune else robust_rules(args)
     except ValueError as exc:
         print(f"robustness.py: error: {exc}", file=sys.stderr)
         return 2

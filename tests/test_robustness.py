@@ -129,3 +129,29 @@ def test_bad_arguments_are_usage_errors(tmp_path, argv, message):
     proc = _run(["--quick", "--no-ppo", "--out", str(tmp_path / "x"), *argv])
     assert proc.returncode == 2 and message in proc.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_quick_tune_runs_the_three_robust_recipes(tmp_path):
+    pytest.importorskip("cma")
+    out = tmp_path / "tune"
+    proc = _run(["--quick", "--tune", "--no-progress", "--no-ppo", "--options", "all", "--out", str(out)])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    preset = {k: v for k, v in ROBOTSIM_LIKE.items() if v != 0}
+    nolag = {k: v for k, v in preset.items() if k not in ("latency", "relaxation_time")}
+    generalist = [float(v) for v in brian()]  # 5 robots: BRIAN is the generalist
+    runs = {}
+    for name in ("robust_brian", "robust_brian_nolag", "robust_brian_nolag_vsbrian"):
+        assert (out / "tune" / name / "best_rules.json").is_file()
+        runs[name] = json.loads((out / "tune" / name / "run.json").read_text())["config"]
+    assert runs["robust_brian"]["sim"] == preset and runs["robust_brian"]["x0"] == "bream"
+    assert runs["robust_brian_nolag"]["sim"] == nolag and runs["robust_brian_nolag"]["objective"]["mean_weight"] == 0.3
+    vs = runs["robust_brian_nolag_vsbrian"]
+    assert vs["sim"] == nolag and vs["x0"] == generalist and vs["objective"]["reference"] == generalist
+    assert vs["objective"]["mean_weight"] == 0.0
+    rows = [line.split("|")[1].strip() for line in (out / "robustness.md").read_text().splitlines()
+            if line.startswith("| all |")]
+    assert len(rows) == 2
+    robust = (out / "robust.md").read_text()
+    for label in ("Robust BRIAN vs BRIAN under", "Robust BRIAN (no lag) vs BRIAN under",
+                  "Robust BRIAN (no lag, vs BRIAN) vs BRIAN under"):
+        assert robust.count(label) == 2, label  # ideal and ROBOTSIM_LIKE
