@@ -7,6 +7,8 @@ Importing the package registers the Gymnasium environments (``GFlock-Tunnel-v0``
 
 from __future__ import annotations
 
+from . import threads  # noqa: F401 -- first: sets numba's OpenMP wait policy before numba starts
+
 from gymnasium.envs.registration import register, registry
 
 from .evaluate import Evaluation, evaluate

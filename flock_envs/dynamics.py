@@ -25,7 +25,9 @@ sensed clearance exceeds ``robot_radius`` plus their step length
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
+import functools
 import os
 import math
 from typing import NamedTuple, Sequence
@@ -38,8 +40,8 @@ from .params import N_RULES, N_TERMS, N_WEIGHTS, SimConfig, as_real_array, check
 from .realism import (STREAM_ACCEL, STREAM_FAILURE, Percept, RealParams, flow_at, gust_step, initial_gust, normal2,
                       perceive, uniform)
 from .scenarios import LayoutArrays, LayoutBatch, Scenario
-from .sensing import SenseParams, Sensing, SortedSwarm, _sense_kernel, _sort_by_x
-from .state import Series, SeriesColumns, SwarmState
+from .sensing import SenseParams, Sensing, SortRows, SortedSwarm, _sense_kernel, _sort_by_x
+from .state import Series, SeriesColumns, StateArrays, SwarmState
 
 
 class ActParams(NamedTuple):
@@ -498,7 +500,7 @@ def _sense_step(k, dt, S, active, features, context, clearance, order, sense_par
     return True
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, order,
                 sense_params, act_params, real_params, Q, L, series):
     """``Simulator.run`` without Python in the loop: the same two kernels, step after step.
@@ -567,8 +569,8 @@ def _own_running_threads() -> int:
     return max(1, count)
 
 
-def free_cores() -> int | None:
-    """Cores not taken by other processes' runnable threads right now (Linux), or None elsewhere.
+def other_runnable_threads() -> int | None:
+    """Runnable threads of other processes right now (Linux), or None elsewhere.
 
     The fourth field of ``/proc/loadavg`` counts the runnable threads of the whole machine
     at this instant; this process's own (the caller, numba workers still spinning from the
@@ -577,20 +579,34 @@ def free_cores() -> int | None:
     try:
         with open("/proc/loadavg") as fh:
             running = int(fh.read().split()[3].split("/")[0])
-        others = running - _own_running_threads()
+        return max(0, running - _own_running_threads())
     except (OSError, ValueError, IndexError):
         return None
-    return max(1, (os.cpu_count() or 1) - max(0, others))
+
+
+def free_cores() -> int | None:
+    """Cores not taken by other processes' runnable threads right now (Linux), or None elsewhere."""
+    others = other_runnable_threads()
+    return None if others is None else max(1, (os.cpu_count() or 1) - others)
+
+
+#: ``auto`` keeps all of numba's threads while they and the other processes' runnable threads
+#: come to at most this many per core; beyond it, one thread.
+OVERSUBSCRIPTION = 2
 
 
 def threads_wanted(n_robots: int) -> int:
     """The numba threads a run of ``n_robots`` (all episodes) should use.
 
     Small batches run on one thread (waking workers costs more than it saves). Larger ones
-    use numba's configured count, capped in ``auto`` mode by the cores other processes leave
-    free: numba's workers spin-wait on each other at every parallel region, so a thread that
-    must share its core with another process stalls all of them (measured here: 10-150x
-    slower than one thread on a 2-core machine with other work running).
+    use numba's configured count, unless (``auto``) the machine is crowded: when this
+    run's threads and the other processes' runnable ones exceed :data:`OVERSUBSCRIPTION`
+    per core, one thread. Measured on a
+    2-core machine (``scripts/bench_sim.py --contention 2``): against two busy single-threaded
+    processes both threads win (the idle workers sleep after a short spin, see
+    :mod:`flock_envs.threads`, and the scheduler shares cores per thread); against two
+    simulations that spin all their threads, one thread does (a thread that must share its
+    core stalls every parallel region).
     """
     configured = nb.get_num_threads()
     if n_robots < SERIAL_BELOW or configured == 1:
@@ -604,8 +620,53 @@ def threads_wanted(n_robots: int) -> int:
         if wanted < 1:
             raise ValueError(f"{THREADS_ENV} must be 'auto' or an int >= 1, got {setting!r}")
         return min(wanted, nb.config.NUMBA_NUM_THREADS)
-    free = free_cores()
-    return configured if free is None else max(1, min(configured, free))
+    others = other_runnable_threads()
+    if others is None:
+        return configured
+    crowded = others + configured > OVERSUBSCRIPTION * (os.cpu_count() or 1)
+    return 1 if crowded else configured
+
+
+#: Episode groups per worker thread of ``Simulator.run``. One: every group pays numba's
+#: launch of the two parallel kernels at every step (measured: 2 groups 0.15 s, 8 groups
+#: 0.20 s, 32 groups 0.35 s for the same 96 episodes), more than uneven lengths cost.
+GROUPS_PER_WORKER = 1
+#: ``FLOCK_ENVS_PARALLEL``: ``episodes`` (default: ``Simulator.run`` flies groups of whole
+#: episodes side by side, see :func:`episode_workers`) or ``steps`` (every step's kernels
+#: spread over numba's threads, the way of one big swarm).
+PARALLEL_ENV = "FLOCK_ENVS_PARALLEL"
+
+
+def episode_workers(batch_size: int, n_robots: int) -> int:
+    """Worker threads of ``Simulator.run`` that fly groups of whole episodes side by side.
+
+    With more than one, each thread runs the compiled episode loop over its own episodes on
+    one numba thread: no thread ever waits for another within a step, so a thread that has to
+    share its core with other work slows only its own episodes (the per-step parallel kernels
+    wait for their slowest thread at every step; on a busy 2-core machine that made them
+    10-150x slower). Results are the same either way. One batch member, or fewer robots than
+    :data:`SERIAL_BELOW`, or ``FLOCK_ENVS_PARALLEL=steps``, use the per-step path
+    (:func:`threads_wanted`). The count is numba's thread count, or ``FLOCK_ENVS_THREADS=N``.
+    """
+    mode = os.environ.get(PARALLEL_ENV, "episodes").strip().lower()
+    if mode not in ("episodes", "steps"):
+        raise ValueError(f"{PARALLEL_ENV} must be 'episodes' or 'steps', got {mode!r}")
+    if batch_size < 2 or n_robots < SERIAL_BELOW or mode == "steps":
+        return 1
+    setting = os.environ.get(THREADS_ENV, "auto").strip().lower()
+    if setting == "auto":
+        return min(batch_size, nb.get_num_threads())
+    return min(batch_size, threads_wanted(n_robots))
+
+
+_POOLS: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
+
+
+def _pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
+    """A pool of ``workers`` threads, made once per size and kept (threads that fly episode groups)."""
+    if workers not in _POOLS:
+        _POOLS[workers] = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="flock_envs")
+    return _POOLS[workers]
 
 
 @contextlib.contextmanager
@@ -815,20 +876,54 @@ class Simulator:
             if self._held is not None:  # the compiled loop holds perception in its own arrays
                 _copy_sensing(self._held, out)
             active = np.empty(s.alive.shape, dtype=np.bool_)
-            rows = self._order.rows()
-            while True:  # the compiled loop, chunk by chunk: the series grow in between
-                self._reserve(s.steps + 1)
+            workers = episode_workers(s.batch_size, s.batch_size * s.n_agents)
+            # the episodes in groups, each flown by the compiled loop on one thread of a pool
+            # (or all in one group on numba's threads): see episode_workers
+            bounds = np.linspace(0, s.batch_size, min(s.batch_size, GROUPS_PER_WORKER * workers) + 1).astype(int)
+            running = [(int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:])] if workers > 1 \
+                else [(0, s.batch_size)]
+            ends: dict[tuple[int, int], int] = {}
+            k0 = s.steps
+            while running:  # the compiled loop, chunk by chunk: the series grow in between
+                self._reserve(k0 + 1)
                 limit = min(self.max_steps, se.capacity - 1)
-                k = _run_kernel(s.steps, limit, weights, s.arrays(), active, out.features, out.context,
-                                out.clearance, rows, self._sense_params, self._act_params, self._real_params,
-                                self._percept, self._layout_arrays, se.columns())
-                s.steps = k
-                se.length = k + 1
-                self._sensing = None
-                if self._held is not None:
-                    self._held = _copy_sensing(out, self._held)
-                if k < limit or k >= self.max_steps:  # every robot stopped, or the time limit
-                    return
+                fly = functools.partial(self._fly_rows, k0, limit, weights, active, out)
+                done = list(_pool(workers).map(fly, running)) if workers > 1 else [fly(running[0])]
+                for rows, k in zip(running, done):
+                    if k < limit or k >= self.max_steps:  # every robot stopped, or the time limit
+                        ends[rows] = k
+                running = [rows for rows in running if rows not in ends]
+                k0 = limit
+            k = max(ends.values())
+            for (lo, hi), end in ends.items():  # groups that stopped early keep their final counts
+                if end < k:
+                    for name in ("n_alive", "n_arrived"):
+                        column = getattr(se, name)
+                        column[lo:hi, end + 1:k + 1] = column[lo:hi, end:end + 1]
+            s.steps = k
+            se.length = k + 1
+            self._sensing = None
+            if self._held is not None:
+                self._held = _copy_sensing(out, self._held)
+
+    def _fly_rows(self, k0: int, limit: int, weights: np.ndarray, active: np.ndarray, out: Sensing,
+                  rows: tuple[int, int]) -> int:
+        """The compiled loop over episodes ``lo:hi`` from column ``k0`` to ``limit``; returns its last column.
+
+        Every argument is the slice of the episodes (contiguous views): the episodes of a
+        batch never interact, so a group flies exactly as it would in the whole batch.
+        """
+        lo, hi = rows
+        s = self.state
+        if rows != (0, s.batch_size):
+            nb.set_num_threads(1)  # a pool thread: the group runs on it alone
+        r = slice(lo, hi)
+        return _run_kernel(k0, limit, weights[r], StateArrays(*(a[r] for a in s.arrays())), active[r],
+                           out.features[r], out.context[r], out.clearance[r],
+                           SortRows(*(a[r] for a in self._order.rows())), self._sense_params, self._act_params,
+                           self._real_params, self._percept.rows(lo, hi),
+                           self._layout_arrays._replace(member=self._layout_arrays.member[r]),
+                           SeriesColumns(*(a[r] for a in self.series.columns())))
 
     def _reserve(self, steps: int) -> None:
         """Grow the series (doubling, up to the time limit) so that step ``steps`` fits."""

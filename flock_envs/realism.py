@@ -95,9 +95,10 @@ class Percept(NamedTuple):
     With ideal perception every array has a zero-length first axis (unused).
     """
 
-    hist_pos: np.ndarray  # (H, B, N, 2) float64: true positions of the last H = lag + 1 steps (ring)
-    hist_vel: np.ndarray  # (H, B, N, 2) float64
-    hist_active: np.ndarray  # (H, B, N) bool
+    # batch first, so that a range of episodes is a contiguous slice (Simulator.run's groups)
+    hist_pos: np.ndarray  # (B, H, N, 2) float64: true positions of the last H = lag + 1 steps (ring)
+    hist_vel: np.ndarray  # (B, H, N, 2) float64
+    hist_active: np.ndarray  # (B, H, N) bool
     pos: np.ndarray  # (B, N, 2) float64: the perceived positions ...
     vel: np.ndarray  # (B, N, 2) float64: ... velocities ...
     active: np.ndarray  # (B, N) bool: ... and who is in the flock, as of the sample step
@@ -107,8 +108,12 @@ class Percept(NamedTuple):
         """Buffers for a batch (zero-length when perception is ideal)."""
         H = params.lag + 1 if params.perceive else 0
         B, N = (batch_size, n_agents) if params.perceive else (0, 0)
-        return cls(np.zeros((H, B, N, 2)), np.zeros((H, B, N, 2)), np.zeros((H, B, N), dtype=np.bool_),
+        return cls(np.zeros((B, H, N, 2)), np.zeros((B, H, N, 2)), np.zeros((B, H, N), dtype=np.bool_),
                    np.zeros((B, N, 2)), np.zeros((B, N, 2)), np.zeros((B, N), dtype=np.bool_))
+
+    def rows(self, lo: int, hi: int) -> "Percept":
+        """The buffers of episodes ``lo:hi`` (views; the whole batch when perception is ideal)."""
+        return self if len(self.pos) == 0 else Percept(*(a[lo:hi] for a in self))
 
     @property
     def nbytes(self) -> int:
@@ -178,15 +183,15 @@ def perceive(k, pos, vel, active, keys, R, Q):
     q_vel = Q.vel
     q_active = Q.active
     B, N = active.shape
-    H = hist_pos.shape[0]
+    H = hist_pos.shape[1]
     slot = k % H
     for b in nb.prange(B):
         for i in range(N):
-            hist_pos[slot, b, i, 0] = pos[b, i, 0]
-            hist_pos[slot, b, i, 1] = pos[b, i, 1]
-            hist_vel[slot, b, i, 0] = vel[b, i, 0]
-            hist_vel[slot, b, i, 1] = vel[b, i, 1]
-            hist_active[slot, b, i] = active[b, i]
+            hist_pos[b, slot, i, 0] = pos[b, i, 0]
+            hist_pos[b, slot, i, 1] = pos[b, i, 1]
+            hist_vel[b, slot, i, 0] = vel[b, i, 0]
+            hist_vel[b, slot, i, 1] = vel[b, i, 1]
+            hist_active[b, slot, i] = active[b, i]
     if k % R.period != 0:
         return -1
     s = max(0, k - R.lag)
@@ -194,11 +199,11 @@ def perceive(k, pos, vel, active, keys, R, Q):
     for b in nb.prange(B):
         key = keys[b]
         for i in range(N):
-            q_active[b, i] = hist_active[src, b, i]
-            px = hist_pos[src, b, i, 0]
-            py = hist_pos[src, b, i, 1]
-            vx = hist_vel[src, b, i, 0]
-            vy = hist_vel[src, b, i, 1]
+            q_active[b, i] = hist_active[b, src, i]
+            px = hist_pos[b, src, i, 0]
+            py = hist_pos[b, src, i, 1]
+            vx = hist_vel[b, src, i, 0]
+            vy = hist_vel[b, src, i, 1]
             if R.pos_sd > 0.0:
                 zx, zy = normal2(key, STREAM_POSITION, s, i)
                 px += R.pos_sd * zx

@@ -93,16 +93,45 @@ def big_swarm(n_agents: int, steps: int) -> dict[str, float]:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def contention(k: int, repeats: int = 5) -> int:
-    """Print the wall time of one ``evaluate`` (32 x 3 episodes, N = 20) idle and with ``k`` busy competitors.
+#: The thread policies ``--contention`` compares: name -> environment of a fresh process
+#: (the wait policy must be set before numba starts its threads). ``None`` = all of numba's threads.
+POLICIES = {
+    "default (episodes, short spin)": {},
+    "steps, auto threads, short spin": {"FLOCK_ENVS_PARALLEL": "steps"},
+    "steps, auto threads, passive wait": {"FLOCK_ENVS_PARALLEL": "steps", "OMP_WAIT_POLICY": "PASSIVE"},
+    "steps, all threads, OpenMP's spin (old)": {"FLOCK_ENVS_PARALLEL": "steps", "FLOCK_ENVS_WAIT_POLICY": "numba",
+                                                "FLOCK_ENVS_THREADS": None},
+}
+_SIMULATION = ("import numpy as np\nfrom flock_envs import BREAM, evaluate\nW = np.tile(BREAM, (32, 1))\n"
+               "while True: evaluate(W, n_agents=60, seeds=3)")
+#: Competitors: name -> (code, environment overrides): a busy Python loop; another simulation
+#: with this package's defaults (a second flock_envs job); another one on all of numba's threads
+#: with OpenMP's own spin (the neighbour that collapses spinning workers).
+COMPETITORS = {
+    "busy loop": ("while True: pass", {}),
+    "flock_envs job": (_SIMULATION, {}),
+    "spinning simulation": (_SIMULATION, {"FLOCK_ENVS_WAIT_POLICY": "numba", "FLOCK_ENVS_THREADS": None,
+                                          "FLOCK_ENVS_PARALLEL": "steps"}),
+}
 
-    Once with ``FLOCK_ENVS_THREADS=auto`` (the default: threads capped by the cores other
-    processes leave free) and once with all of numba's threads (the old behaviour), each
-    as the median of ``repeats`` calls, idle and loaded measured back to back.
-    """
+
+def _policy_env(overrides: dict) -> dict:
+    """A clean environment (no wait policy or thread setting of ours) with ``overrides`` applied."""
     import numba
 
-    from flock_envs.dynamics import THREADS_ENV
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "FLOCK_ENVS_WAIT_POLICY", "FLOCK_ENVS_THREADS",
+                        "FLOCK_ENVS_PARALLEL")}
+    for key, value in overrides.items():
+        env[key] = str(numba.config.NUMBA_NUM_THREADS) if value is None else value
+    return env
+
+
+def contention_worker(kind: str, k: int, repeats: int) -> dict[str, float]:
+    """In this process (its policy set by the parent): ``evaluate`` 32 x 3 at N = 20, idle, then with k competitors."""
+    import numba
+
+    from flock_envs.threads import WAIT_POLICY
 
     rng = np.random.default_rng(0)
     weights = np.clip(BREAM + rng.normal(0.0, 0.05, (32, 20)), 0.0, 1.0)
@@ -116,36 +145,37 @@ def contention(k: int, repeats: int = 5) -> int:
             times.append(time.perf_counter() - start)
         return float(np.median(times))
 
-    saved = os.environ.get(THREADS_ENV)
-    # Competitors: a spinning Python loop, or another simulation on all of numba's threads
-    # (two experiments at once: the case that collapses numba's spinning workers).
-    kinds = {"spin": "while True: pass",
-             "numba": "import numpy as np\nfrom flock_envs import BREAM, evaluate\nW = np.tile(BREAM, (32, 1))\n"
-                      "while True: evaluate(W, n_agents=60, seeds=3)"}
-    print(f"evaluate 32 weight vectors x 3 seeds, N=20; numba {numba.threading_layer()} layer, "
-          f"{numba.config.NUMBA_NUM_THREADS} threads configured; {k} competitor process(es) when loaded")
+    idle = timed()
+    code, overrides = COMPETITORS[kind]
+    competitors = [subprocess.Popen([sys.executable, "-c", code], env=_policy_env(overrides)) for _ in range(k)]
     try:
-        for kind, code in kinds.items():
-            for mode in ("auto", str(numba.config.NUMBA_NUM_THREADS)):
-                os.environ[THREADS_ENV] = mode
-                idle = timed()
-                env = {**os.environ, THREADS_ENV: str(numba.config.NUMBA_NUM_THREADS)}
-                competitors = [subprocess.Popen([sys.executable, "-c", code], env=env) for _ in range(k)]
-                try:
-                    time.sleep(0.5 if kind == "spin" else 4.0)  # the simulations compile / load first
-                    loaded = timed()
-                finally:
-                    for p in competitors:
-                        p.kill()
-                        p.wait()
-                label = "auto" if mode == "auto" else f"{mode} (all)"
-                print(f"{kind:5} competitors, {THREADS_ENV}={label:8} idle {idle:.3f} s, loaded {loaded:.3f} s: "
-                      f"{loaded / idle:.1f}x", flush=True)
+        time.sleep(0.5 if code == COMPETITORS["busy loop"][0] else 5.0)  # the simulations compile / load first
+        loaded = timed()
     finally:
-        if saved is None:
-            os.environ.pop(THREADS_ENV, None)
-        else:
-            os.environ[THREADS_ENV] = saved
+        for p in competitors:
+            p.kill()
+            p.wait()
+    return {"idle": idle, "loaded": loaded, "layer": numba.threading_layer(), "wait": WAIT_POLICY}
+
+
+def contention(k: int, repeats: int = 5) -> int:
+    """Print the wall time of one ``evaluate`` (32 x 3 episodes, N = 20) idle and with ``k`` busy competitors.
+
+    For every thread policy of :data:`POLICIES`, in a fresh process each (the wait policy is
+    fixed when numba starts), against both kinds of :data:`COMPETITORS`: the median of
+    ``repeats`` calls idle, then the same with the competitors running, back to back.
+    """
+    import numba
+
+    print(f"evaluate 32 weight vectors x 3 seeds, N=20; {numba.config.NUMBA_NUM_THREADS} threads configured; "
+          f"{k} competitor process(es) when loaded; median of {repeats}")
+    for kind in COMPETITORS:
+        for name, overrides in POLICIES.items():
+            out = subprocess.run([sys.executable, __file__, "--contention-worker", kind, str(k), str(repeats)],
+                                 env=_policy_env(overrides), capture_output=True, text=True, check=True)
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            print(f"{kind:19} x{k}, {name:40} ({r['layer']}, {r['wait']}): idle {r['idle']:.3f} s, "
+                  f"loaded {r['loaded']:.3f} s: {r['loaded'] / r['idle']:.1f}x", flush=True)
     return 0
 
 
@@ -169,7 +199,12 @@ def main(argv: list[str] | None = None) -> int:
                              "and with K (default 2) busy competitor processes, for FLOCK_ENVS_THREADS=auto "
                              "and for all of numba's threads, in one run")
     parser.add_argument("--one-swarm", type=int, nargs=2, metavar=("N", "STEPS"), help=argparse.SUPPRESS)
+    parser.add_argument("--contention-worker", nargs=3, metavar=("KIND", "K", "REPEATS"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.contention_worker:  # the subprocess of contention
+        kind, k, repeats = args.contention_worker
+        print(json.dumps(contention_worker(kind, int(k), int(repeats))))
+        return 0
     if args.one_swarm:  # the subprocess of big_swarm
         print(json.dumps(one_swarm(*args.one_swarm)))
         return 0

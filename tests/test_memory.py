@@ -103,11 +103,11 @@ def test_thread_count_follows_the_setting_and_the_free_cores(monkeypatch):
     monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 4)
     assert dynamics.threads_wanted(dynamics.SERIAL_BELOW - 1) == 1  # small batches: one thread
     monkeypatch.setenv(dynamics.THREADS_ENV, "auto")
-    monkeypatch.setattr(dynamics, "free_cores", lambda: 1)  # other work holds all cores but one
-    assert dynamics.threads_wanted(10_000) == 1
-    monkeypatch.setattr(dynamics, "free_cores", lambda: 3)
-    assert dynamics.threads_wanted(10_000) == 3
-    monkeypatch.setattr(dynamics, "free_cores", lambda: None)  # not Linux: numba's count
+    monkeypatch.setattr(dynamics.os, "cpu_count", lambda: 4)
+    for others, wanted in ((0, 4), (3, 4), (4, 4), (5, 1), (12, 1)):  # 4 + others threads on 4 cores
+        monkeypatch.setattr(dynamics, "other_runnable_threads", lambda: others)
+        assert dynamics.threads_wanted(10_000) == wanted, others  # crowded (> 2 per core): one thread
+    monkeypatch.setattr(dynamics, "other_runnable_threads", lambda: None)  # not Linux: numba's count
     assert dynamics.threads_wanted(10_000) == 4
     monkeypatch.setenv(dynamics.THREADS_ENV, "2")
     assert dynamics.threads_wanted(10_000) == 2
@@ -124,3 +124,52 @@ def test_free_cores_reads_this_machine():
 
     free = free_cores()
     assert free is None or 1 <= free <= (os.cpu_count() or 1)
+
+
+def test_importing_flock_envs_sets_a_short_openmp_spin_unless_told_otherwise():
+    import subprocess
+    import sys
+
+    code = "import os, flock_envs.threads as t; print(os.environ.get('GOMP_SPINCOUNT'), '|', t.WAIT_POLICY)"
+    clean = {k: v for k, v in os.environ.items()
+             if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "FLOCK_ENVS_WAIT_POLICY")}
+
+    def run(**extra):
+        out = subprocess.run([sys.executable, "-c", code], env={**clean, **extra}, capture_output=True, text=True)
+        return out.returncode, out.stdout.strip() + out.stderr.strip()
+
+    from flock_envs.threads import SPIN_COUNT
+
+    assert run() == (0, f"{SPIN_COUNT} | GOMP_SPINCOUNT={SPIN_COUNT}")
+    assert run(OMP_WAIT_POLICY="PASSIVE") == (0, "None | user: OMP_WAIT_POLICY=PASSIVE")  # the user's choice stands
+    assert run(FLOCK_ENVS_WAIT_POLICY="numba") == (0, "None | numba defaults")
+    rc, text = run(FLOCK_ENVS_WAIT_POLICY="fast")
+    assert rc == 1 and "FLOCK_ENVS_WAIT_POLICY must be 'short' or 'numba', got 'fast'" in text
+
+
+@pytest.mark.parametrize("realism", [False, True])
+def test_episode_groups_fly_exactly_like_one_batch(monkeypatch, realism):
+    """``Simulator.run`` flies groups of episodes on a thread pool: the same numbers as one batch."""
+    import flock_envs
+    from flock_envs import dynamics
+    from flock_envs.params import ROBOTSIM_LIKE
+
+    config = {**ROBOTSIM_LIKE, "failure_rate": 0.01} if realism else {}
+    w = np.stack([flock_envs.BREAM, flock_envs.brian(), np.full(20, 0.5)])
+    kw = dict(n_agents=60, seeds=[1, 2, 3], time_limit=40.0, return_series=True, **config)  # 540 robots
+    monkeypatch.setenv(dynamics.PARALLEL_ENV, "steps")
+    assert dynamics.episode_workers(9, 540) == 1
+    whole = flock_envs.evaluate(w, **kw)
+    monkeypatch.setenv(dynamics.PARALLEL_ENV, "episodes")
+    monkeypatch.setattr(dynamics, "episode_workers", lambda batch, robots: 4)  # 4 uneven groups, any machine
+    grouped = flock_envs.evaluate(w, **kw)
+    for k in whole.per_seed:
+        np.testing.assert_array_equal(grouped.per_seed[k], whole.per_seed[k], err_msg=k)
+    for name in ("pos", "vel", "alive", "failed", "death_time", "arrival_time"):
+        np.testing.assert_array_equal(getattr(grouped.final_state, name), getattr(whole.final_state, name))
+    for a, b in zip(grouped.series.columns(), whole.series.columns()):
+        np.testing.assert_array_equal(a, b)
+    monkeypatch.undo()
+    monkeypatch.setenv(dynamics.PARALLEL_ENV, "sideways")
+    with pytest.raises(ValueError, match="FLOCK_ENVS_PARALLEL must be 'episodes' or 'steps', got 'sideways'"):
+        dynamics.episode_workers(9, 540)
