@@ -169,7 +169,11 @@ class GFlockParallelEnv(ParallelEnv):
     * ``render_width``, ``trail``: frame width in pixels (16 .. ``render.MAX_WIDTH``) and
       trail length in steps (0 .. ``render.MAX_TRAIL``).
     * ``**config``: any :class:`flock_envs.params.SimConfig` field (``time_limit``,
-      ``dt``, ...); an unknown keyword raises ``ValueError`` naming it.
+      ``dt``, ...); an unknown keyword raises ``ValueError`` naming it. The realism
+      options (``position_noise``, ``latency``, ``packet_loss``, ``wind_speed``,
+      ``failure_rate``, ...; all off by default, ``flock_envs.params.ROBOTSIM_LIKE``) act
+      here too: the observed rule vectors and context are what each robot perceives, its
+      ``dv`` is applied with inertia, noise and wind, and failed robots leave the agents.
     """
 
     metadata = {"name": "gflock_v0", "render_modes": ["human", "rgb_array"], "render_fps": 5,

@@ -220,7 +220,11 @@ _DOC_ARGUMENTS = """
     * ``reward_mode``: ``"neg"`` (default, reward ``-F``) or ``"neg_log"`` (reward ``-log F``).
     * ``fitness``: a fitness object (default :class:`flock_envs.metrics.ProductFitness`).
     * any :class:`flock_envs.params.SimConfig` field as a keyword, e.g. ``time_limit=60``,
-      ``dt=0.1``; an unknown keyword raises ``ValueError`` naming it.
+      ``dt=0.1``; an unknown keyword raises ``ValueError`` naming it. The realism options
+      (``position_noise``, ``latency``, ``packet_loss``, ``wind_speed``, ``failure_rate``, ...;
+      all off by default, ``flock_envs.params.ROBOTSIM_LIKE``) fly every episode under
+      imperfect sensing, actuation and wind; the info's ``failure_rate`` and
+      ``collision_rate`` split ``death_rate`` by cause.
 """
 
 
