@@ -28,8 +28,9 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import functools
-import os
 import math
+import os
+import time
 from typing import NamedTuple, Sequence
 
 import numba as nb
@@ -590,6 +591,20 @@ def free_cores() -> int | None:
     return None if others is None else max(1, (os.cpu_count() or 1) - others)
 
 
+#: How long (s) a reading of the other processes' runnable threads is reused: a Python step
+#: loop (the PettingZoo face) would otherwise read ``/proc`` at every step (about 100 us).
+LOAD_READING_TTL = 0.5
+_last_reading: list = [-math.inf, None]  # [time.monotonic() of the reading, its value]
+
+
+def _recent_other_threads() -> int | None:
+    """:func:`other_runnable_threads`, read at most every :data:`LOAD_READING_TTL` seconds."""
+    now = time.monotonic()
+    if now - _last_reading[0] > LOAD_READING_TTL:
+        _last_reading[:] = [now, other_runnable_threads()]
+    return _last_reading[1]
+
+
 #: ``auto`` keeps all of numba's threads while they and the other processes' runnable threads
 #: come to at most this many per core; beyond it, one thread.
 OVERSUBSCRIPTION = 2
@@ -620,7 +635,7 @@ def threads_wanted(n_robots: int) -> int:
         if wanted < 1:
             raise ValueError(f"{THREADS_ENV} must be 'auto' or an int >= 1, got {setting!r}")
         return min(wanted, nb.config.NUMBA_NUM_THREADS)
-    others = other_runnable_threads()
+    others = _recent_other_threads()
     if others is None:
         return configured
     crowded = others + configured > OVERSUBSCRIPTION * (os.cpu_count() or 1)

@@ -104,6 +104,7 @@ def test_thread_count_follows_the_setting_and_the_free_cores(monkeypatch):
     assert dynamics.threads_wanted(dynamics.SERIAL_BELOW - 1) == 1  # small batches: one thread
     monkeypatch.setenv(dynamics.THREADS_ENV, "auto")
     monkeypatch.setattr(dynamics.os, "cpu_count", lambda: 4)
+    monkeypatch.setattr(dynamics, "LOAD_READING_TTL", -1.0)  # read every time
     for others, wanted in ((0, 4), (3, 4), (4, 4), (5, 1), (12, 1)):  # 4 + others threads on 4 cores
         monkeypatch.setattr(dynamics, "other_runnable_threads", lambda: others)
         assert dynamics.threads_wanted(10_000) == wanted, others  # crowded (> 2 per core): one thread
