@@ -490,13 +490,13 @@ def _sense_step(k, dt, S, active, features, context, clearance, order, sense_par
     are held in between). Returns whether the outputs were written.
     """
     if not real_params.perceive:
-        _sense_kernel(k * dt, k, S.pos, S.vel, active, L, sense_params,
+        _sense_kernel(k * dt, k, S.pos, S.vel, active, S.pos, L, sense_params,
                       real_params, S, order, features, context, clearance)
         return True
     s = perceive(k, S.pos, S.vel, active, S.key, real_params, Q)
     if s < 0:
         return False
-    _sense_kernel(s * dt, s, Q.pos, Q.vel, Q.active, L, sense_params,
+    _sense_kernel(s * dt, s, Q.pos, Q.vel, Q.active, Q.own, L, sense_params,
                   real_params, S, order, features, context, clearance)
     return True
 
@@ -528,7 +528,7 @@ def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, 
                 active[b, i] = alive[b, i] and not arrived[b, i]
         _sense_step(k, act_params.dt, S, active, features, context, clearance, order, sense_params, real_params, Q, L)
         k += 1
-        _act_kernel(k, S, no_dv, weights, context, features, clearance, Q.pos if real_params.perceive else S.pos,
+        _act_kernel(k, S, no_dv, weights, context, features, clearance, Q.own if real_params.perceive else S.pos,
                     True, order, act_params, real_params, L, series)
     return k
 
@@ -711,7 +711,7 @@ SERIES_CHUNK = 1024
 BYTES_PER_ROBOT = 440
 #: Bytes per robot and step of perception history (realism options latency/noise/hold):
 #: position and velocity (4 float64) and the active flag.
-PERCEPT_BYTES_PER_ROBOT_STEP = 4 * 8 + 1
+PERCEPT_BYTES_PER_ROBOT_STEP = 4 * 8 + 1 + 2 * 8  # + the own fix, counted per step: an upper bound
 #: Bytes per robot and step of a recorded trajectory: position (2 float64), alive, arrived.
 TRAJECTORY_BYTES_PER_ROBOT_STEP = 2 * 8 + 2
 
@@ -793,7 +793,7 @@ class Simulator:
                          f"(T x B x N x 2 floats and 2 flags)",
                          memory_estimate(B, N, self.max_steps, record_trajectory=True))
         self._real_params = RealParams.of(config, flows=len(self.layout_batch.flow_par) > 0)
-        history = self._real_params.lag + 1 if self._real_params.perceive else 0
+        history = self._real_params.lag + self._real_params.comm_lag + 1 if self._real_params.perceive else 0
         first = min(self.max_steps, SERIES_CHUNK)
         check_memory(f"simulating {shape}" + (f" with {history} steps of perception history" if history else ""),
                      memory_estimate(B, N, first) + history * B * N * PERCEPT_BYTES_PER_ROBOT_STEP)
@@ -980,7 +980,7 @@ class Simulator:
         use_clearance = sensing is not None and self._checked_outside
         features, context, clearance = (sensing.features, sensing.context, sensing.clearance) \
             if sensing is not None else (_NO_FEATURES, _NO_CONTEXT, _NO_CLEARANCE)
-        sensed_pos = self._percept.pos if self._real_params.perceive else s.pos
+        sensed_pos = self._percept.own if self._real_params.perceive else s.pos
         _act_kernel(k, s.arrays(), dv, weights, context, features, clearance, sensed_pos, use_clearance, o.rows(),
                     self._act_params, self._real_params, self._layout_arrays, self.series.columns())
         self._checked_outside = True

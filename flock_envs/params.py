@@ -303,7 +303,14 @@ class SimConfig:
     velocity_noise: float = _p(0.0, "m/s", 0.0, 100.0,
                                "sd of the Gaussian error of each robot's velocity fix, per axis (as position_noise)")
     latency: float = _p(0.0, "s", 0.0, 100.0,
-                        "a robot acts on what it perceived this long ago (rounded to whole steps of dt)")
+                        "a robot acts on what it perceived this long ago, its own fix included (rounded to whole "
+                        "steps of dt)")
+    comm_delay: float = _p(0.0, "s", 0.0, 100.0,
+                           "neighbours' messages arrive this late (rounded to whole steps); the robot's own fix is "
+                           "not delayed (robotsim's communication delay)")
+    delay_compensation: float = _p(0.0, "1", 0.0, 1.0,
+                                   "dead reckoning of late messages: a neighbour is perceived at its fix plus this "
+                                   "share of its fixed velocity times the message's age (comm_delay); 0 = none")
     sense_period: float = _p(0.0, "s", 0.0, 100.0,
                              "perception is refreshed every this many seconds (rounded to whole steps, at least "
                              "one) and held in between; 0 = every step")
@@ -384,6 +391,11 @@ class SimConfig:
         return int(round(self.latency / self.dt))
 
     @property
+    def comm_delay_steps(self) -> int:
+        """``comm_delay`` in whole steps: neighbours are perceived as of this many steps before the own fix."""
+        return int(round(self.comm_delay / self.dt))
+
+    @property
     def sense_period_steps(self) -> int:
         """``sense_period`` in whole steps (at least 1): perception is refreshed at multiples of it."""
         return max(1, int(round(self.sense_period / self.dt)))
@@ -392,7 +404,7 @@ class SimConfig:
     def perception_ideal(self) -> bool:
         """Whether robots perceive the exact current state (no noise, delay, hold, range or loss)."""
         return (self.position_noise == 0 and self.velocity_noise == 0 and self.latency_steps == 0
-                and self.sense_period_steps == 1 and self.comm_range == 0 and self.packet_loss == 0)
+                and self.comm_delay_steps == 0 and self.sense_period_steps == 1 and self.comm_range == 0 and self.packet_loss == 0)
 
     @property
     def ideal(self) -> bool:
@@ -413,7 +425,8 @@ class SimConfig:
 ROBOTSIM_LIKE: dict[str, float] = {
     "position_noise": 0.2,  # GPS error sd (m), one independent fix per refresh
     "velocity_noise": 0.1,  # velocity fix error sd (m/s)
-    "latency": 1.0,  # robotsim's communication delay (s)
+    "latency": 0.0,  # robotsim delays messages, not the robot's own fix: see comm_delay
+    "comm_delay": 1.0,  # robotsim's communication delay (s)
     "sense_period": 0.4,  # fix refresh (s); robotsim's 0.2 s is this model's dt already
     "comm_range": 0.0,  # robotsim's 80 m is far beyond r_attraction: unlimited
     "packet_loss": 0.1,  # at r_attraction, growing with distance squared

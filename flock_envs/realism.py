@@ -56,7 +56,9 @@ class RealParams(NamedTuple):
     perceive: bool  # perception is not the exact current state (noise, latency or hold)
     pos_sd: float  # position fix error sd, per axis (m)
     vel_sd: float  # velocity fix error sd, per axis (m/s)
-    lag: int  # latency in steps
+    lag: int  # latency in steps (the whole perception, own fix included)
+    comm_lag: int  # comm_delay in steps (the neighbours only, on top of lag)
+    reckon: float  # delay_compensation * comm_delay: how far ahead (s) late messages are extrapolated
     period: int  # refresh period in steps (>= 1)
     links: bool  # comm range or packet loss filter the neighbours
     comm2: float  # comm_range^2 (m^2); inf = unlimited
@@ -77,9 +79,11 @@ class RealParams(NamedTuple):
         c = config
         ref = c.comm_range if c.comm_range > 0 else c.r_attraction
         return cls(
-            on=bool(flows or not c.ideal), perceive=bool(c.position_noise > 0 or c.velocity_noise > 0
-                                                           or c.latency_steps > 0 or c.sense_period_steps > 1),
+            on=bool(flows or not c.ideal), perceive=bool(
+                c.position_noise > 0 or c.velocity_noise > 0 or c.latency_steps > 0 or c.comm_delay_steps > 0
+                or c.sense_period_steps > 1),
             pos_sd=float(c.position_noise), vel_sd=float(c.velocity_noise), lag=int(c.latency_steps),
+            comm_lag=int(c.comm_delay_steps), reckon=float(c.delay_compensation * c.comm_delay_steps * c.dt),
             period=int(c.sense_period_steps), links=bool(c.comm_range > 0 or c.packet_loss > 0),
             comm2=float(c.comm_range ** 2) if c.comm_range > 0 else math.inf, loss=float(c.packet_loss),
             loss_ref2=float(max(ref, 1e-9) ** 2), vel_kick_sd=float(c.accel_noise * c.dt),
@@ -101,15 +105,16 @@ class Percept(NamedTuple):
     hist_active: np.ndarray  # (B, H, N) bool
     pos: np.ndarray  # (B, N, 2) float64: the perceived positions ...
     vel: np.ndarray  # (B, N, 2) float64: ... velocities ...
-    active: np.ndarray  # (B, N) bool: ... and who is in the flock, as of the sample step
+    active: np.ndarray  # (B, N) bool: ... and who is in the flock, as the neighbours see it
+    own: np.ndarray  # (B, N, 2) float64: each robot's own position fix (later than pos with comm_delay)
 
     @classmethod
     def empty(cls, batch_size: int, n_agents: int, params: RealParams) -> "Percept":
         """Buffers for a batch (zero-length when perception is ideal)."""
-        H = params.lag + 1 if params.perceive else 0
+        H = params.lag + params.comm_lag + 1 if params.perceive else 0
         B, N = (batch_size, n_agents) if params.perceive else (0, 0)
         return cls(np.zeros((B, H, N, 2)), np.zeros((B, H, N, 2)), np.zeros((B, H, N), dtype=np.bool_),
-                   np.zeros((B, N, 2)), np.zeros((B, N, 2)), np.zeros((B, N), dtype=np.bool_))
+                   np.zeros((B, N, 2)), np.zeros((B, N, 2)), np.zeros((B, N), dtype=np.bool_), np.zeros((B, N, 2)))
 
     def rows(self, lo: int, hi: int) -> "Percept":
         """The buffers of episodes ``lo:hi`` (views; the whole batch when perception is ideal)."""
@@ -164,17 +169,38 @@ def link_kept(key, sample, i, j, rsq, R):
     return uniform(key, STREAM_LINK, sample, i, j) >= min(1.0, R.loss * rsq / R.loss_ref2)
 
 
+@nb.njit(cache=True, inline="always")
+def _fix(hist_pos, hist_vel, b, slot, s, i, key, R):
+    """Robot ``i``'s position and velocity fix taken at step ``s`` (ring slot ``slot``): the truth plus its error."""
+    px = hist_pos[b, slot, i, 0]
+    py = hist_pos[b, slot, i, 1]
+    vx = hist_vel[b, slot, i, 0]
+    vy = hist_vel[b, slot, i, 1]
+    if R.pos_sd > 0.0:
+        zx, zy = normal2(key, STREAM_POSITION, s, i)
+        px += R.pos_sd * zx
+        py += R.pos_sd * zy
+    if R.vel_sd > 0.0:
+        zx, zy = normal2(key, STREAM_VELOCITY, s, i)
+        vx += R.vel_sd * zx
+        vy += R.vel_sd * zy
+    return px, py, vx, vy
+
+
 @nb.njit(parallel=True, cache=True)
 def perceive(k, pos, vel, active, keys, R, Q):
     """Record the true state of step ``k`` and, at a refresh, update the perception ``Q``.
+
+    A robot's own fix is the one taken at ``s = max(0, k - lag)``; what it perceives of its
+    neighbours are their fixes (the same errors: they broadcast them) of ``max(0, s - comm_lag)``.
 
     Args:
         k: the step whose state ``pos, vel, active`` ((B, N, 2), (B, N, 2), (B, N)) is.
         keys: (B,) uint64 episode keys; R: :class:`RealParams`; Q: :class:`Percept` (in place).
 
     Returns:
-        The sample step ``s = max(0, k - lag)`` that ``Q`` now shows, or -1 when ``k`` is not a
-        refresh step (``Q`` is held, and so should be whatever was sensed from it).
+        The own-fix step ``s`` that ``Q`` now shows, or -1 when ``k`` is not a refresh step
+        (``Q`` is held, and so should be whatever was sensed from it).
     """
     hist_pos = Q.hist_pos
     hist_vel = Q.hist_vel
@@ -182,6 +208,7 @@ def perceive(k, pos, vel, active, keys, R, Q):
     q_pos = Q.pos
     q_vel = Q.vel
     q_active = Q.active
+    q_own = Q.own
     B, N = active.shape
     H = hist_pos.shape[1]
     slot = k % H
@@ -195,27 +222,20 @@ def perceive(k, pos, vel, active, keys, R, Q):
     if k % R.period != 0:
         return -1
     s = max(0, k - R.lag)
-    src = s % H
+    s_nb = max(0, s - R.comm_lag)
     for b in nb.prange(B):
         key = keys[b]
         for i in range(N):
-            q_active[b, i] = hist_active[b, src, i]
-            px = hist_pos[b, src, i, 0]
-            py = hist_pos[b, src, i, 1]
-            vx = hist_vel[b, src, i, 0]
-            vy = hist_vel[b, src, i, 1]
-            if R.pos_sd > 0.0:
-                zx, zy = normal2(key, STREAM_POSITION, s, i)
-                px += R.pos_sd * zx
-                py += R.pos_sd * zy
-            if R.vel_sd > 0.0:
-                zx, zy = normal2(key, STREAM_VELOCITY, s, i)
-                vx += R.vel_sd * zx
-                vy += R.vel_sd * zy
-            q_pos[b, i, 0] = px
-            q_pos[b, i, 1] = py
+            q_active[b, i] = hist_active[b, s_nb % H, i]
+            px, py, vx, vy = _fix(hist_pos, hist_vel, b, s_nb % H, s_nb, i, key, R)
+            q_pos[b, i, 0] = px + R.reckon * vx  # dead reckoning over the message's age (0: none)
+            q_pos[b, i, 1] = py + R.reckon * vy
             q_vel[b, i, 0] = vx
             q_vel[b, i, 1] = vy
+            if R.comm_lag > 0:
+                px, py, vx, vy = _fix(hist_pos, hist_vel, b, s % H, s, i, key, R)
+            q_own[b, i, 0] = px
+            q_own[b, i, 1] = py
     return s
 
 

@@ -335,7 +335,7 @@ def _near_segment(qx, qy, ax, ay, bx, by, radius):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
-def _sense_kernel(t_sense, sample, pos, vel, active, L, P, R, S, order, features, context, clearance):
+def _sense_kernel(t_sense, sample, pos, vel, active, own, L, P, R, S, order, features, context, clearance):
     """The sensing layer of a batch at time ``t_sense``, written into ``features, context, clearance``.
 
     Args:
@@ -343,6 +343,8 @@ def _sense_kernel(t_sense, sample, pos, vel, active, L, P, R, S, order, features
         sample: the step whose state is sensed (the counter of packet-loss draws).
         pos, vel: (B, N, 2) float64; active: (B, N) bool: the state as the robots perceive it
             (the true one unless ``R.perceive``).
+        own: (B, N, 2) each robot's own position fix: used when ``R.comm_lag`` > 0 (the
+            neighbours' messages are older than it), else the robot's entry of ``pos``.
         L: the :class:`~flock_envs.scenarios.LayoutArrays`.
         P: the :class:`SenseParams`; R: the :class:`~flock_envs.realism.RealParams`.
         S: the :class:`~flock_envs.state.StateArrays` (episode keys; failed robots, obstacles
@@ -419,6 +421,11 @@ def _sense_kernel(t_sense, sample, pos, vel, active, L, P, R, S, order, features
         py = cy[b, m]
         lo = wlo[b, m]
         hi = whi[b, m]
+        if R.comm_lag > 0:  # its own fix is newer than the messages: the window around it
+            px = own[b, i, 0]
+            py = own[b, i, 1]
+            lo = np.searchsorted(cx[b, :count[b]], px - r2, side="left")
+            hi = np.searchsorted(cx[b, :count[b]], px + r2, side="right")
         repx, repy, alx, aly, n_ali, atx, aty = _pair_terms(
             cx[b, lo:hi], cy[b, lo:hi], hx[b, lo:hi], hy[b, lo:hi], index[b, lo:hi], hi - lo, i, px, py, r0, r1, r2,
             S.key[b], sample, R)
@@ -608,7 +615,7 @@ def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
     if state is None:
         state = SwarmState.initial(np.asarray(pos), np.asarray(vel))
     layouts = layout_batch(scenario, B, config)
-    _sense_kernel(float(time), int(sample), pos, vel, active, LayoutArrays.of(layouts), SenseParams.of(config),
+    _sense_kernel(float(time), int(sample), pos, vel, active, pos, LayoutArrays.of(layouts), SenseParams.of(config),
                   RealParams.of(config, flows=len(layouts.flow_par) > 0), state.arrays(), order.rows(),
                   out.features, out.context, out.clearance)
     return out

@@ -14,7 +14,7 @@ of the preset together. The models:
 * robust BRIAN (``--robust FILE ...``; default, at 20 robots, our runs' rules in ``scripts/results/``):
   ``robust_brian_n20.json``, BRIAN's recipe (``gflock optimize --method cma``, as ``gflock reproduce
   --optimize``) under ``ROBOTSIM_LIKE``; ``robust_brian_n20_nolag.json``, the same under it without
-  ``latency`` and ``relaxation_time`` ("no lag"); ``robust_brian_n20_nolag_vsbrian.json``, started at
+  its delays and inertia (``latency``, ``comm_delay``, ``relaxation_time``: "no lag"); ``robust_brian_n20_nolag_vsbrian.json``, started at
   BRIAN and tuned to beat BRIAN itself on every metric, no lag (each file's ``meta`` has its command);
 * PPO: a shared per-robot policy (``--policy PATH``, a zip of ``gflock train-rl``; without it one
   is trained here with ``optimizers.rl.train_ppo``, ``--ppo-timesteps``; skipped, with a message,
@@ -29,10 +29,10 @@ BRIAN with a bootstrap 95 % interval and a sign-flip test (``optimizers.results.
 Usage::
 
     # the README section: tune the three robust BRIANs (about 2-7 min), then the sweep (30 s)
-    python scripts/robustness.py --tune --policy runs/ppo20.zip --robust-without latency relaxation_time \
+    python scripts/robustness.py --tune --policy runs/ppo20.zip --robust-without comm_delay relaxation_time \
         --out runs/robustness
     # the same sweep with our runs' rules (scripts/results/robust_brian_n20*.json, copies of OUT/tune/*/best_rules.json)
-    python scripts/robustness.py --policy runs/ppo20.zip --robust-without latency relaxation_time --out runs/rob2
+    python scripts/robustness.py --policy runs/ppo20.zip --robust-without comm_delay relaxation_time --out runs/rob2
     python scripts/robustness.py --quick --out /tmp/rob                          # a tiny try (< 1 min)
     python scripts/robustness.py --quick --tune --out /tmp/rob-tune              # with tiny robust runs
 
@@ -79,6 +79,9 @@ from tqdm import tqdm
 NOT_SWEPT = ("wind_angle", "wind_gust_time")
 #: Options swept by value rather than by a multiple of the preset (0 in ROBOTSIM_LIKE).
 COMM_RANGES = (0.0, 16.0, 8.0, 4.0)
+#: ``latency`` (the whole perception late, own fix included): off in the preset, whose delay is
+#: robotsim's (``comm_delay``, the messages only); swept by value.
+LATENCIES = (0.0, 0.2, 0.5, 1.0)
 MULTIPLIERS = (0.0, 0.5, 1.0, 2.0)
 QUICK = {"multipliers": (0.0, 1.0), "comm_ranges": (0.0, 8.0), "seeds": 3, "n_agents": 5, "ppo_timesteps": 2560}
 #: Metrics plotted (rows of the figure), and the death split that the realism options add.
@@ -151,8 +154,9 @@ def conditions(options: list[str], multipliers: tuple[float, ...], comm_ranges: 
     for option in options:
         if option == ALL:
             out += [Condition(ALL, m, m, all_config(m)) for m in multipliers]
-        elif ROBOTSIM_LIKE.get(option, 0) == 0:  # off in the preset (comm_range): swept by value
-            out += [Condition(option, r, None, option_config(option, r)) for r in comm_ranges]
+        elif ROBOTSIM_LIKE.get(option, 0) == 0:  # off in the preset (comm_range, latency): swept by value
+            levels = comm_ranges if option == "comm_range" else LATENCIES
+            out += [Condition(option, r, None, option_config(option, r)) for r in levels]
         else:
             base = float(ROBOTSIM_LIKE[option])
             out += [Condition(option, m * base, m, option_config(option, m * base)) for m in multipliers]
@@ -240,14 +244,14 @@ TUNE_RUNS = (("robust BRIAN", "robust_brian", "preset"),
              ("robust BRIAN (no lag)", "robust_brian_nolag", "nolag"),
              ("robust BRIAN (no lag, vs BRIAN)", "robust_brian_nolag_vsbrian", "vsbrian"))
 #: Options left out of the "no lag" runs.
-NO_LAG = ("latency", "relaxation_time")
+NO_LAG = ("latency", "comm_delay", "relaxation_time")
 TUNE_DIR = "tune"
 
 
 def tune_configs(args: argparse.Namespace, base: dict[str, Any], brian_vec: np.ndarray) -> list[tuple[str, str, Any]]:
     """The CMA-ES configs of ``--tune``: BRIAN's recipe (``gflock reproduce --optimize``: CMA-ES from
     BREAM on the dominance objective, 16 x 8, final selection on 30 layouts, seed 0, the shipped
-    generations for this size) under ROBOTSIM_LIKE, and under it without latency and inertia; and,
+    generations for this size) under ROBOTSIM_LIKE, and under it without its delays and inertia; and,
     without them too, a run from BRIAN that must beat BRIAN itself on every metric (pure max)."""
     from optimizers.cma_es import CMAConfig
     from optimizers.objectives import DominanceObjective
@@ -493,13 +497,13 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
                         "robust_brian_n<N>_nolag.json and robust_brian_n<N>_nolag_vsbrian.json, where they exist)")
     p.add_argument("--tune", action="store_true",
                    help="tune the robust BRIAN rules here (three CMA-ES runs into OUT/tune/, resumed if there: "
-                        "BRIAN's recipe under ROBOTSIM_LIKE, the same without latency and relaxation_time, and "
+                        "BRIAN's recipe under ROBOTSIM_LIKE, the same without comm_delay and relaxation_time, and "
                         "a run from BRIAN that must beat BRIAN, without them too) instead of --robust")
     p.add_argument("--generations", type=int, default=None,
                    help="CMA-ES generations of --tune (default: the shipped BRIAN's for this size, 150 at 20 "
                         "robots; --quick: 2)")
     p.add_argument("--robust-without", nargs="+", default=None, metavar="OPTION",
-                   help="also compare the models under ROBOTSIM_LIKE without these options (e.g. latency "
+                   help="also compare the models under ROBOTSIM_LIKE without these options (e.g. comm_delay "
                         "relaxation_time), in robust.md")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--force", action="store_true", help="overwrite this script's outputs in --out")

@@ -28,7 +28,7 @@ from golden_ideal import GOLDEN, fingerprints
 
 #: A moderate level of each option, for "changes the episode" (wind_angle and wind_gust_time
 #: only shape the wind: they are tested with it).
-MODERATE = {"position_noise": 0.2, "velocity_noise": 0.1, "latency": 0.4, "sense_period": 0.6,
+MODERATE = {"position_noise": 0.2, "velocity_noise": 0.1, "latency": 0.4, "comm_delay": 0.4, "sense_period": 0.6,
             "comm_range": 5.0, "packet_loss": 0.3, "accel_noise": 0.3, "wind_speed": 0.3, "wind_gust": 0.3,
             "relaxation_time": 1.0, "failure_rate": 0.01}
 #: A lone robot far from every wall of the open arena, and the arena.
@@ -126,6 +126,27 @@ def test_latency_of_one_step_acts_on_the_ideal_rule_of_the_previous_state():
         check.step(dv=np.where(before.active[..., None], dv, 0.0))
         np.testing.assert_array_equal(check.state.pos, sim.state.pos, err_msg=f"step {t}")
         np.testing.assert_array_equal(check.state.vel, sim.state.vel, err_msg=f"step {t}")
+
+
+def test_comm_delay_shows_the_neighbours_late_and_the_robot_itself_now():
+    """Three robots in the open, a message delay of one step: robot 0 feels its neighbours where they
+    were one step ago, from where it is now (hand formulas of eq. (1)), and dead reckoning moves them on."""
+    dt = SimConfig().dt
+    pos = np.array([[[80.0, 0.0], [81.5, 0.0], [80.0, 6.0]]])  # 1: repulsion zone (< 2 m), 2: attraction ring
+    vel = np.array([[[0.5, 0.0], [0.0, 0.5], [-0.5, 0.0]]])
+    for compensation in (0.0, 1.0):
+        cfg = SimConfig(comm_delay=dt, delay_compensation=compensation)
+        sim = Simulator(open_arena(), cfg, SwarmState.initial(pos, vel))
+        before = sim.state.copy()
+        sim.step(dv=np.zeros((1, 3, 2)))  # constant velocities
+        seen = sim.sensing()
+        me = sim.state.pos[0, 0]  # now
+        late = before.pos[0] + compensation * dt * before.vel[0]  # the neighbours a step ago (+ reckoning)
+        r1, r2 = np.linalg.norm(late[1] - me), np.linalg.norm(late[2] - me)
+        R0, R2 = cfg.r_repulsion, cfg.r_attraction
+        np.testing.assert_allclose(seen.features[0, 0, 0], (R0 - r1) * (me - late[1]) / r1, rtol=1e-12)
+        np.testing.assert_allclose(seen.features[0, 0, ATTRACTION], (R2 - r2) * (late[2] - me) / r2, rtol=1e-12)
+    np.testing.assert_allclose(late[1], sim.state.pos[0, 1], rtol=1e-15)  # full reckoning of straight flight: exact
 
 
 def test_sense_period_holds_what_the_robots_perceive_between_refreshes():

@@ -33,15 +33,18 @@ def _module():
 
 def test_levels_of_the_sweep():
     rob = _module()
-    conds = rob.conditions(["latency", "comm_range", "wind_speed", "all"], (0.0, 0.5, 1.0, 2.0), (0.0, 16.0, 8.0))
+    conds = rob.conditions(["comm_delay", "latency", "comm_range", "wind_speed", "all"], (0.0, 0.5, 1.0, 2.0),
+                           (0.0, 16.0, 8.0))
     levels = {}
     for c in conds:
         levels.setdefault(c.option, []).append(c.level)
-    assert levels == {"latency": [0.0, 0.5 * ROBOTSIM_LIKE["latency"], ROBOTSIM_LIKE["latency"],
-                                  2 * ROBOTSIM_LIKE["latency"]],
+    assert levels == {"comm_delay": [0.0, 0.5 * ROBOTSIM_LIKE["comm_delay"], ROBOTSIM_LIKE["comm_delay"],
+                                     2 * ROBOTSIM_LIKE["comm_delay"]],
+                      "latency": list(rob.LATENCIES),  # off in the preset: by value
                       "comm_range": [0.0, 16.0, 8.0], "wind_speed": [0.0, 0.15, 0.3, 0.6], "all": [0.0, 0.5, 1.0, 2.0]}
     by_key = {c.key: c.config for c in conds}
-    assert by_key[("latency", 0.0)] == {} and by_key[("latency", 2.0)] == {"latency": 2.0}
+    assert by_key[("comm_delay", 0.0)] == {} and by_key[("comm_delay", 2.0)] == {"comm_delay": 2.0}
+    assert by_key[("latency", 0.5)] == {"latency": 0.5}
     assert by_key[("wind_speed", 0.6)] == {"wind_speed": 0.6, "wind_angle": ROBOTSIM_LIKE["wind_angle"]}
     preset = {k: v for k, v in ROBOTSIM_LIKE.items() if v != 0}
     assert by_key[("all", 1.0)] == preset
@@ -55,7 +58,7 @@ def test_quick_run_writes_the_figure_and_tables(tmp_path):
     # give it exactly BRIAN's values under every condition.
     rules = save_rules(tmp_path / "same.json", brian(), name="same as BRIAN")
     out = tmp_path / "rob"
-    proc = _run(["--quick", "--no-progress", "--robust", str(rules), "--robust-without", "latency", "wind_speed",
+    proc = _run(["--quick", "--no-progress", "--robust", str(rules), "--robust-without", "comm_delay", "wind_speed",
                  "--out", str(out)])
     assert proc.returncode == 0, proc.stderr[-3000:]
     from PIL import Image
@@ -78,6 +81,8 @@ def test_quick_run_writes_the_figure_and_tables(tmp_path):
             levels = [0.0, 1.0]
         elif option == "comm_range":
             levels = [0.0, 8.0]
+        elif option == "latency":  # off in the preset: its own levels
+            levels = list(_module().LATENCIES)
         else:
             levels = [0.0, ROBOTSIM_LIKE[option]]
         expected += [(option, level, model) for level in levels for model in models]
@@ -105,7 +110,7 @@ def test_quick_run_writes_the_figure_and_tables(tmp_path):
 
     robust = (out / "robust.md").read_text()
     assert robust.count("| metric | ") == 3 and "#### Ideal conditions" in robust
-    assert "#### ROBOTSIM_LIKE without latency and wind_speed" in robust
+    assert "#### ROBOTSIM_LIKE without comm_delay and wind_speed" in robust
     assert robust.count("Robust BRIAN vs BRIAN under") == 3
     assert "significantly better on no metric; significantly worse on no metric" in robust
     md = (out / "robustness.md").read_text()
@@ -137,7 +142,7 @@ def test_quick_tune_runs_the_three_robust_recipes(tmp_path):
     proc = _run(["--quick", "--tune", "--no-progress", "--no-ppo", "--options", "all", "--out", str(out)])
     assert proc.returncode == 0, proc.stderr[-3000:]
     preset = {k: v for k, v in ROBOTSIM_LIKE.items() if v != 0}
-    nolag = {k: v for k, v in preset.items() if k not in ("latency", "relaxation_time")}
+    nolag = {k: v for k, v in preset.items() if k not in ("latency", "comm_delay", "relaxation_time")}
     generalist = [float(v) for v in brian()]  # 5 robots: BRIAN is the generalist
     runs = {}
     for name in ("robust_brian", "robust_brian_nolag", "robust_brian_nolag_vsbrian"):
