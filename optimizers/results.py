@@ -15,6 +15,8 @@ used by the report are never seen during optimisation.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import shlex
@@ -212,12 +214,24 @@ def _fmt_change(c: Comparison) -> str:
     return f"{100 * c.change:+.1f} % [{100 * c.ci_low:+.1f}, {100 * c.ci_high:+.1f}] {mark}"
 
 
+#: Metrics where larger is better (every other one: smaller is better).
+HIGHER_IS_BETTER = frozenset({"arrival_rate"})
+_FLIPPED = {"better": "worse", "worse": "better", "better, n.s.": "worse, n.s.", "worse, n.s.": "better, n.s.",
+            "equal": "equal"}
+
+
+def _oriented(metric: str, c: Comparison) -> Comparison:
+    """``c`` with its verdict turned round for a metric where larger is better."""
+    return dataclasses.replace(c, verdict=_FLIPPED[c.verdict]) if metric in HIGHER_IS_BETTER else c
+
+
 def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseline: str,
                      metrics: Sequence[str] = METRIC_NAMES, rng: np.random.Generator | None = None) -> str:
     """Markdown: one row per metric, ``mean ± sd`` per label, paired change vs ``baseline``.
 
     The change is ``mean / mean(baseline) - 1`` with a paired-bootstrap 95 % interval and
-    the verdict of a paired sign-flip test (✓/✗ p < 0.05, (✓)/(✗) not significant).
+    the verdict of a paired sign-flip test (✓/✗ p < 0.05, (✓)/(✗) not significant), oriented
+    by :data:`HIGHER_IS_BETTER` (a higher arrival rate is a ✓).
     """
     rng = np.random.default_rng(0) if rng is None else rng
     labels = list(per_seed)
@@ -226,7 +240,8 @@ def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseli
     lines = [head, "|---" * (1 + len(labels) + len(others)) + "|"]
     for m in metrics:
         cells = [f"{np.mean(per_seed[lb][m]):.4g} ± {_sd(per_seed[lb][m]):.2g}" for lb in labels]
-        changes = [_fmt_change(paired_comparison(per_seed[baseline][m], per_seed[lb][m], rng=rng)) for lb in others]
+        changes = [_fmt_change(_oriented(m, paired_comparison(per_seed[baseline][m], per_seed[lb][m], rng=rng)))
+                   for lb in others]
         lines.append(f"| {m} | " + " | ".join(cells) + " | " + " | ".join(changes) + " |")
     return "\n".join(lines)
 

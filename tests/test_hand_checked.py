@@ -207,3 +207,15 @@ def test_episode_anisotropy_leaves_out_steps_without_a_moving_robot():
     m = order_parameters(se, state, cfg)
     # mean over the 3 steps with a moving robot, not over all 5 steps with robots in the flock
     assert m["anisotropy"][0] == pytest.approx((0.4 + 0.1 + 0.7) / 3, rel=1e-12)
+
+
+def test_comparison_table_marks_a_higher_arrival_rate_as_better_and_lower_metrics_as_before():
+    from optimizers.results import comparison_table
+
+    base = {"arrival_rate": np.array([0.5, 0.6, 0.7, 0.5, 0.6, 0.6, 0.5]), "death_rate": np.full(7, 0.5)}
+    more = {"arrival_rate": base["arrival_rate"] + 0.3, "death_rate": np.full(7, 0.2)}
+    rows = comparison_table({"A": base, "B": more}, baseline="A", metrics=("arrival_rate", "death_rate")).splitlines()
+    assert rows[2].startswith("| arrival_rate") and rows[2].endswith(" ✓ |")  # +0.3 arrivals: better
+    assert rows[3].startswith("| death_rate") and rows[3].endswith(" ✓ |")  # fewer deaths: better
+    rows = comparison_table({"A": more, "B": base}, baseline="A", metrics=("arrival_rate",)).splitlines()
+    assert rows[2].endswith(" ✗ |")
