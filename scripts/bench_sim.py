@@ -233,13 +233,17 @@ def realism_comparison(n: int, b: int, steps: int, repeats: int) -> None:
     robots faster is not counted as faster.
     """
     agent_steps_per_second(n, b, 5, True, **ALL_REALISM)  # compile the realism branches
-    off, on = [], []
-    for _ in range(repeats):
-        off.append(agent_steps_per_second(n, b, steps, True))
-        on.append(agent_steps_per_second(n, b, steps, True, **ALL_REALISM))
-    m_off, m_on = float(np.median(off)), float(np.median(on))
-    print(f"realism N={n} B={b} (run loop): all options off {m_off:,.0f} agent-steps/s, all on {m_on:,.0f} "
-          f"({min(on) / 1e6:.2f}-{max(on) / 1e6:.2f} M): {m_off / m_on:.2f}x the time per agent-step")
+    # Under ALL_REALISM most robots die, and the late-perceiving swarm flies denser: a different
+    # workload. The second line flies both with deaths turned off (no contact, no collisions), so
+    # the same swarm shape is timed with and without the options: the cost of the code itself.
+    for label, extra in (("", {}), (", no deaths", {"collision_distance": 0.0, "robot_radius": 0.0})):
+        off, on = [], []
+        for _ in range(repeats):
+            off.append(agent_steps_per_second(n, b, steps, True, **extra))
+            on.append(agent_steps_per_second(n, b, steps, True, **ALL_REALISM, **extra))
+        m_off, m_on = float(np.median(off)), float(np.median(on))
+        print(f"realism N={n} B={b} (run loop{label}): all options off {m_off:,.0f} agent-steps/s, all on "
+              f"{m_on:,.0f} ({min(on) / 1e6:.2f}-{max(on) / 1e6:.2f} M): {m_off / m_on:.2f}x the time per agent-step")
 
 
 def _measure(args: argparse.Namespace) -> int:
