@@ -29,6 +29,8 @@ def test_bench_script_prints_both_loops(capsys):
         assert float(r[2].replace(",", "")) > 0 and float(r[5].replace(",", "")) > 0
     assert any("evaluate 32 weight vectors" in line for line in lines)
     assert [line.split()[1] for line in lines if line.startswith("scenario ")] == ["tunnel", "random", "moving"]
+    realism = [line for line in lines if line.startswith("realism N=6 B=2")]
+    assert len(realism) == 2 and "no deaths" in realism[1] and all("x the time per agent-step" in r for r in realism)
     assert bench.agent_steps_per_second(6, 2, 5, compiled_loop=True) > 0
     big = [line for line in lines if line.startswith("big swarm N=50 B=1, 20 steps")]
     assert len(big) == 1 and "ns per agent-step, peak RSS" in big[0]
