@@ -2,7 +2,8 @@
 
 Importing the package registers the Gymnasium environments (``GFlock-Tunnel-v0``,
 ``GFlock-Open-v0``, ``GFlock-Random-v0``: a new procedural map at each reset,
-``GFlock-Moving-v0``: the paper's map with moving obstacles).
+``GFlock-Moving-v0``: the paper's map with moving obstacles, ``GFlock-Channel-v0``: with a
+flow channel of wind across the route).
 """
 
 from __future__ import annotations
@@ -15,14 +16,14 @@ from .evaluate import Evaluation, evaluate
 from .metrics import METRIC_NAMES, ProductFitness
 from .params import RULES, TERMS, WEIGHT_NAMES, WEIGHTS, SimConfig, weight_bounds
 from .rulesets import BREAM, brian, load_rules, save_rules
-from .scenarios import (SCENARIOS, Scenario, make_scenario, register_scenario, resolve_layouts,
+from .scenarios import (SCENARIOS, FlowChannel, Scenario, make_scenario, register_scenario, resolve_layouts,
                         resolve_scenario, scenario_label)
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BREAM", "ENV_IDS", "METRIC_NAMES", "RULES", "SCENARIOS", "TERMS", "WEIGHTS", "WEIGHT_NAMES",
-    "Evaluation", "ProductFitness", "Scenario", "SimConfig", "brian", "evaluate", "load_rules",
+    "Evaluation", "FlowChannel", "ProductFitness", "Scenario", "SimConfig", "brian", "evaluate", "load_rules",
     "make_scenario", "parallel_env", "register_scenario", "resolve_layouts", "resolve_scenario",
     "save_rules", "scenario_label", "weight_bounds",
 ]
