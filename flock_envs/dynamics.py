@@ -642,10 +642,12 @@ def threads_wanted(n_robots: int) -> int:
     return 1 if crowded else configured
 
 
-#: Episode groups per worker thread of ``Simulator.run``. One: every group pays numba's
-#: launch of the two parallel kernels at every step (measured: 2 groups 0.15 s, 8 groups
-#: 0.20 s, 32 groups 0.35 s for the same 96 episodes), more than uneven lengths cost.
-GROUPS_PER_WORKER = 1
+#: ``Simulator.run`` flies one group of episodes per worker: more would cost more than uneven
+#: lengths do, since every group pays numba's launch of the two parallel kernels at every step
+#: (measured: 2 groups 0.15 s, 8 groups 0.20 s, 32 groups 0.35 s for the same 96 episodes).
+#: Steps the episode groups of ``Simulator.run`` fly before the episodes still flying are
+#: cut into groups again (a few dispatches per chunk against milliseconds of work).
+REBALANCE_STEPS = 64
 #: ``FLOCK_ENVS_PARALLEL``: ``episodes`` (default: ``Simulator.run`` flies groups of whole
 #: episodes side by side, see :func:`episode_workers`) or ``steps`` (every step's kernels
 #: spread over numba's threads, the way of one big swarm).
@@ -892,29 +894,34 @@ class Simulator:
                 _copy_sensing(self._held, out)
             active = np.empty(s.alive.shape, dtype=np.bool_)
             workers = episode_workers(s.batch_size, s.batch_size * s.n_agents)
-            # the episodes in groups, each flown by the compiled loop on one thread of a pool
-            # (or all in one group on numba's threads): see episode_workers
-            bounds = np.linspace(0, s.batch_size, min(s.batch_size, GROUPS_PER_WORKER * workers) + 1).astype(int)
-            running = [(int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:])] if workers > 1 \
-                else [(0, s.batch_size)]
-            ends: dict[tuple[int, int], int] = {}
+            # With workers > 1, the episodes still flying are cut into one contiguous group per
+            # worker, each flown by the compiled loop on one thread of a pool, for REBALANCE_STEPS
+            # steps at a time: then cut again, so that no worker idles while another has episodes
+            # left (episodes differ in length). Otherwise one group, the whole batch, on numba's
+            # threads. See episode_workers.
+            chunk = REBALANCE_STEPS if workers > 1 else self.max_steps
+            last = np.full(s.batch_size, s.steps)  # (B,) last series column written per episode
             k0 = s.steps
-            while running:  # the compiled loop, chunk by chunk: the series grow in between
+            while True:  # chunk by chunk: the series grow in between
                 self._reserve(k0 + 1)
-                limit = min(self.max_steps, se.capacity - 1)
+                limit = min(self.max_steps, se.capacity - 1, k0 + chunk)
+                if workers > 1:
+                    flying = np.flatnonzero(se.n_active[:, k0] > 0)
+                    groups = [(int(g[0]), int(g[-1]) + 1) for g in np.array_split(flying, min(workers, len(flying)))]
+                else:
+                    groups = [(0, s.batch_size)]
                 fly = functools.partial(self._fly_rows, k0, limit, weights, active, out)
-                done = list(_pool(workers).map(fly, running)) if workers > 1 else [fly(running[0])]
-                for rows, k in zip(running, done):
-                    if k < limit or k >= self.max_steps:  # every robot stopped, or the time limit
-                        ends[rows] = k
-                running = [rows for rows in running if rows not in ends]
+                done = list(_pool(workers).map(fly, groups)) if len(groups) > 1 else [fly(g) for g in groups]
+                for (lo, hi), k in zip(groups, done):
+                    last[lo:hi] = k
+                if not done or max(done) < limit or limit >= self.max_steps:  # every robot stopped, or the time limit
+                    break
                 k0 = limit
-            k = max(ends.values())
-            for (lo, hi), end in ends.items():  # groups that stopped early keep their final counts
-                if end < k:
-                    for name in ("n_alive", "n_arrived"):
-                        column = getattr(se, name)
-                        column[lo:hi, end + 1:k + 1] = column[lo:hi, end:end + 1]
+            k = int(last.max())
+            for b in np.flatnonzero(last < k):  # episodes that stopped early keep their final counts
+                for name in ("n_alive", "n_arrived"):
+                    column = getattr(se, name)
+                    column[b, last[b] + 1:k + 1] = column[b, last[b]]
             s.steps = k
             se.length = k + 1
             self._sensing = None
