@@ -214,11 +214,12 @@ def perceive(k, pos, vel, active, keys, R, Q):
     slot = k % H
     for b in nb.prange(B):
         for i in range(N):
-            hist_pos[b, slot, i, 0] = pos[b, i, 0]
-            hist_pos[b, slot, i, 1] = pos[b, i, 1]
-            hist_vel[b, slot, i, 0] = vel[b, i, 0]
-            hist_vel[b, slot, i, 1] = vel[b, i, 1]
             hist_active[b, slot, i] = active[b, i]
+            if active[b, i]:  # a robot out of the flock is never perceived again: no state kept
+                hist_pos[b, slot, i, 0] = pos[b, i, 0]
+                hist_pos[b, slot, i, 1] = pos[b, i, 1]
+                hist_vel[b, slot, i, 0] = vel[b, i, 0]
+                hist_vel[b, slot, i, 1] = vel[b, i, 1]
     if k % R.period != 0:
         return -1
     s = max(0, k - R.lag)
@@ -227,6 +228,8 @@ def perceive(k, pos, vel, active, keys, R, Q):
         key = keys[b]
         for i in range(N):
             q_active[b, i] = hist_active[b, s_nb % H, i]
+            if not q_active[b, i]:  # out of the flock then, so now too: nobody perceives it, it does not act
+                continue
             px, py, vx, vy = _fix(hist_pos, hist_vel, b, s_nb % H, s_nb, i, key, R)
             q_pos[b, i, 0] = px + R.reckon * vx  # dead reckoning over the message's age (0: none)
             q_pos[b, i, 1] = py + R.reckon * vy
