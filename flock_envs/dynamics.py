@@ -910,8 +910,10 @@ class Simulator:
                     groups = [(int(g[0]), int(g[-1]) + 1) for g in np.array_split(flying, min(workers, len(flying)))]
                 else:
                     groups = [(0, s.batch_size)]
-                fly = functools.partial(self._fly_rows, k0, limit, weights, active, out)
-                done = list(_pool(workers).map(fly, groups)) if len(groups) > 1 else [fly(g) for g in groups]
+                fly = functools.partial(self._fly_rows, k0, limit, weights, active, out, workers > 1)
+                # always on the pool when there are workers (even for one group): only its threads
+                # are set to one numba thread, never the caller's
+                done = list(_pool(workers).map(fly, groups)) if workers > 1 else [fly(groups[0])]
                 for (lo, hi), k in zip(groups, done):
                     last[lo:hi] = k
                 if not done or max(done) < limit or limit >= self.max_steps:  # every robot stopped, or the time limit
@@ -929,16 +931,17 @@ class Simulator:
                 self._held = _copy_sensing(out, self._held)
 
     def _fly_rows(self, k0: int, limit: int, weights: np.ndarray, active: np.ndarray, out: Sensing,
-                  rows: tuple[int, int]) -> int:
+                  on_pool: bool, rows: tuple[int, int]) -> int:
         """The compiled loop over episodes ``lo:hi`` from column ``k0`` to ``limit``; returns its last column.
 
         Every argument is the slice of the episodes (contiguous views): the episodes of a
         batch never interact, so a group flies exactly as it would in the whole batch.
+        ``on_pool``: called on a thread of the pool, which then runs the group alone.
         """
         lo, hi = rows
         s = self.state
-        if rows != (0, s.batch_size):
-            nb.set_num_threads(1)  # a pool thread: the group runs on it alone
+        if on_pool:
+            nb.set_num_threads(1)  # numba's thread count is per thread: the caller's is untouched
         r = slice(lo, hi)
         return _run_kernel(k0, limit, weights[r], StateArrays(*(a[r] for a in s.arrays())), active[r],
                            out.features[r], out.context[r], out.clearance[r],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,3 +175,27 @@ def test_episode_groups_fly_exactly_like_one_batch(monkeypatch, realism):
     monkeypatch.setenv(dynamics.PARALLEL_ENV, "sideways")
     with pytest.raises(ValueError, match="FLOCK_ENVS_PARALLEL must be 'episodes' or 'steps', got 'sideways'"):
         dynamics.episode_workers(9, 540)
+
+
+def test_episode_groups_leave_the_callers_thread_count_alone():
+    """Only the pool's threads run on one numba thread, also when the last episode flies alone.
+
+    In a subprocess with two numba threads (the suite runs on one, where nothing could change).
+    """
+    import subprocess
+    import sys
+
+    code = """
+import numba, numpy as np, flock_envs
+from flock_envs import dynamics
+dynamics.episode_workers = lambda batch, robots: 2  # groups on any machine
+before = numba.get_num_threads()
+last_alone = np.vstack([np.tile(flock_envs.BREAM, (25, 1)), np.zeros(20)])  # zero weights: never arrive
+ev = flock_envs.evaluate(last_alone, scenario="open", n_agents=20, seeds=[0])
+assert ev.per_seed["arrival_rate"][:25].min() == 1.0 and ev.per_seed["arrival_rate"][25, 0] == 0.0
+print(before, numba.get_num_threads())
+"""
+    env = {**os.environ, "NUMBA_NUM_THREADS": "2", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["2", "2"]
