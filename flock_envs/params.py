@@ -401,10 +401,15 @@ class SimConfig:
         return max(1, int(round(self.sense_period / self.dt)))
 
     @property
-    def perception_ideal(self) -> bool:
-        """Whether robots perceive the exact current state (no noise, delay, hold, range or loss)."""
+    def fixes_exact(self) -> bool:
+        """Whether what is perceived is the exact current state (no fix error, delay or hold)."""
         return (self.position_noise == 0 and self.velocity_noise == 0 and self.latency_steps == 0
-                and self.comm_delay_steps == 0 and self.sense_period_steps == 1 and self.comm_range == 0 and self.packet_loss == 0)
+                and self.comm_delay_steps == 0 and self.sense_period_steps == 1)
+
+    @property
+    def perception_ideal(self) -> bool:
+        """Whether robots perceive the exact current state of every neighbour (also no range or loss)."""
+        return self.fixes_exact and self.comm_range == 0 and self.packet_loss == 0
 
     @property
     def ideal(self) -> bool:

@@ -79,9 +79,7 @@ class RealParams(NamedTuple):
         c = config
         ref = c.comm_range if c.comm_range > 0 else c.r_attraction
         return cls(
-            on=bool(flows or not c.ideal), perceive=bool(
-                c.position_noise > 0 or c.velocity_noise > 0 or c.latency_steps > 0 or c.comm_delay_steps > 0
-                or c.sense_period_steps > 1),
+            on=bool(flows or not c.ideal), perceive=not c.fixes_exact,
             pos_sd=float(c.position_noise), vel_sd=float(c.velocity_noise), lag=int(c.latency_steps),
             comm_lag=int(c.comm_delay_steps), reckon=float(c.delay_compensation * c.comm_delay_steps * c.dt),
             period=int(c.sense_period_steps), links=bool(c.comm_range > 0 or c.packet_loss > 0),
