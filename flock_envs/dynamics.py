@@ -585,12 +585,6 @@ def other_runnable_threads() -> int | None:
         return None
 
 
-def free_cores() -> int | None:
-    """Cores not taken by other processes' runnable threads right now (Linux), or None elsewhere."""
-    others = other_runnable_threads()
-    return None if others is None else max(1, (os.cpu_count() or 1) - others)
-
-
 #: How long (s) a reading of the other processes' runnable threads is reused: a Python step
 #: loop (the PettingZoo face) would otherwise read ``/proc`` at every step (about 100 us).
 LOAD_READING_TTL = 0.5

@@ -95,7 +95,7 @@ def test_series_that_outgrow_the_limit_stop_with_the_estimate(monkeypatch):
         sim.run(np.zeros((1, 20)))  # zero weights: the robots never reach the target
 
 
-def test_thread_count_follows_the_setting_and_the_free_cores(monkeypatch):
+def test_thread_count_follows_the_setting_and_the_load(monkeypatch):
     import numba
 
     from flock_envs import dynamics
@@ -121,11 +121,11 @@ def test_thread_count_follows_the_setting_and_the_free_cores(monkeypatch):
             dynamics.threads_wanted(10_000)
 
 
-def test_free_cores_reads_this_machine():
-    from flock_envs.dynamics import free_cores
+def test_other_runnable_threads_reads_this_machine():
+    from flock_envs.dynamics import other_runnable_threads
 
-    free = free_cores()
-    assert free is None or 1 <= free <= (os.cpu_count() or 1)
+    others = other_runnable_threads()
+    assert others is None or others >= 0
 
 
 def test_importing_flock_envs_sets_a_short_openmp_spin_unless_told_otherwise():
