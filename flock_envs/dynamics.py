@@ -210,6 +210,33 @@ def _collisions(b, pos, index, xs, m, cd2, dies):
 
 
 @nb.njit(cache=True, inline="always")
+def _polygon_contact(sx, sy, ex, ey, seg_a, seg_b, lo, hi, radius, end_radius2):
+    """The first contact of the path ``(sx, sy) -> (ex, ey)`` with the polygon of edges ``lo:hi``.
+
+    Returns the path fraction in [0, 1] where it first comes within ``radius`` of an edge,
+    1.0 if it ends inside the polygon (even-odd test) or within ``sqrt(end_radius2)`` of an
+    edge (0: no end test), else 2.0 (no contact).
+    """
+    t_hit = 2.0
+    parity = False
+    for s_ in range(lo, hi):
+        ax = seg_a[s_, 0]
+        ay = seg_a[s_, 1]
+        bx = seg_b[s_, 0]
+        by = seg_b[s_, 1]
+        if end_radius2 > 0.0:
+            qx, qy = seg_nearest(ex, ey, ax, ay, bx, by)
+            if (ex - qx) ** 2 + (ey - qy) ** 2 < end_radius2:
+                t_hit = min(t_hit, 1.0)
+        t_hit = min(t_hit, path_contact(sx, sy, ex, ey, ax, ay, bx, by, radius))
+        if ray_crosses(ex, ey, ax, ay, bx, by):
+            parity = not parity
+    if parity:
+        t_hit = min(t_hit, 1.0)
+    return t_hit
+
+
+@nb.njit(cache=True, inline="always")
 def _speed_limited(vx, vy, v_max):
     """``(vx, vy)`` scaled down to speed ``v_max`` if faster."""
     sp = math.sqrt(vx * vx + vy * vy)
@@ -383,20 +410,8 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, sensed_pos, use
             for p in range(L.layout_poly[lay], L.layout_poly[lay + 1]):
                 if (hi_x < bbox[p, 0] or lo_x > bbox[p, 2] or hi_y < bbox[p, 1] or lo_y > bbox[p, 3]):
                     continue
-                parity = False
-                for s_ in range(L.poly_start[p], L.poly_start[p + 1]):
-                    ax = seg_a[s_, 0]
-                    ay = seg_a[s_, 1]
-                    bx = seg_b[s_, 0]
-                    by = seg_b[s_, 1]
-                    qx, qy = seg_nearest(px, py, ax, ay, bx, by)
-                    if (px - qx) ** 2 + (py - qy) ** 2 < rr2:
-                        t_hit = min(t_hit, 1.0)
-                    t_hit = min(t_hit, path_contact(sx, sy, px, py, ax, ay, bx, by, robot_radius))
-                    if ray_crosses(px, py, ax, ay, bx, by):
-                        parity = not parity
-                if parity:
-                    t_hit = min(t_hit, 1.0)
+                t_hit = min(t_hit, _polygon_contact(sx, sy, px, py, seg_a, seg_b, L.poly_start[p],
+                                                    L.poly_start[p + 1], robot_radius, rr2))
             if t_hit <= 1.0:
                 dies[i] = True
                 if t_hit < 1.0:  # stopped at the first contact
@@ -433,17 +448,9 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, sensed_pos, use
                             or max(sy, ey) + robot_radius < mv_bbox[mp, 1]
                             or min(sy, ey) - robot_radius > mv_bbox[mp, 3]):
                         continue
-                    parity = False
-                    for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
-                        ax = mv_a[s_, 0]
-                        ay = mv_a[s_, 1]
-                        bx = mv_b[s_, 0]
-                        by = mv_b[s_, 1]
-                        t_hit = min(t_hit, path_contact(sx, sy, ex, ey, ax, ay, bx, by, robot_radius))
-                        if ray_crosses(ex, ey, ax, ay, bx, by):
-                            parity = not parity
-                    if parity:
-                        t_hit = min(t_hit, 1.0)
+                    # (no end-point test: the swept test covers the obstacle's own motion)
+                    t_hit = min(t_hit, _polygon_contact(sx, sy, ex, ey, mv_a, mv_b, L.mv_start[mp],
+                                                        L.mv_start[mp + 1], robot_radius, 0.0))
                 if t_hit <= 1.0:
                     dies[i] = True
                     if t_hit < 1.0:
