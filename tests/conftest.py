@@ -81,3 +81,20 @@ def kill_then_resume(flags: list[str], out: Path, *, after_lines: int = 2) -> su
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     return done
+
+
+def run_pettingzoo_checkers(**kwargs) -> None:
+    """PettingZoo's ``parallel_api_test`` (warnings are errors), ``parallel_seed_test`` and
+    ``render_test`` on ``GFlockParallelEnv(**kwargs)``."""
+    import warnings
+
+    from pettingzoo.test import parallel_api_test, parallel_seed_test, render_test
+    from pettingzoo.utils import parallel_to_aec
+
+    from flock_envs.envs.parallel_env import GFlockParallelEnv
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parallel_api_test(GFlockParallelEnv(**kwargs), num_cycles=200)
+    parallel_seed_test(lambda: GFlockParallelEnv(**kwargs), num_cycles=30)
+    render_test(lambda render_mode=None: parallel_to_aec(GFlockParallelEnv(render_mode=render_mode, **kwargs)))

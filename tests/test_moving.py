@@ -15,14 +15,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pettingzoo.test import parallel_api_test, parallel_seed_test, render_test
-from pettingzoo.utils import parallel_to_aec
 
-from conftest import alive_robots_are_in_free_space, rect
+from conftest import alive_robots_are_in_free_space, run_pettingzoo_checkers, rect
 import flock_envs
 from flock_envs import BREAM, Scenario, SimConfig, evaluate
 from flock_envs.dynamics import Simulator
-from flock_envs.envs.parallel_env import GFlockParallelEnv
 from flock_envs.envs.render import Renderer
 from flock_envs.evaluate import spawn_batch
 from flock_envs.geometry import MovingObstacle, inside_polygon
@@ -143,12 +140,7 @@ def test_moving_env_faces_pass_the_checkers():
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
         check_env(env.unwrapped)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        parallel_api_test(GFlockParallelEnv(scenario="moving", **SMALL), num_cycles=200)
-    parallel_seed_test(lambda: GFlockParallelEnv(scenario="moving", **SMALL), num_cycles=30)
-    render_test(lambda render_mode=None: parallel_to_aec(
-        GFlockParallelEnv(scenario="moving", render_mode=render_mode, **SMALL)))
+    run_pettingzoo_checkers(scenario="moving", **SMALL)
 
 
 def test_moving_env_passes_sb3s_checker():

@@ -15,15 +15,12 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import RescaleAction
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from pettingzoo.test import parallel_api_test, parallel_seed_test, render_test
-from pettingzoo.utils import parallel_to_aec
 
-from conftest import alive_robots_are_in_free_space
+from conftest import alive_robots_are_in_free_space, run_pettingzoo_checkers
 
 import flock_envs
 from flock_envs import BREAM, Scenario, SimConfig, evaluate
 from flock_envs.dynamics import Simulator
-from flock_envs.envs.parallel_env import GFlockParallelEnv
 from flock_envs.evaluate import spawn_batch
 from flock_envs.procedural import ELEMENTS, rejected_draws, solvable
 from flock_envs.scenarios import layout_rng, resolve_layouts, resolve_scenario
@@ -132,12 +129,7 @@ def test_random_env_passes_gymnasium_and_sb3_checkers():
 
 
 def test_random_parallel_env_passes_pettingzoo_tests():
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        parallel_api_test(GFlockParallelEnv(scenario="random", **SMALL), num_cycles=200)
-    parallel_seed_test(lambda: GFlockParallelEnv(scenario="random", **SMALL), num_cycles=30)
-    render_test(lambda render_mode=None: parallel_to_aec(
-        GFlockParallelEnv(scenario="random", render_mode=render_mode, **SMALL)))
+    run_pettingzoo_checkers(scenario="random", **SMALL)
     env = flock_envs.parallel_env(scenario="random", **SMALL)
     env.reset(seed=4)
     first = env.scenario
