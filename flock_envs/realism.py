@@ -118,10 +118,6 @@ class Percept(NamedTuple):
         """The buffers of episodes ``lo:hi`` (views; the whole batch when perception is ideal)."""
         return self if len(self.pos) == 0 else Percept(*(a[lo:hi] for a in self))
 
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in self)
-
 
 def episode_keys(rngs) -> np.ndarray:
     """``(B,)`` uint64 keys of the counter-based generator, one draw from each episode's generator."""
