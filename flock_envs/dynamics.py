@@ -31,7 +31,7 @@ import functools
 import math
 import os
 import time
-from typing import NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numba as nb
 import numpy as np
@@ -494,18 +494,19 @@ def _sense_step(k, dt, S, active, features, context, clearance, order, sense_par
 
     With ideal perception, the kernel senses the true state; otherwise it senses what
     :func:`~flock_envs.realism.perceive` makes of it, only at refresh steps (the outputs
-    are held in between). Returns whether the outputs were written.
+    are held in between). Returns the step whose state was sensed, or -1 when the
+    outputs were not written (held).
     """
     if not real_params.perceive:
         _sense_kernel(k * dt, k, S.pos, S.vel, active, S.pos, L, sense_params,
                       real_params, S, order, features, context, clearance)
-        return True
+        return k
     s = perceive(k, S.pos, S.vel, active, S.key, real_params, Q)
     if s < 0:
-        return False
+        return -1
     _sense_kernel(s * dt, s, Q.pos, Q.vel, Q.active, Q.own, L, sense_params,
                   real_params, S, order, features, context, clearance)
-    return True
+    return s
 
 
 @nb.njit(cache=True, nogil=True)
@@ -816,6 +817,7 @@ class Simulator:
         # Robots are known to be outside every polygon once one step checked them all;
         # from then on the clearance may let the action layer skip the contact test.
         self._checked_outside = False
+        self._sensed_step = 0  # the step whose state the last sensing read (the perception's age)
         self._record(0)
 
     def _record(self, k: int) -> None:
@@ -856,9 +858,12 @@ class Simulator:
         s = self.state
         if out is None:
             out = Sensing.empty(s.batch_size, s.n_agents)
-        written = _sense_step(s.steps, self.config.dt, s.arrays(), s.active, out.features, out.context,
-                              out.clearance, self._order.rows(), self._sense_params, self._real_params,
-                              self._percept, self._layout_arrays)
+        sensed = _sense_step(s.steps, self.config.dt, s.arrays(), s.active, out.features, out.context,
+                             out.clearance, self._order.rows(), self._sense_params, self._real_params,
+                             self._percept, self._layout_arrays)
+        written = sensed >= 0
+        if written:
+            self._sensed_step = sensed
         if self._real_params.period > 1:  # perception is held between refreshes
             if written:
                 self._held = _copy_sensing(out, self._held)
@@ -930,6 +935,56 @@ class Simulator:
             self._sensing = None
             if self._held is not None:
                 self._held = _copy_sensing(out, self._held)
+
+    def fly(self, model: Any, weights: np.ndarray, extra: np.ndarray) -> None:
+        """Fly every episode to its end under a rule model that decides outside eq. (1)'s loop.
+
+        Every step senses, asks ``model.velocity_change(self, sensing, weights, extra)`` for the
+        ``(B, N, 2)`` velocity change (see :class:`~flock_envs.models.RuleModel`) and applies it
+        with the action layer, exactly as ``step(dv=...)`` would.
+
+        Args:
+            model: a :class:`~flock_envs.models.RuleModel`.
+            weights: ``(B, 20)`` the rule weights; extra: ``(B, E)`` the model's own parameters.
+        """
+        weights = self._rule_weights(weights)
+        extra = np.ascontiguousarray(extra, dtype=np.float64)
+        shape = (self.state.batch_size, self.state.n_agents, 2)
+        with _threads_for(self.state.batch_size * self.state.n_agents):
+            while not self.done:
+                if self._sensing is None:
+                    self._sensing = self._sense(self._scratch_sensing())
+                dv = model.velocity_change(self, self._sensing, weights, extra)
+                # a user's model is checked at every step (NaN, shape); the shipped ones are finite by construction
+                self._advance(None, dv if getattr(model, "finite_by_construction", False) else validate_dv(dv, shape))
+
+    def perceived(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """What the last sensing read: ``(pos, vel, active, own, own_is_newer)``.
+
+        ``pos, vel`` ``(B, N, 2)`` and ``active`` ``(B, N)`` are the (perceived) neighbour states,
+        ``own`` each robot's own position fix, newer than ``pos`` when ``comm_delay`` is on.
+        """
+        if not self._real_params.perceive:
+            s = self.state
+            return s.pos, s.vel, s.active, s.pos, False
+        q = self._percept
+        return q.pos, q.vel, q.active, q.own, self._real_params.comm_lag > 0
+
+    def sensed_step(self) -> int:
+        """The step whose state the last sensing read (its packet-loss counter; its time is this * dt)."""
+        return self._sensed_step
+
+    def sorted_rows(self) -> SortRows:
+        """The x-sorted rows and neighbour windows of the last sensing (kernel argument)."""
+        return self._order.rows()
+
+    def layout_arrays(self) -> LayoutArrays:
+        """The layout arrays of the batch (kernel argument)."""
+        return self._layout_arrays
+
+    def real_params(self) -> RealParams:
+        """The realism constants (kernel argument)."""
+        return self._real_params
 
     def _fly_rows(self, k0: int, limit: int, weights: np.ndarray, active: np.ndarray, out: Sensing,
                   on_pool: bool, rows: tuple[int, int]) -> int:

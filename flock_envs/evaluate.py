@@ -9,7 +9,8 @@ import numpy as np
 
 from .dynamics import SERIES_CHUNK, Simulator, memory_estimate
 from .metrics import METRIC_NAMES, Fitness, episode_metrics
-from .params import SimConfig, check_memory, validate_weights
+from .models import RuleModel, get_rule_model
+from .params import SimConfig, check_memory
 from .realism import episode_keys
 from .scenarios import Scenario, ScenarioSpec, resolve_layouts
 from .state import Series, SwarmState
@@ -105,14 +106,18 @@ class Evaluation:
         return "\n".join(lines)
 
 
-def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int = 20,
-             seeds: int | Iterable[int] | None = None, fitness: Fitness | None = None,
+def evaluate(weights: Any, *, model: str | RuleModel | None = None, scenario: ScenarioSpec = "tunnel",
+             n_agents: int = 20, seeds: int | Iterable[int] | None = None, fitness: Fitness | None = None,
              return_series: bool = False, record_trajectory: bool = False,
              **config: Any) -> Evaluation:
     """Fly every weight vector on every seed, as one batched simulation.
 
     Args:
-        weights: one 20-vector or a ``(P, 20)`` array in ``[0, 1]`` (see ``params.WEIGHTS``).
+        weights: one vector or a ``(P, dim)`` array of the rule model (the paper's: 20 weights
+            in ``[0, 1]``, see ``params.WEIGHTS``), or a :class:`~flock_envs.rulesets.RuleSet`
+            (a rules file's rules: its model and controller settings apply, ``config`` overrides).
+        model: the :class:`~flock_envs.models.RuleModel` or its name (default ``"gflock"``, the
+            paper's eq. (1); ``"gflock-brake"`` adds braking terms). Ignored for a ``RuleSet``.
         scenario: a registered name (``flock_envs.scenarios.SCENARIOS``), a
             :class:`~flock_envs.scenarios.Scenario` or a builder ``(n_agents, config, rng)
             -> Scenario``. Episode ``s`` flies the layout of layout seed ``s``
@@ -126,7 +131,8 @@ def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int =
         record_trajectory: keep every step's positions (memory: T x P*S x N x 2 floats,
             checked against ``flock_envs.params.memory_limit()`` for T = the time limit
             before anything is flown).
-        **config: any :class:`~flock_envs.params.SimConfig` field, e.g. ``time_limit``, ``dt``.
+        **config: any :class:`~flock_envs.params.SimConfig` field, e.g. ``time_limit``, ``dt``,
+            and ``platform`` (a name of ``flock_envs.platforms.PLATFORMS``: its values first).
 
     Returns:
         An :class:`Evaluation`; ``result.fitness`` is the ``(P,)`` seed-mean fitness.
@@ -138,7 +144,13 @@ def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int =
             the message names the estimate. The per-step series grow with the steps
             really flown, so a long time limit alone costs nothing up front.
     """
-    w = validate_weights(weights)
+    from .rulesets import RuleSet  # rulesets imports the models, which import the simulator
+
+    if isinstance(weights, RuleSet):
+        rule_model, w, config = weights.model, weights.vector[None, :], weights.fields(**config)
+    else:
+        rule_model = get_rule_model(model)
+        w = rule_model.validate(weights)
     cfg = SimConfig.from_kwargs(**config)
     seed_list = resolve_seeds(seeds)
     layouts = resolve_layouts(scenario, n_agents, cfg, seed_list)
@@ -153,5 +165,9 @@ def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int =
     P, S = w.shape[0], len(seed_list)
     state = spawn_batch(layouts, n_agents, cfg, seed_list, repeat=P)
     sim = Simulator(layouts * P, cfg, state, record_trajectory=record_trajectory)
-    sim.run(np.repeat(w, S, axis=0))
+    if rule_model.is_paper:
+        sim.run(np.repeat(w, S, axis=0))
+    else:
+        rule_w, extra = rule_model.split(w)
+        sim.fly(rule_model, np.repeat(rule_w, S, axis=0), np.repeat(extra, S, axis=0))
     return Evaluation.from_simulator(sim, P, seed_list, fitness=fitness, return_series=return_series)

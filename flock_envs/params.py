@@ -365,12 +365,22 @@ class SimConfig:
                              "episode); raise dt or lower time_limit")
 
     @classmethod
-    def from_kwargs(cls, **kwargs: Any) -> "SimConfig":
-        """Build from keyword names; an unknown key raises ``ValueError`` naming it."""
+    def from_kwargs(cls, platform: Any = None, **kwargs: Any) -> "SimConfig":
+        """Build from keyword names; an unknown key raises ``ValueError`` naming it.
+
+        Args:
+            platform: a platform name or :class:`~flock_envs.platforms.Platform` whose values
+                come first (``flock_envs.platforms.PLATFORMS``); None: the defaults.
+            **kwargs: ``SimConfig`` fields; they override the platform's values.
+        """
+        if platform is not None:
+            from .platforms import platform_fields  # platforms imports this module
+
+            kwargs = platform_fields(platform, **kwargs)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(kwargs) - known)
         if unknown:
-            raise ValueError(f"unknown config key(s) {unknown}; valid keys: {sorted(known)}")
+            raise ValueError(f"unknown config key(s) {unknown}; valid keys: {sorted(known | {'platform'})}")
         return cls(**kwargs)
 
     def replace(self, **kwargs: Any) -> "SimConfig":

@@ -4,11 +4,19 @@ A rules file is JSON::
 
     {"format": "flock_envs.rules/1",
      "name": "brian_n20",
+     "model": "gflock",            # the rule model (flock_envs.models); absent = "gflock"
      "weights": {"free_flight": {"repulsion": 0.9, "alignment": ..., ...},
                  "obstacle_side": {...}, "confined": {...}, "near_target": {...}},
-     "meta": {...}}   # free-form: command, seed, package version, fitness, ...
+     "params": {...},              # the model's own parameters (absent for "gflock")
+     "config": {"blocked_lookahead": 10.0, ...},   # the controller settings it was tuned with
+     "meta": {...}}   # free-form: command, seed, package version, fitness, conditions, ...
 
-Every rule and every term must be present, every weight a number in [0, 1].
+Every rule and every term must be present, every weight a number in [0, 1], every own
+parameter of the model within its bounds. ``config`` holds the :data:`CONTROLLER_FIELDS` of
+the ``SimConfig`` the rules were tuned under (the context model, radii, gains, dead
+reckoning): they are applied whenever the rules are flown (:class:`RuleSet`), unless the
+caller overrides them. The world (collision distance, noise, delays, wind) is not part of a
+rule set; what it was tuned under is in ``meta``.
 """
 
 from __future__ import annotations
@@ -21,8 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from dataclasses import dataclass, field
+
 from .fileio import atomic_write_text
-from .params import N_RULES, validate_weights, weights_from_dict, weights_to_dict
+from .models import PAPER, RuleModel, get_rule_model
+from .params import N_RULES, N_WEIGHTS, SimConfig, validate_weights, weights_from_dict, weights_to_dict
 
 FORMAT = "flock_envs.rules/1"
 
@@ -39,42 +50,132 @@ BREAM: np.ndarray = np.tile(np.array(BREAM_TERMS), N_RULES)
 BREAM.setflags(write=False)
 
 
+#: The ``SimConfig`` fields that belong to a rule set: how its robots sense and decide. A rules
+#: file records them and they are applied when it is flown (the caller's values win).
+CONTROLLER_FIELDS: tuple[str, ...] = (
+    "dt", "gain", "v_max", "a_max", "r_repulsion", "r_alignment", "r_attraction", "r_obstacle",
+    "r_near_target", "confined_angle", "heading_min_speed", "blocked_lookahead", "delay_compensation")
+
+
 class RulesFileError(ValueError):
     """A rules file that cannot be read, names the file and the problem."""
 
 
-def rules_document(weights: Any, *, name: str, meta: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The JSON-ready rules document of one 20-vector."""
-    return {"format": FORMAT, "name": name, "weights": weights_to_dict(weights), "meta": dict(meta or {})}
+def controller_settings(config: SimConfig | dict[str, Any] | None) -> dict[str, float]:
+    """The :data:`CONTROLLER_FIELDS` of ``config`` (a ``SimConfig`` or its keyword dict; None: the defaults)."""
+    cfg = config if isinstance(config, SimConfig) else SimConfig.from_kwargs(**dict(config or {}))
+    return {name: float(getattr(cfg, name)) for name in CONTROLLER_FIELDS}
+
+
+@dataclass(frozen=True)
+class RuleSet:
+    """A parameter vector with its rule model and the controller settings it was tuned with.
+
+    Every face flies a ``RuleSet`` with its own model and settings: ``evaluate(rule_set)``,
+    ``gym.make(..., model=rule_set.model)``, ``gflock simulate --rules FILE``.
+
+    Attributes:
+        vector: ``(model.dim,)`` the 20 weights, then the model's own parameters.
+        model: the :class:`~flock_envs.models.RuleModel`.
+        config: controller settings (:data:`CONTROLLER_FIELDS`) to fly it with.
+        name: a label.
+        meta: provenance (command, versions, conditions, ...).
+    """
+
+    vector: np.ndarray
+    model: RuleModel = PAPER
+    config: dict[str, float] = field(default_factory=dict)
+    name: str = ""
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "vector", self.model.validate(self.vector, name=self.name or "rules")[0])
+        unknown = sorted(set(self.config) - set(CONTROLLER_FIELDS))
+        if unknown:
+            raise ValueError(f"rule set {self.name!r}: config may only hold controller settings "
+                             f"{list(CONTROLLER_FIELDS)}, got {unknown}")
+        SimConfig.from_kwargs(**self.config)  # every value in bounds
+
+    @property
+    def weights(self) -> np.ndarray:
+        """The 20 context weights."""
+        return self.vector[:N_WEIGHTS]
+
+    def fields(self, **overrides: Any) -> dict[str, Any]:
+        """The ``SimConfig`` keywords to fly it with: its settings, then ``overrides``."""
+        return {**self.config, **overrides}
+
+
+def rules_document(weights: Any, *, name: str, meta: dict[str, Any] | None = None,
+                   model: str | RuleModel | None = None,
+                   config: SimConfig | dict[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON-ready rules document of one vector of ``model`` (default the paper's 20-vector).
+
+    ``config``: the ``SimConfig`` (or keyword dict) it was tuned under; its controller settings
+    are recorded (None: the defaults of this version).
+    """
+    m = get_rule_model(model)
+    vec = m.validate(weights)[0]
+    doc: dict[str, Any] = {"format": FORMAT, "name": name, "model": m.name,
+                           "weights": weights_to_dict(vec[:N_WEIGHTS])}
+    if m.extra:
+        doc["params"] = m.params_to_dict(vec)
+    doc["config"] = controller_settings(config)
+    doc["meta"] = dict(meta or {})
+    return doc
 
 
 def save_rules(path: str | os.PathLike, weights: Any, *, name: str,
-               meta: dict[str, Any] | None = None) -> Path:
-    """Write a rules file atomically (temporary file, then rename)."""
-    text = json.dumps(rules_document(weights, name=name, meta=meta), indent=2) + "\n"
+               meta: dict[str, Any] | None = None, model: str | RuleModel | None = None,
+               config: SimConfig | dict[str, Any] | None = None) -> Path:
+    """Write a rules file atomically (temporary file, then rename); see :func:`rules_document`."""
+    text = json.dumps(rules_document(weights, name=name, meta=meta, model=model, config=config), indent=2) + "\n"
     return atomic_write_text(path, text)
 
 
-def parse_rules(doc: Any, *, source: str = "<rules>") -> tuple[np.ndarray, dict[str, Any]]:
-    """Validate a rules document; return ``(20-vector, meta)``."""
+def parse_ruleset(doc: Any, *, source: str = "<rules>") -> RuleSet:
+    """Validate a rules document into a :class:`RuleSet` (a file naming no model is the paper's)."""
     if not isinstance(doc, dict):
         raise RulesFileError(f"{source}: a rules file must hold a JSON object, got {type(doc).__name__}")
     if doc.get("format") != FORMAT:
         raise RulesFileError(f"{source}: 'format' must be {FORMAT!r}, got {doc.get('format')!r}")
     if "weights" not in doc:
         raise RulesFileError(f"{source}: missing 'weights'")
-    try:
-        vec = weights_from_dict(doc["weights"])
-    except (TypeError, ValueError) as exc:
-        raise RulesFileError(f"{source}: {exc}") from None
     meta = doc.get("meta", {})
     if not isinstance(meta, dict):
         raise RulesFileError(f"{source}: 'meta' must be an object, got {type(meta).__name__}")
-    return vec, {"name": doc.get("name", ""), **meta}
+    config = doc.get("config", {})
+    if not isinstance(config, dict):
+        raise RulesFileError(f"{source}: 'config' must be an object, got {type(config).__name__}")
+    name = doc.get("name", "")
+    if not isinstance(name, str):
+        raise RulesFileError(f"{source}: 'name' must be a string, got {type(name).__name__}")
+    try:
+        model = get_rule_model(doc.get("model", PAPER.name))
+        vec = weights_from_dict(doc["weights"])
+        if model.extra:
+            vec = np.concatenate([vec, model.params_from_dict(doc.get("params", {}))])
+        elif "params" in doc:
+            raise ValueError(f"rule model {model.name!r} takes no 'params'")
+        return RuleSet(vec, model, {str(k): v for k, v in config.items()}, name, meta)
+    except (TypeError, ValueError) as exc:
+        raise RulesFileError(f"{source}: {exc}") from None
+
+
+def parse_rules(doc: Any, *, source: str = "<rules>") -> tuple[np.ndarray, dict[str, Any]]:
+    """Validate a rules document; return ``(vector, meta)`` (meta with its name, model and config)."""
+    rs = parse_ruleset(doc, source=source)
+    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "config": dict(rs.config)}
 
 
 def load_rules(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
-    """Read and validate a rules file; errors name the file and the problem."""
+    """Read and validate a rules file: ``(vector, meta)``; errors name the file and the problem."""
+    rs = load_ruleset(path)
+    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "config": dict(rs.config)}
+
+
+def load_ruleset(path: str | os.PathLike) -> RuleSet:
+    """Read and validate a rules file into a :class:`RuleSet`; errors name the file and the problem."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -90,7 +191,7 @@ def load_rules(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
         raise RulesFileError(f"{path}: not a rules file (JSON nested too deeply)") from None
     except ValueError as exc:  # e.g. Python's limit on the digits of an int
         raise RulesFileError(f"{path}: cannot read rules file ({exc})") from None
-    return parse_rules(doc, source=str(path))
+    return parse_ruleset(doc, source=str(path))
 
 
 #: File name (in ``flock_envs/rules/``) of the generalist BRIAN, tuned on several sizes at once.
@@ -118,12 +219,8 @@ def brian_rules(n_agents: int | None = None) -> tuple[np.ndarray, dict[str, Any]
             raise ValueError(f"no shipped BRIAN rules for n_agents={n_agents}; shipped sizes: {sizes} "
                              "(brian() without a size is the generalist, tuned on all of them at once)")
         name = f"brian_n{n_agents}.json"
-    res = resources.files("flock_envs").joinpath("rules", name)
-    try:
-        doc = json.loads(res.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise RulesFileError(f"{res}: cannot read shipped rules ({exc})") from None
-    return parse_rules(doc, source=str(res))
+    rs = _shipped(name)
+    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "config": dict(rs.config)}
 
 
 def brian(n_agents: int | None = None) -> np.ndarray:
@@ -136,19 +233,64 @@ def brian(n_agents: int | None = None) -> np.ndarray:
     return vec
 
 
-def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np.ndarray, str]:
-    """``"bream"``, ``"brian"`` (for ``n_agents``; the generalist for other sizes), ``"brian-generalist"``,
-    a rules-file path, or a 20-vector -> (vector, label)."""
+#: File name of ``brian-robust``: one rule set tuned across platforms, map families and sizes.
+ROBUST_FILE = "brian_robust.json"
+
+
+def _shipped(name: str) -> RuleSet:
+    res = resources.files("flock_envs").joinpath("rules", name)
+    try:
+        doc = json.loads(res.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RulesFileError(f"{res}: cannot read shipped rules ({exc})") from None
+    return parse_ruleset(doc, source=str(res))
+
+
+def brian_robust() -> RuleSet:
+    """``brian-robust``: the shipped rule set tuned to carry over (see ``docs/rule-models.md``).
+
+    A :class:`RuleSet` (its model and controller settings come with it): fly it with
+    ``flock_envs.evaluate(flock_envs.brian_robust(), ...)``.
+    """
+    return _shipped(ROBUST_FILE)
+
+
+def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: str | RuleModel | None = None) -> RuleSet:
+    """Any way of naming rules -> a :class:`RuleSet`.
+
+    Args:
+        spec: ``"bream"``, ``"brian"`` (for ``n_agents`` where a per-size file ships, else the
+            generalist), ``"brian-generalist"``, ``"brian-robust"``, a rules-file path, a
+            ``RuleSet``, or a vector of ``model``.
+        n_agents: the swarm size ``"brian"`` is chosen for.
+        model: the rule model of a plain vector (default the paper's).
+    """
+    if isinstance(spec, RuleSet):
+        return spec
     if isinstance(spec, (str, os.PathLike)):
         key = str(spec)
-        if key.lower() == "bream":
-            return BREAM.copy(), "BREAM"
-        if key.lower() == "brian":  # the per-size rules where they ship, else the generalist
+        low = key.lower()
+        if low == "bream":
+            return RuleSet(BREAM.copy(), name="BREAM")
+        if low == "brian":  # the per-size rules where they ship, else the generalist
             if n_agents in shipped_sizes():
-                return brian(n_agents), f"BRIAN (n={n_agents})"
-            return brian(), "BRIAN (generalist)"
-        if key.lower() == "brian-generalist":
-            return brian(), "BRIAN (generalist)"
-        vec, meta = load_rules(key)
-        return vec, meta.get("name") or Path(key).stem
-    return validate_weights(spec)[0], "custom"
+                vec, meta = brian_rules(n_agents)
+                return RuleSet(vec, name=f"BRIAN (n={n_agents})", meta=meta)
+            low = "brian-generalist"
+        if low == "brian-generalist":
+            vec, meta = brian_rules(None)
+            return RuleSet(vec, name="BRIAN (generalist)", meta=meta)
+        if low == "brian-robust":
+            rs = brian_robust()
+            return RuleSet(rs.vector, rs.model, rs.config, "BRIAN-robust", rs.meta)
+        rs = load_ruleset(key)
+        return rs if rs.name else RuleSet(rs.vector, rs.model, rs.config, Path(key).stem, rs.meta)
+    m = get_rule_model(model)
+    return RuleSet(m.validate(spec)[0], m, name="custom")
+
+
+def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np.ndarray, str]:
+    """``"bream"``, ``"brian"`` (for ``n_agents``; the generalist for other sizes), ``"brian-generalist"``,
+    ``"brian-robust"``, a rules-file path, or a vector -> (vector, label); see :func:`ruleset`."""
+    rs = ruleset(spec, n_agents)
+    return rs.vector, rs.name

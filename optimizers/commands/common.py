@@ -9,6 +9,7 @@ from typing import Any, Callable
 
 from flock_envs.fileio import check_writable_folder, refuse_overwrite
 from flock_envs.params import MAX_AGENTS, SimConfig
+from flock_envs.platforms import PLATFORMS
 from flock_envs.scenarios import SCENARIOS
 
 
@@ -45,6 +46,9 @@ def add_sim_arguments(parser: argparse.ArgumentParser) -> None:
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """One ``--<field>`` per :class:`SimConfig` field (for commands that choose their own sizes)."""
     group = parser.add_argument_group("simulation constants (default: SimConfig)")
+    group.add_argument("--platform", dest="cfg_platform", default=None, choices=sorted(PLATFORMS),
+                       help="platform profile: its SimConfig values first, the flags below override them "
+                            "(flock_envs.platforms; default: the ideal robot)")
     for f in dataclasses.fields(SimConfig):
         meta = f.metadata
         flags = [f"--{f.name.replace('_', '-')}"] + ([f"--{f.name}"] if "_" in f.name else [])  # both spellings
@@ -61,8 +65,8 @@ def add_force_argument(parser: argparse.ArgumentParser, what: str = "output file
 
 def sim_config(args: argparse.Namespace) -> dict[str, Any]:
     """The SimConfig keyword arguments given on the command line (unset ones omitted)."""
-    return {f.name: getattr(args, f"cfg_{f.name}") for f in dataclasses.fields(SimConfig)
-            if getattr(args, f"cfg_{f.name}", None) is not None}
+    names = ["platform"] + [f.name for f in dataclasses.fields(SimConfig)]
+    return {name: getattr(args, f"cfg_{name}") for name in names if getattr(args, f"cfg_{name}", None) is not None}
 
 
 def check_outputs(paths: dict[str, Any], force: bool) -> None:

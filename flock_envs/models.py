@@ -1,0 +1,490 @@
+"""Rule models: what a parameter vector means, as objects, with one registry.
+
+A rule model names, once, every parameter a tuner searches over (name, unit, bounds,
+default) and says how a robot turns its perception into a velocity change. Two ship:
+
+* ``"gflock"`` (the default): the paper's eq. (1), the 20 context weights and nothing else.
+  Its vectors are the 20-vectors every face has always taken, flown bit for bit as before.
+* ``"gflock-brake"``: eq. (1) plus three terms of Vasarhelyi et al.'s robotsim model
+  (*Optimized flocking of autonomous drones in confined environments*, Science Robotics
+  2018), which flew 30 drones outdoors under delay, GPS noise and inertia:
+
+  - **velocity alignment limited by a braking curve** (their "friction"): a neighbour j at
+    distance r may approach at most ``max(v_slack, D(r - r_f, a_f, p_f))``, the largest relative
+    speed that can still be braked away before the gap closes; any excess is damped,
+    ``dv += dt * c_f * (|v_ij| - allowed) * (-v_ij / |v_ij|)``, summed over the neighbours
+    within R2. It reacts to a closing speed long before the repulsion zone is reached, so a
+    robot that perceives late still brakes in time;
+  - **braking before walls** through a virtual "shill" agent at the nearest point of every
+    obstacle within R3, moving away from the wall at ``v_s``: the robot's velocity relative to
+    it is limited by ``D(d - r_s, a_s, p_s)`` the same way (gain ``c_s``);
+  - **a speed cap per context rule**: a robot faster than ``cap_k * v_max`` in context k
+    brakes towards it (e.g. slower in the confined tunnel).
+
+  ``D(r, a, p)`` is robotsim's braking curve: 0 for r <= 0, ``r p`` while ``r p < a / p``,
+  else ``sqrt(2 a r - a^2 / p^2)``. With every gain 0 and every cap 1 the model is the paper's,
+  bit for bit (tested).
+
+A model's vector is its 20 weights (``params.WEIGHTS`` order) followed by its own
+parameters (:attr:`RuleModel.extra`). Every face takes ``model=`` (a name or object); a rules
+file names its model. A user's model subclasses :class:`RuleModel`, implements
+:meth:`RuleModel.velocity_change`, and is registered with :func:`register_rule_model`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numba as nb
+import numpy as np
+
+from .dynamics import _rule_dv
+from .geometry import motion_offset, seg_nearest
+from .params import (N_RULES, N_TERMS, N_WEIGHTS, RULES, WEIGHT_HIGH, WEIGHT_LOW, WEIGHT_NAMES, _short, as_real_array,
+                     validate_weights)
+from .realism import link_kept
+
+
+@dataclass(frozen=True)
+class ModelParam:
+    """One parameter of a rule model beyond the 20 weights (declared once: unit, bounds, default)."""
+
+    name: str
+    unit: str
+    low: float
+    high: float
+    default: float
+    doc: str
+
+
+class RuleModel:
+    """A rule model: the 20 weights of eq. (1) plus the parameters in :attr:`extra`.
+
+    Attributes:
+        name: the registry key, recorded in rules files.
+        extra: the model's own parameters, after the 20 weights in every vector.
+        doc: one line on what it adds.
+    """
+
+    name: str = ""
+    extra: tuple[ModelParam, ...] = ()
+    doc: str = ""
+
+    @property
+    def dim(self) -> int:
+        """Length of a parameter vector: 20 + ``len(extra)``."""
+        return N_WEIGHTS + len(self.extra)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Every parameter name, in vector order."""
+        return WEIGHT_NAMES + tuple(p.name for p in self.extra)
+
+    @property
+    def low(self) -> np.ndarray:
+        return np.concatenate([WEIGHT_LOW, [p.low for p in self.extra]])
+
+    @property
+    def high(self) -> np.ndarray:
+        return np.concatenate([WEIGHT_HIGH, [p.high for p in self.extra]])
+
+    def bounds(self) -> list[tuple[float, float]]:
+        """``[(low, high)] * dim`` in vector order, for optimizers that want bounds as data."""
+        return list(zip(self.low.tolist(), self.high.tolist()))
+
+    def defaults(self) -> np.ndarray:
+        """The ``(len(extra),)`` defaults of the model's own parameters."""
+        return np.array([p.default for p in self.extra], dtype=np.float64)
+
+    def embed(self, weights: Any) -> np.ndarray:
+        """20-vectors ``(P, 20)`` (or one) extended by the defaults: ``(P, dim)``."""
+        w = np.atleast_2d(as_real_array(weights, name="weights"))
+        return np.hstack([w, np.tile(self.defaults(), (w.shape[0], 1))])
+
+    def validate(self, vectors: Any, *, name: str = "weights") -> np.ndarray:
+        """``vectors`` as a float64 ``(P, dim)`` array, or an error naming the row, parameter and value.
+
+        Raises:
+            TypeError: not real numbers.
+            ValueError: wrong shape, NaN/inf, or outside a parameter's bounds.
+        """
+        arr = as_real_array(vectors, name=name)
+        if arr.ndim == 1:
+            arr = arr[None, :]
+        if arr.ndim != 2 or arr.shape[1] != self.dim or arr.shape[0] < 1:
+            raise ValueError(f"{name} of rule model {self.name!r} must have shape ({self.dim},) or "
+                             f"(P, {self.dim}) with P >= 1, got shape {np.shape(vectors)}")
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            p, k = np.argwhere(bad)[0]
+            raise ValueError(f"{name}[{p}] {self.names[k]} is {float(arr[p, k])} (must be finite)")
+        out = (arr < self.low) | (arr > self.high)
+        if out.any():
+            p, k = np.argwhere(out)[0]
+            raise ValueError(f"{name}[{p}] {self.names[k]} = {float(arr[p, k])!r} is outside "
+                             f"[{self.low[k]:g}, {self.high[k]:g}]")
+        return np.ascontiguousarray(arr)
+
+    def split(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Validated ``(P, dim)`` -> the ``(P, 20)`` weights and the ``(P, len(extra))`` own parameters."""
+        arr = self.validate(vectors)
+        return np.ascontiguousarray(arr[:, :N_WEIGHTS]), np.ascontiguousarray(arr[:, N_WEIGHTS:])
+
+    def params_to_dict(self, vector: Any) -> dict[str, float]:
+        """``{name: value}`` of one vector's own parameters (the rules file's ``params``)."""
+        _, extra = self.split(vector)
+        return {p.name: float(v) for p, v in zip(self.extra, extra[0])}
+
+    def params_from_dict(self, params: Mapping[str, Any]) -> np.ndarray:
+        """Inverse of :meth:`params_to_dict`; names every missing or unknown key."""
+        if not isinstance(params, Mapping):
+            raise ValueError(f"params of rule model {self.name!r} must be an object {{name: value}}, "
+                             f"got {type(params).__name__}")
+        names = [p.name for p in self.extra]
+        unknown = sorted(set(params) - set(names))
+        missing = sorted(set(names) - set(params))
+        if unknown or missing:
+            raise ValueError(f"params of rule model {self.name!r}: unknown {unknown}, missing {missing}")
+        out = np.empty(len(names))
+        for k, key in enumerate(names):
+            value = params[key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"params[{key!r}] must be a number, got {_short(value)}")
+            out[k] = float(value)
+        return out
+
+    @property
+    def is_paper(self) -> bool:
+        """Whether vectors are plain 20-vectors flown by the compiled eq. (1) loop."""
+        return not self.extra
+
+    def velocity_change(self, sim: Any, sensing: Any, weights: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        """The ``(B, N, 2)`` velocity change of every robot at the simulator's current step.
+
+        Args:
+            sim: the :class:`~flock_envs.dynamics.Simulator` (its ``perceived()`` state, layout
+                arrays, config and sorted rows are what a model may read).
+            sensing: this step's :class:`~flock_envs.sensing.Sensing` (rule vectors, contexts).
+            weights: ``(B, 20)``; extra: ``(B, len(extra))`` the model's own parameters.
+        """
+        raise NotImplementedError(f"rule model {self.name!r} does not define velocity_change")
+
+    def __repr__(self) -> str:
+        return f"<RuleModel {self.name!r}: {self.dim} parameters>"
+
+
+class PaperModel(RuleModel):
+    """Eq. (1) of the paper: 20 context weights, nothing else (flown by the compiled loop)."""
+
+    name = "gflock"
+    doc = "the paper's eq. (1): four context rules x five terms"
+
+    def validate(self, vectors: Any, *, name: str = "weights") -> np.ndarray:
+        return validate_weights(vectors, name=name)
+
+
+# --- the braking model ---------------------------------------------------------------------
+
+#: Index of each own parameter of ``gflock-brake`` in its ``extra`` block.
+(F_GAIN, F_OFFSET, F_ACCEL, F_SLOPE, F_SLACK, S_GAIN, S_OFFSET, S_ACCEL, S_SLOPE, S_SPEED) = range(10)
+CAP_FIRST = 10
+
+
+@nb.njit(cache=True, inline="always")
+def braking_curve(r, a, p):
+    """robotsim's braking curve D(r, a, p): the largest speed that braking at ``a`` stops within ``r``.
+
+    Linear (slope ``p``) near zero, where a constant deceleration would brake too hard for a
+    delayed controller, and ``sqrt(2 a r - a^2 / p^2)`` beyond (Vasarhelyi et al. 2018, eq. 3).
+    """
+    if r <= 0.0:
+        return 0.0
+    if r * p < a / p:
+        return r * p
+    return math.sqrt(2.0 * a * r - a * a / (p * p))
+
+
+@nb.njit(cache=True, inline="always")
+def _excess(rvx, rvy, allowed):
+    """``-(|v| - allowed) v / |v|`` for a relative velocity faster than ``allowed``, else 0."""
+    s = math.sqrt(rvx * rvx + rvy * rvy)
+    if s <= allowed:
+        return 0.0, 0.0
+    f = (s - allowed) / s
+    return -f * rvx, -f * rvy
+
+
+@nb.njit(cache=True, inline="always")
+def _shill(vx, vy, ex, ey, d, nx, ny, x):
+    """The wall-braking excess against one obstacle whose nearest point is ``d`` away along ``(ex, ey) / d``.
+
+    The shill agent moves away from the wall at ``x[S_SPEED]`` (along the unit direction from
+    the wall to the robot, or the edge normal ``(nx, ny)`` when the robot is on it).
+    """
+    if d > 0.0:
+        ux = ex / d
+        uy = ey / d
+    else:
+        ux = nx
+        uy = ny
+    return _excess(vx - x[S_SPEED] * ux, vy - x[S_SPEED] * uy,
+                   braking_curve(d - x[S_OFFSET], x[S_ACCEL], x[S_SLOPE]))
+
+
+@nb.njit(parallel=True, cache=True)
+def _brake_kernel(weights, extra, pos, vel, own, use_own, order, L, R, S, sample, t_sense, context, features,
+                  scale, dt, v_max, r2, r3, dv):
+    """``gflock-brake``'s velocity change of every active robot, written into ``dv`` (B, N, 2).
+
+    ``pos, vel`` are the perceived states the sensing read (``own``: each robot's own fix, used
+    when ``use_own``), ``order`` the sorted rows and neighbour windows it left behind. Not
+    fastmath: the numpy twin (:func:`brake_reference`) matches it to rounding.
+    """
+    index = order.index
+    count = order.count
+    cx = order.x
+    cy = order.y
+    B, N = context.shape
+    r2sq = r2 * r2
+    r3sq = r3 * r3
+    for flat in nb.prange(B * N):
+        b = flat // N
+        i = flat - b * N
+        dv[b, i, 0] = 0.0
+        dv[b, i, 1] = 0.0
+    for flat in nb.prange(B * N):
+        b = flat // N
+        m = flat - b * N
+        if m >= count[b]:
+            continue
+        i = index[b, m]
+        x = extra[b]
+        px = own[b, i, 0] if use_own else cx[b, m]
+        py = own[b, i, 1] if use_own else cy[b, m]
+        vx = vel[b, i, 0]
+        vy = vel[b, i, 1]
+        lo = np.searchsorted(cx[b, :count[b]], px - r2, side="left")
+        hi = np.searchsorted(cx[b, :count[b]], px + r2, side="right")
+        # braking-curve alignment ("friction") with every neighbour within R2
+        fx = 0.0
+        fy = 0.0
+        for q in range(lo, hi):
+            j = index[b, q]
+            dx = cx[b, q] - px
+            dy = cy[b, q] - py
+            rsq = dx * dx + dy * dy
+            if j == i or rsq >= r2sq:
+                continue
+            if R.links and not link_kept(S.key[b], sample, i, j, rsq, R):
+                continue
+            allowed = max(x[F_SLACK], braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
+            ex, ey = _excess(vx - vel[b, j, 0], vy - vel[b, j, 1], allowed)
+            fx += ex
+            fy += ey
+        # wall braking: a shill agent at the nearest point of every obstacle within R3
+        sx = 0.0
+        sy = 0.0
+        lay = L.member[b]
+        gx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
+        gy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
+        if gx >= 0.0 and gy >= 0.0 and gx < L.grid_nx[lay] and gy < L.grid_ny[lay]:
+            c = L.grid_first[lay] + int(gx) * L.grid_ny[lay] + int(gy)
+            q = L.grid_start[c]
+            q_end = L.grid_start[c + 1]
+            while q < q_end:  # one run of listed edges per polygon: its nearest point
+                poly = L.seg_poly[L.grid_edges[q]]
+                best = np.inf
+                bqx = 0.0
+                bqy = 0.0
+                bs = 0
+                while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
+                    s_ = L.grid_edges[q]
+                    q += 1
+                    qx, qy = seg_nearest(px, py, L.seg_a[s_, 0], L.seg_a[s_, 1], L.seg_b[s_, 0], L.seg_b[s_, 1])
+                    dsq = (px - qx) ** 2 + (py - qy) ** 2
+                    if dsq < best:
+                        best = dsq
+                        bqx = qx
+                        bqy = qy
+                        bs = s_
+                if best < r3sq:
+                    ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
+                    sx += ex
+                    sy += ey
+        for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, in their frames
+            ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
+            lx = px - ox
+            ly = py - oy
+            best = np.inf
+            bqx = 0.0
+            bqy = 0.0
+            bs = 0
+            for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
+                qx, qy = seg_nearest(lx, ly, L.mv_a[s_, 0], L.mv_a[s_, 1], L.mv_b[s_, 0], L.mv_b[s_, 1])
+                dsq = (lx - qx) ** 2 + (ly - qy) ** 2
+                if dsq < best:
+                    best = dsq
+                    bqx = qx
+                    bqy = qy
+                    bs = s_
+            if best < r3sq:
+                ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
+                                L.mv_normal[bs, 1], x)
+                sx += ex
+                sy += ey
+        if R.on:  # failed robots: point obstacles where they stopped
+            for q in range(S.fail_count[b]):
+                f = S.fail_index[b, q]
+                ex = px - S.pos[b, f, 0]
+                ey = py - S.pos[b, f, 1]
+                dsq = ex * ex + ey * ey
+                if dsq < r3sq:
+                    ex, ey = _shill(vx, vy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x)
+                    sx += ex
+                    sy += ey
+        # the context's speed cap
+        share = x[CAP_FIRST + context[b, i]]
+        cap = share * v_max
+        sp = math.sqrt(vx * vx + vy * vy)
+        kx = 0.0
+        ky = 0.0
+        if share < 1.0 and sp > cap:  # (a cap of 1 is off: v_max itself is the action layer's)
+            kx = -(sp - cap) / sp * vx
+            ky = -(sp - cap) / sp * vy
+        dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
+        dv[b, i, 1] = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
+
+
+class BrakeModel(RuleModel):
+    """Eq. (1) plus robotsim's braking-curve alignment, wall braking and a speed cap per context."""
+
+    name = "gflock-brake"
+    finite_by_construction = True  # every term is bounded: the simulator need not check it
+    doc = "eq. (1) + braking-curve alignment, shill-agent wall braking, a speed cap per context"
+    extra = (
+        ModelParam("friction.gain", "1/s", 0.0, 5.0, 0.0,
+                   "c_f: share of the excess relative speed damped per second"),
+        ModelParam("friction.offset", "m", 0.0, 8.0, 1.0,
+                   "r_f: distance at which no relative speed is allowed any more"),
+        ModelParam("friction.accel", "m/s^2", 0.05, 8.0, 2.0, "a_f: deceleration of the braking curve"),
+        ModelParam("friction.slope", "1/s", 0.05, 10.0, 1.0, "p_f: slope of the curve's linear part"),
+        ModelParam("friction.slack", "m/s", 0.0, 4.0, 0.5, "v_slack: relative speed always allowed"),
+        ModelParam("wall.gain", "1/s", 0.0, 5.0, 0.0, "c_s: share of the excess speed towards a wall damped per second"),
+        ModelParam("wall.offset", "m", 0.0, 4.0, 0.5, "r_s: distance from the wall where the shill stands"),
+        ModelParam("wall.accel", "m/s^2", 0.05, 8.0, 2.0, "a_s: deceleration of the wall's braking curve"),
+        ModelParam("wall.slope", "1/s", 0.05, 10.0, 1.0, "p_s: slope of its linear part"),
+        ModelParam("wall.speed", "m/s", 0.0, 4.0, 1.0, "v_s: speed of the shill agent, away from the wall"),
+    ) + tuple(ModelParam(f"speed_cap.{rule}", "1", 0.05, 1.0, 1.0,
+                         f"largest speed in context {rule}, as a share of v_max") for rule in RULES)
+
+    def velocity_change(self, sim: Any, sensing: Any, weights: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        c = sim.config
+        pos, vel, _, own, use_own = sim.perceived()
+        dv = np.empty((sim.state.batch_size, sim.state.n_agents, 2))
+        _brake_kernel(weights, extra, pos, vel, own, use_own, sim.sorted_rows(), sim.layout_arrays(),
+                      sim.real_params(), sim.state.arrays(), sim.sensed_step(), sim.sensed_step() * c.dt,
+                      sensing.context, sensing.features, c.dt * c.gain, c.dt, c.v_max, c.r_attraction,
+                      c.r_obstacle, dv)
+        return dv
+
+
+def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                    active: np.ndarray, context: np.ndarray, features: np.ndarray, segments: np.ndarray,
+                    normals: np.ndarray, seg_poly: np.ndarray, config: Any) -> np.ndarray:
+    """The numpy twin of ``gflock-brake``'s velocity change (ideal perception, static obstacles).
+
+    Plain loops over robots and polygons (clear, slow): the tests hold the kernel to it.
+
+    Args:
+        weights: ``(B, 20)``; extra: ``(B, len(BrakeModel.extra))``.
+        pos, vel: ``(B, N, 2)``; active: ``(B, N)``; context ``(B, N)``, features ``(B, N, 5, 2)``:
+            the sensing of this state.
+        segments: ``(S, 2, 2)`` every static edge of the (one) layout, ``normals`` their outward
+            normals ``(S, 2)``, ``seg_poly`` ``(S,)`` their polygon.
+        config: the ``SimConfig``.
+
+    Returns:
+        ``(B, N, 2)``, zero for inactive robots.
+    """
+    c = config
+    B, N = active.shape
+    out = np.zeros((B, N, 2))
+
+    def curve(r, a, p):
+        if r <= 0.0:
+            return 0.0
+        if r * p < a / p:
+            return r * p
+        return math.sqrt(2.0 * a * r - a * a / (p * p))
+
+    def excess(rel, allowed):
+        s = math.hypot(rel[0], rel[1])
+        return np.zeros(2) if s <= allowed else -(s - allowed) / s * rel
+
+    for b in range(B):
+        x = extra[b]
+        for i in np.flatnonzero(active[b]):
+            v = vel[b, i]
+            fric = np.zeros(2)
+            for j in np.flatnonzero(active[b]):
+                r = math.hypot(*(pos[b, j] - pos[b, i]))
+                if j != i and r < c.r_attraction:
+                    allowed = max(x[F_SLACK], curve(r - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
+                    fric = fric + excess(v - vel[b, j], allowed)
+            shill = np.zeros(2)
+            for poly in np.unique(seg_poly):
+                best, q_best, s_best = np.inf, None, -1
+                for s in np.flatnonzero(seg_poly == poly):
+                    q = np.array(seg_nearest(pos[b, i, 0], pos[b, i, 1], *segments[s, 0], *segments[s, 1]))
+                    d2 = float(np.sum((pos[b, i] - q) ** 2))
+                    if d2 < best:
+                        best, q_best, s_best = d2, q, s
+                if best < c.r_obstacle ** 2:
+                    d = math.sqrt(best)
+                    u = (pos[b, i] - q_best) / d if d > 0 else normals[s_best]
+                    shill = shill + excess(v - x[S_SPEED] * u, curve(d - x[S_OFFSET], x[S_ACCEL], x[S_SLOPE]))
+            rule = weights[b].reshape(N_RULES, N_TERMS)[context[b, i]]
+            base = rule[0] * features[b, i, 0]
+            for k in range(1, N_TERMS):
+                base = base + rule[k] * features[b, i, k]
+            share = x[CAP_FIRST + context[b, i]]
+            cap = share * c.v_max
+            sp = math.hypot(v[0], v[1])
+            keep = -(sp - cap) / sp * v if share < 1.0 and sp > cap else np.zeros(2)
+            out[b, i] = c.dt * c.gain * base + c.dt * (x[F_GAIN] * fric + x[S_GAIN] * shill) + keep
+    return out
+
+
+# --- the registry ----------------------------------------------------------------------------
+
+PAPER = PaperModel()
+BRAKE = BrakeModel()
+
+#: The registered rule models, by name.
+RULE_MODELS: dict[str, RuleModel] = {m.name: m for m in (PAPER, BRAKE)}
+
+
+def register_rule_model(model: RuleModel) -> RuleModel:
+    """Register a user's rule model under its name (a name taken by another model is refused)."""
+    if not isinstance(model, RuleModel):
+        raise TypeError(f"register_rule_model takes a RuleModel, got {type(model).__name__}")
+    if not model.name or not isinstance(model.name, str):
+        raise ValueError(f"a rule model needs a non-empty name, got {model.name!r}")
+    old = RULE_MODELS.get(model.name)
+    if old is not None and old is not model:
+        raise ValueError(f"rule model name {model.name!r} is already registered")
+    RULE_MODELS[model.name] = model
+    return model
+
+
+def get_rule_model(model: str | RuleModel | None) -> RuleModel:
+    """The :class:`RuleModel` of a name or object (None: the paper's); an unknown name names the known ones."""
+    if model is None:
+        return PAPER
+    if isinstance(model, RuleModel):
+        return model
+    if isinstance(model, str) and model in RULE_MODELS:
+        return RULE_MODELS[model]
+    raise ValueError(f"unknown rule model {model!r}; known rule models: {sorted(RULE_MODELS)}")
