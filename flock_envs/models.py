@@ -157,8 +157,8 @@ class RuleModel:
 
     @property
     def is_paper(self) -> bool:
-        """Whether vectors are plain 20-vectors flown by the compiled eq. (1) loop."""
-        return not self.extra
+        """Whether the compiled eq. (1) loop flies it: 20 weights, no :meth:`velocity_change` of its own."""
+        return not self.extra and type(self).velocity_change is RuleModel.velocity_change
 
     def velocity_change(self, sim: Any, sensing: Any, weights: np.ndarray, extra: np.ndarray) -> np.ndarray:
         """The ``(B, N, 2)`` velocity change of every robot at the simulator's current step.
@@ -169,7 +169,7 @@ class RuleModel:
             sensing: this step's :class:`~flock_envs.sensing.Sensing` (rule vectors, contexts).
             weights: ``(B, 20)``; extra: ``(B, len(extra))`` the model's own parameters.
         """
-        raise NotImplementedError(f"rule model {self.name!r} does not define velocity_change")
+        raise NotImplementedError(f"rule model {self.name!r} has own parameters but no velocity_change")
 
     def __repr__(self) -> str:
         return f"<RuleModel {self.name!r}: {self.dim} parameters>"
@@ -391,8 +391,8 @@ class BrakeModel(RuleModel):
 
 
 def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel: np.ndarray,
-                    active: np.ndarray, context: np.ndarray, features: np.ndarray, segments: np.ndarray,
-                    normals: np.ndarray, seg_poly: np.ndarray, config: Any) -> np.ndarray:
+                    active: np.ndarray, context: np.ndarray, features: np.ndarray, seg_a: np.ndarray,
+                    seg_b: np.ndarray, normals: np.ndarray, seg_poly: np.ndarray, config: Any) -> np.ndarray:
     """The numpy twin of ``gflock-brake``'s velocity change (ideal perception, static obstacles).
 
     Plain loops over robots and polygons (clear, slow): the tests hold the kernel to it.
@@ -401,8 +401,8 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
         weights: ``(B, 20)``; extra: ``(B, len(BrakeModel.extra))``.
         pos, vel: ``(B, N, 2)``; active: ``(B, N)``; context ``(B, N)``, features ``(B, N, 5, 2)``:
             the sensing of this state.
-        segments: ``(S, 2, 2)`` every static edge of the (one) layout, ``normals`` their outward
-            normals ``(S, 2)``, ``seg_poly`` ``(S,)`` their polygon.
+        seg_a, seg_b: ``(S, 2)`` the ends of every static edge of the (one) layout, ``normals``
+            their outward normals ``(S, 2)``, ``seg_poly`` ``(S,)`` their polygon.
         config: the ``SimConfig``.
 
     Returns:
@@ -437,7 +437,7 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
             for poly in np.unique(seg_poly):
                 best, q_best, s_best = np.inf, None, -1
                 for s in np.flatnonzero(seg_poly == poly):
-                    q = np.array(seg_nearest(pos[b, i, 0], pos[b, i, 1], *segments[s, 0], *segments[s, 1]))
+                    q = np.array(seg_nearest(pos[b, i, 0], pos[b, i, 1], *seg_a[s], *seg_b[s]))
                     d2 = float(np.sum((pos[b, i] - q) ** 2))
                     if d2 < best:
                         best, q_best, s_best = d2, q, s
