@@ -15,17 +15,22 @@ from gymnasium.envs.registration import register, registry
 from .evaluate import Evaluation, evaluate
 from .metrics import METRIC_NAMES, ProductFitness
 from .params import RULES, TERMS, WEIGHT_NAMES, WEIGHTS, SimConfig, weight_bounds
-from .rulesets import BREAM, brian, load_rules, save_rules
+from .conditions import Condition, Conditions, evaluate_conditions
+from .models import RULE_MODELS, RuleModel, get_rule_model, register_rule_model
+from .platforms import PLATFORMS, Platform, register_platform
+from .rulesets import BREAM, RuleSet, brian, brian_robust, load_rules, load_ruleset, ruleset, save_rules
 from .scenarios import (SCENARIOS, FlowChannel, Scenario, make_scenario, register_scenario, resolve_layouts,
                         resolve_scenario, scenario_label)
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "BREAM", "ENV_IDS", "METRIC_NAMES", "RULES", "SCENARIOS", "TERMS", "WEIGHTS", "WEIGHT_NAMES",
-    "Evaluation", "FlowChannel", "ProductFitness", "Scenario", "SimConfig", "brian", "evaluate", "load_rules",
-    "make_scenario", "parallel_env", "register_scenario", "resolve_layouts", "resolve_scenario",
-    "save_rules", "scenario_label", "weight_bounds",
+    "BREAM", "ENV_IDS", "METRIC_NAMES", "PLATFORMS", "RULES", "RULE_MODELS", "SCENARIOS", "TERMS", "WEIGHTS",
+    "WEIGHT_NAMES", "Condition", "Conditions", "Evaluation", "FlowChannel", "Platform", "ProductFitness",
+    "RuleModel", "RuleSet", "Scenario", "SimConfig", "brian", "brian_robust", "evaluate", "evaluate_conditions",
+    "get_rule_model", "load_rules", "load_ruleset", "make_scenario", "parallel_env", "register_platform",
+    "register_rule_model", "register_scenario", "resolve_layouts", "resolve_scenario", "ruleset", "save_rules",
+    "scenario_label", "weight_bounds",
 ]
 
 #: Gymnasium ids registered on import: one per scenario.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
@@ -171,3 +172,41 @@ def evaluate(weights: Any, *, model: str | RuleModel | None = None, scenario: Sc
         rule_w, extra = rule_model.split(w)
         sim.fly(rule_model, np.repeat(rule_w, S, axis=0), np.repeat(extra, S, axis=0))
     return Evaluation.from_simulator(sim, P, seed_list, fitness=fitness, return_series=return_series)
+
+
+def evaluate_rule_sets(rules: Sequence[Any], **kwargs: Any) -> Evaluation:
+    """Fly several rule sets, each with its own model and controller settings, paired on the same layouts.
+
+    Args:
+        rules: paper 20-vectors and :class:`~flock_envs.rulesets.RuleSet` objects, in any mix;
+            the plain vectors (and rule sets of the paper's model without settings of their own)
+            fly as one batch, every other rule set on its own.
+        **kwargs: as :func:`evaluate` (``scenario``, ``n_agents``, ``seeds``, SimConfig fields);
+            they override a rule set's settings.
+
+    Returns:
+        One :class:`Evaluation` whose row ``p`` is ``rules[p]`` (metrics concatenated; the other
+        attributes those of the first group).
+    """
+    from .models import PAPER
+    from .rulesets import RuleSet
+
+    groups: dict[Any, list[int]] = {}
+    for p, r in enumerate(rules):
+        key = "paper" if not isinstance(r, RuleSet) or (r.model is PAPER and not r.config) else p
+        groups.setdefault(key, []).append(p)
+    rows: dict[int, tuple[Evaluation, int]] = {}
+    first = None
+    for key, members in groups.items():
+        if key == "paper":
+            vecs = np.vstack([r.vector if isinstance(r, RuleSet) else np.asarray(r, dtype=float) for r in
+                              (rules[p] for p in members)])
+            ev = evaluate(vecs, **kwargs)
+        else:
+            ev = evaluate(rules[key], **kwargs)
+        first = first or ev
+        rows.update({p: (ev, k) for k, p in enumerate(members)})
+    order = [rows[p] for p in range(len(rules))]
+    per_seed = {m: np.stack([ev.per_seed[m][k] for ev, k in order]) for m in first.per_seed}
+    return dataclasses.replace(first, per_seed=per_seed, metrics={m: v.mean(axis=1) for m, v in per_seed.items()},
+                               series=None, trajectory=None, final_state=None)

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 from .fileio import atomic_write_text
 from .models import PAPER, RuleModel, get_rule_model
-from .params import N_RULES, N_WEIGHTS, SimConfig, validate_weights, weights_from_dict, weights_to_dict
+from .params import N_RULES, N_WEIGHTS, SimConfig, weights_from_dict, weights_to_dict
 
 FORMAT = "flock_envs.rules/1"
 

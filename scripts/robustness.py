@@ -64,7 +64,8 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 
 import numpy as np
 
-from flock_envs import BREAM, SimConfig, evaluate, load_rules
+from flock_envs import BREAM, RuleSet, SimConfig, ruleset
+from flock_envs.evaluate import evaluate_rule_sets
 from flock_envs.fileio import atomic_savefig
 from flock_envs.metrics import METRIC_NAMES
 from flock_envs.params import ROBOTSIM_LIKE
@@ -213,7 +214,7 @@ def _stem(path: str) -> str:
 def robust_rules(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], list[str]]:
     """``{label: 20-vector}`` of the ``--robust`` specs and a note on each.
 
-    A spec is ``none``, a rules file or ``LABEL=FILE``; the first model is ``robust BRIAN``,
+    A spec is ``none``, a rules file, a shipped name (``brian-robust``) or ``LABEL=SPEC``; the first model is ``robust BRIAN``,
     the others ``robust BRIAN (<file stem>)`` unless labelled. Without ``--robust``: the
     rules of our run in ``scripts/results/`` (:data:`DEFAULT_ROBUST`) that exist for this size.
     """
@@ -231,7 +232,9 @@ def robust_rules(args: argparse.Namespace) -> tuple[dict[str, np.ndarray], list[
         if path == "none":
             notes.append("no robust BRIAN (--robust none)")
             continue
-        vec, where = load_rules(path)[0], os.path.relpath(path) if os.path.isabs(path) else path
+        rs = ruleset(path, args.n_agents)  # a file or a shipped name ("brian-robust"): its model and settings
+        vec = rs.vector if rs.model.is_paper and not rs.config else rs
+        where = os.path.relpath(path) if os.path.isabs(path) else path
         if label in models or label in ("BREAM", "BRIAN", "PPO"):
             raise ValueError(f"--robust: the label {label!r} is taken; name it with LABEL=FILE")
         models[label] = vec
@@ -298,8 +301,8 @@ def fly(models: dict[str, Any], cond: Condition, args: argparse.Namespace, base:
         seeds: tuple[int, ...]) -> dict[str, dict[str, np.ndarray]]:
     """``{model: {metric: (S,) per-layout values}}`` of every model under ``cond``, paired."""
     config = {**base, **cond.config}
-    rules = {k: v for k, v in models.items() if isinstance(v, np.ndarray)}
-    ev = evaluate(np.vstack(list(rules.values())), n_agents=args.n_agents, seeds=list(seeds), **config)
+    rules = {k: v for k, v in models.items() if isinstance(v, (np.ndarray, RuleSet))}
+    ev = evaluate_rule_sets(list(rules.values()), n_agents=args.n_agents, seeds=list(seeds), **config)
     out = {name: {m: np.asarray(ev.per_seed[m][i]) for m in KEPT if m in ev.per_seed}
            for i, name in enumerate(rules)}
     for name, model in models.items():
@@ -598,7 +601,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"(no robust-vs-ideal table: it needs the option {ALL!r} at multiplier 1 and level 0)")
     doc = {"n_agents": args.n_agents, "seeds": list(seeds), "base_config": base, "robotsim_like": ROBOTSIM_LIKE,
            "models": {"BRIAN": brian_label, "robust": robust_notes, "PPO": ppo_note},
-           "rules": {k: v.tolist() for k, v in models.items() if isinstance(v, np.ndarray)},
+           "rules": {k: (v.tolist() if isinstance(v, np.ndarray) else {"model": v.model.name, "vector": v.vector.tolist(),
+                                                                        "config": v.config})
+                     for k, v in models.items() if isinstance(v, (np.ndarray, RuleSet))},
            "conditions": [{"option": c.option, "level": c.level, "multiplier": c.multiplier, "config": c.config,
                            "per_seed": {name: {m: v.tolist() for m, v in results[c.key][name].items()}
                                         for name in names_}} for c in conds],

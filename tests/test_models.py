@@ -203,3 +203,35 @@ def test_old_rules_file_loads_as_the_paper_model(tmp_path):
         parse_ruleset(dict(doc, model="zzz"))
     with pytest.raises(ValueError, match="config may only hold controller settings"):
         RuleSet(BREAM, config={"position_noise": 0.1})
+
+
+def test_gym_face_takes_a_rule_model():
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("GFlock-Tunnel-v0", n_agents=5, time_limit=10, model="gflock-brake")
+    assert env.action_space.shape == (34,)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.reset(seed=0)
+    v = brake_vector(BREAM, f_gain=2.0).astype(np.float32)
+    _, reward, *_ , info = env.step(v)
+    direct = evaluate(v.astype(np.float64), model="gflock-brake", n_agents=5, time_limit=10,
+                      seeds=[info["layout_seed"]])
+    assert reward == pytest.approx(-direct.fitness[0])
+    with pytest.raises(ValueError, match=r"action must have shape \(34,\)"):
+        env.step(BREAM.astype(np.float32))
+
+
+def test_pettingzoo_rule_controller_flies_a_model_like_evaluate():
+    from flock_envs.controllers import RuleController
+
+    v = brake_vector(BREAM, f_gain=2.0, s_gain=1.0)
+    v[N_WEIGHTS + CAP_FIRST + 2] = 0.6
+    env = flock_envs.parallel_env(n_agents=6, time_limit=20, platform="ground_robot")
+    env.reset(seed=0)
+    ctrl = RuleController(RuleSet(v, BRAKE))
+    while env.agents:
+        env.step(ctrl(env))
+    seed = env.layout_seed
+    direct = evaluate(v, model=BRAKE, n_agents=6, time_limit=20, seeds=[seed], platform="ground_robot")
+    np.testing.assert_array_equal(env.simulator.state.pos, direct.final_state.pos)

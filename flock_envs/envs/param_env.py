@@ -23,7 +23,8 @@ from gymnasium.vector.utils import batch_space
 from ..dynamics import Simulator
 from ..evaluate import spawn_batch
 from ..metrics import Fitness, episode_metrics
-from ..params import N_WEIGHTS, WEIGHT_HIGH, WEIGHT_LOW, SimConfig, validate_weights
+from ..models import get_rule_model
+from ..params import SimConfig
 from ..scenarios import Scenario, ScenarioSpec, resolve_layouts, resolve_scenario, scenario_label
 from .render import HumanViewer, Renderer
 
@@ -80,11 +81,14 @@ class ParamEpisodes:
         render_mode: ``None``, ``"rgb_array"`` or ``"human"``; any mode records trajectories.
         reward_mode: one of :data:`REWARD_MODES`.
         fitness: fitness object (default :class:`~flock_envs.metrics.ProductFitness`).
-        **config: :class:`~flock_envs.params.SimConfig` fields; unknown keys raise ``ValueError``.
+        model: the rule model whose vector is the action (:mod:`flock_envs.models`; default the
+            paper's 20 weights): the action space is its box.
+        **config: :class:`~flock_envs.params.SimConfig` fields (and ``platform``); unknown keys
+            raise ``ValueError``.
     """
 
     def __init__(self, scenario: ScenarioSpec = "tunnel", n_agents: int = 20, render_mode: str | None = None,
-                 reward_mode: str = "neg", fitness: Fitness | None = None, **config: Any):
+                 reward_mode: str = "neg", fitness: Fitness | None = None, model: Any = None, **config: Any):
         if reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
         if render_mode is not None and render_mode not in RENDER_MODES:
@@ -101,8 +105,9 @@ class ParamEpisodes:
         self.fitness = fitness
         self.observation_space = spaces.Box(np.zeros_like(OBSERVATION_HIGH), OBSERVATION_HIGH, dtype=np.float32)
         self.observation = self.observe(self.scenario)  # of layout seed 0 (every episode's, for a fixed map)
-        self.action_space = spaces.Box(WEIGHT_LOW.astype(np.float32), WEIGHT_HIGH.astype(np.float32),
-                                       shape=(N_WEIGHTS,), dtype=np.float32)
+        self.model = get_rule_model(model)
+        self.action_space = spaces.Box(self.model.low.astype(np.float32), self.model.high.astype(np.float32),
+                                       shape=(self.model.dim,), dtype=np.float32)
         self.trajectory: list | None = None  # of the last flown batch, when rendering
         self.flown: tuple[Scenario, ...] = ()  # the layouts of the last flown batch
         self._by_seed: dict[int, Scenario] = {}
@@ -131,12 +136,13 @@ class ParamEpisodes:
         return np.stack([self.observe(sc) for sc in self.layouts(seeds)])
 
     def check_actions(self, actions: Any, batch: int | None) -> np.ndarray:
-        """Validated float64 weights: ``(20,)`` -> ``(1, 20)`` when ``batch`` is None, else ``(batch, 20)``."""
+        """Validated float64 vectors: ``(dim,)`` -> ``(1, dim)`` when ``batch`` is None, else ``(batch, dim)``."""
         shape = np.shape(actions)
-        expected = (N_WEIGHTS,) if batch is None else (batch, N_WEIGHTS)
+        dim = self.model.dim
+        expected = (dim,) if batch is None else (batch, dim)
         if shape != expected:
             raise ValueError(f"action must have shape {expected}, got shape {shape}")
-        return validate_weights(actions, name="action" if batch is None else "actions")
+        return self.model.validate(actions, name="action" if batch is None else "actions")
 
     def fly(self, weights: np.ndarray, seeds: Sequence[int]) -> dict[str, np.ndarray]:
         """Fly row ``k`` of ``weights (K, 20)`` from start layout ``seeds[k]``, all as one batch.
@@ -147,7 +153,10 @@ class ParamEpisodes:
         layouts = self.layouts(seeds)
         state = spawn_batch(layouts, self.n_agents, self.config, list(seeds))
         sim = Simulator(layouts, self.config, state, record_trajectory=self.render_mode is not None)
-        sim.run(weights)
+        if self.model.is_paper:
+            sim.run(weights)
+        else:
+            sim.fly(self.model, *self.model.split(weights))
         self.trajectory = sim.trajectory
         self.flown = layouts
         return episode_metrics(sim.series, sim.state, self.config, self.fitness)
@@ -219,6 +228,10 @@ _DOC_ARGUMENTS = """
     * ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.
     * ``reward_mode``: ``"neg"`` (default, reward ``-F``) or ``"neg_log"`` (reward ``-log F``).
     * ``fitness``: a fitness object (default :class:`flock_envs.metrics.ProductFitness`).
+    * ``model``: the rule model whose vector is the action (``"gflock"``, the paper's 20
+      weights, by default; ``"gflock-brake"``: 34 parameters; see :mod:`flock_envs.models`).
+    * ``platform``: a platform profile (``flock_envs.platforms.PLATFORMS``); the fields
+      below override its values.
     * any :class:`flock_envs.params.SimConfig` field as a keyword, e.g. ``time_limit=60``,
       ``dt=0.1``; an unknown keyword raises ``ValueError`` naming it. The realism options
       (``position_noise``, ``latency``, ``packet_loss``, ``wind_speed``, ``failure_rate``, ...;
@@ -245,7 +258,8 @@ class GFlockParamEnv(gym.Env):
 
     ``Box(0, 1, (20,), float32)``: the weights in ``flock_envs.params.WEIGHTS`` order,
     index ``rule * 5 + term`` (``WEIGHT_NAMES[i]`` names entry ``i``). NaN/inf, a wrong
-    shape or a value outside ``[0, 1]`` raises ``ValueError`` naming it. For agents that
+    shape or a value outside ``[0, 1]`` raises ``ValueError`` naming it. With ``model=``, the
+    box of that rule model (its 20 weights, then its own parameters). For agents that
     want ``[-1, 1]`` use ``gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)``.
 
     ## Observation Space

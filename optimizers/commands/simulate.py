@@ -17,7 +17,7 @@ from flock_envs import METRIC_NAMES, evaluate
 from flock_envs.envs.render import MAX_TRAIL, MAX_WIDTH
 from flock_envs.fileio import atomic_savefig
 from flock_envs.params import SimConfig, weights_to_dict
-from flock_envs.rulesets import resolve_rules
+from flock_envs.rulesets import ruleset
 
 from ..reproduce import draw_traces, markdown_table, sample_sd
 from ..results import atomic_write_text, to_jsonable
@@ -39,7 +39,7 @@ def register(subparsers) -> None:
                     "(mean, sd and per seed) and draw the first seed's episode as a GIF / PNG.")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--rules", default="bream",
-                      help="'bream', 'brian' (shipped rules for --n-agents) or a rules JSON file "
+                      help="'bream', 'brian' (shipped rules for --n-agents), 'brian-robust', or a rules JSON file "
                            "(default: %(default)s)")
     what.add_argument("--policy", default=None, metavar="ZIP",
                       help="a learned per-robot policy (.zip from gflock train-rl) instead of rules; "
@@ -138,8 +138,9 @@ def run(args: argparse.Namespace) -> int:
                              record_trajectory=record, **cfg)
         label = f"policy {Path(args.policy).name}"
     else:
-        weights, label = resolve_rules(args.rules, args.n_agents)
-        ev = evaluate(weights, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
+        rules = ruleset(args.rules, args.n_agents)  # its model and controller settings apply; flags override
+        weights, label = rules.vector, rules.name
+        ev = evaluate(rules, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
                       record_trajectory=record, **cfg)
     per_seed = {k: v[0] for k, v in ev.per_seed.items()}  # one row: the rules or the policy
     print(f"## {label}: {args.n_agents} robots, scenario {args.scenario!r}, seeds {list(seeds)}\n")
@@ -151,7 +152,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {args.png}")
     if args.json:
         doc = {"label": label, "scenario": args.scenario, "n_agents": args.n_agents, "seeds": list(seeds),
-               "config": ev.config.to_dict(), "weights": None if weights is None else weights_to_dict(weights),
+               "config": ev.config.to_dict(),
+               "model": None if weights is None else rules.model.name,
+               "weights": None if weights is None else weights_to_dict(weights[:20]),
+               "params": None if weights is None or rules.model.is_paper else rules.model.params_to_dict(weights),
                "metrics": ev.row(0), "per_seed": per_seed}
         atomic_write_text(args.json, json.dumps(to_jsonable(doc), indent=1) + "\n")
         print(f"wrote {args.json}")

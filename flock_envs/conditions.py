@@ -1,0 +1,232 @@
+"""Mixed conditions: one evaluation over several scenario families, swarm sizes and platforms.
+
+Rules that must carry over are judged on many conditions at once. A :class:`Conditions` is a
+list of :class:`Condition` cells (a scenario, a swarm size, a platform and SimConfig fields),
+each optionally with *ranges*: realism options drawn anew for every layout, uniformly in
+``[low, high]``, from the layout's own seed (so every candidate meets the same draws: common
+random numbers still hold). :func:`evaluate_conditions` flies every vector in every cell and
+the reference rules (BREAM by default) beside them under the very same conditions.
+
+Example:
+    >>> mix = Conditions.grid(scenarios=("tunnel", "random"), sizes=(20, 100),
+    ...                       platforms=(None, "outdoor_drone"), ranges={"comm_delay": (0.0, 0.4)})
+    >>> res = evaluate_conditions(vectors, mix, seeds=range(4), model="gflock-brake")
+    >>> res.metric("death_rate")        # (P, cells) seed means
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import zlib
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .evaluate import Evaluation, evaluate, resolve_seeds
+from .models import RuleModel, get_rule_model
+from .params import SimConfig, check_int
+from .platforms import get_platform
+from .rulesets import BREAM
+from .scenarios import ScenarioSpec, scenario_label
+
+#: Realism options a :class:`Condition` may draw per layout (the SimConfig fields of the world).
+RANGED_FIELDS = ("position_noise", "velocity_noise", "latency", "comm_delay", "sense_period", "comm_range",
+                 "packet_loss", "accel_noise", "wind_speed", "wind_angle", "wind_gust", "relaxation_time",
+                 "failure_rate")
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One cell of a mixed evaluation.
+
+    Attributes:
+        scenario: a registered name, a Scenario or a builder (as ``evaluate`` takes).
+        n_agents: robots per episode.
+        platform: a platform name (``flock_envs.platforms.PLATFORMS``) or None (ideal robots).
+        config: further ``SimConfig`` fields, over the platform's values.
+        ranges: ``{realism field: (low, high)}`` drawn per layout from its seed, over both.
+    """
+
+    scenario: ScenarioSpec = "tunnel"
+    n_agents: int = 20
+    platform: str | None = None
+    config: Mapping[str, Any] = field(default_factory=dict)
+    ranges: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "n_agents", check_int("n_agents", self.n_agents, 1))
+        if self.platform is not None:
+            get_platform(self.platform)
+        object.__setattr__(self, "config", dict(self.config))
+        ranges = {}
+        for key, bounds in dict(self.ranges).items():
+            if key not in RANGED_FIELDS:
+                raise ValueError(f"ranges: {key!r} is not a realism option; allowed: {list(RANGED_FIELDS)}")
+            try:
+                low, high = (float(b) for b in bounds)
+            except (TypeError, ValueError):
+                raise ValueError(f"ranges[{key!r}] must be (low, high), got {bounds!r}") from None
+            if not low <= high:
+                raise ValueError(f"ranges[{key!r}] = ({low}, {high}): low must be <= high")
+            for value in (low, high):  # both ends within the field's bounds
+                SimConfig.from_kwargs(platform=self.platform, **{**self.config, key: value})
+            ranges[key] = (low, high)
+        object.__setattr__(self, "ranges", ranges)
+        SimConfig.from_kwargs(platform=self.platform, **self.config)
+
+    @property
+    def label(self) -> str:
+        """``"tunnel n=20 outdoor_drone"``-style name of the cell."""
+        extra = " ".join(f"{k}={v:g}" for k, v in self.config.items())
+        ranged = " ".join(f"{k}~[{lo:g},{hi:g}]" for k, (lo, hi) in self.ranges.items())
+        return " ".join(x for x in (scenario_label(self.scenario), f"n={self.n_agents}",
+                                    self.platform or "ideal", extra, ranged) if x)
+
+    def fields(self, seed: int, cell: int) -> dict[str, Any]:
+        """The SimConfig keywords of layout ``seed`` in this cell (``cell``: its index, a stream of the draw)."""
+        out: dict[str, Any] = {"platform": self.platform, **self.config}
+        if self.ranges:
+            # its own stream per field name, so adding a range does not move the others' draws
+            for key, (low, high) in self.ranges.items():
+                rng = np.random.default_rng([seed, cell, zlib.crc32(key.encode())])
+                out[key] = float(low + (high - low) * rng.random())
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"scenario": scenario_label(self.scenario), "n_agents": self.n_agents, "platform": self.platform,
+                "config": dict(self.config), "ranges": {k: list(v) for k, v in self.ranges.items()}}
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """The cells of a mixed evaluation (see the module docstring)."""
+
+    cells: tuple[Condition, ...]
+
+    def __post_init__(self) -> None:
+        cells = tuple(self.cells)
+        if not cells:
+            raise ValueError("Conditions needs at least one cell")
+        for c in cells:
+            if not isinstance(c, Condition):
+                raise TypeError(f"Conditions cells must be Condition objects, got {type(c).__name__}")
+        object.__setattr__(self, "cells", cells)
+
+    @classmethod
+    def grid(cls, scenarios: Sequence[ScenarioSpec] = ("tunnel",), sizes: Sequence[int] = (20,),
+             platforms: Sequence[str | None] = (None,), config: Mapping[str, Any] | None = None,
+             ranges: Mapping[str, tuple[float, float]] | None = None) -> "Conditions":
+        """Every combination of ``scenarios x sizes x platforms``, with the same ``config`` and ``ranges``."""
+        return cls(tuple(Condition(s, n, p, dict(config or {}), dict(ranges or {}))
+                         for s, n, p in itertools.product(scenarios, sizes, platforms)))
+
+    @property
+    def labels(self) -> list[str]:
+        return [c.label for c in self.cells]
+
+    def to_dict(self) -> list[dict[str, Any]]:
+        return [c.to_dict() for c in self.cells]
+
+
+@dataclass
+class ConditionsResult:
+    """What :func:`evaluate_conditions` returns: one :class:`~flock_envs.evaluate.Evaluation` per cell.
+
+    Row ``p < P`` of every cell is candidate ``p``; the last row is the reference (when one was
+    flown). ``per_seed`` metrics of a cell are ``(P [+1], S)``.
+    """
+
+    conditions: Conditions
+    seeds: tuple[int, ...]
+    cells: list[dict[str, np.ndarray]]  # per cell: metric -> (rows, S)
+    has_reference: bool
+
+    def metric(self, name: str, reference: bool = False) -> np.ndarray:
+        """``(P, cells)`` seed means of one metric (``reference=True``: the reference's ``(cells,)``)."""
+        table = np.stack([c[name].mean(axis=1) for c in self.cells], axis=1)
+        if reference:
+            if not self.has_reference:
+                raise ValueError("no reference was flown")
+            return table[-1]
+        return table[:-1] if self.has_reference else table
+
+
+def evaluate_conditions(vectors: Any, conditions: Conditions | Condition | Iterable[Condition], *,
+                        seeds: int | Iterable[int] | None = None, model: str | RuleModel | None = None,
+                        reference: Any = BREAM, **config: Any) -> ConditionsResult:
+    """Fly every vector of ``model`` in every cell on the same layout seeds, and the reference beside them.
+
+    Args:
+        vectors: ``(P, model.dim)`` (or one vector).
+        conditions: the cells.
+        seeds: layout seeds (an int k: ``range(k)``).
+        model: the rule model of ``vectors`` (default the paper's).
+        reference: a 20-vector of the paper's model flown under the same conditions (as the
+            model's vector with its own parameters at their defaults, which is the paper's model
+            for the shipped models), or None.
+        **config: SimConfig fields for every cell (under each cell's own).
+
+    Returns:
+        A :class:`ConditionsResult`.
+    """
+    if isinstance(conditions, Condition):
+        conditions = Conditions((conditions,))
+    elif not isinstance(conditions, Conditions):
+        conditions = Conditions(tuple(conditions))
+    m = get_rule_model(model)
+    rows = m.validate(vectors)
+    if reference is not None:
+        ref = m.embed(reference) if not m.is_paper else m.validate(reference)
+        rows = np.vstack([rows, ref])
+    seed_list = resolve_seeds(seeds)
+    out = []
+    for k, cell in enumerate(conditions.cells):
+        if cell.ranges:  # every layout its own draw: one batch per seed
+            parts = [evaluate(rows, model=m, scenario=cell.scenario, n_agents=cell.n_agents, seeds=[s],
+                              **{**config, **cell.fields(s, k)}) for s in seed_list]
+            out.append({name: np.concatenate([p.per_seed[name] for p in parts], axis=1) for name in parts[0].per_seed})
+        else:
+            res: Evaluation = evaluate(rows, model=m, scenario=cell.scenario, n_agents=cell.n_agents,
+                                       seeds=seed_list, **{**config, **cell.fields(0, k)})
+            out.append(dict(res.per_seed))
+    return ConditionsResult(conditions, seed_list, out, reference is not None)
+
+
+def conditions_from_dicts(items: Iterable[Mapping[str, Any]]) -> Conditions:
+    """Inverse of :meth:`Conditions.to_dict` (a run file's record)."""
+    cells = []
+    for d in items:
+        known = {f.name for f in dataclasses.fields(Condition)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"condition: unknown key(s) {unknown}; known: {sorted(known)}")
+        fields = dict(d)
+        fields["ranges"] = {key: tuple(bounds) for key, bounds in dict(fields.get("ranges", {})).items()}
+        cells.append(Condition(**fields))
+    return Conditions(tuple(cells))
+
+
+#: The metrics :func:`carry_over_score` compares with the reference, besides deaths and arrivals.
+QUALITY_METRICS = ("aggregation", "anisotropy", "average_time", "uniformity")
+
+
+def carry_over_score(result: ConditionsResult, *, death_weight: float = 10.0, arrival_weight: float = 5.0,
+                     quality_weight: float = 0.25) -> np.ndarray:
+    """How well each candidate carries over (smaller is better): ``(P,)``, the mean over cells of
+
+    ``death_weight * death_rate + arrival_weight * (1 - arrival_rate)
+    + quality_weight * mean_m log(candidate_m / reference_m)`` over :data:`QUALITY_METRICS`,
+
+    the reference flown under the same conditions (so the last term is 0 for rules as good as
+    BREAM, negative for better ones). Deaths and arrivals dominate: a rule set must first keep
+    its robots, then fly a better swarm than the expert model.
+    """
+    if not result.has_reference:
+        raise ValueError("carry_over_score needs the reference flown beside the candidates")
+    score = death_weight * result.metric("death_rate") + arrival_weight * (1.0 - result.metric("arrival_rate"))
+    eps = 1e-9
+    quality = np.mean([np.log((result.metric(m) + eps) / (result.metric(m, reference=True) + eps))
+                       for m in QUALITY_METRICS], axis=0)
+    return (score + quality_weight * quality).mean(axis=1)

@@ -1,0 +1,219 @@
+"""Tune rules that carry over: CMA-ES on a rule model over mixed maps, sizes and platforms.
+
+Usage::
+
+    python scripts/tune_robust.py --out runs/robust                  # the run behind brian-robust
+    python scripts/tune_robust.py --out runs/robust --resume         # after a kill: replays history.jsonl
+    python scripts/tune_robust.py --preset tiny --generations 2 --population 4 --out /tmp/r   # a tiny try
+
+Every generation flies each candidate, and BREAM beside it, in every cell of the preset's
+:class:`~flock_envs.conditions.Conditions` (scenario family x swarm size x platform, some with
+realism options drawn per layout) on the training layouts, and minimises
+:func:`~flock_envs.conditions.carry_over_score` (deaths and arrivals first, then the swarm's
+quality against BREAM under the same conditions). CMA-ES searches the model's box scaled to
+``[0, 1]^dim``, from BRIAN(20)'s weights with the model's own parameters mid-range.
+
+Seed sets (disjoint): training layouts ``--train-seeds`` (default 0..3, fixed for the run),
+validation ``VALIDATION_SEEDS`` (2000..2009: the final choice among the best candidates),
+and the sealed test set 3000..3029 that no choice here looks at (``scripts/robustness.py``
+and ``scripts/generalization.py`` report on it).
+
+Outputs in ``--out``: ``run.json`` (every setting), ``history.jsonl`` (one line per generation:
+candidates and scores; the checkpoint: resume replays it and checks every line bit for bit),
+``best_rules.json`` (model, parameters, controller settings, and in ``meta`` the command,
+versions and conditions) and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform as _platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import flock_envs
+from flock_envs.conditions import Condition, Conditions, carry_over_score, conditions_from_dicts, evaluate_conditions
+from flock_envs.fileio import atomic_write_text
+from flock_envs.models import get_rule_model
+from flock_envs.params import N_WEIGHTS
+from flock_envs.rulesets import controller_settings, save_rules
+
+VALIDATION_SEEDS = tuple(range(2000, 2010))
+TEST_SEEDS = tuple(range(3000, 3030))
+#: Controller settings every candidate flies with (recorded in the rules file).
+CONTROLLER = {"delay_compensation": 1.0}
+
+_OUTDOOR_RANGES = {"comm_delay": (0.0, 0.4), "relaxation_time": (0.0, 0.3), "position_noise": (0.0, 0.1)}
+
+PRESETS: dict[str, Conditions] = {
+    # what brian-robust was tuned on: both families the targets name, both sizes, every platform
+    "robust": Conditions((
+        Condition("tunnel", 20), Condition("random", 20),
+        Condition("tunnel", 20, "indoor_quadrotor"), Condition("random", 20, "indoor_quadrotor"),
+        Condition("tunnel", 20, "ground_robot"), Condition("random", 20, "ground_robot"),
+        Condition("tunnel", 20, "outdoor_drone"), Condition("random", 20, "outdoor_drone", ranges=_OUTDOOR_RANGES),
+        Condition("tunnel", 20, "robotsim_like"),
+        Condition("tunnel", 100, "outdoor_drone"), Condition("random", 100),
+    )),
+    # the test suite's: 2 families x 2 sizes x 2 platforms, small and short
+    "tiny": Conditions.grid(("tunnel", "random"), (4, 6), (None, "outdoor_drone")),
+}
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out (replays its history)")
+    p.add_argument("--preset", default="robust", choices=sorted(PRESETS), help="conditions (default: robust)")
+    p.add_argument("--model", default="gflock-brake", help="rule model (default: gflock-brake)")
+    p.add_argument("--generations", type=int, default=40, help="CMA-ES generations (default: 40)")
+    p.add_argument("--population", type=int, default=16, help="candidates per generation (default: 16)")
+    p.add_argument("--sigma", type=float, default=0.2, help="initial step size in the unit box (default: 0.2)")
+    p.add_argument("--train-seeds", type=int, default=4, help="training layouts 0..K-1 (default: 4)")
+    p.add_argument("--validation-seeds", type=int, default=len(VALIDATION_SEEDS),
+                   help=f"validation layouts from {VALIDATION_SEEDS[0]} (default: {len(VALIDATION_SEEDS)})")
+    p.add_argument("--finalists", type=int, default=5, help="best candidates re-flown on validation (default: 5)")
+    p.add_argument("--time-limit", type=float, default=None, help="episode time limit (default: SimConfig's)")
+    p.add_argument("--seed", type=int, default=1, help="CMA-ES seed (>= 1; default: 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    for name, low in (("generations", 1), ("population", 2), ("train_seeds", 1), ("validation_seeds", 1),
+                      ("finalists", 1), ("seed", 1)):
+        if getattr(args, name) < low:
+            p.error(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    if not 0 < args.sigma <= 1:
+        p.error(f"--sigma must be in (0, 1], got {args.sigma}")
+    return args
+
+
+SETTINGS = ("preset", "model", "generations", "population", "sigma", "train_seeds", "validation_seeds",
+            "finalists", "time_limit", "seed")
+
+
+def run_record(args: argparse.Namespace, conditions: Conditions) -> dict:
+    return {"script": "scripts/tune_robust.py", **{k: getattr(args, k) for k in SETTINGS},
+            "controller": CONTROLLER, "conditions": conditions.to_dict()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        import cma
+    except ImportError:
+        print('tune_robust.py needs the cma package: pip install "flock-envs[cma]"', file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    model = get_rule_model(args.model)
+    conditions = PRESETS[args.preset]
+    record = run_record(args, conditions)
+    run_file, hist_file = out / "run.json", out / "history.jsonl"
+    if args.resume:
+        if not run_file.is_file():
+            print(f"--resume: {run_file} does not exist", file=sys.stderr)
+            return 2
+        recorded = json.loads(run_file.read_text())
+        if recorded != json.loads(json.dumps(record)):
+            diff = sorted(k for k in record if recorded.get(k) != json.loads(json.dumps(record)).get(k))
+            print(f"--resume: the settings differ from {run_file}: {diff}", file=sys.stderr)
+            return 2
+        conditions = conditions_from_dicts(recorded["conditions"])
+    else:
+        if out.exists() and any(out.iterdir()):
+            print(f"--out {out} is not empty; pass --resume to continue that run", file=sys.stderr)
+            return 2
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run_file, json.dumps(record, indent=2) + "\n")
+    extra_cfg = {} if args.time_limit is None else {"time_limit": args.time_limit}
+    low, high = model.low, model.high
+    u0 = np.full(model.dim, 0.5)
+    u0[:N_WEIGHTS] = (flock_envs.brian(20) - low[:N_WEIGHTS]) / (high[:N_WEIGHTS] - low[:N_WEIGHTS])
+    names = model.names
+    u0[[k for k, n in enumerate(names) if n.startswith("speed_cap.")]] = 0.8
+    es = cma.CMAEvolutionStrategy(u0.tolist(), args.sigma, {"bounds": [0.0, 1.0], "popsize": args.population,
+                                                             "seed": args.seed, "verbose": -9})
+    train = tuple(range(args.train_seeds))
+
+    def score(vectors: np.ndarray, seeds) -> np.ndarray:
+        res = evaluate_conditions(vectors, conditions, seeds=seeds, model=model, **CONTROLLER, **extra_cfg)
+        return carry_over_score(res)
+
+    lines = hist_file.read_text().splitlines() if hist_file.exists() else []
+    history: list[dict] = []
+    for k, line in enumerate(lines):  # replay: every recorded generation must come out bit for bit
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            if k == len(lines) - 1:  # a line cut by a kill: dropped, the generation is flown again
+                break
+            print(f"{hist_file}: line {k + 1} is not JSON", file=sys.stderr)
+            return 2
+        u = np.array(es.ask())
+        if rec.get("generation") != k or np.array(rec["unit"]).shape != u.shape or not np.array_equal(rec["unit"], u):
+            print(f"{hist_file}: line {k + 1} is not what this run asks at generation {k} (another run's "
+                  "history, or a changed code); start a new --out", file=sys.stderr)
+            return 2
+        f = np.array(rec["scores"], dtype=float)
+        if f.shape != (len(u),) or not np.isfinite(f).all():
+            print(f"{hist_file}: line {k + 1} has bad scores {rec['scores']!r}", file=sys.stderr)
+            return 2
+        es.tell(list(u), f.tolist())
+        history.append(rec)
+    if len(history) < len(lines):  # rewrite without the cut line
+        atomic_write_text(hist_file, "".join(json.dumps(r) + "\n" for r in history))
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        bar = tqdm(total=args.generations, initial=len(history), desc=f"tune_robust {args.preset}", unit="gen")
+    t0 = time.time()
+    with open(hist_file, "a") as fh:
+        for g in range(len(history), args.generations):
+            u = np.array(es.ask())
+            x = low + u * (high - low)
+            f = score(x, train)
+            es.tell(list(u), f.tolist())
+            rec = {"generation": g, "unit": u.tolist(), "scores": f.tolist()}
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+            history.append(rec)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(best=f"{min(min(r['scores']) for r in history):.4f}")
+    if bar is not None:
+        bar.close()
+    # final choice on the validation layouts among the best training candidates
+    flat = [(s, g, i) for g, r in enumerate(history) for i, s in enumerate(r["scores"])]
+    flat.sort()
+    finalists = [low + np.array(history[g]["unit"][i]) * (high - low) for _, g, i in flat[:args.finalists]]
+    val_seeds = VALIDATION_SEEDS[:args.validation_seeds]
+    print(f"validating {len(finalists)} finalists on {len(val_seeds)} layouts ...", file=sys.stderr)
+    val = score(np.array(finalists), val_seeds)
+    best = int(np.argmin(val))
+    vector = finalists[best]
+    given = [a for a in (argv if argv is not None else sys.argv[1:]) if a != "--resume"]
+    meta = {"command": "python scripts/tune_robust.py " + " ".join(given),
+            "run": record, "training_score": flat[best][0], "validation_score": float(val[best]),
+            "validation_seeds": list(val_seeds), "train_seeds": list(train), "sealed_test_seeds": list(TEST_SEEDS),
+            "flock_envs_version": flock_envs.__version__, "numpy": np.__version__, "cma": cma.__version__,
+            "python": _platform.python_version()}
+    cfg = flock_envs.SimConfig.from_kwargs(**CONTROLLER, **extra_cfg)
+    save_rules(out / "best_rules.json", vector, name=f"robust_{args.preset}_{model.name}", meta=meta,
+               model=model, config=cfg)
+    lines = [f"# tune_robust {args.preset}", "", f"- model: `{model.name}`, {model.dim} parameters",
+             f"- {len(history)} generations x {args.population}; training layouts {list(train)}",
+             f"- validation layouts {list(val_seeds)}: finalists' scores {np.round(val, 4).tolist()}, chose {best}",
+             f"- controller settings: {controller_settings(cfg)}", "", "| cell |", "|---|"]
+    lines += [f"| {label} |" for label in conditions.labels]
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    print(f"best_rules.json: validation score {val[best]:.4f} (training {flat[best][0]:.4f}); "
+          f"{time.time() - t0:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
