@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flock_envs import BREAM, METRIC_NAMES, brian, evaluate
+from flock_envs import BREAM, METRIC_NAMES, brian, evaluate, ruleset
+from flock_envs.evaluate import evaluate_rule_sets
 from flock_envs.fileio import atomic_savefig
 from optimizers.cma_es import CMAConfig, resume_cma, run_cma
 from optimizers.commands.common import add_config_arguments, sim_config
@@ -58,7 +59,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-seeds", type=int, default=8, help="maps per candidate (default: %(default)s)")
     p.add_argument("--final-seeds", type=int, default=30, help="maps of the final selection (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="run seed (default: %(default)s)")
-    p.add_argument("--seeds", type=int, default=30, help="held-out layouts / maps from 1000 (default: %(default)s)")
+    p.add_argument("--seeds", type=int, default=30, help="held-out layouts / maps (default: %(default)s)")
+    p.add_argument("--first-seed", type=int, default=1000,
+                   help="first held-out layout (default: %(default)s; 3000 = the sealed test set of brian-robust)")
+    p.add_argument("--rules", nargs="+", default=[], metavar="SPEC",
+                   help="more rule sets to fly beside them: shipped names ('brian-robust') or rules files, each "
+                        "with its own model and settings")
     p.add_argument("--brian-tunnel", type=Path, default=None,
                    help="rules file of BRIAN(tunnel) (default: the shipped brian(n), or BREAM's if none ships)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -75,11 +81,15 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:
             tunnel_rules = brian()  # the generalist for sizes without their own rules
     models = {"BREAM": np.array(BREAM), "BRIAN(tunnel)": tunnel_rules, "BRIAN(random)": tuned_on_random(args, config)}
-    held = list(range(1000, 1000 + args.seeds))
-    W = np.vstack(list(models.values()))
-    rows, doc = [], {"held_out": held, "n_agents": args.n_agents, "rules": {k: v.tolist() for k, v in models.items()}}
+    for spec in args.rules:
+        rs = ruleset(spec, args.n_agents)
+        models[rs.name] = rs
+    held = list(range(args.first_seed, args.first_seed + args.seeds))
+    rows, doc = [], {"held_out": held, "n_agents": args.n_agents,
+                     "rules": {k: np.asarray(getattr(v, "vector", v)).tolist() for k, v in models.items()}}
     for scenario in SCENARIOS:
-        ev = evaluate(W, scenario=scenario, n_agents=args.n_agents, seeds=held, **config)
+        ev = evaluate_rule_sets(list(models.values()), scenario=scenario, n_agents=args.n_agents, seeds=held,
+                                **config)
         doc[scenario] = {name: {m: ev.per_seed[m][i].tolist() for m in (*METRIC_NAMES, "arrival_rate")}
                          for i, name in enumerate(models)}
         for i, name in enumerate(models):

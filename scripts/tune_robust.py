@@ -73,7 +73,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--model", default="gflock-brake", help="rule model (default: gflock-brake)")
     p.add_argument("--generations", type=int, default=40, help="CMA-ES generations (default: 40)")
     p.add_argument("--population", type=int, default=16, help="candidates per generation (default: 16)")
-    p.add_argument("--sigma", type=float, default=0.2, help="initial step size in the unit box (default: 0.2)")
+    p.add_argument("--sigma", type=float, default=0.15, help="initial step size in the unit box (default: 0.15)")
+    p.add_argument("--warm-start", type=int, default=48,
+                   help="random candidates (BRIAN(20)'s weights, the model's own parameters drawn in their box) "
+                        "flown first; CMA-ES starts at the best (default: 48; 0 = start mid-box)")
     p.add_argument("--train-seeds", type=int, default=4, help="training layouts 0..K-1 (default: 4)")
     p.add_argument("--validation-seeds", type=int, default=len(VALIDATION_SEEDS),
                    help=f"validation layouts from {VALIDATION_SEEDS[0]} (default: {len(VALIDATION_SEEDS)})")
@@ -91,7 +94,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-SETTINGS = ("preset", "model", "generations", "population", "sigma", "train_seeds", "validation_seeds",
+SETTINGS = ("preset", "model", "generations", "population", "sigma", "warm_start", "train_seeds", "validation_seeds",
             "finalists", "time_limit", "seed")
 
 
@@ -132,10 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     low, high = model.low, model.high
     u0 = np.full(model.dim, 0.5)
     u0[:N_WEIGHTS] = (flock_envs.brian(20) - low[:N_WEIGHTS]) / (high[:N_WEIGHTS] - low[:N_WEIGHTS])
-    names = model.names
-    u0[[k for k, n in enumerate(names) if n.startswith("speed_cap.")]] = 0.8
-    es = cma.CMAEvolutionStrategy(u0.tolist(), args.sigma, {"bounds": [0.0, 1.0], "popsize": args.population,
-                                                             "seed": args.seed, "verbose": -9})
+    caps = [k for k, n in enumerate(model.names) if n.startswith("speed_cap.")]
+    u0[caps] = 0.8
     train = tuple(range(args.train_seeds))
 
     def score(vectors: np.ndarray, seeds) -> np.ndarray:
@@ -144,34 +145,56 @@ def main(argv: list[str] | None = None) -> int:
 
     lines = hist_file.read_text().splitlines() if hist_file.exists() else []
     history: list[dict] = []
+    if args.warm_start:  # line 0 of the history: the warm start, drawn from the run's seed
+        rng = np.random.default_rng(args.seed)
+        warm = np.tile(u0, (args.warm_start, 1))
+        warm[:, N_WEIGHTS:] = rng.random((args.warm_start, model.dim - N_WEIGHTS))
+        warm[:, caps] = 0.4 + 0.6 * warm[:, caps]  # no cap below 40 % of v_max: the swarm must arrive in time
+        rec = json.loads(lines[0]) if lines else None
+        if rec is not None and (rec.get("generation") != "warm" or not np.array_equal(rec["unit"], warm)):
+            print(f"{hist_file}: line 1 is not this run's warm start; start a new --out", file=sys.stderr)
+            return 2
+        if rec is None:
+            rec = {"generation": "warm", "unit": warm.tolist(), "scores": score(low + warm * (high - low), train).tolist()}
+            with open(hist_file, "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+        history.append(rec)
+        lines = lines[1:]
+        u0 = warm[int(np.argmin(rec["scores"]))]
+    es = cma.CMAEvolutionStrategy(u0.tolist(), args.sigma, {"bounds": [0.0, 1.0], "popsize": args.population,
+                                                             "seed": args.seed, "verbose": -9})
+    first = len(history)
     for k, line in enumerate(lines):  # replay: every recorded generation must come out bit for bit
         try:
             rec = json.loads(line)
         except json.JSONDecodeError:
             if k == len(lines) - 1:  # a line cut by a kill: dropped, the generation is flown again
                 break
-            print(f"{hist_file}: line {k + 1} is not JSON", file=sys.stderr)
+            print(f"{hist_file}: line {first + k + 1} is not JSON", file=sys.stderr)
             return 2
         u = np.array(es.ask())
         if rec.get("generation") != k or np.array(rec["unit"]).shape != u.shape or not np.array_equal(rec["unit"], u):
-            print(f"{hist_file}: line {k + 1} is not what this run asks at generation {k} (another run's "
+            print(f"{hist_file}: line {first + k + 1} is not what this run asks at generation {k} (another run's "
                   "history, or a changed code); start a new --out", file=sys.stderr)
             return 2
         f = np.array(rec["scores"], dtype=float)
         if f.shape != (len(u),) or not np.isfinite(f).all():
-            print(f"{hist_file}: line {k + 1} has bad scores {rec['scores']!r}", file=sys.stderr)
+            print(f"{hist_file}: line {first + k + 1} has bad scores {rec['scores']!r}", file=sys.stderr)
             return 2
         es.tell(list(u), f.tolist())
         history.append(rec)
-    if len(history) < len(lines):  # rewrite without the cut line
+    if len(history) < first + len(lines):  # rewrite without the cut line
         atomic_write_text(hist_file, "".join(json.dumps(r) + "\n" for r in history))
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
-        bar = tqdm(total=args.generations, initial=len(history), desc=f"tune_robust {args.preset}", unit="gen")
+        bar = tqdm(total=args.generations, initial=len(history) - first, desc=f"tune_robust {args.preset}",
+                   unit="gen")
     t0 = time.time()
     with open(hist_file, "a") as fh:
-        for g in range(len(history), args.generations):
+        for g in range(len(history) - first, args.generations):
             u = np.array(es.ask())
             x = low + u * (high - low)
             f = score(x, train)
