@@ -83,3 +83,11 @@ def test_cli_platform_flag():
     assert cli_config(args) == {"platform": "outdoor_drone", "comm_delay": 0.4}
     cfg = SimConfig.from_kwargs(**cli_config(args))
     assert cfg.comm_delay == 0.4 and math.isclose(cfg.wind_angle, math.pi / 2)
+
+
+def test_the_docs_page_holds_the_current_table():
+    from conftest import ROOT
+
+    page = (ROOT / "docs" / "platforms.md").read_text()
+    inner = page.split("<!-- platform-table:start -->\n", 1)[1].split("\n<!-- platform-table:end -->", 1)[0]
+    assert inner == platform_table()
