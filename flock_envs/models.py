@@ -379,6 +379,10 @@ class BrakeModel(RuleModel):
     ) + tuple(ModelParam(f"speed_cap.{rule}", "1", 0.05, 1.0, 1.0,
                          f"largest speed in context {rule}, as a share of v_max") for rule in RULES)
 
+    def robot_model(self, vector: Any) -> "BrakeRobotModel":
+        """The per-robot maths of one vector (for :class:`flock_envs.RobotController`)."""
+        return BrakeRobotModel(vector)
+
     def velocity_change(self, sim: Any, sensing: Any, weights: np.ndarray, extra: np.ndarray) -> np.ndarray:
         c = sim.config
         pos, vel, _, own, use_own = sim.perceived()
@@ -388,6 +392,44 @@ class BrakeModel(RuleModel):
                       sensing.context, sensing.features, c.dt * c.gain, c.dt, c.v_max, c.r_attraction,
                       c.r_obstacle, dv)
         return dv
+
+
+class BrakeRobotModel:
+    """``gflock-brake`` for ONE robot (:class:`flock_envs.RobotController`): plain numpy, no kernel.
+
+    Args:
+        vector: one ``gflock-brake`` vector (34 values).
+
+    ``velocity_change(percept, config)`` reads the percept's rule vectors and context, its own
+    velocity, its ``neighbours`` ``(k, 4)`` within R2 and its ``walls`` ``(m, 4)``: per obstacle
+    within R3, the robot minus its nearest point and that edge's outward normal.
+    """
+
+    def __init__(self, vector: Any):
+        w, x = BRAKE.split(vector)
+        self.weights = w[0].reshape(N_RULES, N_TERMS)
+        self.x = x[0]
+
+    def velocity_change(self, percept: Any, config: Any) -> np.ndarray:
+        x = self.x
+        v = np.asarray(percept.velocity, dtype=np.float64)
+        rule = self.weights[percept.context]
+        f = percept.features
+        base = rule[0] * f[0]
+        for k in range(1, N_TERMS):
+            base = base + rule[k] * f[k]
+        fric = np.zeros(2)
+        for nx_, ny_, nvx, nvy in np.asarray(percept.neighbours, dtype=np.float64):
+            r = math.hypot(nx_ - percept.position[0], ny_ - percept.position[1])
+            allowed = max(x[F_SLACK], braking_curve(r - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
+            fric += _excess(v[0] - nvx, v[1] - nvy, allowed)
+        shill = np.zeros(2)
+        for ex, ey, nx_, ny_ in np.asarray(getattr(percept, "walls", np.zeros((0, 4))), dtype=np.float64):
+            shill += _shill(v[0], v[1], ex, ey, math.sqrt(ex * ex + ey * ey), nx_, ny_, x)
+        share = x[CAP_FIRST + percept.context]
+        sp = math.hypot(v[0], v[1])
+        keep = -(sp - share * config.v_max) / sp * v if share < 1.0 and sp > share * config.v_max else np.zeros(2)
+        return (config.dt * config.gain) * base + config.dt * (x[F_GAIN] * fric + x[S_GAIN] * shill) + keep
 
 
 def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel: np.ndarray,

@@ -77,6 +77,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--warm-start", type=int, default=48,
                    help="random candidates (BRIAN(20)'s weights, the model's own parameters drawn in their box) "
                         "flown first; CMA-ES starts at the best (default: 48; 0 = start mid-box)")
+    p.add_argument("--start", default=None, metavar="RULES",
+                   help="a rules file of the same model to start CMA-ES at (a second stage; no warm start); "
+                        "its vector is recorded in run.json")
     p.add_argument("--train-seeds", type=int, default=4, help="training layouts 0..K-1 (default: 4)")
     p.add_argument("--validation-seeds", type=int, default=len(VALIDATION_SEEDS),
                    help=f"validation layouts from {VALIDATION_SEEDS[0]} (default: {len(VALIDATION_SEEDS)})")
@@ -98,9 +101,10 @@ SETTINGS = ("preset", "model", "generations", "population", "sigma", "warm_start
             "finalists", "time_limit", "seed")
 
 
-def run_record(args: argparse.Namespace, conditions: Conditions) -> dict:
+def run_record(args: argparse.Namespace, conditions: Conditions, start: np.ndarray | None) -> dict:
     return {"script": "scripts/tune_robust.py", **{k: getattr(args, k) for k in SETTINGS},
-            "controller": CONTROLLER, "conditions": conditions.to_dict()}
+            "start": None if start is None else start.tolist(), "controller": CONTROLLER,
+            "conditions": conditions.to_dict()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,7 +117,15 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     model = get_rule_model(args.model)
     conditions = PRESETS[args.preset]
-    record = run_record(args, conditions)
+    start = None
+    if args.start is not None:
+        rs = flock_envs.load_ruleset(args.start)
+        if rs.model is not model:
+            print(f"--start {args.start}: its model is {rs.model.name!r}, not {model.name!r}", file=sys.stderr)
+            return 2
+        start = rs.vector
+        args.warm_start = 0
+    record = run_record(args, conditions, start)
     run_file, hist_file = out / "run.json", out / "history.jsonl"
     if args.resume:
         if not run_file.is_file():
@@ -137,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     u0[:N_WEIGHTS] = (flock_envs.brian(20) - low[:N_WEIGHTS]) / (high[:N_WEIGHTS] - low[:N_WEIGHTS])
     caps = [k for k, n in enumerate(model.names) if n.startswith("speed_cap.")]
     u0[caps] = 0.8
+    if start is not None:
+        u0 = np.clip((start - low) / (high - low), 0.0, 1.0)
     train = tuple(range(args.train_seeds))
 
     def score(vectors: np.ndarray, seeds) -> np.ndarray:
