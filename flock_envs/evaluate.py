@@ -11,25 +11,68 @@ from .dynamics import SERIES_CHUNK, Simulator, memory_estimate
 from .metrics import METRIC_NAMES, Fitness, episode_metrics
 from .params import SimConfig, check_memory, validate_weights
 from .realism import episode_keys
-from .scenarios import Scenario, ScenarioSpec, resolve_layouts
+from .scenarios import Scenario, ScenarioSpec, _check_n_agents, resolve_layouts
 from .state import Series, SwarmState
 
 
-def resolve_seeds(seeds: int | Iterable[int] | None) -> tuple[int, ...]:
-    """``None`` -> (0,); an int k -> (0, ..., k-1); else the given seeds (ints >= 0)."""
+def seed_count(seeds: int | Iterable[int] | None) -> int | None:
+    """The number of seeds a count or ``None`` stands for (without building them), else None."""
     if seeds is None:
-        return (0,)
+        return 1
     if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, bool):
         if seeds < 1:
             raise ValueError(f"seeds as a count must be >= 1, got {seeds}")
-        return tuple(range(int(seeds)))
-    out = tuple(seeds)
+        return int(seeds)
+    return None
+
+
+def resolve_seeds(seeds: int | Iterable[int] | None) -> tuple[int, ...]:
+    """``None`` -> (0,); an int k -> (0, ..., k-1); else the given seeds (ints >= 0).
+
+    Raises:
+        ValueError: a count below 1, an empty collection, a seed that is not an int >= 0,
+            or text (``str``, ``bytes``: ``b"ab"`` is not the seeds 97 and 98).
+    """
+    count = seed_count(seeds)
+    if count is not None:
+        return (0,) if seeds is None else tuple(range(count))
+    if isinstance(seeds, (str, bytes, bytearray, memoryview)):  # iterating text gives characters or bytes
+        shown = seeds[:40] if isinstance(seeds, str) else bytes(seeds[:40])
+        raise ValueError(f"seeds must be an int count or a collection of ints >= 0, got "
+                         f"{type(seeds).__name__} {shown!r}")
+    try:
+        out = tuple(seeds)
+    except TypeError:
+        raise ValueError(f"seeds must be an int count or a collection of ints >= 0, got "
+                         f"{type(seeds).__name__} {seeds!r:.60}") from None
     if not out:
         raise ValueError("seeds must not be empty")
     for s in out:
         if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
             raise ValueError(f"each seed must be an int >= 0, got {s!r}")
     return tuple(int(s) for s in out)
+
+
+def check_batch_memory(batch_size: int, n_agents: int, config: SimConfig, *, record_trajectory: bool = False,
+                       shape: str | None = None) -> None:
+    """Refuse a batch that cannot fit before any of its layouts is built or robot spawned.
+
+    Args:
+        batch_size: episodes flown at once.
+        n_agents: robots per episode.
+        config: the simulation constants (``max_steps``).
+        record_trajectory: whether every step's positions are kept.
+        shape: how the batch is named in the error (default ``"B episode(s) x N robot(s)"``).
+
+    Raises:
+        flock_envs.params.MemoryLimitError: the estimate (named) is above the memory limit.
+    """
+    shape = shape or f"{batch_size} episode(s) x {n_agents} robot(s)"
+    if record_trajectory:
+        check_memory(f"recording the trajectory of {shape} for up to {config.max_steps} steps "
+                     "(T x B x N x 2 floats and 2 flags)",
+                     memory_estimate(batch_size, n_agents, config.max_steps, record_trajectory=True))
+    check_memory(f"simulating {shape}", memory_estimate(batch_size, n_agents, min(config.max_steps, SERIES_CHUNK)))
 
 
 def spawn_batch(scenario: Scenario | Sequence[Scenario], n_agents: int, config: SimConfig,
@@ -140,16 +183,17 @@ def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int =
     """
     w = validate_weights(weights)
     cfg = SimConfig.from_kwargs(**config)
-    seed_list = resolve_seeds(seeds)
+    _check_n_agents(n_agents)
+    n_agents = int(n_agents)  # a numpy int (np.int8(5)) would overflow the memory estimate
+    n_seeds = seed_count(seeds)  # a count is checked before its seeds are built
+    seed_list = resolve_seeds(seeds) if n_seeds is None else None
+    n_seeds = n_seeds or len(seed_list)
+    # before any layout is built or robot spawned: fail at once, naming the memory needed
+    check_batch_memory(w.shape[0] * n_seeds, n_agents, cfg, record_trajectory=record_trajectory,
+                       shape=f"{w.shape[0]} weight vector(s) x {n_seeds} seed(s) x {n_agents} robot(s)")
+    if seed_list is None:
+        seed_list = resolve_seeds(seeds)
     layouts = resolve_layouts(scenario, n_agents, cfg, seed_list)
-    # before any robot is spawned: fail at once, naming the memory needed
-    B = w.shape[0] * len(seed_list)
-    shape = f"{w.shape[0]} weight vector(s) x {len(seed_list)} seed(s) x {n_agents} robot(s)"
-    if record_trajectory:
-        check_memory(f"recording the trajectory of {shape} for up to {cfg.max_steps} steps "
-                     "(T x B x N x 2 floats and 2 flags)",
-                     memory_estimate(B, n_agents, cfg.max_steps, record_trajectory=True))
-    check_memory(f"simulating {shape}", memory_estimate(B, n_agents, min(cfg.max_steps, SERIES_CHUNK)))
     P, S = w.shape[0], len(seed_list)
     state = spawn_batch(layouts, n_agents, cfg, seed_list, repeat=P)
     sim = Simulator(layouts * P, cfg, state, record_trajectory=record_trajectory)

@@ -5,15 +5,80 @@ Every output is first written to a temporary file beside its target, named
 (``os.replace``). A kill during the write leaves the old file untouched and the
 temporary file behind; the next write of the same target removes such leftovers
 of processes that are no longer running.
+
+Only regular files are replaced that way. A character device or a FIFO as the
+target (``--gif /dev/null``, ``--json /dev/stdout`` on a terminal or a pipe) is
+written through, never renamed over: even as root, ``/dev/null`` stays a device.
+Every other kind of target is refused with :class:`OutputFileError` before
+anything is written: a symbolic link to a regular file or a dangling one (a link
+is never replaced and never followed to a file elsewhere), a block device, a
+socket.
 """
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
+import stat
+import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
 _TMP_MARK = ".tmp-"
+
+#: What :func:`output_kind` calls a target: absent, a regular file, or written through.
+NEW, REGULAR, WRITE_THROUGH = "new", "regular", "write-through"
+
+
+class OutputFileError(ValueError):
+    """An output path that must not be written: it names the path and what it is."""
+
+
+def _is_write_through(mode: int) -> bool:
+    return stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)
+
+
+def output_kind(path: str | os.PathLike, *, what: str = "output") -> str:
+    """How ``path`` may be written: :data:`NEW`, :data:`REGULAR` (atomic replace) or
+    :data:`WRITE_THROUGH` (a character device or a FIFO, also behind a symbolic link).
+
+    Raises:
+        IsADirectoryError: ``path`` is a folder (or a link to one).
+        OutputFileError: ``path`` is a dangling symbolic link, a link to a regular file,
+            a block device, a socket or another kind of file that is not a regular one.
+    """
+    path = Path(path)
+    try:
+        own = os.lstat(path)
+    except FileNotFoundError:
+        return NEW
+    except NotADirectoryError:
+        raise NotADirectoryError(20, f"{what} {path}: a parent of it is a file, not a folder") from None
+    if stat.S_ISLNK(own.st_mode):
+        link = os.readlink(path)
+        try:
+            mode = os.stat(path).st_mode
+        except OSError:  # dangling, a loop, or a folder on its way that is missing
+            raise OutputFileError(f"{what} {path} is a symbolic link to {link!r}, which does not exist; "
+                                  "refusing to create a file through it (remove the link or name "
+                                  "another file)") from None
+        if stat.S_ISDIR(mode):
+            raise IsADirectoryError(21, f"{what} {path} is a folder, not a file")
+        if _is_write_through(mode):
+            return WRITE_THROUGH
+        raise OutputFileError(f"{what} {path} is a symbolic link to {link!r}; refusing to replace the link "
+                              "or to write through it (name the file itself)")
+    mode = own.st_mode
+    if stat.S_ISDIR(mode):
+        raise IsADirectoryError(21, f"{what} {path} is a folder, not a file")
+    if stat.S_ISREG(mode):
+        return REGULAR
+    if _is_write_through(mode):
+        return WRITE_THROUGH
+    kind = "a block device" if stat.S_ISBLK(mode) else "a socket" if stat.S_ISSOCK(mode) else \
+        f"not a regular file (mode {stat.filemode(mode)})"
+    raise OutputFileError(f"{what} {path} is {kind}; refusing to write to it")
 
 
 def temporary_path(path: str | os.PathLike) -> Path:
@@ -68,16 +133,28 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
     ``os.replace`` makes it visible in one step; on any error it is removed and
     ``path`` is left as it was.
 
+    A character device or a FIFO (``/dev/null``, a terminal, a pipe) is written
+    through instead: the content goes to a private temporary file first, then is
+    copied into the device, which stays what it was. Any other target that is not a
+    regular file is refused (:func:`output_kind`).
+
     Args:
         path: the file to create or replace.
         write: writes the whole content to the path it is given.
 
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        IsADirectoryError: ``path`` is a folder.
+        OutputFileError: ``path`` is neither a regular file nor absent nor a character
+            device or FIFO (see :func:`output_kind`).
+        OSError: the write itself failed (e.g. ``ENOSPC`` from ``/dev/full``; the
+            message names ``path``).
     """
     path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(21, f"{path} is a folder, not a file")
+    if output_kind(path) == WRITE_THROUGH:
+        return _write_through(path, write)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     tmp = temporary_path(path)
@@ -86,12 +163,57 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+        # Checked again just before the rename: what appeared at ``path`` meanwhile
+        # must not be replaced either, unless it is a regular file.
+        if output_kind(path) == WRITE_THROUGH:
+            _copy_into(tmp, path)
+        else:
+            os.replace(tmp, path)
     except BaseException:
         if os.path.lexists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def _write_through(path: Path, write: Callable[[str], None]) -> Path:
+    """``write`` into a private temporary file, then copy it into the device or FIFO ``path``."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:40]}{_TMP_MARK}", suffix=".out")
+    os.close(fd)
+    try:
+        write(tmp)
+        _copy_into(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def _copy_into(source: str | os.PathLike, path: Path) -> None:
+    """Copy ``source`` into the character device or FIFO ``path`` (never creating or replacing a file)."""
+    # No O_CREAT: nothing is created if the device vanished meanwhile. O_NONBLOCK makes
+    # opening a FIFO that nobody reads fail at once (ENXIO) rather than hang.
+    flags = os.O_WRONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        if exc.errno == errno.ENXIO:
+            raise OSError(exc.errno, f"cannot write {path}: it is a FIFO that no process is reading") from None
+        raise OSError(exc.errno, f"cannot open {path} for writing: {exc.strerror}") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not _is_write_through(mode):  # replaced between the check and the open
+            raise OutputFileError(f"{path} changed while it was being written (now {stat.filemode(mode)}); "
+                                  "nothing written")
+        os.set_blocking(fd, True)  # a FIFO with a slow reader must not end in EAGAIN
+        with os.fdopen(fd, "wb", closefd=False) as out, open(source, "rb") as src:
+            try:
+                shutil.copyfileobj(src, out)
+                out.flush()
+            except OSError as exc:
+                raise OSError(exc.errno, f"writing {path} failed: {exc.strerror}") from None
+    finally:
+        os.close(fd)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
@@ -130,13 +252,19 @@ def refuse_overwrite(path: str | os.PathLike, force: bool, *, what: str = "outpu
         FileExistsError: ``path`` exists and ``force`` is false.
         IsADirectoryError: ``path`` is a folder.
         NotADirectoryError: a parent of ``path`` is a file.
-        PermissionError: the folder that would hold ``path`` cannot be written.
+        PermissionError: the folder that would hold ``path`` (for a device or FIFO: the
+            device itself) cannot be written.
+        OutputFileError: ``path`` is a kind of file that is never written (a dangling
+            symbolic link, a link to a file, a block device, a socket; see :func:`output_kind`).
     """
     path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(21, f"{what} {path} is a folder, not a file")
-    if path.exists() and not force:
+    kind = output_kind(path, what=what)
+    if kind != NEW and not force:
         raise FileExistsError(17, f"{what} {path} exists; pass --force to overwrite it")
+    if kind == WRITE_THROUGH:  # written in place: its folder need not be writable, the device must be
+        if not os.access(path, os.W_OK):
+            raise PermissionError(13, f"{what}: {path} is not writable")
+        return path
     check_writable_folder(path.parent, what=f"{what} {path}")
     return path
 

@@ -109,11 +109,18 @@ def _rowsum(x: np.ndarray) -> np.ndarray:
     return np.cumsum(x, axis=1)[:, -1] if x.shape[1] else np.zeros(x.shape[0])
 
 
-def order_parameters(series: Series, state: SwarmState, config: SimConfig) -> dict[str, np.ndarray]:
+def order_parameters(series: Series, state: SwarmState, config: SimConfig, *,
+                     time_limit: float | None = None) -> dict[str, np.ndarray]:
     """Every order parameter of every batch member, ``{name: (B,)}``.
 
     Also returns ``arrival_rate``, ``episode_steps`` and ``episode_time`` (s): the step
     at which the last robot arrived or died, or the truncation step.
+
+    Args:
+        time_limit: the time (s) a robot that never arrives counts as in ``average_time``;
+            default ``config.time_limit``. An episode cut shorter than the configured limit
+            (PettingZoo's ``max_cycles``) passes its own length, which may be below the
+            smallest ``time_limit`` a :class:`~flock_envs.params.SimConfig` accepts.
     """
     s = series.view()
     in_flock = s.n_active > 0  # (B, T+1); once False it stays False
@@ -123,7 +130,7 @@ def order_parameters(series: Series, state: SwarmState, config: SimConfig) -> di
     uniformity = _rowsum(((s.gamma - aggregation[:, None]) ** 2) * in_flock) / cols
     moving = in_flock & (s.n_moving > 0)
     anisotropy = _rowsum(s.anisotropy * moving) / np.maximum(moving.sum(axis=1), 1)
-    arrival = np.minimum(state.arrival_time, config.time_limit)
+    arrival = np.minimum(state.arrival_time, config.time_limit if time_limit is None else time_limit)
     n_total = state.n_agents
     episode_steps = np.where(n_cols < s.length, n_cols, s.length - 1).astype(np.int64)
     return {
@@ -143,9 +150,10 @@ def order_parameters(series: Series, state: SwarmState, config: SimConfig) -> di
 
 
 def episode_metrics(series: Series, state: SwarmState, config: SimConfig,
-                    fitness: Fitness | None = None) -> dict[str, np.ndarray]:
-    """Order parameters plus the fitness and its factors, ``{name: (B,)}``."""
-    m = order_parameters(series, state, config)
+                    fitness: Fitness | None = None, *, time_limit: float | None = None) -> dict[str, np.ndarray]:
+    """Order parameters plus the fitness and its factors, ``{name: (B,)}``
+    (``time_limit``: see :func:`order_parameters`)."""
+    m = order_parameters(series, state, config, time_limit=time_limit)
     fit = ProductFitness() if fitness is None else fitness
     if not callable(fit):
         raise ValueError(f"fitness must be callable (a Fitness object), got {type(fit).__name__}: {fit!r:.60}")

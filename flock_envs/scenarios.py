@@ -548,13 +548,22 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
     """The layout of each episode: episode ``k`` flies ``builder(n_agents, config, layout_rng(seeds[k]))``.
 
     A :class:`Scenario` spec is every episode's layout. Equal layouts (a fixed builder such
-    as ``tunnel``) come back as one shared object.
+    as ``tunnel``) come back as one shared object. A builder that does not draw from its
+    generator (``tunnel``, ``open``, two-argument builders) is a fixed map: it is built
+    once and that layout serves every seed, however many.
     """
     _check_n_agents(n_agents)
     if isinstance(spec, Scenario):
         return (spec,) * len(seeds)
     builder = _builder_of(spec)
     n_agents = int(n_agents)
+    fixed_key = (spec if isinstance(spec, str) else None, builder, n_agents, config, None)
+    try:
+        fixed = _BY_SEED.get(fixed_key)
+    except TypeError:  # an unhashable builder: no memo
+        fixed_key, fixed = None, None
+    if fixed is not None:
+        return (canonical(fixed),) * len(seeds)
     out = []
     for s in seeds:
         key = (spec if isinstance(spec, str) else None, builder, n_agents, config, s)
@@ -563,7 +572,15 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
         except TypeError:  # an unhashable builder: no memo
             key, hit = None, None
         if hit is None:
-            hit = canonical(resolve_scenario(spec, n_agents, config, layout_rng(s)))
+            rng = layout_rng(s)
+            before = _rng_mark(rng)
+            hit = canonical(resolve_scenario(spec, n_agents, config, rng))
+            if _rng_mark(rng) == before:  # never drew: a pure builder gives this map for every seed
+                if fixed_key is not None:
+                    _BY_SEED[fixed_key] = hit
+                    if len(_BY_SEED) > _BY_SEED_SIZE:
+                        _BY_SEED.popitem(last=False)
+                return tuple(out) + (hit,) * (len(seeds) - len(out))
             if key is not None:
                 _BY_SEED[key] = hit
                 if len(_BY_SEED) > _BY_SEED_SIZE:
@@ -577,8 +594,15 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
 
 #: Layouts by (name, builder, n_agents, config, layout seed): a builder is a pure function
 #: of its generator, so a seed flown again (held-out seeds, final selections) is not redrawn.
+#: Layout seed ``None``: the one layout of a fixed map (a builder that never draws).
 _BY_SEED: "OrderedDict[tuple, Scenario]" = OrderedDict()
 _BY_SEED_SIZE = 512
+
+
+def _rng_mark(rng: np.random.Generator) -> tuple:
+    """What changes when a builder uses ``rng``: its bit generator's state and its spawn count."""
+    seed_seq = getattr(rng.bit_generator, "seed_seq", None)
+    return repr(rng.bit_generator.state), getattr(seed_seq, "n_children_spawned", None)
 
 
 def scenario_label(spec: ScenarioSpec) -> str:

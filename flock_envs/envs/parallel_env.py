@@ -108,6 +108,41 @@ class RewardConfig:
                 + self.arrival_bonus * arrived)
 
 
+def check_robot_rewards(out: Any, active: np.ndarray, reward: Any = None) -> np.ndarray:
+    """A reward function's output as float64 of ``active``'s shape, or a ValueError naming what is wrong.
+
+    Args:
+        out: what the reward callable returned: one reward per robot (``active``'s shape)
+            or a scalar (every robot's).
+        active: bool mask of the robots whose reward is used (``(N,)`` or ``(B, N)``);
+            only their rewards must be finite, the others are set to 0.
+        reward: the reward callable, named in the error.
+
+    Raises:
+        ValueError: not real numbers, a wrong shape, or a NaN / infinite reward of an
+            active robot (the first one is named with its value).
+    """
+    who = "the reward" if reward is None else \
+        f"reward {getattr(reward, '__qualname__', None) or type(reward).__name__}"
+    try:
+        arr = as_real_array(out, name=f"{who} output")
+    except TypeError as exc:
+        raise ValueError(str(exc)) from None
+    active = np.asarray(active, dtype=bool)
+    if arr.ndim == 0:
+        arr = np.full(active.shape, float(arr))
+    if arr.shape != active.shape:
+        raise ValueError(f"{who} returned shape {arr.shape}; it must return one reward per robot, "
+                         f"shape {active.shape} (or a scalar)")
+    bad = active & ~np.isfinite(arr)
+    if bad.any():
+        where = tuple(int(i) for i in np.argwhere(bad)[0])
+        robot = f"robot_{where[-1]}" if len(where) == 1 else f"swarm {where[0]}, robot_{where[-1]}"
+        raise ValueError(f"{who} gave {robot} the reward {float(arr[where])!r} (rewards must be finite; "
+                         f"{int(bad.sum())} robot(s) affected)")
+    return np.where(active, arr, 0.0)
+
+
 class GFlockParallelEnv(ParallelEnv):
     """G-flocking swarm as a PettingZoo ``ParallelEnv``: one agent per robot.
 
@@ -140,7 +175,10 @@ class GFlockParallelEnv(ParallelEnv):
 
     ## Rewards
     Per robot, see :class:`RewardConfig`: progress towards the target (metres), a
-    death penalty and an arrival bonus (defaults 1 per m, -50, +50).
+    death penalty and an arrival bonus (defaults 1 per m, -50, +50). A custom reward
+    callable must return one finite reward per robot (or a scalar); a wrong shape or a
+    NaN / infinite reward raises ``ValueError`` naming the robot and the value
+    (:func:`check_robot_rewards`).
 
     ## Starting State
     Random positions in the start region with minimum spacing, initial speed
@@ -196,6 +234,9 @@ class GFlockParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         self.max_cycles = max_cycles
         self.reward = RewardConfig() if reward is None else reward
+        if not callable(self.reward):
+            raise ValueError(f"reward must be a RewardConfig or a callable (d_before, d_after, died, arrived) "
+                             f"-> rewards, got {type(self.reward).__name__}: {self.reward!r:.60}")
         self.fitness = fitness
         self.n_robots = int(n_agents)
         self.metadata = {**self.metadata, "render_fps": max(1, int(round(1.0 / self.config.dt)))}
@@ -358,10 +399,13 @@ class GFlockParallelEnv(ParallelEnv):
         sim.step(dv=dv)
         died = was_active & ~s.alive[0]
         arrived = was_active & s.arrived[0]
-        reward = self.reward(d_before, target_distance(s.pos[0], self.scenario), died, arrived)
-        truncate = s.steps >= self.horizon
         stepped = self.agents
         idx = np.array([self._index[a] for a in stepped])
+        acting = np.zeros(self.n_robots, dtype=bool)
+        acting[idx] = True
+        reward = check_robot_rewards(self.reward(d_before, target_distance(s.pos[0], self.scenario), died, arrived),
+                                     acting, self.reward)
+        truncate = s.steps >= self.horizon
         finished = (died | arrived)[idx]
         observations = self._observations()  # still keyed by the robots that acted
         rewards = dict(zip(stepped, reward[idx].tolist()))
@@ -381,11 +425,11 @@ class GFlockParallelEnv(ParallelEnv):
 
     def _compute_metrics(self) -> dict[str, float]:
         sim = self._sim
-        # A max_cycles shorter than time_limit is the episode's time limit
-        # (never-arriving robots count as that time in average_time).
-        cfg = self.config if self.horizon == self.config.max_steps else \
-            self.config.replace(time_limit=self.horizon * self.config.dt)
-        m = episode_metrics(sim.series, sim.state, cfg, self.fitness)
+        # A max_cycles shorter than time_limit is the episode's time limit (never-arriving
+        # robots count as that time in average_time). It is passed on its own, not as a
+        # SimConfig: max_cycles * dt may be below the smallest time_limit a config accepts.
+        limit = None if self.horizon == self.config.max_steps else self.horizon * self.config.dt
+        m = episode_metrics(sim.series, sim.state, self.config, self.fitness, time_limit=limit)
         return {k: float(v[0]) for k, v in m.items()}
 
     # Rendering -------------------------------------------------------------------

@@ -11,6 +11,7 @@ faces share a single code path to :class:`~flock_envs.dynamics.Simulator` and
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Any, Callable, Sequence
 
 import gymnasium as gym
@@ -21,7 +22,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from ..dynamics import Simulator
-from ..evaluate import spawn_batch
+from ..evaluate import check_batch_memory, spawn_batch
 from ..metrics import Fitness, episode_metrics
 from ..params import N_WEIGHTS, WEIGHT_HIGH, WEIGHT_LOW, SimConfig, validate_weights
 from ..scenarios import Scenario, ScenarioSpec, resolve_layouts, resolve_scenario, scenario_label
@@ -34,6 +35,8 @@ RENDER_MODES = ["rgb_array", "human"]
 RENDER_FPS = 20
 #: Start-layout seeds are drawn from the env's ``np_random`` in ``[0, LAYOUT_SEED_HIGH)``.
 LAYOUT_SEED_HIGH = 2**31 - 1
+#: Layouts kept by layout seed (least recently used dropped first; a larger batch keeps all of its own).
+LAYOUT_CACHE = 1024
 
 
 def _config_feature(field: str, scale: float, meaning: str):
@@ -105,7 +108,7 @@ class ParamEpisodes:
                                        shape=(N_WEIGHTS,), dtype=np.float32)
         self.trajectory: list | None = None  # of the last flown batch, when rendering
         self.flown: tuple[Scenario, ...] = ()  # the layouts of the last flown batch
-        self._by_seed: dict[int, Scenario] = {}
+        self._by_seed: OrderedDict[int, Scenario] = OrderedDict()
         self._renderers: dict[int, Renderer] = {}
         self._viewer: HumanViewer | None = None
 
@@ -118,17 +121,39 @@ class ParamEpisodes:
         return obs
 
     def layouts(self, seeds: Sequence[int]) -> tuple[Scenario, ...]:
-        """The layout of each layout seed (the same object for a fixed map; the last few kept)."""
-        missing = [s for s in dict.fromkeys(seeds) if s not in self._by_seed]
+        """The layout of each layout seed (the same object for a fixed map).
+
+        The layouts of the last :data:`LAYOUT_CACHE` seeds used are kept, and always all
+        of this call's (a batch of more sub-envs than that keeps its own), so the
+        ``reset`` that shows a batch its observations and the ``step`` that flies it
+        build each layout once.
+        """
+        wanted = list(dict.fromkeys(seeds))
+        missing = [s for s in wanted if s not in self._by_seed]
         if missing:
-            if len(self._by_seed) + len(missing) > 1024:
-                self._by_seed.clear()
             self._by_seed.update(zip(missing, resolve_layouts(self.spec, self.n_agents, self.config, missing)))
+        for s in wanted:  # least recently used first
+            self._by_seed.move_to_end(s)
+        while len(self._by_seed) > max(LAYOUT_CACHE, len(wanted)):
+            self._by_seed.popitem(last=False)
         return tuple(self._by_seed[s] for s in seeds)
+
+    def observe_layouts(self, layouts: Sequence[Scenario]) -> np.ndarray:
+        """``(len(layouts), 9)`` float32: :meth:`observe` of each layout, once per distinct one."""
+        rows: dict[int, np.ndarray] = {}
+        for sc in layouts:
+            if id(sc) not in rows:
+                rows[id(sc)] = self.observe(sc)
+        return np.stack([rows[id(sc)] for sc in layouts])
 
     def observations(self, seeds: Sequence[int]) -> np.ndarray:
         """``(len(seeds), 9)`` float32: the observation of each layout seed's episode."""
-        return np.stack([self.observe(sc) for sc in self.layouts(seeds)])
+        return self.observe_layouts(self.layouts(seeds))
+
+    def check_memory(self, episodes: int) -> None:
+        """Refuse (:class:`~flock_envs.params.MemoryLimitError`) a batch of ``episodes`` that
+        cannot fit, before any of its layouts is built or robot spawned."""
+        check_batch_memory(episodes, self.n_agents, self.config, record_trajectory=self.render_mode is not None)
 
     def check_actions(self, actions: Any, batch: int | None) -> np.ndarray:
         """Validated float64 weights: ``(20,)`` -> ``(1, 20)`` when ``batch`` is None, else ``(batch, 20)``."""
@@ -144,6 +169,7 @@ class ParamEpisodes:
         Returns:
             ``{metric: (K,)}``: every order parameter, the fitness and its factors.
         """
+        self.check_memory(len(seeds))
         layouts = self.layouts(seeds)
         state = spawn_batch(layouts, self.n_agents, self.config, list(seeds))
         sim = Simulator(layouts, self.config, state, record_trajectory=self.render_mode is not None)
@@ -367,6 +393,7 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         self.core = ParamEpisodes(scenario, n_agents, render_mode, reward_mode, fitness, **config)
+        self.core.check_memory(int(num_envs))  # refused here, before reset builds num_envs layouts
         self.num_envs = int(num_envs)
         self.render_mode = render_mode
         self.single_observation_space = self.core.observation_space
@@ -413,8 +440,8 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
         metrics = self.core.fly(weights, flown)
         rewards = self.core.rewards(metrics)
         final_obs = np.empty(self.num_envs, dtype=object)
-        for i in range(self.num_envs):  # K small observation rows, not robots
-            final_obs[i] = self.core.observe(self.core.flown[i])
+        for i, row in enumerate(self.core.observe_layouts(self.core.flown)):  # K small rows, not robots
+            final_obs[i] = row
         final_info = {name: np.asarray(v, dtype=np.float64) for name, v in metrics.items()}
         final_info["layout_seed"] = np.array(flown, dtype=np.int64)
         final_info.update({f"_{name}": np.ones(self.num_envs, dtype=bool) for name in list(final_info)})
