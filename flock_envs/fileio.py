@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import errno
 import os
-import shutil
 import stat
 import tempfile
 from pathlib import Path
@@ -198,20 +197,23 @@ def _copy_into(source: str | os.PathLike, path: Path) -> None:
         fd = os.open(path, flags)
     except OSError as exc:
         if exc.errno == errno.ENXIO:
-            raise OSError(exc.errno, f"cannot write {path}: it is a FIFO that no process is reading") from None
-        raise OSError(exc.errno, f"cannot open {path} for writing: {exc.strerror}") from None
+            raise OSError(exc.errno, "cannot write: it is a FIFO that no process is reading", str(path)) from None
+        raise OSError(exc.errno, f"cannot open for writing: {exc.strerror}", str(path)) from None
     try:
         mode = os.fstat(fd).st_mode
         if not _is_write_through(mode):  # replaced between the check and the open
             raise OutputFileError(f"{path} changed while it was being written (now {stat.filemode(mode)}); "
                                   "nothing written")
         os.set_blocking(fd, True)  # a FIFO with a slow reader must not end in EAGAIN
-        with os.fdopen(fd, "wb", closefd=False) as out, open(source, "rb") as src:
-            try:
-                shutil.copyfileobj(src, out)
-                out.flush()
-            except OSError as exc:
-                raise OSError(exc.errno, f"writing {path} failed: {exc.strerror}") from None
+        # unbuffered: a failed write (ENOSPC) is reported once, here, not again at close
+        with open(source, "rb") as src:
+            while chunk := src.read(1 << 20):
+                view = memoryview(chunk)
+                while view:
+                    try:
+                        view = view[os.write(fd, view):]
+                    except OSError as exc:
+                        raise OSError(exc.errno, f"writing failed: {exc.strerror}", str(path)) from None
     finally:
         os.close(fd)
 

@@ -123,7 +123,7 @@ def check_robot_rewards(out: Any, active: np.ndarray, reward: Any = None) -> np.
             active robot (the first one is named with its value).
     """
     who = "the reward" if reward is None else \
-        f"reward {getattr(reward, '__qualname__', None) or type(reward).__name__}"
+        f"reward {getattr(reward, '__name__', None) or type(reward).__name__}"
     try:
         arr = as_real_array(out, name=f"{who} output")
     except TypeError as exc:
