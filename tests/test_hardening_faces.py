@@ -86,7 +86,7 @@ def test_a_fifo_is_written_through_to_its_reader(tmp_path):
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)
     got = []
-    reader = threading.Thread(target=lambda: got.append(Path(fifo).read_bytes()))
+    reader = threading.Thread(target=lambda: got.append(Path(fifo).read_bytes()), daemon=True)
     reader.start()
     try:
         # the reader opens the FIFO in its own time: retry while nobody reads yet
@@ -189,7 +189,9 @@ def test_parallel_env_short_max_cycles_ends_with_its_metrics(max_cycles):
 
 def test_parallel_env_short_max_cycles_passes_the_pettingzoo_checker():
     from pettingzoo.test import parallel_api_test
-    parallel_api_test(GFlockParallelEnv(n_agents=3, max_cycles=2), num_cycles=10)
+    env = GFlockParallelEnv(n_agents=3)
+    parallel_api_test(env, num_cycles=3)  # the checker sets env.max_cycles = num_cycles: 0.6 s
+    assert env.max_cycles == 3 and env.horizon == 3
 
 
 def test_parallel_env_nan_reward_names_the_robot_and_value():
