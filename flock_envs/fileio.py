@@ -50,10 +50,8 @@ def output_kind(path: str | os.PathLike, *, what: str = "output") -> str:
     path = Path(path)
     try:
         own = os.lstat(path)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # a parent that is a file is named by the folder checks
         return NEW
-    except NotADirectoryError:
-        raise NotADirectoryError(20, f"{what} {path}: a parent of it is a file, not a folder") from None
     if stat.S_ISLNK(own.st_mode):
         link = os.readlink(path)
         try:
