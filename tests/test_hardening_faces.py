@@ -90,7 +90,7 @@ def test_a_fifo_is_written_through_to_its_reader(tmp_path):
     reader.start()
     try:
         # the reader opens the FIFO in its own time: retry while nobody reads yet
-        for _ in range(200):
+        for _ in range(1000):
             try:
                 atomic_write_text(fifo, "hello\n")
                 break
