@@ -163,7 +163,8 @@ def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int =
             ``"random"`` a different map per seed, the same for every weight vector.
         n_agents: robots per episode (>= 1).
         seeds: start-layout seeds: an int k means ``range(k)``; default ``(0,)``. Every
-            weight vector meets the same layouts (common random numbers).
+            weight vector meets the same layouts (common random numbers). Text
+            (``b"ab"``, ``"ab"``) is refused, not read as character codes.
         fitness: fitness object (default :class:`~flock_envs.metrics.ProductFitness`).
         return_series: keep the per-step series (gamma_t, heading, counts) for plots.
         record_trajectory: keep every step's positions (memory: T x P*S x N x 2 floats,
@@ -178,8 +179,9 @@ def evaluate(weights: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int =
         flock_envs.params.MemoryLimitError: (a ``MemoryError`` and a ``ValueError``) the
             batch, or its recorded trajectory, would need more memory than the limit
             (``flock_envs.params.MEMORY_LIMIT_BYTES``, env ``FLOCK_ENVS_MEMORY_LIMIT``);
-            the message names the estimate. The per-step series grow with the steps
-            really flown, so a long time limit alone costs nothing up front.
+            the message names the estimate. It is checked before any layout is built;
+            the per-step series grow with the steps really flown, so a long time limit
+            alone costs nothing up front.
     """
     w = validate_weights(weights)
     cfg = SimConfig.from_kwargs(**config)

@@ -351,7 +351,9 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
     :class:`GFlockParamEnv` reset with seed ``seed + i`` (or ``seed[i]`` for a list):
     it has its own generator from which its layout seeds are drawn, so the results equal
     those of ``gym.make_vec(..., vectorization_mode="sync")`` -- without K separate
-    simulations.
+    simulations. A ``num_envs`` whose batch cannot fit in memory is refused when the env
+    is made (``flock_envs.params.MemoryLimitError``, naming the estimate); a fixed map
+    is built once for all sub-envs.
 
     ## Action Space
 
