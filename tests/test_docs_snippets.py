@@ -14,6 +14,7 @@ snippet, so the snippets cannot leak into the other tests of the same process.
 from __future__ import annotations
 
 import re
+import unicodedata
 from pathlib import Path
 
 import pytest
@@ -133,3 +134,34 @@ def test_snippet_runs_as_written(where, line, code, isolated_registries):
     namespace = {"__name__": "__docs_snippet__"}
     # Padded so that a traceback names the line of the Markdown file.
     exec(compile("\n" * line + code, where, "exec"), namespace)  # noqa: S102 -- our own docs
+
+
+def _slug(heading: str) -> str:
+    """The anchor Python-Markdown's ``toc`` (mkdocs) and GitHub give a plain heading."""
+    text = unicodedata.normalize("NFKD", heading.replace("`", "")).encode("ascii", "ignore").decode()
+    text = re.sub(r"[^\w\s-]", "", text).strip().lower()
+    return re.sub(r"[-\s]+", "-", text)
+
+
+def _anchors(path: Path) -> set[str]:
+    text = re.sub(r"^(`{3,}).*?^\1\s*$", "", path.read_text(encoding="utf-8"), flags=re.M | re.S)
+    return {_slug(m.group(1)) for m in re.finditer(r"^#{1,6}\s+(.+?)\s*$", text, flags=re.M)}
+
+
+def test_slug_matches_the_toc_extension_on_hand_checked_headings():
+    assert _slug("Scenario `tunnel` (the paper's test scenery)") == "scenario-tunnel-the-papers-test-scenery"
+    assert _slug("Sensing layer: the five rule vectors of eq. (1)") == "sensing-layer-the-five-rule-vectors-of-eq-1"
+    assert _slug("Other tuners: SB3, CMA-ES, Optuna, your own loop") == "other-tuners-sb3-cma-es-optuna-your-own-loop"
+
+
+def test_readme_links_reach_existing_files_and_headings():
+    # mkdocs --strict checks the links between the docs pages; the README is not one of them.
+    links = re.findall(r"\]\(([^)\s]+)\)", (ROOT / "README.md").read_text(encoding="utf-8"))
+    local = [link for link in links if not re.match(r"[a-z]+://", link)]
+    assert len(local) >= 10, local
+    for link in local:
+        target, _, anchor = link.partition("#")
+        path = ROOT / target
+        assert path.is_file(), f"README links {link!r}: no file {target}"
+        if anchor:
+            assert anchor in _anchors(path), f"README links {link!r}: no heading with that anchor in {target}"
