@@ -33,7 +33,7 @@ markdown_extensions:
 # The figures live once, in scripts/results/ (the scripts write them there); this hook serves them
 # to the site as img/NAME, so the pages and `mkdocs build --strict` find them without a copy.
 hooks:
-  - docs/hooks/results_images.py
+  - docs/hooks/mkdocs_hooks.py
 
 plugins:
   - search
