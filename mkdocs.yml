@@ -62,6 +62,8 @@ nav:
   - Model: model.md
   - Scenarios: scenarios.md
   - Platforms and realism: platforms-and-realism.md
+  - Platforms: platforms.md
+  - Rule models: rule-models.md
   - Tuning: tuning.md
   - Results: results.md
   - Performance: performance.md
@@ -70,6 +72,7 @@ nav:
   - API reference:
       - api/index.md
       - Parameters: api/params.md
+      - Rule models, platforms, conditions: api/models.md
       - Scenarios: api/scenarios.md
       - Metrics: api/metrics.md
       - Environments: api/envs.md
