@@ -8,7 +8,7 @@ import pytest
 
 import flock_envs
 from flock_envs import BREAM, brian, evaluate, load_rules, save_rules
-from flock_envs.rulesets import RulesFileError, brian_rules, resolve_rules, shipped_sizes
+from flock_envs.rulesets import RulesFileError, brian_rules, controller_settings, resolve_rules, shipped_sizes
 
 
 def test_bream_is_one_rule_set_in_every_context():
@@ -64,7 +64,8 @@ def test_rules_file_round_trip(tmp_path):
     path = save_rules(tmp_path / "r.json", vec, name="mine", meta={"note": "x"})
     back, meta = load_rules(path)
     np.testing.assert_array_equal(back, vec)
-    assert meta == {"name": "mine", "note": "x"}
+    # the model and the controller settings it was saved with (the defaults) come back with it
+    assert meta == {"name": "mine", "note": "x", "model": "gflock", "config": controller_settings(None)}
     doc = json.loads(path.read_text())
     assert doc["weights"]["confined"]["target"] == vec[14]
     assert resolve_rules(path)[1] == "mine" and resolve_rules("bream")[1] == "BREAM"
