@@ -41,6 +41,7 @@ from .params import N_RULES, N_TERMS, N_WEIGHTS, SimConfig, as_real_array, check
 from .realism import (STREAM_ACCEL, STREAM_FAILURE, Percept, RealParams, flow_at, gust_step, initial_gust, normal2,
                       perceive, uniform)
 from .scenarios import LayoutArrays, LayoutBatch, Scenario
+from .decision import BrakeParams, _brake_kernel, _rule_dv, combine, decide, rule_weights  # noqa: F401 (re-exported)
 from .sensing import SenseParams, Sensing, SortRows, SortedSwarm, _sense_kernel, _sort_by_x
 from .state import Series, SeriesColumns, StateArrays, SwarmState
 
@@ -62,62 +63,6 @@ class ActParams(NamedTuple):
         c = config
         return cls(float(c.dt * c.gain), float(c.dt), float(c.a_max), float(c.v_max),
                    float(c.collision_distance), float(c.robot_radius), float(c.heading_min_speed))
-
-
-def rule_weights(weights: np.ndarray, context: np.ndarray) -> np.ndarray:
-    """The gather of the decision layer: ``(B, N_WEIGHTS), (B, N) -> (B, N, N_TERMS)`` weights in use.
-
-    With :func:`combine`, the readable numpy statement of what :func:`decide` compiles
-    (the tests hold the two to bit-for-bit agreement).
-    """
-    table = weights.reshape(weights.shape[0], N_RULES, N_TERMS)
-    return np.take_along_axis(table, context[:, :, None], axis=1)
-
-
-def combine(w: np.ndarray, features: np.ndarray, config: SimConfig) -> np.ndarray:
-    """``dv = dt * gain * sum_k w_k f_k``: ``(..., 5), (..., 5, 2) -> (..., 2)``.
-
-    The sum is written term by term (not as a reduction) so the result of one robot
-    is bit-for-bit the same whatever batch it is computed in.
-    """
-    total = w[..., 0, None] * features[..., 0, :]
-    for k in range(1, N_TERMS):
-        total = total + w[..., k, None] * features[..., k, :]
-    return (config.dt * config.gain) * total
-
-
-@nb.njit(cache=True, inline="always")
-def _rule_dv(weights, context, features, scale, b, i, c):
-    """Component ``c`` of robot ``i``'s velocity change: its context rule's weighted sum."""
-    base = context[b, i] * N_TERMS  # the rule's row of the (N_RULES, N_TERMS) table
-    # same operation order as ``combine``: w0 f0 + w1 f1 + ... then * scale
-    total = weights[b, base] * features[b, i, 0, c]
-    for k in range(1, N_TERMS):
-        total = total + weights[b, base + k] * features[b, i, k, c]
-    return scale * total
-
-
-@nb.njit(parallel=True, cache=True)
-def _decide_kernel(weights, context, features, scale, out):
-    B, N = context.shape
-    for flat in nb.prange(B * N):
-        b = flat // N
-        i = flat - b * N
-        for c in range(2):
-            out[b, i, c] = _rule_dv(weights, context, features, scale, b, i, c)
-
-
-def decide(weights: np.ndarray, sensing: Sensing, config: SimConfig) -> np.ndarray:
-    """Decision layer: ``(B, 20)`` weights and the sensing output -> ``(B, N, 2)`` velocity change.
-
-    The compiled equivalent of ``combine(rule_weights(weights, context), features, config)``
-    (``tests/test_dynamics.py`` checks they agree bit for bit).
-    """
-    B, N = sensing.context.shape
-    out = np.empty((B, N, 2))
-    _decide_kernel(np.ascontiguousarray(weights, dtype=np.float64), sensing.context,
-                   sensing.features, config.dt * config.gain, out)
-    return out
 
 
 @nb.njit(cache=True)
@@ -509,22 +454,39 @@ def _sense_step(k, dt, S, active, features, context, clearance, order, sense_par
     return s
 
 
+class Braking(NamedTuple):
+    """The ``gflock-brake`` terms of a compiled run (kernel argument); no rows: eq. (1) alone."""
+
+    extra: np.ndarray  # (B, E) float64: the model's own parameters, or (0, 0)
+    dv: np.ndarray  # (B, N, 2) float64 scratch: the velocity change of the step, or (0, 0, 2)
+    par: BrakeParams
+    sample: np.ndarray  # (1,) int64: the step the last sensing read (updated)
+
+    @classmethod
+    def none(cls) -> "Braking":
+        return cls(np.zeros((0, 0)), np.zeros((0, 0, 2)), BrakeParams(0.0, 0.0, 0.0, 0.0, 0.0),
+                   np.zeros(1, dtype=np.int64))
+
+
 @nb.njit(cache=True, nogil=True)
 def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, order,
-                sense_params, act_params, real_params, Q, L, series):
+                sense_params, act_params, real_params, Q, L, series, brake):
     """``Simulator.run`` without Python in the loop: the same two kernels, step after step.
 
     Steps from column ``k`` until no robot is left in any episode or ``max_steps``;
     returns the last column written. ``S`` is ``SwarmState.arrays()``, ``active`` (B, N)
     scratch, ``features, context, clearance`` the sensing arrays, ``order``
     ``SortedSwarm.rows()``, ``Q`` the :class:`~flock_envs.realism.Percept`, ``L`` the
-    ``LayoutArrays``, ``series`` ``Series.columns()``.
+    ``LayoutArrays``, ``series`` ``Series.columns()``, ``brake`` the :class:`Braking` (with
+    rows, the braking kernel decides between sensing and acting).
     """
     alive = S.alive
     arrived = S.arrived
     B, N = alive.shape
     no_dv = np.zeros((0, 0, 2))
+    no_weights = np.zeros((0, weights.shape[1]))
     n_active = series.n_active
+    sample = brake.sample[0]
     while k < max_steps:
         left = 0
         for b in range(B):
@@ -534,10 +496,21 @@ def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, 
         for b in range(B):
             for i in range(N):
                 active[b, i] = alive[b, i] and not arrived[b, i]
-        _sense_step(k, act_params.dt, S, active, features, context, clearance, order, sense_params, real_params, Q, L)
+        sensed = _sense_step(k, act_params.dt, S, active, features, context, clearance, order, sense_params,
+                             real_params, Q, L)
+        if sensed >= 0:
+            sample = sensed
         k += 1
-        _act_kernel(k, S, no_dv, weights, context, features, clearance, Q.own if real_params.perceive else S.pos,
-                    True, order, act_params, real_params, L, series)
+        sensed_pos = Q.own if real_params.perceive else S.pos
+        if brake.extra.shape[0] > 0:
+            _brake_kernel(weights, brake.extra, S, Q, order, L, brake.par, real_params, sample,
+                          sample * act_params.dt, context, features, brake.dv)
+            _act_kernel(k, S, brake.dv, no_weights, context, features, clearance, sensed_pos, True, order,
+                        act_params, real_params, L, series)
+        else:
+            _act_kernel(k, S, no_dv, weights, context, features, clearance, sensed_pos, True, order, act_params,
+                        real_params, L, series)
+    brake.sample[0] = sample
     return k
 
 
@@ -882,19 +855,36 @@ class Simulator:
         with _threads_for(self.state.batch_size * self.state.n_agents):
             self._advance(weights, dv)
 
-    def run(self, weights: np.ndarray) -> None:
+    def run(self, weights: np.ndarray, extra: np.ndarray | None = None) -> None:
         """Fly every episode to its end with per-episode rule weights ``(B, 20)``.
 
         Exactly a loop of ``step(weights)``; unless a trajectory is recorded, the loop
         itself runs compiled (``_run_kernel``) after a first step from Python.
+
+        Args:
+            weights: ``(B, 20)`` eq. (1)'s weights.
+            extra: ``(B, E)`` the own parameters of the ``gflock-brake`` rule model
+                (:mod:`flock_envs.models`): its braking terms join eq. (1) in the same compiled
+                loop, exactly as :meth:`fly` would fly them step by step. None: eq. (1) alone.
         """
         weights = self._rule_weights(weights)
         s, se = self.state, self.series
+        braking = Braking.none()
+        if extra is not None:
+            braking = Braking(np.ascontiguousarray(extra, dtype=np.float64), np.empty((s.batch_size, s.n_agents, 2)),
+                              BrakeParams.of(self.config), np.zeros(1, dtype=np.int64))
         with _threads_for(s.batch_size * s.n_agents):
             while not self.done and (self.trajectory is not None or not self._checked_outside):
-                self._advance(weights, None)
+                if extra is None:
+                    self._advance(weights, None)
+                    continue
+                if self._sensing is None:
+                    self._sensing = self._sense(self._scratch_sensing())
+                self._brake(weights, braking.extra, self._sensing, braking.dv)
+                self._advance(None, braking.dv)
             if self.done:
                 return
+            braking.sample[0] = self._sensed_step
             out = self._scratch_sensing()
             if self._held is not None:  # the compiled loop holds perception in its own arrays
                 _copy_sensing(self._held, out)
@@ -916,7 +906,7 @@ class Simulator:
                     groups = [(int(g[0]), int(g[-1]) + 1) for g in np.array_split(flying, min(workers, len(flying)))]
                 else:
                     groups = [(0, s.batch_size)]
-                fly = functools.partial(self._fly_rows, k0, limit, weights, active, out, workers > 1)
+                fly = functools.partial(self._fly_rows, k0, limit, weights, active, out, workers > 1, braking)
                 # always on the pool when there are workers (even for one group): only its threads
                 # are set to one numba thread, never the caller's
                 done = list(_pool(workers).map(fly, groups)) if workers > 1 else [fly(groups[0])]
@@ -947,6 +937,9 @@ class Simulator:
             model: a :class:`~flock_envs.models.RuleModel`.
             weights: ``(B, 20)`` the rule weights; extra: ``(B, E)`` the model's own parameters.
         """
+        if getattr(model, "compiled", False):  # gflock-brake: its terms run in the compiled loop
+            self.run(weights, extra)
+            return
         weights = self._rule_weights(weights)
         extra = np.ascontiguousarray(extra, dtype=np.float64)
         shape = (self.state.batch_size, self.state.n_agents, 2)
@@ -970,6 +963,16 @@ class Simulator:
         q = self._percept
         return q.pos, q.vel, q.active, q.own, self._real_params.comm_lag > 0
 
+    def brake(self, weights: np.ndarray, extra: np.ndarray, sensing: Sensing, dv: np.ndarray) -> None:
+        """``gflock-brake``'s velocity change of this step into ``dv`` ``(B, N, 2)`` (from ``sensing``, this step's)."""
+        with _threads_for(self.state.batch_size * self.state.n_agents):
+            self._brake(weights, extra, sensing, dv)
+
+    def _brake(self, weights: np.ndarray, extra: np.ndarray, sensing: Sensing, dv: np.ndarray) -> None:
+        _brake_kernel(weights, extra, self.state.arrays(), self._percept, self._order.rows(), self._layout_arrays,
+                      BrakeParams.of(self.config), self._real_params, self._sensed_step,
+                      self._sensed_step * self.config.dt, sensing.context, sensing.features, dv)
+
     def sensed_step(self) -> int:
         """The step whose state the last sensing read (its packet-loss counter; its time is this * dt)."""
         return self._sensed_step
@@ -987,7 +990,7 @@ class Simulator:
         return self._real_params
 
     def _fly_rows(self, k0: int, limit: int, weights: np.ndarray, active: np.ndarray, out: Sensing,
-                  on_pool: bool, rows: tuple[int, int]) -> int:
+                  on_pool: bool, braking: "Braking", rows: tuple[int, int]) -> int:
         """The compiled loop over episodes ``lo:hi`` from column ``k0`` to ``limit``; returns its last column.
 
         Every argument is the slice of the episodes (contiguous views): the episodes of a
@@ -999,12 +1002,16 @@ class Simulator:
         if on_pool:
             nb.set_num_threads(1)  # numba's thread count is per thread: the caller's is untouched
         r = slice(lo, hi)
-        return _run_kernel(k0, limit, weights[r], StateArrays(*(a[r] for a in s.arrays())), active[r],
-                           out.features[r], out.context[r], out.clearance[r],
-                           SortRows(*(a[r] for a in self._order.rows())), self._sense_params, self._act_params,
-                           self._real_params, self._percept.rows(lo, hi),
-                           self._layout_arrays._replace(member=self._layout_arrays.member[r]),
-                           SeriesColumns(*(a[r] for a in self.series.columns())))
+        brake = braking._replace(sample=braking.sample.copy()) if braking.extra.shape[0] == 0 else braking._replace(
+            extra=braking.extra[r], dv=braking.dv[r], sample=braking.sample.copy())
+        k = _run_kernel(k0, limit, weights[r], StateArrays(*(a[r] for a in s.arrays())), active[r],
+                        out.features[r], out.context[r], out.clearance[r],
+                        SortRows(*(a[r] for a in self._order.rows())), self._sense_params, self._act_params,
+                        self._real_params, self._percept.rows(lo, hi),
+                        self._layout_arrays._replace(member=self._layout_arrays.member[r]),
+                        SeriesColumns(*(a[r] for a in self.series.columns())), brake)
+        self._sensed_step = int(brake.sample[0])  # every group senses the same steps
+        return k
 
     def _reserve(self, steps: int) -> None:
         """Grow the series (doubling, up to the time limit) so that step ``steps`` fits."""

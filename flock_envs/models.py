@@ -37,14 +37,13 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-import numba as nb
 import numpy as np
 
-from .dynamics import _rule_dv
-from .geometry import motion_offset, seg_nearest
+from .decision import (CAP_FIRST, F_ACCEL, F_GAIN, F_OFFSET, F_SLACK, F_SLOPE, S_ACCEL, S_GAIN,  # noqa: F401
+                       S_OFFSET, S_SLOPE, S_SPEED, _excess, _shill, braking_curve)
+from .geometry import seg_nearest
 from .params import (N_RULES, N_TERMS, N_WEIGHTS, RULES, WEIGHT_HIGH, WEIGHT_LOW, WEIGHT_NAMES, _short, as_real_array,
                      validate_weights)
-from .realism import link_kept
 
 
 @dataclass(frozen=True)
@@ -187,181 +186,12 @@ class PaperModel(RuleModel):
 
 # --- the braking model ---------------------------------------------------------------------
 
-#: Index of each own parameter of ``gflock-brake`` in its ``extra`` block.
-(F_GAIN, F_OFFSET, F_ACCEL, F_SLOPE, F_SLACK, S_GAIN, S_OFFSET, S_ACCEL, S_SLOPE, S_SPEED) = range(10)
-CAP_FIRST = 10
-
-
-@nb.njit(cache=True, inline="always")
-def braking_curve(r, a, p):
-    """robotsim's braking curve D(r, a, p): the largest speed that braking at ``a`` stops within ``r``.
-
-    Linear (slope ``p``) near zero, where a constant deceleration would brake too hard for a
-    delayed controller, and ``sqrt(2 a r - a^2 / p^2)`` beyond (Vasarhelyi et al. 2018, eq. 3).
-    """
-    if r <= 0.0:
-        return 0.0
-    if r * p < a / p:
-        return r * p
-    return math.sqrt(2.0 * a * r - a * a / (p * p))
-
-
-@nb.njit(cache=True, inline="always")
-def _excess(rvx, rvy, allowed):
-    """``-(|v| - allowed) v / |v|`` for a relative velocity faster than ``allowed``, else 0."""
-    s = math.sqrt(rvx * rvx + rvy * rvy)
-    if s <= allowed:
-        return 0.0, 0.0
-    f = (s - allowed) / s
-    return -f * rvx, -f * rvy
-
-
-@nb.njit(cache=True, inline="always")
-def _shill(vx, vy, ex, ey, d, nx, ny, x):
-    """The wall-braking excess against one obstacle whose nearest point is ``d`` away along ``(ex, ey) / d``.
-
-    The shill agent moves away from the wall at ``x[S_SPEED]`` (along the unit direction from
-    the wall to the robot, or the edge normal ``(nx, ny)`` when the robot is on it).
-    """
-    if d > 0.0:
-        ux = ex / d
-        uy = ey / d
-    else:
-        ux = nx
-        uy = ny
-    return _excess(vx - x[S_SPEED] * ux, vy - x[S_SPEED] * uy,
-                   braking_curve(d - x[S_OFFSET], x[S_ACCEL], x[S_SLOPE]))
-
-
-@nb.njit(parallel=True, cache=True)
-def _brake_kernel(weights, extra, pos, vel, own, use_own, order, L, R, S, sample, t_sense, context, features,
-                  scale, dt, v_max, r2, r3, dv):
-    """``gflock-brake``'s velocity change of every active robot, written into ``dv`` (B, N, 2).
-
-    ``pos, vel`` are the perceived states the sensing read (``own``: each robot's own fix, used
-    when ``use_own``), ``order`` the sorted rows and neighbour windows it left behind. Not
-    fastmath: the numpy twin (:func:`brake_reference`) matches it to rounding.
-    """
-    index = order.index
-    count = order.count
-    cx = order.x
-    cy = order.y
-    B, N = context.shape
-    r2sq = r2 * r2
-    r3sq = r3 * r3
-    for flat in nb.prange(B * N):
-        b = flat // N
-        i = flat - b * N
-        dv[b, i, 0] = 0.0
-        dv[b, i, 1] = 0.0
-    for flat in nb.prange(B * N):
-        b = flat // N
-        m = flat - b * N
-        if m >= count[b]:
-            continue
-        i = index[b, m]
-        x = extra[b]
-        px = own[b, i, 0] if use_own else cx[b, m]
-        py = own[b, i, 1] if use_own else cy[b, m]
-        vx = vel[b, i, 0]
-        vy = vel[b, i, 1]
-        lo = np.searchsorted(cx[b, :count[b]], px - r2, side="left")
-        hi = np.searchsorted(cx[b, :count[b]], px + r2, side="right")
-        # braking-curve alignment ("friction") with every neighbour within R2
-        fx = 0.0
-        fy = 0.0
-        for q in range(lo, hi):
-            j = index[b, q]
-            dx = cx[b, q] - px
-            dy = cy[b, q] - py
-            rsq = dx * dx + dy * dy
-            if j == i or rsq >= r2sq:
-                continue
-            if R.links and not link_kept(S.key[b], sample, i, j, rsq, R):
-                continue
-            allowed = max(x[F_SLACK], braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
-            ex, ey = _excess(vx - vel[b, j, 0], vy - vel[b, j, 1], allowed)
-            fx += ex
-            fy += ey
-        # wall braking: a shill agent at the nearest point of every obstacle within R3
-        sx = 0.0
-        sy = 0.0
-        lay = L.member[b]
-        gx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
-        gy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
-        if gx >= 0.0 and gy >= 0.0 and gx < L.grid_nx[lay] and gy < L.grid_ny[lay]:
-            c = L.grid_first[lay] + int(gx) * L.grid_ny[lay] + int(gy)
-            q = L.grid_start[c]
-            q_end = L.grid_start[c + 1]
-            while q < q_end:  # one run of listed edges per polygon: its nearest point
-                poly = L.seg_poly[L.grid_edges[q]]
-                best = np.inf
-                bqx = 0.0
-                bqy = 0.0
-                bs = 0
-                while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
-                    s_ = L.grid_edges[q]
-                    q += 1
-                    qx, qy = seg_nearest(px, py, L.seg_a[s_, 0], L.seg_a[s_, 1], L.seg_b[s_, 0], L.seg_b[s_, 1])
-                    dsq = (px - qx) ** 2 + (py - qy) ** 2
-                    if dsq < best:
-                        best = dsq
-                        bqx = qx
-                        bqy = qy
-                        bs = s_
-                if best < r3sq:
-                    ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
-                    sx += ex
-                    sy += ey
-        for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, in their frames
-            ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
-            lx = px - ox
-            ly = py - oy
-            best = np.inf
-            bqx = 0.0
-            bqy = 0.0
-            bs = 0
-            for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
-                qx, qy = seg_nearest(lx, ly, L.mv_a[s_, 0], L.mv_a[s_, 1], L.mv_b[s_, 0], L.mv_b[s_, 1])
-                dsq = (lx - qx) ** 2 + (ly - qy) ** 2
-                if dsq < best:
-                    best = dsq
-                    bqx = qx
-                    bqy = qy
-                    bs = s_
-            if best < r3sq:
-                ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
-                                L.mv_normal[bs, 1], x)
-                sx += ex
-                sy += ey
-        if R.on:  # failed robots: point obstacles where they stopped
-            for q in range(S.fail_count[b]):
-                f = S.fail_index[b, q]
-                ex = px - S.pos[b, f, 0]
-                ey = py - S.pos[b, f, 1]
-                dsq = ex * ex + ey * ey
-                if dsq < r3sq:
-                    ex, ey = _shill(vx, vy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x)
-                    sx += ex
-                    sy += ey
-        # the context's speed cap
-        share = x[CAP_FIRST + context[b, i]]
-        cap = share * v_max
-        sp = math.sqrt(vx * vx + vy * vy)
-        kx = 0.0
-        ky = 0.0
-        if share < 1.0 and sp > cap:  # (a cap of 1 is off: v_max itself is the action layer's)
-            kx = -(sp - cap) / sp * vx
-            ky = -(sp - cap) / sp * vy
-        dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
-        dv[b, i, 1] = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
-
-
 class BrakeModel(RuleModel):
     """Eq. (1) plus robotsim's braking-curve alignment, wall braking and a speed cap per context."""
 
     name = "gflock-brake"
     finite_by_construction = True  # every term is bounded: the simulator need not check it
+    compiled = True  # the simulator's compiled loop flies its terms (Simulator.run(weights, extra))
     doc = "eq. (1) + braking-curve alignment, shill-agent wall braking, a speed cap per context"
     extra = (
         ModelParam("friction.gain", "1/s", 0.0, 5.0, 0.0,
@@ -384,13 +214,9 @@ class BrakeModel(RuleModel):
         return BrakeRobotModel(vector)
 
     def velocity_change(self, sim: Any, sensing: Any, weights: np.ndarray, extra: np.ndarray) -> np.ndarray:
-        c = sim.config
-        pos, vel, _, own, use_own = sim.perceived()
         dv = np.empty((sim.state.batch_size, sim.state.n_agents, 2))
-        _brake_kernel(weights, extra, pos, vel, own, use_own, sim.sorted_rows(), sim.layout_arrays(),
-                      sim.real_params(), sim.state.arrays(), sim.sensed_step(), sim.sensed_step() * c.dt,
-                      sensing.context, sensing.features, c.dt * c.gain, c.dt, c.v_max, c.r_attraction,
-                      c.r_obstacle, dv)
+        sim.brake(np.ascontiguousarray(weights, dtype=np.float64), np.ascontiguousarray(extra, dtype=np.float64),
+                  sensing, dv)
         return dv
 
 

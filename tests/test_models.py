@@ -235,3 +235,25 @@ def test_pettingzoo_rule_controller_flies_a_model_like_evaluate():
     seed = env.layout_seed
     direct = evaluate(v, model=BRAKE, n_agents=6, time_limit=20, seeds=[seed], platform="ground_robot")
     np.testing.assert_array_equal(env.simulator.state.pos, direct.final_state.pos)
+
+
+@pytest.mark.parametrize("platform", [None, "outdoor_drone", "robotsim_like"])
+def test_the_compiled_loop_flies_the_brake_terms_as_the_step_loop_does(platform):
+    # Simulator.run(weights, extra) (evaluate's path) against BrakeModel.velocity_change stepped
+    # from Python (the PettingZoo face's path): the same episodes bit for bit
+    from flock_envs.evaluate import spawn_batch
+    from flock_envs.scenarios import resolve_layouts
+
+    v = brake_vector(flock_envs.brian(20), f_gain=3.0, f_offset=1.0, s_gain=2.0, s_speed=0.5)
+    v[N_WEIGHTS + CAP_FIRST + 2] = 0.7
+    compiled = evaluate(np.vstack([v, BRAKE.embed(BREAM)[0]]), model=BRAKE, n_agents=12, seeds=[0, 1],
+                        time_limit=60, scenario="random", platform=platform)
+    cfg = SimConfig.from_kwargs(platform=platform, time_limit=60)
+    layouts = resolve_layouts("random", 12, cfg, [0, 1])
+    state = spawn_batch(layouts, 12, cfg, [0, 1], repeat=2)
+    sim = Simulator(layouts * 2, cfg, state)
+    X = np.repeat(np.vstack([v, BRAKE.embed(BREAM)[0]]), 2, axis=0)
+    while not sim.done:
+        sim.step(dv=BRAKE.velocity_change(sim, sim.sensing(), *BRAKE.split(X)))
+    np.testing.assert_array_equal(sim.state.pos, compiled.final_state.pos)
+    np.testing.assert_array_equal(sim.state.alive, compiled.final_state.alive)

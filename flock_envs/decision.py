@@ -1,0 +1,285 @@
+"""Decision layer: from each robot's sensing to its velocity change.
+
+* eq. (1) of the paper: each robot looks up the five weights of its context rule and combines
+  its rule vectors, ``dv = dt * gain * (a f1 + b f2 + c f3 + d f4 + e f5)``
+  (:func:`rule_weights` + :func:`combine` in numpy, :func:`_rule_dv` compiled);
+* the braking terms of the ``gflock-brake`` rule model (:mod:`flock_envs.models`): robotsim's
+  braking-curve alignment, wall braking through shill agents and a speed cap per context
+  (:func:`_brake_kernel`), added to eq. (1)'s velocity change.
+
+The action layer (:mod:`flock_envs.dynamics`) limits and applies the result.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+
+from .geometry import motion_offset, seg_nearest
+from .params import N_RULES, N_TERMS, SimConfig
+from .realism import link_kept
+from .sensing import Sensing
+
+
+def rule_weights(weights: np.ndarray, context: np.ndarray) -> np.ndarray:
+    """The gather of the decision layer: ``(B, N_WEIGHTS), (B, N) -> (B, N, N_TERMS)`` weights in use.
+
+    With :func:`combine`, the readable numpy statement of what :func:`decide` compiles
+    (the tests hold the two to bit-for-bit agreement).
+    """
+    table = weights.reshape(weights.shape[0], N_RULES, N_TERMS)
+    return np.take_along_axis(table, context[:, :, None], axis=1)
+
+
+def combine(w: np.ndarray, features: np.ndarray, config: SimConfig) -> np.ndarray:
+    """``dv = dt * gain * sum_k w_k f_k``: ``(..., 5), (..., 5, 2) -> (..., 2)``.
+
+    The sum is written term by term (not as a reduction) so the result of one robot
+    is bit-for-bit the same whatever batch it is computed in.
+    """
+    total = w[..., 0, None] * features[..., 0, :]
+    for k in range(1, N_TERMS):
+        total = total + w[..., k, None] * features[..., k, :]
+    return (config.dt * config.gain) * total
+
+
+@nb.njit(cache=True, inline="always")
+def _rule_dv(weights, context, features, scale, b, i, c):
+    """Component ``c`` of robot ``i``'s velocity change: its context rule's weighted sum."""
+    base = context[b, i] * N_TERMS  # the rule's row of the (N_RULES, N_TERMS) table
+    # same operation order as ``combine``: w0 f0 + w1 f1 + ... then * scale
+    total = weights[b, base] * features[b, i, 0, c]
+    for k in range(1, N_TERMS):
+        total = total + weights[b, base + k] * features[b, i, k, c]
+    return scale * total
+
+
+@nb.njit(parallel=True, cache=True)
+def _decide_kernel(weights, context, features, scale, out):
+    B, N = context.shape
+    for flat in nb.prange(B * N):
+        b = flat // N
+        i = flat - b * N
+        for c in range(2):
+            out[b, i, c] = _rule_dv(weights, context, features, scale, b, i, c)
+
+
+def decide(weights: np.ndarray, sensing: Sensing, config: SimConfig) -> np.ndarray:
+    """Decision layer: ``(B, 20)`` weights and the sensing output -> ``(B, N, 2)`` velocity change.
+
+    The compiled equivalent of ``combine(rule_weights(weights, context), features, config)``
+    (``tests/test_dynamics.py`` checks they agree bit for bit).
+    """
+    B, N = sensing.context.shape
+    out = np.empty((B, N, 2))
+    _decide_kernel(np.ascontiguousarray(weights, dtype=np.float64), sensing.context,
+                   sensing.features, config.dt * config.gain, out)
+    return out
+
+
+
+
+# --- the braking terms of gflock-brake ------------------------------------------------------
+
+#: Index of each own parameter of ``gflock-brake`` in its ``extra`` block.
+(F_GAIN, F_OFFSET, F_ACCEL, F_SLOPE, F_SLACK, S_GAIN, S_OFFSET, S_ACCEL, S_SLOPE, S_SPEED) = range(10)
+CAP_FIRST = 10
+
+
+@nb.njit(cache=True, inline="always")
+def braking_curve(r, a, p):
+    """robotsim's braking curve D(r, a, p): the largest speed that braking at ``a`` stops within ``r``.
+
+    Linear (slope ``p``) near zero, where a constant deceleration would brake too hard for a
+    delayed controller, and ``sqrt(2 a r - a^2 / p^2)`` beyond (Vasarhelyi et al. 2018, eq. 3).
+    """
+    if r <= 0.0:
+        return 0.0
+    if r * p < a / p:
+        return r * p
+    return math.sqrt(2.0 * a * r - a * a / (p * p))
+
+
+@nb.njit(cache=True, inline="always")
+def _excess(rvx, rvy, allowed):
+    """``-(|v| - allowed) v / |v|`` for a relative velocity faster than ``allowed``, else 0."""
+    s = math.sqrt(rvx * rvx + rvy * rvy)
+    if s <= allowed:
+        return 0.0, 0.0
+    f = (s - allowed) / s
+    return -f * rvx, -f * rvy
+
+
+@nb.njit(cache=True, inline="always")
+def _shill(vx, vy, ex, ey, d, nx, ny, x):
+    """The wall-braking excess against one obstacle whose nearest point is ``d`` away along ``(ex, ey) / d``.
+
+    The shill agent moves away from the wall at ``x[S_SPEED]`` (along the unit direction from
+    the wall to the robot, or the edge normal ``(nx, ny)`` when the robot is on it).
+    """
+    if d > 0.0:
+        ux = ex / d
+        uy = ey / d
+    else:
+        ux = nx
+        uy = ny
+    return _excess(vx - x[S_SPEED] * ux, vy - x[S_SPEED] * uy,
+                   braking_curve(d - x[S_OFFSET], x[S_ACCEL], x[S_SLOPE]))
+
+
+class BrakeParams(NamedTuple):
+    """The constants of :func:`_brake_kernel`, by name (a numba-compatible named tuple)."""
+
+    scale: float  # dt * gain: the factor of eq. (1)'s weighted sum
+    dt: float  # time step (s)
+    v_max: float  # speed limit (m/s): the caps are shares of it
+    r2: float  # R2: neighbours within it brake against each other (m)
+    r3: float  # R3: obstacles within it brake the robot (m)
+
+    @classmethod
+    def of(cls, config: SimConfig) -> "BrakeParams":
+        c = config
+        return cls(float(c.dt * c.gain), float(c.dt), float(c.v_max), float(c.r_attraction), float(c.r_obstacle))
+
+
+@nb.njit(parallel=True, cache=True)
+def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context, features, dv):
+    """``gflock-brake``'s velocity change of every active robot, written into ``dv`` (B, N, 2).
+
+    Reads what the last sensing read: the true state ``S`` (``StateArrays``), or with
+    ``R.perceive`` the perceived one ``Q`` (``Percept``; the own fix ``Q.own`` is newer than the
+    neighbours' with ``comm_delay``), and the sorted rows and neighbour windows it left in
+    ``order``. ``P`` is the :class:`BrakeParams`; ``sample`` / ``t_sense`` the sensed step and its
+    time (packet-loss counter, moving obstacles). Not fastmath: the numpy twin
+    (:func:`flock_envs.models.brake_reference`) matches it to rounding.
+    """
+    index = order.index
+    count = order.count
+    cx = order.x
+    cy = order.y
+    vel = Q.vel if R.perceive else S.vel
+    own = Q.own if R.perceive else S.pos
+    use_own = R.perceive and R.comm_lag > 0
+    scale = P.scale
+    dt = P.dt
+    v_max = P.v_max
+    r2 = P.r2
+    r3 = P.r3
+    B, N = context.shape
+    r2sq = r2 * r2
+    r3sq = r3 * r3
+    for flat in nb.prange(B * N):
+        b = flat // N
+        i = flat - b * N
+        dv[b, i, 0] = 0.0
+        dv[b, i, 1] = 0.0
+    for flat in nb.prange(B * N):
+        b = flat // N
+        m = flat - b * N
+        if m >= count[b]:
+            continue
+        i = index[b, m]
+        x = extra[b]
+        vx = vel[b, i, 0]
+        vy = vel[b, i, 1]
+        if use_own:  # its own fix is newer than the messages: the window around it
+            px = own[b, i, 0]
+            py = own[b, i, 1]
+            lo = np.searchsorted(cx[b, :count[b]], px - r2, side="left")
+            hi = np.searchsorted(cx[b, :count[b]], px + r2, side="right")
+        else:
+            px = cx[b, m]
+            py = cy[b, m]
+            lo = order.lo[b, m]
+            hi = order.hi[b, m]
+        # braking-curve alignment ("friction") with every neighbour within R2
+        fx = 0.0
+        fy = 0.0
+        for q in range(lo, hi):
+            j = index[b, q]
+            dx = cx[b, q] - px
+            dy = cy[b, q] - py
+            rsq = dx * dx + dy * dy
+            if j == i or rsq >= r2sq:
+                continue
+            if R.links and not link_kept(S.key[b], sample, i, j, rsq, R):
+                continue
+            allowed = max(x[F_SLACK], braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
+            ex, ey = _excess(vx - vel[b, j, 0], vy - vel[b, j, 1], allowed)
+            fx += ex
+            fy += ey
+        # wall braking: a shill agent at the nearest point of every obstacle within R3
+        sx = 0.0
+        sy = 0.0
+        lay = L.member[b]
+        gx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
+        gy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
+        if gx >= 0.0 and gy >= 0.0 and gx < L.grid_nx[lay] and gy < L.grid_ny[lay]:
+            c = L.grid_first[lay] + int(gx) * L.grid_ny[lay] + int(gy)
+            q = L.grid_start[c]
+            q_end = L.grid_start[c + 1]
+            while q < q_end:  # one run of listed edges per polygon: its nearest point
+                poly = L.seg_poly[L.grid_edges[q]]
+                best = np.inf
+                bqx = 0.0
+                bqy = 0.0
+                bs = 0
+                while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
+                    s_ = L.grid_edges[q]
+                    q += 1
+                    qx, qy = seg_nearest(px, py, L.seg_a[s_, 0], L.seg_a[s_, 1], L.seg_b[s_, 0], L.seg_b[s_, 1])
+                    dsq = (px - qx) ** 2 + (py - qy) ** 2
+                    if dsq < best:
+                        best = dsq
+                        bqx = qx
+                        bqy = qy
+                        bs = s_
+                if best < r3sq:
+                    ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
+                    sx += ex
+                    sy += ey
+        for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, in their frames
+            ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
+            lx = px - ox
+            ly = py - oy
+            best = np.inf
+            bqx = 0.0
+            bqy = 0.0
+            bs = 0
+            for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
+                qx, qy = seg_nearest(lx, ly, L.mv_a[s_, 0], L.mv_a[s_, 1], L.mv_b[s_, 0], L.mv_b[s_, 1])
+                dsq = (lx - qx) ** 2 + (ly - qy) ** 2
+                if dsq < best:
+                    best = dsq
+                    bqx = qx
+                    bqy = qy
+                    bs = s_
+            if best < r3sq:
+                ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
+                                L.mv_normal[bs, 1], x)
+                sx += ex
+                sy += ey
+        if R.on:  # failed robots: point obstacles where they stopped
+            for q in range(S.fail_count[b]):
+                f = S.fail_index[b, q]
+                ex = px - S.pos[b, f, 0]
+                ey = py - S.pos[b, f, 1]
+                dsq = ex * ex + ey * ey
+                if dsq < r3sq:
+                    ex, ey = _shill(vx, vy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x)
+                    sx += ex
+                    sy += ey
+        # the context's speed cap
+        share = x[CAP_FIRST + context[b, i]]
+        cap = share * v_max
+        sp = math.sqrt(vx * vx + vy * vy)
+        kx = 0.0
+        ky = 0.0
+        if share < 1.0 and sp > cap:  # (a cap of 1 is off: v_max itself is the action layer's)
+            kx = -(sp - cap) / sp * vx
+            ky = -(sp - cap) / sp * vy
+        dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
+        dv[b, i, 1] = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
