@@ -149,6 +149,8 @@ class BrakeParams(NamedTuple):
 def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context, features, dv):
     """``gflock-brake``'s velocity change of every active robot, written into ``dv`` (B, N, 2).
 
+    The entries of inactive robots are not written (the action layer never reads them).
+
     Reads what the last sensing read: the true state ``S`` (``StateArrays``), or with
     ``R.perceive`` the perceived one ``Q`` (``Percept``; the own fix ``Q.own`` is newer than the
     neighbours' with ``comm_delay``), and the sorted rows and neighbour windows it left in
@@ -171,12 +173,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     B, N = context.shape
     r2sq = r2 * r2
     r3sq = r3 * r3
-    for flat in nb.prange(B * N):
-        b = flat // N
-        i = flat - b * N
-        dv[b, i, 0] = 0.0
-        dv[b, i, 1] = 0.0
-    for flat in nb.prange(B * N):
+    for flat in nb.prange(B * N):  # (inactive robots' entries are left as they are: nobody reads them)
         b = flat // N
         m = flat - b * N
         if m >= count[b]:
@@ -198,6 +195,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
         # braking-curve alignment ("friction") with every neighbour within R2
         fx = 0.0
         fy = 0.0
+        slack2 = x[F_SLACK] * x[F_SLACK]
         for q in range(lo, hi):
             j = index[b, q]
             dx = cx[b, q] - px
@@ -205,10 +203,14 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
             rsq = dx * dx + dy * dy
             if j == i or rsq >= r2sq:
                 continue
+            rvx = vx - vel[b, j, 0]
+            rvy = vy - vel[b, j, 1]
+            if rvx * rvx + rvy * rvy <= slack2:  # within the slack, whatever the curve: nothing (most pairs
+                continue                           # of a flock: the curve and its square roots are skipped)
             if R.links and not link_kept(S.key[b], sample, i, j, rsq, R):
                 continue
             allowed = max(x[F_SLACK], braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
-            ex, ey = _excess(vx - vel[b, j, 0], vy - vel[b, j, 1], allowed)
+            ex, ey = _excess(rvx, rvy, allowed)
             fx += ex
             fy += ey
         # wall braking: a shill agent at the nearest point of every obstacle within R3

@@ -214,7 +214,7 @@ class BrakeModel(RuleModel):
         return BrakeRobotModel(vector)
 
     def velocity_change(self, sim: Any, sensing: Any, weights: np.ndarray, extra: np.ndarray) -> np.ndarray:
-        dv = np.empty((sim.state.batch_size, sim.state.n_agents, 2))
+        dv = np.zeros((sim.state.batch_size, sim.state.n_agents, 2))  # inactive robots: 0
         sim.brake(np.ascontiguousarray(weights, dtype=np.float64), np.ascontiguousarray(extra, dtype=np.float64),
                   sensing, dv)
         return dv
