@@ -44,7 +44,7 @@ def segments_of(polygons: list[np.ndarray]) -> Segments:
     a, b, idx = [], [], []
     for p, poly in enumerate(polygons):
         a.append(poly)
-        b.append(np.roll(poly, -1, axis=0))
+        b.append(np.concatenate((poly[1:], poly[:1])))  # np.roll(poly, -1, axis=0), faster on small arrays
         idx.append(np.full(len(poly), p, dtype=np.int64))
     if not polygons:
         empty = np.zeros((0, 2))
@@ -93,17 +93,54 @@ class EdgeGrid:
         nx, ny = (int(v) for v in np.ceil(extent / cell))
         # generous margin: rounding of the kernels' distances can never drop an edge
         within = reach + cell * math.sqrt(0.5) + 1e-9 + 1e-12 * reach
-        ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-        centres = origin + (np.stack([ix.ravel(), iy.ravel()], axis=1) + 0.5) * cell  # (C, 2)
-        lists = []
-        for chunk in np.array_split(np.arange(len(centres)), max(1, len(centres) * len(seg.a) // 2_000_000)):
-            near = nearest_on_segments(centres[chunk], seg.a, seg.b)  # (c, S, 2)
-            d = np.linalg.norm(near - centres[chunk, None, :], axis=-1)
-            lists.extend(np.flatnonzero(row) for row in d < within)
-        counts = np.array([len(x) for x in lists], dtype=np.int64)
-        start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        edges = np.concatenate(lists).astype(np.int64) if lists else np.zeros(0, dtype=np.int64)
-        return cls(origin.astype(np.float64), float(cell), nx, ny, start, edges, float(reach))
+        origin = origin.astype(np.float64)
+        start, edges = _edge_lists(origin, float(cell), nx, ny, np.ascontiguousarray(seg.a, np.float64),
+                                   np.ascontiguousarray(seg.b, np.float64), float(within))
+        return cls(origin, float(cell), nx, ny, start, edges, float(reach))
+
+
+@nb.njit(cache=True, nogil=True)
+def _edge_lists(origin, cell, nx, ny, seg_a, seg_b, within):
+    """The edges closer than ``within`` to each cell centre of a grid: ``(start, edges)``.
+
+    Cell ``c = ix * ny + iy`` has centre ``origin + (ix + 0.5, iy + 0.5) * cell`` and lists
+    ``edges[start[c]:start[c + 1]]``, ascending. The distance is computed as
+    :func:`nearest_on_segments` does (same operations, so the same lists bit for bit);
+    only the cells within ``within`` (plus 1e-6 m) of an edge's bounding box are measured.
+    """
+    S = seg_a.shape[0]
+    C = nx * ny
+    counts = np.zeros(C + 1, dtype=np.int64)
+    out = np.empty(0, dtype=np.int64)
+    fill = np.empty(0, dtype=np.int64)
+    for sweep in range(2):  # count, then fill: edges in ascending order within every cell
+        if sweep == 1:
+            for c in range(C):
+                counts[c + 1] += counts[c]
+            out = np.empty(counts[C], dtype=np.int64)
+            fill = counts[:C].copy()
+        for s in range(S):
+            ax, ay, bx, by = seg_a[s, 0], seg_a[s, 1], seg_b[s, 0], seg_b[s, 1]
+            pad = within + 1e-6
+            i0 = max(0, int(math.floor((min(ax, bx) - pad - origin[0]) / cell - 0.5)))
+            i1 = min(nx - 1, int(math.ceil((max(ax, bx) + pad - origin[0]) / cell - 0.5)))
+            j0 = max(0, int(math.floor((min(ay, by) - pad - origin[1]) / cell - 0.5)))
+            j1 = min(ny - 1, int(math.ceil((max(ay, by) + pad - origin[1]) / cell - 0.5)))
+            for ix in range(i0, i1 + 1):
+                px = origin[0] + (ix + 0.5) * cell
+                for iy in range(j0, j1 + 1):
+                    py = origin[1] + (iy + 0.5) * cell
+                    qx, qy = seg_nearest(px, py, ax, ay, bx, by)
+                    dx = qx - px
+                    dy = qy - py
+                    if math.sqrt(dx * dx + dy * dy) < within:
+                        c = ix * ny + iy
+                        if sweep == 0:
+                            counts[c + 1] += 1
+                        else:
+                            out[fill[c]] = s
+                            fill[c] += 1
+    return counts, out
 
 
 # --- batched numpy reference --------------------------------------------------------

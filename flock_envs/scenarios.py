@@ -31,6 +31,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, NamedTuple, Sequence, Union
 
+import numba as nb
 import numpy as np
 
 from .geometry import EdgeGrid, MovingObstacle, Segments, as_polygon, segments_of
@@ -254,9 +255,44 @@ def _point(value: Any, what: str) -> np.ndarray:
     return arr
 
 
-def _cross(ox, oy, ax, ay, bx, by):
-    """z of (a - o) x (b - o), elementwise."""
-    return (ax - ox) * (by - oy) - (ay - oy) * (bx - ox)
+@nb.njit(cache=True, inline="always")
+def _on(px, py, qx, qy, rx, ry, d):
+    """Is r on segment pq, given that the cross product ``d`` of (q - p, r - p) is computed?"""
+    return d == 0 and min(px, qx) <= rx <= max(px, qx) and min(py, qy) <= ry <= max(py, qy)
+
+
+@nb.njit(cache=True)
+def _polygon_problem(poly):
+    """The first problem of a polygon's edges: ``(code, k, c)``.
+
+    ``code`` 0: none; 1: edge ``k`` has zero length; 2: edges ``k - 1`` and ``k`` fold back
+    onto each other; 3: edge ``k`` meets the non-adjacent edge ``c`` (crossing or touching),
+    the first such pair in row order. The checks of :func:`check_polygon`, compiled (the
+    same products and comparisons, so the same answers).
+    """
+    V = poly.shape[0]
+    for k in range(V):
+        if poly[(k + 1) % V, 0] - poly[k, 0] == 0.0 and poly[(k + 1) % V, 1] - poly[k, 1] == 0.0:
+            return 1, k, 0
+    for k in range(V):
+        ex, ey = poly[(k + 1) % V, 0] - poly[k, 0], poly[(k + 1) % V, 1] - poly[k, 1]
+        px, py = poly[k, 0] - poly[k - 1, 0], poly[k, 1] - poly[k - 1, 1]
+        if px * ey - py * ex == 0.0 and px * ex + py * ey < 0.0:
+            return 2, k, 0
+    for i in range(V):
+        ax, ay, bx, by = poly[i, 0], poly[i, 1], poly[(i + 1) % V, 0], poly[(i + 1) % V, 1]
+        for j in range(i + 2, V):
+            if i == 0 and j == V - 1:
+                continue
+            cx, cy, dx, dy = poly[j, 0], poly[j, 1], poly[(j + 1) % V, 0], poly[(j + 1) % V, 1]
+            d1 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
+            d2 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
+            d3 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+            d4 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
+            if (d1 * d2 < 0 and d3 * d4 < 0) or _on(cx, cy, dx, dy, ax, ay, d1) or _on(cx, cy, dx, dy, bx, by, d2) \
+                    or _on(ax, ay, bx, by, cx, cy, d3) or _on(ax, ay, bx, by, dx, dy, d4):
+                return 3, i, j
+    return 0, 0, 0
 
 
 def check_polygon(vertices: Any, label: str = "polygon") -> np.ndarray:
@@ -274,44 +310,17 @@ def check_polygon(vertices: Any, label: str = "polygon") -> np.ndarray:
     except ValueError as exc:
         raise ValueError(f"{label}: {exc}") from None
     V = len(poly)
-    nxt = np.roll(poly, -1, axis=0)
-    edge = nxt - poly
-    zero = np.flatnonzero((edge == 0.0).all(axis=1))
-    if zero.size:
-        k = int(zero[0])
+    code, k, c = _polygon_problem(np.ascontiguousarray(poly))
+    nxt = poly[(np.arange(V) + 1) % V]
+    if code == 1:
         raise ValueError(f"{label}: zero-length edge {k} (vertices {k} and {(k + 1) % V} coincide at "
                          f"{poly[k].tolist()})")
-    # neighbours folding back: collinear with opposite directions
-    prev = np.roll(edge, 1, axis=0)
-    cross = prev[:, 0] * edge[:, 1] - prev[:, 1] * edge[:, 0]
-    dot = (prev * edge).sum(axis=1)
-    fold = np.flatnonzero((cross == 0.0) & (dot < 0.0))
-    if fold.size:
-        k = int(fold[0])
+    if code == 2:
         raise ValueError(f"{label}: not simple: edges {(k - 1) % V} and {k} fold back onto each other at "
                          f"vertex {k} {poly[k].tolist()}")
-    # every pair of non-adjacent edges: no intersection (touching included)
-    i, j = np.triu_indices(V, k=2)
-    keep = ~((i == 0) & (j == V - 1))
-    i, j = i[keep], j[keep]
-    if i.size:
-        ax, ay, bx, by = poly[i, 0], poly[i, 1], nxt[i, 0], nxt[i, 1]
-        cx, cy, dx, dy = poly[j, 0], poly[j, 1], nxt[j, 0], nxt[j, 1]
-        d1, d2 = _cross(cx, cy, dx, dy, ax, ay), _cross(cx, cy, dx, dy, bx, by)
-        d3, d4 = _cross(ax, ay, bx, by, cx, cy), _cross(ax, ay, bx, by, dx, dy)
-        proper = (d1 * d2 < 0) & (d3 * d4 < 0)
-
-        def on(px, py, qx, qy, rx, ry, d):  # r on segment pq, given cross d == 0
-            return (d == 0) & (np.minimum(px, qx) <= rx) & (rx <= np.maximum(px, qx)) \
-                & (np.minimum(py, qy) <= ry) & (ry <= np.maximum(py, qy))
-
-        touch = on(cx, cy, dx, dy, ax, ay, d1) | on(cx, cy, dx, dy, bx, by, d2) \
-            | on(ax, ay, bx, by, cx, cy, d3) | on(ax, ay, bx, by, dx, dy, d4)
-        bad = np.flatnonzero(proper | touch)
-        if bad.size:
-            a, c = int(i[bad[0]]), int(j[bad[0]])
-            raise ValueError(f"{label}: not simple: edge {a} ({poly[a].tolist()} -> {nxt[a].tolist()}) "
-                             f"meets edge {c} ({poly[c].tolist()} -> {nxt[c].tolist()})")
+    if code == 3:
+        raise ValueError(f"{label}: not simple: edge {k} ({poly[k].tolist()} -> {nxt[k].tolist()}) "
+                         f"meets edge {c} ({poly[c].tolist()} -> {nxt[c].tolist()})")
     area2 = float(np.sum(poly[:, 0] * nxt[:, 1] - nxt[:, 0] * poly[:, 1]))
     if area2 == 0.0:
         raise ValueError(f"{label}: zero area (all vertices on one line?)")

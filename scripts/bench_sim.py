@@ -246,6 +246,31 @@ def realism_comparison(n: int, b: int, steps: int, repeats: int) -> None:
               f"{m_on:,.0f} ({min(on) / 1e6:.2f}-{max(on) / 1e6:.2f} M): {m_off / m_on:.2f}x the time per agent-step")
 
 
+#: Layout seeds of the fresh-map comparison start here and move on each repeat: never seen
+#: by this process, so every map is generated and checked inside the timing.
+FRESH_SEED0 = 1_000_000
+
+
+def fresh_maps_comparison(n: int, b: int, repeats: int, time_limit: float = 40.0) -> float:
+    """Print the wall time of ``evaluate(BREAM)`` over ``b`` episodes of ``n`` robots for
+    ``time_limit`` s on the paper's map and on ``b`` never-seen ``random`` maps (generation and
+    solvability check included), interleaved; returns the median ratio (target <= 1.3)."""
+    evaluate(BREAM, n_agents=n, seeds=2, time_limit=5.0, scenario="random")  # compile / load
+    tunnel, fresh = [], []
+    for r in range(repeats):
+        start = time.perf_counter()
+        evaluate(BREAM, n_agents=n, seeds=b, time_limit=time_limit)
+        tunnel.append(time.perf_counter() - start)
+        seeds = range(FRESH_SEED0 + r * b, FRESH_SEED0 + (r + 1) * b)
+        start = time.perf_counter()
+        evaluate(BREAM, n_agents=n, seeds=seeds, time_limit=time_limit, scenario="random")
+        fresh.append(time.perf_counter() - start)
+    ratio = float(np.median(np.array(fresh) / np.array(tunnel)))
+    print(f"fresh maps N={n} B={b} {time_limit:.0f} s: paper's map {np.median(tunnel):.3f} s, {b} never-seen "
+          f"random maps {np.median(fresh):.3f} s (generation included): {ratio:.2f}x (target <= 1.3)")
+    return ratio
+
+
 def _measure(args: argparse.Namespace) -> int:
     import numba
 
@@ -292,6 +317,7 @@ def _measure(args: argparse.Namespace) -> int:
         print(f"scenario {name:<8} N={n} B={b} (run loop): {med:,.0f} agent-steps/s "
               f"({min(rates[name]) / 1e6:.2f}-{max(rates[name]) / 1e6:.2f} M), "
               f"{base / med:.2f}x the time of {args.scenarios[0]}")
+    fresh_maps_comparison(n, b, max(3, args.repeats))
     realism_comparison(n, b, steps, args.repeats)
     for n in args.big_swarms:
         r = big_swarm(n, 20 if args.quick else 100)

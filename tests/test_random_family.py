@@ -155,3 +155,100 @@ def test_flood_fill_by_hand():
     np.testing.assert_array_equal(flood_fill(free, seeds), expect)
     seeds[0, 0], seeds[1, 0] = False, True  # a seed on a blocked cell reaches nothing
     assert not flood_fill(free, seeds).any()
+
+
+def _grid_digest(grid) -> str:
+    import hashlib
+
+    h = hashlib.sha1()
+    for a in (grid.origin, np.array([grid.cell, grid.nx, grid.ny], float), grid.start, grid.edges):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def test_the_maps_and_their_edge_grids_are_those_pinned_before_the_compiled_checks():
+    import json
+    from pathlib import Path
+
+    from flock_envs.procedural import random_layout
+
+    pinned = json.loads((Path(__file__).parent / "data" / "random_maps.json").read_text())["maps"]
+    assert len(pinned) == 83 and sum(v[1] != "[]" for v in pinned.values()) > 10  # redraws are covered
+    cfg = SimConfig()
+    for key, (fingerprint, rejections, grid) in pinned.items():
+        n, seed = (int(v) for v in key.split("/"))
+        sc = random_layout(n, cfg, layout_rng(seed))
+        assert (sc.fingerprint(), json.dumps(sc.info["rejections"]), _grid_digest(sc.edge_grid(4.0))) \
+            == (fingerprint, rejections, grid), key
+
+
+def test_the_compiled_free_grid_and_edge_lists_equal_their_numpy_references():
+    from flock_envs.geometry import inside_polygon, nearest_on_segments
+    from flock_envs.procedural import free_grid
+
+    cfg = SimConfig()
+    for sc in resolve_layouts("random", 20, cfg, [0, 1, 2]) + (resolve_scenario("tunnel", 20, cfg),):
+        seg = sc.segments
+        for clearance in (0.0, 0.6, 2.5):
+            xs, ys, free = free_grid(sc, clearance)
+            gx, gy = np.meshgrid(xs, ys, indexing="ij")
+            pts = np.stack([gx.ravel(), gy.ravel()], axis=1)
+            ref = np.ones(len(pts), dtype=bool)
+            for poly in sc.obstacles:
+                ref &= ~inside_polygon(pts, poly)
+            d = np.linalg.norm(nearest_on_segments(pts, seg.a, seg.b) - pts[:, None, :], axis=-1)
+            ref &= d.min(axis=1) > clearance + 0.5
+            np.testing.assert_array_equal(free, ref.reshape(free.shape))
+        grid = sc.edge_grid(4.0)
+        centres = grid.origin + (np.stack(np.meshgrid(np.arange(grid.nx), np.arange(grid.ny), indexing="ij"),
+                                          axis=-1).reshape(-1, 2) + 0.5) * grid.cell
+        d = np.linalg.norm(nearest_on_segments(centres, seg.a, seg.b) - centres[:, None, :], axis=-1)
+        within = 4.0 + grid.cell * np.sqrt(0.5) + 1e-9 + 1e-12 * 4.0
+        lists = [np.flatnonzero(row) for row in d < within]
+        np.testing.assert_array_equal(grid.start, np.concatenate([[0], np.cumsum([len(x) for x in lists])]))
+        np.testing.assert_array_equal(grid.edges, np.concatenate(lists))
+
+
+def _diagonal_pinch_map(half_width: float) -> Scenario:
+    """The corridor of test_the_flood_fill_rejects_a_blocked_map, cut at x 20..30 by a barrier
+    whose only passage is a 45-degree channel of ``half_width`` along y = x - 25."""
+    walls = [[[-12, -12], [62, -12], [62, -10], [-12, -10]], [[-12, 10], [62, 10], [62, 12], [-12, 12]],
+             [[-12, -10], [-10, -10], [-10, 10], [-12, 10]], [[60, -10], [62, -10], [62, 10], [60, 10]]]
+    d = half_width * np.sqrt(2.0)  # the vertical offset of a line half_width away at 45 degrees
+    below = [[20, -10], [30, -10], [30, 5 - d], [20, -5 - d]]
+    above = [[20, -5 + d], [30, 5 + d], [30, 10], [20, 10]]
+    return Scenario.from_polygons("pinch", walls + [below, above], (-8, -6), (4, 6), (52, 0), 4,
+                                  bounds=(-12, -12, 62, 12))
+
+
+def test_a_passage_made_only_of_diagonal_pinches_is_unsolvable():
+    from flock_envs.procedural import free_grid
+
+    # clearance 0.001, cell 1 m: a centre is free beyond 0.501 m of every edge. The cell
+    # centres (20.5 + k, -4.5 + k) lie on the channel's axis, 0.6 m from both sides: free.
+    # Their side neighbours are 0.707 m off the axis, inside the barrier: blocked. So the
+    # channel's free cells meet only at corners.
+    narrow = _diagonal_pinch_map(0.6)
+    xs, ys, free = free_grid(narrow, 0.001)
+    i = lambda x: int(np.flatnonzero(xs == x)[0])  # noqa: E731
+    j = lambda y: int(np.flatnonzero(ys == y)[0])  # noqa: E731
+    for k in range(10):  # along the channel, inside the barrier (x 20..30)
+        assert free[i(20.5 + k), j(-4.5 + k)] and not free[i(20.5 + k), j(-3.5 + k)]
+        assert k == 9 or not free[i(21.5 + k), j(-4.5 + k)]
+    # the 8-connected fill would get through (the pinch is the only passage) ...
+    reach = np.zeros_like(free)
+    reach[i(0.5), j(0.5)] = True
+    while True:
+        grown = reach.copy()
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                grown |= np.roll(np.roll(reach, dx, 0), dy, 1)
+        grown &= free
+        if (grown == reach).all():
+            break
+        reach = grown
+    assert reach[i(52.5), j(0.5)]
+    # ... the 4-connected one does not
+    assert solvable(narrow, 0.001) == (False, "no path from the start region to the target")
+    # a channel wide enough for side-adjacent free cells is a passage
+    assert solvable(_diagonal_pinch_map(1.6), 0.001) == (True, "")
