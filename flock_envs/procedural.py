@@ -300,7 +300,8 @@ def _draw(n_agents: int, config: SimConfig, rng: np.random.Generator) -> tuple[S
     target = np.array([rng.uniform(135.0, 142.0), rng.uniform(-10.0, 10.0)])
     radius = float(rng.uniform(5.0, 7.0))
     sc = Scenario.from_polygons("random", polys, start_low, start_high, target, radius, kinds=kinds,
-                                bounds=(x_left - t, -half_h - t, X_RIGHT + t, half_h + t))
+                                bounds=(x_left - t, -half_h - t, X_RIGHT + t, half_h + t),
+                                check_layout=False)  # solvable() below checks more strictly
     return sc, {"order": order, "elements": parts}
 
 

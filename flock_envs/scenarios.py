@@ -26,6 +26,7 @@ import dataclasses
 import hashlib
 import inspect
 import math
+import numbers
 import re
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ from typing import Any, Callable, Mapping, NamedTuple, Sequence, Union
 import numba as nb
 import numpy as np
 
-from .geometry import EdgeGrid, MovingObstacle, Segments, as_polygon, segments_of
+from .geometry import EdgeGrid, MovingObstacle, Segments, as_polygon, inside_polygon, segments_of
 from .params import MAX_AGENTS, SimConfig, check_int
 
 
@@ -107,8 +108,15 @@ class Scenario:
     def from_polygons(cls, name: str, obstacles: Sequence[Any], start_low: Any, start_high: Any,
                       target: Any, target_radius: float, *, kinds: Sequence[str] | None = None,
                       bounds: Sequence[float] | None = None, info: Mapping[str, Any] | None = None,
-                      moving: Sequence[MovingObstacle] = ()) -> "Scenario":
+                      moving: Sequence[MovingObstacle] = (), check_layout: bool = True) -> "Scenario":
         """A scenario from obstacle polygons: checked, oriented counter-clockwise, flattened.
+
+        With ``check_layout`` (default), the map must make sense to fly (:func:`check_layout`):
+        the start region and the target centre lie within ``bounds``, no obstacle (moving
+        ones where they are at t = 0) overlaps the start region, the target centre is in no
+        obstacle, and the target can be reached from the start region (a flood fill over a
+        grid of at most 0.5 m cells; else the obstacles seal it off, or the start region lies
+        outside the walls that enclose it).
 
         Args:
             name: the scenario's name (reports, file names).
@@ -124,10 +132,14 @@ class Scenario:
             info: free-form provenance kept with the scenario.
             moving: :class:`~flock_envs.geometry.MovingObstacle` s (their shapes are checked
                 and oriented like the obstacles).
+            check_layout: check the start region and the target against the obstacles (the
+                ``random`` family passes False: its own check, :func:`~flock_envs.procedural.solvable`,
+                is stricter).
 
         Raises:
-            ValueError: naming the polygon (by index and kind) and its problem, or the bad
-                start region, target or bounds.
+            ValueError: naming the polygon (by index and kind) and its problem (vertices that
+                are not real numbers included), or the bad start region, target or bounds,
+                or (``check_layout``) what makes the map unflyable.
         """
         if not isinstance(name, str) or not name:
             raise ValueError(f"scenario name must be a non-empty string, got {name!r}")
@@ -160,9 +172,14 @@ class Scenario:
                 raise ValueError(f"scenario {name!r}: moving obstacle {i} must be a MovingObstacle, got {m!r}")
             shape = check_polygon(m.shape, f"moving obstacle {i} ({m.kind}) of scenario {name!r}")
             checked.append(MovingObstacle(shape, m.motion, np.asarray(m.params, np.float64), m.kind))
-        return cls(name=name, obstacles=polys, obstacle_kinds=kinds, start_low=lo, start_high=hi,
-                   target=tgt, target_radius=float(target_radius), bounds=b,
-                   segments=segments_of(list(polys)), moving=tuple(checked), info=dict(info or {}))
+        out = cls(name=name, obstacles=polys, obstacle_kinds=kinds, start_low=lo, start_high=hi,
+                  target=tgt, target_radius=float(target_radius), bounds=b,
+                  segments=segments_of(list(polys)), moving=tuple(checked), info=dict(info or {}))
+        if check_layout:
+            problem = layout_problem(out)
+            if problem:
+                raise ValueError(f"scenario {name!r}: {problem}")
+        return out
 
     def with_flows(self, *channels: FlowChannel, name: str | None = None) -> "Scenario":
         """This scenario with ``channels`` added (a new Scenario; the geometry is shared)."""
@@ -248,7 +265,26 @@ class Scenario:
         return pos, vel
 
 
+def _only_real(value: Any, what: str) -> None:
+    """Raise ValueError naming the first entry of ``value`` (nested sequences or an array)
+    that is not a real number: strings, bytes, booleans and complex numbers are refused,
+    not converted (``True`` would become 1.0, ``"3"`` 3.0, ``1 + 2j`` 1.0 with a warning)."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "iuf":
+            raise ValueError(f"{what} must be real numbers, got an array of dtype {value.dtype}: "
+                             f"{np.array2string(value, threshold=6)}")
+        return
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            _only_real(v, what)
+        return
+    if isinstance(value, (bool, np.bool_, str, bytes, complex, np.complexfloating)) \
+            or not isinstance(value, numbers.Real):
+        raise ValueError(f"{what} must be real numbers, got {type(value).__name__} {value!r}")
+
+
 def _point(value: Any, what: str) -> np.ndarray:
+    _only_real(value, what)
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != (2,) or not np.isfinite(arr).all():
         raise ValueError(f"{what} must be a finite (x, y) pair, got {value!r}")
@@ -305,9 +341,10 @@ def check_polygon(vertices: Any, label: str = "polygon") -> np.ndarray:
     Raises:
         ValueError: ``"<label>: <problem>"``.
     """
+    _only_real(vertices, f"{label}: vertices")
     try:
         poly = as_polygon(vertices)
-    except ValueError as exc:
+    except (TypeError, ValueError) as exc:
         raise ValueError(f"{label}: {exc}") from None
     V = len(poly)
     code, k, c = _polygon_problem(np.ascontiguousarray(poly))
@@ -327,6 +364,84 @@ def check_polygon(vertices: Any, label: str = "polygon") -> np.ndarray:
     if area2 < 0.0:
         poly = np.ascontiguousarray(poly[::-1])
     return poly
+
+
+#: The layout check's grid: cells of at most this side (m), and at most :data:`LAYOUT_CELLS` of them.
+LAYOUT_CELL = 0.5
+LAYOUT_CELLS = 2_000_000
+
+
+def _rect_meets_polygon(lo: np.ndarray, hi: np.ndarray, poly: np.ndarray) -> bool:
+    """Do the interiors of the rectangle ``lo..hi`` and the polygon meet? (Touching is not meeting.)"""
+    if (poly[:, 0].max() <= lo[0] or poly[:, 0].min() >= hi[0] or poly[:, 1].max() <= lo[1]
+            or poly[:, 1].min() >= hi[1]):
+        return False
+    inner = (poly[:, 0] > lo[0]) & (poly[:, 0] < hi[0]) & (poly[:, 1] > lo[1]) & (poly[:, 1] < hi[1])
+    corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]], (lo + hi) / 2.0])
+    if inner.any() or inside_polygon(corners, poly).any():
+        return True
+    rect = segments_of([corners[:4]])
+    edges = segments_of([poly])
+    return _edges_cross(edges.a, edges.b, rect.a, rect.b)
+
+
+def _edges_cross(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> bool:
+    """Does a segment ``a-b`` properly cross a segment ``c-d`` (each end strictly on either side)?"""
+    def cross(o, u, v):
+        return (u[..., 0] - o[..., 0]) * (v[..., 1] - o[..., 1]) - (u[..., 1] - o[..., 1]) * (v[..., 0] - o[..., 0])
+
+    A, B, C, D = a[:, None], b[:, None], c[None], d[None]
+    return bool(((cross(A, B, C) * cross(A, B, D) < 0) & (cross(C, D, A) * cross(C, D, B) < 0)).any())
+
+
+def layout_problem(scenario: Scenario) -> str:
+    """What makes ``scenario`` unflyable, or ``""`` (the check of :meth:`Scenario.from_polygons`).
+
+    In order: the start region or the target centre outside ``bounds``; an obstacle (a
+    moving one where it is at t = 0) overlapping the start region (its robots would spawn
+    inside it and die at once); the target centre inside an obstacle; no free cell in the
+    target; the target not reachable from the start region (a 4-connected flood fill of the
+    cells of a grid over ``bounds`` whose centre is outside every obstacle and farther than
+    half a cell from every edge: cells of :data:`LAYOUT_CELL` m, coarser when the arena would
+    need more than :data:`LAYOUT_CELLS`).
+    """
+    from .procedural import flood_fill, free_grid
+
+    sc = scenario
+    lo, hi, tgt = sc.start_low, sc.start_high, sc.target
+    x0, y0, x1, y1 = sc.bounds
+    if lo[0] < x0 or lo[1] < y0 or hi[0] > x1 or hi[1] > y1:
+        return f"the start region {lo.tolist()}..{hi.tolist()} is not within the bounds {list(sc.bounds)}"
+    if not (x0 < tgt[0] < x1 and y0 < tgt[1] < y1):
+        return f"the target centre {tgt.tolist()} is not within the bounds {list(sc.bounds)}"
+    shapes = [(f"obstacle {i} ({kind})", poly) for i, (poly, kind) in enumerate(zip(sc.obstacles, sc.obstacle_kinds))]
+    shapes += [(f"moving obstacle {i} ({m.kind}) at t = 0", m.polygon_at(0.0)) for i, m in enumerate(sc.moving)]
+    for what, poly in shapes:
+        if _rect_meets_polygon(lo, hi, poly):
+            return f"{what} overlaps the start region {lo.tolist()}..{hi.tolist()}: robots would spawn inside it"
+    for i, (poly, kind) in enumerate(zip(sc.obstacles, sc.obstacle_kinds)):
+        if inside_polygon(tgt[None], poly)[0]:
+            return f"the target centre {tgt.tolist()} lies inside obstacle {i} ({kind})"
+    cell = max(LAYOUT_CELL, math.sqrt((x1 - x0) * (y1 - y0) / LAYOUT_CELLS))
+    xs, ys, free = free_grid(sc, 0.0, cell)
+    gx, gy = xs[:, None], ys[None, :]
+    in_target = (gx - tgt[0]) ** 2 + (gy - tgt[1]) ** 2 <= sc.target_radius ** 2
+    if not (in_target & free).any():
+        return (f"no free space in the target (centre {tgt.tolist()}, radius {sc.target_radius:g}): obstacles "
+                f"cover it (checked on a {cell:.3g} m grid)")
+    in_start = (gx >= lo[0]) & (gx <= hi[0]) & (gy >= lo[1]) & (gy <= hi[1])
+    if not in_start.any():  # a start region smaller than a cell: the cell of its centre
+        mid = (lo + hi) / 2.0
+        in_start[np.abs(xs - mid[0]).argmin(), np.abs(ys - mid[1]).argmin()] = True
+    reached = flood_fill(free, in_start)
+    if not (reached & in_target).any():
+        border = reached[0].any() or reached[-1].any() or reached[:, 0].any() or reached[:, -1].any()
+        where = "the start region lies outside the walls that enclose the target" if border \
+            else "obstacles seal the target off from the start region"
+        return (f"the target (centre {tgt.tolist()}) cannot be reached from the start region "
+                f"{lo.tolist()}..{hi.tolist()}: {where} (checked on a {cell:.3g} m grid, keeping half a cell "
+                f"from every edge; Scenario.from_polygons(..., check_layout=False) skips this check)")
+    return ""
 
 
 def _rect(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:

@@ -60,11 +60,11 @@ def test_the_flood_fill_rejects_a_blocked_map():
     walls = [[[-12, -12], [62, -12], [62, -10], [-12, -10]], [[-12, 10], [62, 10], [62, 12], [-12, 12]],
              [[-12, -10], [-10, -10], [-10, 10], [-12, 10]], [[60, -10], [62, -10], [62, 10], [60, 10]]]
     blocked = Scenario.from_polygons("b", walls + [[[25, -10], [27, -10], [27, 10], [25, 10]]],
-                                     (-8, -6), (4, 6), (52, 0), 4)
+                                     (-8, -6), (4, 6), (52, 0), 4, check_layout=False)
     assert solvable(blocked, 0.6) == (False, "no path from the start region to the target")
     slit = Scenario.from_polygons("s", walls + [[[25, -10], [27, -10], [27, -1.5], [25, -1.5]],
                                                 [[25, 1.5], [27, 1.5], [27, 10], [25, 10]]],
-                                  (-8, -6), (4, 6), (52, 0), 4)
+                                  (-8, -6), (4, 6), (52, 0), 4, check_layout=False)
     assert not solvable(slit, 1.6)[0]  # a 3 m slit is narrower than twice this clearance
     assert solvable(slit, 0.2)[0]
 
@@ -218,7 +218,7 @@ def _diagonal_pinch_map(half_width: float) -> Scenario:
     below = [[20, -10], [30, -10], [30, 5 - d], [20, -5 - d]]
     above = [[20, -5 + d], [30, 5 + d], [30, 10], [20, 10]]
     return Scenario.from_polygons("pinch", walls + [below, above], (-8, -6), (4, 6), (52, 0), 4,
-                                  bounds=(-12, -12, 62, 12))
+                                  bounds=(-12, -12, 62, 12), check_layout=False)
 
 
 def test_a_passage_made_only_of_diagonal_pinches_is_unsolvable():

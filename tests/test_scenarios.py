@@ -185,3 +185,60 @@ def test_members_of_one_batch_may_fly_different_layouts_bit_for_bit():
             np.testing.assert_array_equal(getattr(sim.state, name)[b], getattr(alone.state, name)[0])
         np.testing.assert_array_equal(sim.series.gamma[b, :alone.series.length],
                                       alone.series.gamma[0, :alone.series.length])
+
+
+_WALLS = [[[-12, -12], [62, -12], [62, -10], [-12, -10]], [[-12, 10], [62, 10], [62, 12], [-12, 12]],
+          [[-12, -10], [-10, -10], [-10, 10], [-12, 10]], [[60, -10], [62, -10], [62, 10], [60, 10]]]
+
+
+@pytest.mark.parametrize("extra, start, target, match", [
+    # a 2 x 2 block whose corner (3, 5) pokes into the start region (-8, -6)..(4, 6)
+    ([[[3, 5], [5, 5], [5, 7], [3, 7]]], ((-8, -6), (4, 6)), (52, 0),
+     r"obstacle 4 \(obstacle\) overlaps the start region \[-8.0, -6.0\]..\[4.0, 6.0\]"),
+    # a block that holds the whole start region (no vertex of either inside the other's edges)
+    ([[[-9, -7], [5, -7], [5, 7], [-9, 7]]], ((-8, -6), (4, 6)), (52, 0), r"obstacle 4 .* overlaps the start region"),
+    # a thin bar across the start region: no vertex inside either, edges cross
+    ([[[-1, -20], [1, -20], [1, 20], [-1, 20]]], ((-8, -6), (4, 6)), (52, 0), "overlaps the start region"),
+    # the start region beyond the right wall (x 62..70), inside the drawn bounds
+    ([], ((64, -3), (70, 3)), (30, 0), "cannot be reached .* the start region lies outside the walls"),
+    # the target centre inside a block
+    ([[[48, -3], [56, -3], [56, 3], [48, 3]]], ((-8, -6), (4, 6)), (52, 0),
+     r"the target centre \[52.0, 0.0\] lies inside obstacle 4"),
+    # the target walled in by a closed ring of four bars around it
+    ([[[44, -8], [58, -8], [58, -6], [44, -6]], [[44, 6], [58, 6], [58, 8], [44, 8]],
+      [[44, -6], [46, -6], [46, 6], [44, 6]], [[56, -6], [58, -6], [58, 6], [56, 6]]],
+     ((-8, -6), (4, 6)), (52, 0), "cannot be reached .* obstacles seal the target off"),
+])
+def test_from_polygons_refuses_maps_that_cannot_be_flown(extra, start, target, match):
+    with pytest.raises(ValueError, match=match):
+        Scenario.from_polygons("u", _WALLS + extra, *start, target, 4, bounds=(-14, -14, 72, 14))
+    # the same map is accepted when asked not to check (e.g. to test a failure on purpose)
+    Scenario.from_polygons("u", _WALLS + extra, *start, target, 4, bounds=(-14, -14, 72, 14), check_layout=False)
+
+
+def test_from_polygons_accepts_a_start_region_next_to_an_obstacle_and_a_target_in_a_pocket():
+    # touching the start region is not overlapping it; a pocket open to the start is reachable
+    touching = [[4, -2], [6, -2], [6, 2], [4, 2]]
+    pocket = [[44, -8], [58, -8], [58, 8], [44, 8], [44, 6], [56, 6], [56, -6], [44, -6]]  # opens to -x
+    sc = Scenario.from_polygons("ok", _WALLS + [touching, pocket], (-8, -6), (4, 6), (52, 0), 4)
+    assert sc.obstacle_kinds[-1] == "obstacle"
+    for name in ("tunnel", "open", "moving", "channel"):
+        make_scenario(name, 100, SimConfig())  # the built-in maps pass their own check
+
+
+@pytest.mark.parametrize("bad, shown", [
+    ("1", "str '1'"), (True, "bool True"), (np.True_, r"bool np\.True_"), (1 + 2j, r"complex \(1\+2j\)"),
+    (b"1", "bytes b'1'"), (None, "NoneType None"),
+])
+def test_polygon_vertices_refuse_strings_booleans_and_complex_numbers_naming_the_value(bad, shown):
+    poly = [[0, 0], [4, 0], [bad, 4]]
+    with pytest.raises(ValueError, match=rf"obstacle 0 \(obstacle\) of scenario 'v': vertices must be real "
+                                         rf"numbers, got (np\.)?{shown}"):
+        Scenario.from_polygons("v", [poly], (-8, -6), (-4, 6), (20, 0), 2, check_layout=False)
+    for array, dtype in ((np.array([[0, 0], [4, 0], [0, 4]], dtype=bool), "bool"),
+                         (np.array([[0, 0], [4, 0], [0, 4]], dtype=complex), "complex128"),
+                         (np.array([["0", "0"], ["4", "0"], ["0", "4"]]), "<U1")):
+        with pytest.raises(ValueError, match=f"vertices must be real numbers, got an array of dtype {dtype}"):
+            check_polygon(array)
+    with pytest.raises(ValueError, match="start_low must be real numbers, got bool True"):
+        Scenario.from_polygons("v", [], (True, 0), (4, 6), (20, 0), 2)
