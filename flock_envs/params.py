@@ -54,8 +54,8 @@ WEIGHT_LOW = np.array([w.low for w in WEIGHTS])
 WEIGHT_HIGH = np.array([w.high for w in WEIGHTS])
 
 
-#: Largest swarm accepted by every face (a larger one would not fit in memory anyway).
-MAX_AGENTS = 100_000
+#: Largest swarm accepted by every face (the memory guard, :func:`check_memory`, still bounds what a run allocates).
+MAX_AGENTS = 1_000_000
 #: Longest episode in steps (``time_limit / dt``): the per-step series of one episode
 #: then take at most about 60 MB.
 MAX_STEPS = 1_000_000
