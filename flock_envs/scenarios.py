@@ -550,6 +550,9 @@ def random_family(n_agents: int, config: SimConfig, rng: np.random.Generator | N
     return random_layout(n_agents, config, rng)
 
 
+for _fixed in (tunnel, open_field, moving, channel):
+    _fixed.fixed_layout = True  # their layout ignores the generator: resolve_layouts builds it once
+
 #: A scenario builder: ``(n_agents, config, rng) -> Scenario``.
 ScenarioBuilder = Callable[[int, SimConfig, np.random.Generator], Scenario]
 #: What every face accepts as ``scenario=``: a registered name, a Scenario, or a builder.
@@ -672,15 +675,19 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
     """The layout of each episode: episode ``k`` flies ``builder(n_agents, config, layout_rng(seeds[k]))``.
 
     A :class:`Scenario` spec is every episode's layout. Equal layouts (a fixed builder such
-    as ``tunnel``) come back as one shared object.
+    as ``tunnel``) come back as one shared object; a builder marked ``fixed_layout = True``
+    (the built-in fixed maps) or one without a generator argument is called once, not per seed.
     """
     _check_n_agents(n_agents)
     if isinstance(spec, Scenario):
         return (spec,) * len(seeds)
     builder = _builder_of(spec)
     n_agents = int(n_agents)
+    seeds = list(seeds)
+    # a fixed map (it ignores its generator): built once, whatever the number of seeds
+    fixed = getattr(builder, "fixed_layout", False) or not _takes_rng(builder)
     out = []
-    for s in seeds:
+    for s in seeds[:1] if fixed else seeds:
         key = (spec if isinstance(spec, str) else None, builder, n_agents, config, s)
         try:
             hit = _BY_SEED.get(key)
@@ -696,7 +703,7 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
             _BY_SEED.move_to_end(key)
             hit = canonical(hit)  # the one object of its geometry, even after the cache evicted it
         out.append(hit)
-    return tuple(out)
+    return tuple(out) * len(seeds) if fixed else tuple(out)
 
 
 #: Layouts by (name, builder, n_agents, config, layout seed): a builder is a pure function

@@ -199,3 +199,17 @@ print(before, numba.get_num_threads())
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["2", "2"]
+
+
+def test_a_million_robots_may_be_asked_for_and_too_many_of_them_are_refused_naming_the_estimate():
+    from flock_envs.dynamics import BYTES_PER_ROBOT
+    from flock_envs.params import MAX_AGENTS
+
+    assert MAX_AGENTS >= 1_000_000
+    # 32 swarms of a million: at least 32e6 robots x BYTES_PER_ROBOT, above the 8 GiB default
+    assert 32 * MAX_AGENTS * BYTES_PER_ROBOT > memory_limit()
+    with pytest.raises(MemoryLimitError, match=r"simulating 1 weight vector\(s\) x 32 seed\(s\) x 1000000 robot\(s\) "
+                                               r"would need 1\d.\d GiB \(1\d,\d{3},\d{3},\d{3} bytes\)"):
+        evaluate(BREAM, n_agents=1_000_000, seeds=32)
+    with pytest.raises(ValueError, match=rf"n_agents must be in 1..{MAX_AGENTS}"):
+        evaluate(BREAM, n_agents=MAX_AGENTS + 1)
