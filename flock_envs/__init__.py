@@ -3,21 +3,21 @@
 Importing the package registers the Gymnasium environments (``GFlock-Tunnel-v0``,
 ``GFlock-Open-v0``, ``GFlock-Random-v0``: a new procedural map at each reset,
 ``GFlock-Moving-v0``: the paper's map with moving obstacles, ``GFlock-Channel-v0``: with a
-flow channel of wind across the route).
+flow channel of wind across the route), one per registered scenario: a name added with
+:func:`register_scenario` gets its own id too (``ENV_IDS``).
 """
 
 from __future__ import annotations
 
 from . import threads  # noqa: F401 -- first: sets numba's OpenMP wait policy before numba starts
 
-from gymnasium.envs.registration import register, registry
-
 from .evaluate import Evaluation, evaluate
 from .metrics import METRIC_NAMES, ProductFitness
 from .params import RULES, TERMS, WEIGHT_NAMES, WEIGHTS, SimConfig, weight_bounds
 from .rulesets import BREAM, brian, load_rules, save_rules
-from .scenarios import (SCENARIOS, FlowChannel, Scenario, make_scenario, register_scenario, resolve_layouts,
-                        resolve_scenario, scenario_label)
+from .scenarios import (SCENARIOS, FlowChannel, Scenario, make_scenario, register_env, register_scenario,
+                        resolve_layouts, resolve_scenario, scenario_label)
+from .scenarios import ENV_IDS as _ENV_IDS
 
 __version__ = "0.1.0"
 
@@ -28,18 +28,11 @@ __all__ = [
     "save_rules", "scenario_label", "weight_bounds",
 ]
 
-#: Gymnasium ids registered on import: one per scenario.
-ENV_IDS = {"tunnel": "GFlock-Tunnel-v0", "open": "GFlock-Open-v0", "random": "GFlock-Random-v0",
-           "moving": "GFlock-Moving-v0", "channel": "GFlock-Channel-v0"}
-
-for _scenario, _env_id in ENV_IDS.items():
-    if _env_id not in registry:
-        register(
-            id=_env_id,
-            entry_point="flock_envs.envs.param_env:GFlockParamEnv",
-            vector_entry_point="flock_envs.envs.param_env:GFlockParamVectorEnv",
-            kwargs={"scenario": _scenario},
-        )
+#: Gymnasium ids, one per registered scenario (``GFlock-Tunnel-v0`` ...): the registry's own
+#: dict, so a name added with :func:`register_scenario` appears here with its id.
+ENV_IDS = _ENV_IDS
+for _scenario in list(SCENARIOS):
+    register_env(_scenario)
 
 
 def parallel_env(**kwargs):

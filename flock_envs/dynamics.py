@@ -25,12 +25,8 @@ sensed clearance exceeds ``robot_radius`` plus their step length
 
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
 import functools
 import math
-import os
-import time
 from typing import NamedTuple, Sequence
 
 import numba as nb
@@ -43,6 +39,10 @@ from .realism import (STREAM_ACCEL, STREAM_FAILURE, Percept, RealParams, flow_at
 from .scenarios import LayoutArrays, LayoutBatch, Scenario
 from .sensing import SenseParams, Sensing, SortRows, SortedSwarm, _sense_kernel, _sort_by_x
 from .state import Series, SeriesColumns, StateArrays, SwarmState
+# the thread and load policy lives in threads.py; its names stay importable from here
+from .threads import (LOAD_READING_TTL, OVERSUBSCRIPTION, PARALLEL_ENV, REBALANCE_STEPS,  # noqa: F401
+                      SERIAL_BELOW, THREADS_ENV, _pool, _threads_for, episode_workers, other_runnable_threads,
+                      threads_wanted)
 
 
 class ActParams(NamedTuple):
@@ -553,157 +553,6 @@ def validate_dv(dv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
         where = tuple(int(x) for x in np.argwhere(bad)[0])
         raise ValueError(f"velocity change at index {where} is {float(arr[where])} (must be finite)")
     return np.ascontiguousarray(arr)
-
-
-#: Batches with fewer robots than this run the kernels on one thread: below it, waking
-#: numba's worker threads costs more than it saves (and a busy machine makes it worse).
-SERIAL_BELOW = 512
-
-
-#: ``FLOCK_ENVS_THREADS``: ``auto`` (default) picks the thread count from the cores other
-#: processes leave free at the start of each run; an int N >= 1 always uses N (at most numba's).
-THREADS_ENV = "FLOCK_ENVS_THREADS"
-
-
-def _own_running_threads() -> int:
-    """Threads of this process that are runnable now (``/proc/self/task/*/stat`` state ``R``)."""
-    count = 0
-    for task in os.scandir("/proc/self/task"):
-        try:
-            with open(f"{task.path}/stat") as fh:
-                count += fh.read().rsplit(")", 1)[1].split()[0] == "R"
-        except (OSError, IndexError):
-            continue
-    return max(1, count)
-
-
-def other_runnable_threads() -> int | None:
-    """Runnable threads of other processes right now (Linux), or None elsewhere.
-
-    The fourth field of ``/proc/loadavg`` counts the runnable threads of the whole machine
-    at this instant; this process's own (the caller, numba workers still spinning from the
-    last run) are taken off, so only other work counts.
-    """
-    try:
-        with open("/proc/loadavg") as fh:
-            running = int(fh.read().split()[3].split("/")[0])
-        return max(0, running - _own_running_threads())
-    except (OSError, ValueError, IndexError):
-        return None
-
-
-#: How long (s) a reading of the other processes' runnable threads is reused: a Python step
-#: loop (the PettingZoo face) would otherwise read ``/proc`` at every step (about 100 us).
-LOAD_READING_TTL = 0.5
-_last_reading: list = [-math.inf, None]  # [time.monotonic() of the reading, its value]
-
-
-def _recent_other_threads() -> int | None:
-    """:func:`other_runnable_threads`, read at most every :data:`LOAD_READING_TTL` seconds."""
-    now = time.monotonic()
-    if now - _last_reading[0] > LOAD_READING_TTL:
-        _last_reading[:] = [now, other_runnable_threads()]
-    return _last_reading[1]
-
-
-#: ``auto`` keeps all of numba's threads while they and the other processes' runnable threads
-#: come to at most this many per core; beyond it, one thread.
-OVERSUBSCRIPTION = 2
-
-
-def threads_wanted(n_robots: int) -> int:
-    """The numba threads a run of ``n_robots`` (all episodes) should use.
-
-    Small batches run on one thread (waking workers costs more than it saves). Larger ones
-    use numba's configured count, unless (``auto``) the machine is crowded: when this
-    run's threads and the other processes' runnable ones exceed :data:`OVERSUBSCRIPTION`
-    per core, one thread. Measured on a
-    2-core machine (``scripts/bench_sim.py --contention 2``): against two busy single-threaded
-    processes both threads win (the idle workers sleep after a short spin, see
-    :mod:`flock_envs.threads`, and the scheduler shares cores per thread); against two
-    simulations that spin all their threads, one thread does (a thread that must share its
-    core stalls every parallel region).
-    """
-    configured = nb.get_num_threads()
-    if n_robots < SERIAL_BELOW or configured == 1:
-        return 1
-    setting = os.environ.get(THREADS_ENV, "auto").strip().lower()
-    if setting != "auto":
-        try:
-            wanted = int(setting)
-        except ValueError:
-            raise ValueError(f"{THREADS_ENV} must be 'auto' or an int >= 1, got {setting!r}") from None
-        if wanted < 1:
-            raise ValueError(f"{THREADS_ENV} must be 'auto' or an int >= 1, got {setting!r}")
-        return min(wanted, nb.config.NUMBA_NUM_THREADS)
-    others = _recent_other_threads()
-    if others is None:
-        return configured
-    crowded = others + configured > OVERSUBSCRIPTION * (os.cpu_count() or 1)
-    return 1 if crowded else configured
-
-
-#: ``Simulator.run`` flies one group of episodes per worker: more would cost more than uneven
-#: lengths do, since every group pays numba's launch of the two parallel kernels at every step
-#: (measured: 2 groups 0.15 s, 8 groups 0.20 s, 32 groups 0.35 s for the same 96 episodes).
-#: Steps the episode groups of ``Simulator.run`` fly before the episodes still flying are
-#: cut into groups again (a few dispatches per chunk against milliseconds of work).
-REBALANCE_STEPS = 64
-#: ``FLOCK_ENVS_PARALLEL``: ``episodes`` (default: ``Simulator.run`` flies groups of whole
-#: episodes side by side, see :func:`episode_workers`) or ``steps`` (every step's kernels
-#: spread over numba's threads, the way of one big swarm).
-PARALLEL_ENV = "FLOCK_ENVS_PARALLEL"
-
-
-def episode_workers(batch_size: int, n_robots: int) -> int:
-    """Worker threads of ``Simulator.run`` that fly groups of whole episodes side by side.
-
-    With more than one, each thread runs the compiled episode loop over its own episodes on
-    one numba thread: no thread ever waits for another within a step, so a thread that has to
-    share its core with other work slows only its own episodes (the per-step parallel kernels
-    wait for their slowest thread at every step; on a busy 2-core machine that made them
-    10-150x slower). Results are the same either way. One batch member, or fewer robots than
-    :data:`SERIAL_BELOW`, or ``FLOCK_ENVS_PARALLEL=steps``, use the per-step path
-    (:func:`threads_wanted`). The count is numba's thread count, or ``FLOCK_ENVS_THREADS=N``.
-    """
-    mode = os.environ.get(PARALLEL_ENV, "episodes").strip().lower()
-    if mode not in ("episodes", "steps"):
-        raise ValueError(f"{PARALLEL_ENV} must be 'episodes' or 'steps', got {mode!r}")
-    if batch_size < 2 or n_robots < SERIAL_BELOW or mode == "steps":
-        return 1
-    setting = os.environ.get(THREADS_ENV, "auto").strip().lower()
-    if setting == "auto":
-        return min(batch_size, nb.get_num_threads())
-    return min(batch_size, threads_wanted(n_robots))
-
-
-_POOLS: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
-
-
-def _pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
-    """A pool of ``workers`` threads, made once per size and kept (threads that fly episode groups)."""
-    if workers not in _POOLS:
-        _POOLS[workers] = concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="flock_envs")
-    return _POOLS[workers]
-
-
-@contextlib.contextmanager
-def _threads_for(n_robots: int):
-    """Run with :func:`threads_wanted` numba threads, restoring the caller's count after.
-
-    Changing numba's thread count costs microseconds, so it is changed (and restored)
-    only when the wanted count differs from the current one.
-    """
-    previous = nb.get_num_threads()
-    wanted = threads_wanted(n_robots)
-    if wanted == previous:
-        yield
-        return
-    nb.set_num_threads(wanted)
-    try:
-        yield
-    finally:
-        nb.set_num_threads(previous)
 
 
 #: Steps the per-step series hold at first; they double (up to the time limit) when an

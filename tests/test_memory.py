@@ -98,7 +98,7 @@ def test_series_that_outgrow_the_limit_stop_with_the_estimate(monkeypatch):
 def test_thread_count_follows_the_setting_and_the_load(monkeypatch):
     import numba
 
-    from flock_envs import dynamics
+    from flock_envs import threads as dynamics  # the thread policy's module
 
     monkeypatch.setattr(numba, "get_num_threads", lambda: 4)
     monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 4)

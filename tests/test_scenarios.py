@@ -242,3 +242,48 @@ def test_polygon_vertices_refuse_strings_booleans_and_complex_numbers_naming_the
             check_polygon(array)
     with pytest.raises(ValueError, match="start_low must be real numbers, got bool True"):
         Scenario.from_polygons("v", [], (True, 0), (4, 6), (20, 0), 2)
+
+
+def test_the_scenarios_package_imports_without_a_loop_and_keeps_its_names():
+    import ast
+    from pathlib import Path
+
+    import flock_envs.procedural
+    import flock_envs.scenarios as pkg
+    from flock_envs.scenarios import procedural
+
+    order = ["grid", "model", "builtin", "procedural", "registry", "packing"]  # as the package docstring says
+    root = Path(pkg.__file__).parent
+    assert sorted(p.stem for p in root.glob("*.py") if p.stem != "__init__") == sorted(order)
+    for k, name in enumerate(order):
+        tree = ast.parse((root / f"{name}.py").read_text())
+        # module-level imports only (a function-level import runs after every module is loaded)
+        siblings = {node.module.split(".")[0] for node in tree.body
+                    if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module}
+        assert siblings <= set(order[:k]), (name, siblings - set(order[:k]))
+    assert flock_envs.procedural is procedural  # the old module name is the same module
+    for name in ("Scenario", "FlowChannel", "LayoutBatch", "LayoutArrays", "SCENARIOS", "register_scenario",
+                 "resolve_layouts", "layout_rng", "tunnel", "start_region", "check_polygon", "ENV_IDS"):
+        assert hasattr(pkg, name), name
+
+
+def test_register_scenario_registers_its_gym_id_too():
+    from flock_envs.scenarios import ENV_IDS, env_id
+
+    assert flock_envs.ENV_IDS is ENV_IDS
+    assert {n: ENV_IDS[n] for n in ("tunnel", "open", "random", "moving", "channel")} == {
+        "tunnel": "GFlock-Tunnel-v0", "open": "GFlock-Open-v0", "random": "GFlock-Random-v0",
+        "moving": "GFlock-Moving-v0", "channel": "GFlock-Channel-v0"}
+    register_scenario("test-gym-box", box_arena, overwrite=True)
+    try:
+        assert ENV_IDS["test-gym-box"] == env_id("test-gym-box") == "GFlock-Test-gym-box-v0"
+        env = gym.make("GFlock-Test-gym-box-v0", n_agents=5, time_limit=5.0)
+        env.reset(seed=0)
+        assert env.unwrapped.core.scenario == box_arena(5, SimConfig())
+        env.close()
+        register_scenario("test-gym-box", box_arena, overwrite=True)  # again: replaced, no duplicate entry
+        assert list(ENV_IDS).count("test-gym-box") == 1
+    finally:
+        SCENARIOS.pop("test-gym-box", None)
+        ENV_IDS.pop("test-gym-box", None)
+        gym.envs.registration.registry.pop("GFlock-Test-gym-box-v0", None)

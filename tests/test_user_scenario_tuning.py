@@ -72,3 +72,70 @@ def test_a_name_registered_in_this_process_reaches_spawned_workers():
                                       evaluate(BREAM, scenario=pillars, n_agents=6, seeds=[1], **SIM).per_seed["fitness"][0])
     finally:
         SCENARIOS.pop("pillars-test", None)
+
+
+USER_SCRIPT = '''
+import sys
+
+from flock_envs import Scenario, register_scenario
+from optimizers.ga import GAConfig, run_ga
+from optimizers.results import load_results
+
+
+def pillars(n_agents, config, rng=None):  # defined in the user's __main__
+    walls = [[[-12, -12], [62, -12], [62, -10], [-12, -10]], [[-12, 10], [62, 10], [62, 12], [-12, 12]],
+             [[-12, -10], [-10, -10], [-10, 10], [-12, 10]], [[60, -10], [62, -10], [62, 10], [60, 10]]]
+    pillar = [[[20, -5], [20, -1], [24, -1], [24, -5]], [[34, 1], [34, 5], [38, 5], [38, 1]]]
+    return Scenario.from_polygons("pillars", walls + pillar, start_low=(-8, -6), start_high=(4, 6),
+                                  target=(52, 0), target_radius=4)
+
+
+if __name__ == "__main__":
+    register_scenario("pillars", pillars)  # only in the parent: the spawned workers never run this line
+    res = run_ga(GAConfig(scenario="pillars", n_agents=6, generations=1, population=4, eval_seeds=1,
+                          final_seeds=1, workers=2, init="bream", sim={"time_limit": 10.0}), sys.argv[1],
+                 progress=False)
+    print("scenario", load_results(res.out_dir).meta["scenario"])
+'''
+
+
+def test_a_name_registered_in_a_users_main_tunes_with_two_workers(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "tune_pillars.py"
+    script.write_text(USER_SCRIPT)
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+    out = subprocess.run([sys.executable, str(script), str(tmp_path / "run")], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().splitlines()[-1] == "scenario pillars"
+
+
+def test_a_name_registered_in_this_process_reaches_ray_actors():
+    import os
+    from pathlib import Path
+
+    ray = pytest.importorskip("ray", reason='Ray is not installed (pip install "flock-envs[ray]")')
+    from flock_envs.scenarios import SCENARIOS, register_scenario
+    from optimizers.evaluators import RayEvaluator
+
+    here = Path(__file__).resolve().parent
+    # the actors import this checkout and this test module (where the builder lives)
+    path = os.pathsep.join(p for p in (str(here.parent), str(here), os.environ.get("PYTHONPATH")) if p)
+    register_scenario("pillars-ray-test", pillars, overwrite=True)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": path, "NUMBA_NUM_THREADS": "1"}})
+    try:
+        spec = EpisodeSpec(scenario="pillars-ray-test", sizes=(6,), config=SIM)
+        W = np.vstack([BREAM, np.full(20, 0.4)])
+        with RayEvaluator(spec, num_actors=2) as ev:  # the actors never ran register_scenario
+            res = ev(W, (1,))
+        np.testing.assert_array_equal(res.per_seed["fitness"],
+                                      evaluate(W, scenario=pillars, n_agents=6, seeds=[1], **SIM).per_seed["fitness"])
+    finally:
+        ray.shutdown()
+        SCENARIOS.pop("pillars-ray-test", None)
