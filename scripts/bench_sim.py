@@ -16,9 +16,12 @@ scenarios measured in turn within each repeat so that they meet the same machine
 ``random`` flies a different procedural map in every episode of the batch, ``moving`` the paper's map
 with three moving obstacles. The last line
 reads ``agent_steps_per_s N=100 B=32: <median of the run loop>``. Before it, one swarm of each
-``--big-swarms`` size (default 1,000 and 100,000 robots) flies 100 steps (``--quick``: 20) of
+``--big-swarms`` size (default 1,000, 100,000 and 1,000,000 robots) flies 100 steps (``--quick``: 20) of
 the run loop in a fresh subprocess, which reports the cost per agent-step and its peak
-resident memory (``resource.getrusage``), so the memory is that of one swarm alone.
+resident memory (``resource.getrusage``), so the memory is that of one swarm alone. Then
+(``--cold-start``) the first ``evaluate`` in a fresh process with an empty numba cache, without
+and with ``python -m flock_envs.warmup``. The run ends with the four targets of issue 19 (fresh
+maps, a million robots, the cold start, the throughput) and the machine's load.
 
 ``--load K`` starts K busy competitor processes (one spinning Python loop each) for the
 whole run, to see how the threads degrade under contention; the first line names the
@@ -189,7 +192,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="scenarios compared with the run loop at --compare-at")
     parser.add_argument("--compare-at", type=int, nargs=2, default=[100, 32], metavar=("N", "B"),
                         help="swarm and batch size of the scenario comparison")
-    parser.add_argument("--big-swarms", type=int, nargs="*", default=[1000, 100_000], metavar="N",
+    parser.add_argument("--cold-start", choices=["both", "plain", "warmup", "none"], default="both",
+                        help="time the first evaluate in a fresh process with an empty numba cache, without "
+                             "and/or with the warm-up (minutes of CPU each; default both)")
+    parser.add_argument("--big-swarms", type=int, nargs="*", default=[1000, 100_000, 1_000_000], metavar="N",
                         help="swarms flown alone in a subprocess: cost per agent-step and peak memory "
                              "(none: skip)")
     parser.add_argument("--load", type=int, default=0, metavar="K",
@@ -271,6 +277,32 @@ def fresh_maps_comparison(n: int, b: int, repeats: int, time_limit: float = 40.0
     return ratio
 
 
+_COLD_CODE = ("import time; t = time.perf_counter(); import flock_envs; "
+              "flock_envs.evaluate(flock_envs.BREAM, n_agents=20, seeds=1, time_limit=20); "
+              "print(time.perf_counter() - t)")
+
+
+def cold_start(warmup: bool) -> tuple[float, float]:
+    """(wall s, CPU s) of the first ``evaluate(BREAM, n_agents=20, seeds=1, time_limit=20)`` in a fresh
+    process with an empty numba cache (``NUMBA_CACHE_DIR`` a new temporary folder): what a new clone
+    pays. ``warmup``: ``python -m flock_envs.warmup`` first (the kernels compiled in two processes),
+    its time included."""
+    import tempfile
+
+    root = str(Path(__file__).resolve().parents[1])
+    with tempfile.TemporaryDirectory(prefix="flock_envs_cold_") as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache,
+               "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        if warmup:
+            subprocess.run([sys.executable, "-m", "flock_envs.warmup"], env=env, check=True, capture_output=True)
+        subprocess.run([sys.executable, "-c", _COLD_CODE], env=env, check=True, capture_output=True)
+        wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
 def _measure(args: argparse.Namespace) -> int:
     import numba
 
@@ -317,14 +349,35 @@ def _measure(args: argparse.Namespace) -> int:
         print(f"scenario {name:<8} N={n} B={b} (run loop): {med:,.0f} agent-steps/s "
               f"({min(rates[name]) / 1e6:.2f}-{max(rates[name]) / 1e6:.2f} M), "
               f"{base / med:.2f}x the time of {args.scenarios[0]}")
-    fresh_maps_comparison(n, b, max(3, args.repeats))
+    targets = [f"fresh maps: {fresh_maps_comparison(n, b, max(3, args.repeats)):.2f}x the paper's map's time "
+               f"(target <= 1.3)"]
     realism_comparison(n, b, steps, args.repeats)
-    for n in args.big_swarms:
-        r = big_swarm(n, 20 if args.quick else 100)
-        print(f"big swarm N={n:,} B=1, {r['steps']} steps (run loop, own process): "
+    swarms = {}
+    for n_big in args.big_swarms:
+        r = swarms[n_big] = big_swarm(n_big, 20 if args.quick else 100)
+        print(f"big swarm N={n_big:,} B=1, {r['steps']} steps (run loop, own process): "
               f"{r['ns_per_agent_step']:.0f} ns per agent-step, peak RSS {r['peak_rss_mib']:,.0f} MiB")
+    if 1_000_000 in swarms and 100_000 in swarms:
+        big, ref = swarms[1_000_000], swarms[100_000]
+        targets.append(f"a million robots: {big['ns_per_agent_step'] / ref['ns_per_agent_step']:.2f}x the cost per "
+                       f"agent-step of 100,000 (target <= 1.5), peak RSS {big['peak_rss_mib']:,.0f} MiB (target < 4096)")
+    if args.cold_start != "none":
+        for warm in (False, True) if args.cold_start == "both" else (args.cold_start == "warmup",):
+            wall, cpu = cold_start(warm)
+            how = "python -m flock_envs.warmup, then the first evaluate" if warm else "the first evaluate"
+            print(f"cold start ({how}, empty numba cache): {wall:.1f} s wall, {cpu:.1f} s CPU")
+            targets.append(f"cold start ({'with' if warm else 'without'} the warm-up): {wall:.1f} s wall, "
+                           f"{cpu:.1f} s CPU (target <= 30 s wall)")
     if (100, 32, True) in results:
         print(f"agent_steps_per_s N=100 B=32 (step loop): {results[(100, 32, False)]:.0f}")
+        targets.append(f"throughput N=100 B=32: {results[(100, 32, True)]:,.0f} agent-steps/s in the run loop "
+                       f"(the VMAS ratio: scripts/bench_vs_vmas.py; target >= 2000x)")
+    with open("/proc/loadavg") as fh:
+        load = " ".join(fh.read().split()[:3])
+    print(f"targets (load {load} at the end, {args.load} busy competitor process(es)):")
+    for line in targets:
+        print(f"  {line}")
+    if (100, 32, True) in results:
         print(f"agent_steps_per_s N=100 B=32: {results[(100, 32, True)]:.0f}")
     return 0
 

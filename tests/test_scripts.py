@@ -20,7 +20,7 @@ def script(name: str):
 def test_bench_script_prints_both_loops(capsys):
     bench = script("bench_sim")
     assert bench.main(["--quick", "--repeats", "1", "--sizes", "6", "--batches", "1", "3",
-                       "--compare-at", "6", "2", "--big-swarms", "50", "--load", "1"]) == 0
+                       "--compare-at", "6", "2", "--big-swarms", "50", "--load", "1", "--cold-start", "none"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith("threading layer ") and lines[0].endswith("1 busy competitor process(es)")
     rows = [line.split() for line in lines if line.split()[:1] == ["6"]]
@@ -34,6 +34,21 @@ def test_bench_script_prints_both_loops(capsys):
     assert bench.agent_steps_per_second(6, 2, 5, compiled_loop=True) > 0
     big = [line for line in lines if line.startswith("big swarm N=50 B=1, 20 steps")]
     assert len(big) == 1 and "ns per agent-step, peak RSS" in big[0]
+    fresh = [line for line in lines if line.startswith("fresh maps N=6 B=2 40 s: paper's map ")]
+    assert len(fresh) == 1 and "never-seen random maps" in fresh[0] and fresh[0].endswith("(target <= 1.3)")
+    at = lines.index(next(line for line in lines if line.startswith("targets (load ")))
+    assert lines[at + 1].startswith("  fresh maps: ") and lines[at + 1].endswith("(target <= 1.3)")
+
+
+def test_profile_script_prints_every_phase_and_the_roofline(capsys):
+    prof = script("profile_sim")
+    assert prof.main(["--n", "8", "--batch", "2", "--snapshots", "2", "--repeats", "1", "--steps", "3",
+                      "--memory-mb", "8"]) == 0
+    out = capsys.readouterr().out
+    for phase in ("sort (x-order repair)", "pair terms", "obstacle tests", "line of sight", "act kernel",
+                  "collisions", "metrics", "compiled run loop", "roofline (one core): peak"):
+        assert phase in out, phase
+    assert "x above the roofline bound" in out
 
 
 def test_bream_grid_script_picks_bream(capsys):
