@@ -2,12 +2,16 @@
 
 numba compiles each kernel the first time it runs in a fresh environment (a new clone,
 a new Python, an emptied ``__pycache__``) and caches the machine code next to the
-sources; later processes load it in about a second. The two big kernels, the sensing
-step and the action step, do not depend on each other, so :func:`warmup` compiles the
-action step in a second process while this one compiles the sensing step (on a machine
-with two free cores the first run then waits for the longer of the two, not their sum),
-then flies one tiny episode here, which compiles the compiled run loop around them and
-loads the two from the cache. Results never depend on it: it only fills numba's cache.
+sources; later processes load it in about a second. Run this once after installing (or
+after pulling changes to the kernels) and the first ``evaluate`` starts at once instead
+of paying the compilation (about 75 s of CPU on this project's 2-core machine).
+
+``--parallel`` compiles the action step in a second process while this one compiles the
+sensing step (the two do not depend on each other), then flies one tiny episode here,
+which compiles the run loop around them and loads the two from the cache. It only pays
+on a machine with two idle cores: on a shared, busy one it measured slower than serial
+(``scripts/bench_sim.py --cold-start both``), so serial is the default. Results never
+depend on it: it only fills numba's cache.
 """
 
 from __future__ import annotations
@@ -44,12 +48,12 @@ def compile_part(name: str) -> None:
         raise ValueError(f"unknown warm-up part {name!r}; parts: {sorted(PARTS)}")
 
 
-def warmup(parallel: bool | None = None) -> dict[str, float]:
+def warmup(parallel: bool | None = False) -> dict[str, float]:
     """Compile (or load from numba's cache) every kernel the default ``evaluate`` runs.
 
     Args:
-        parallel: compile the action step in a second process meanwhile (default: when this
-            machine has more than one core).
+        parallel: compile the action step in a second process meanwhile (default False:
+            it only pays with two idle cores; None: when this machine has more than one core).
 
     Returns:
         Wall seconds by phase: ``sense`` (this process), ``act`` (the second process, when
@@ -84,13 +88,14 @@ def warmup(parallel: bool | None = None) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--serial", action="store_true", help="compile everything in this process")
+    parser.add_argument("--parallel", action="store_true",
+                        help="compile the action step in a second process meanwhile (pays with two idle cores)")
     parser.add_argument("--part", choices=sorted(PARTS), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.part:
         compile_part(args.part)
         return 0
-    times = warmup(parallel=False if args.serial else None)
+    times = warmup(parallel=args.parallel)
     print(f"flock_envs kernels ready in {times['total']:.1f} s "
           f"(sensing {times['sense']:.1f} s, action {times['act']:.1f} s, run loop {times['run']:.1f} s, cumulative)")
     return 0

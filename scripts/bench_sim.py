@@ -259,21 +259,24 @@ FRESH_SEED0 = 1_000_000
 
 def fresh_maps_comparison(n: int, b: int, repeats: int, time_limit: float = 40.0) -> float:
     """Print the wall time of ``evaluate(BREAM)`` over ``b`` episodes of ``n`` robots for
-    ``time_limit`` s on the paper's map and on ``b`` never-seen ``random`` maps (generation and
-    solvability check included), interleaved; returns the median ratio (target <= 1.3)."""
+    ``time_limit`` s on the paper's map, on ``b`` never-seen ``random`` maps (generation and
+    solvability check included) and on the same maps again (cached: the flight alone),
+    interleaved; returns the median ratio fresh / paper's map (target <= 1.3)."""
     evaluate(BREAM, n_agents=n, seeds=2, time_limit=5.0, scenario="random")  # compile / load
-    tunnel, fresh = [], []
+    tunnel, fresh, again = [], [], []
     for r in range(repeats):
         start = time.perf_counter()
         evaluate(BREAM, n_agents=n, seeds=b, time_limit=time_limit)
         tunnel.append(time.perf_counter() - start)
         seeds = range(FRESH_SEED0 + r * b, FRESH_SEED0 + (r + 1) * b)
-        start = time.perf_counter()
-        evaluate(BREAM, n_agents=n, seeds=seeds, time_limit=time_limit, scenario="random")
-        fresh.append(time.perf_counter() - start)
+        for out in (fresh, again):
+            start = time.perf_counter()
+            evaluate(BREAM, n_agents=n, seeds=seeds, time_limit=time_limit, scenario="random")
+            out.append(time.perf_counter() - start)
     ratio = float(np.median(np.array(fresh) / np.array(tunnel)))
     print(f"fresh maps N={n} B={b} {time_limit:.0f} s: paper's map {np.median(tunnel):.3f} s, {b} never-seen "
-          f"random maps {np.median(fresh):.3f} s (generation included): {ratio:.2f}x (target <= 1.3)")
+          f"random maps {np.median(fresh):.3f} s (generation included; the same maps again: "
+          f"{np.median(again):.3f} s): {ratio:.2f}x (target <= 1.3)")
     return ratio
 
 
@@ -282,11 +285,11 @@ _COLD_CODE = ("import time; t = time.perf_counter(); import flock_envs; "
               "print(time.perf_counter() - t)")
 
 
-def cold_start(warmup: bool) -> tuple[float, float]:
-    """(wall s, CPU s) of the first ``evaluate(BREAM, n_agents=20, seeds=1, time_limit=20)`` in a fresh
-    process with an empty numba cache (``NUMBA_CACHE_DIR`` a new temporary folder): what a new clone
-    pays. ``warmup``: ``python -m flock_envs.warmup`` first (the kernels compiled in two processes),
-    its time included."""
+def cold_start(warmup: bool) -> tuple[float, float, float]:
+    """(warm-up wall s, first-evaluate wall s, CPU s of both) of the first ``evaluate(BREAM,
+    n_agents=20, seeds=1, time_limit=20)`` in a fresh process with an empty numba cache
+    (``NUMBA_CACHE_DIR`` a new temporary folder): what a new clone pays. ``warmup``:
+    ``python -m flock_envs.warmup`` first, in its own process (else its wall time is 0)."""
     import tempfile
 
     root = str(Path(__file__).resolve().parents[1])
@@ -297,10 +300,11 @@ def cold_start(warmup: bool) -> tuple[float, float]:
         start = time.perf_counter()
         if warmup:
             subprocess.run([sys.executable, "-m", "flock_envs.warmup"], env=env, check=True, capture_output=True)
+        warm = time.perf_counter() - start
         subprocess.run([sys.executable, "-c", _COLD_CODE], env=env, check=True, capture_output=True)
-        wall = time.perf_counter() - start
+        first = time.perf_counter() - start - warm
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return warm, first, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def _measure(args: argparse.Namespace) -> int:
@@ -363,11 +367,14 @@ def _measure(args: argparse.Namespace) -> int:
                        f"agent-step of 100,000 (target <= 1.5), peak RSS {big['peak_rss_mib']:,.0f} MiB (target < 4096)")
     if args.cold_start != "none":
         for warm in (False, True) if args.cold_start == "both" else (args.cold_start == "warmup",):
-            wall, cpu = cold_start(warm)
-            how = "python -m flock_envs.warmup, then the first evaluate" if warm else "the first evaluate"
-            print(f"cold start ({how}, empty numba cache): {wall:.1f} s wall, {cpu:.1f} s CPU")
-            targets.append(f"cold start ({'with' if warm else 'without'} the warm-up): {wall:.1f} s wall, "
-                           f"{cpu:.1f} s CPU (target <= 30 s wall)")
+            setup, first, cpu = cold_start(warm)
+            if warm:
+                line = (f"python -m flock_envs.warmup {setup:.1f} s wall, then the first evaluate {first:.1f} s wall "
+                        f"({cpu:.1f} s CPU in all)")
+            else:
+                line = f"the first evaluate {first:.1f} s wall, {cpu:.1f} s CPU"
+            print(f"cold start (empty numba cache): {line}")
+            targets.append(f"cold start: {line} (target: first evaluate <= 30 s wall)")
     if (100, 32, True) in results:
         print(f"agent_steps_per_s N=100 B=32 (step loop): {results[(100, 32, False)]:.0f}")
         targets.append(f"throughput N=100 B=32: {results[(100, 32, True)]:,.0f} agent-steps/s in the run loop "

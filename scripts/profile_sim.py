@@ -49,10 +49,10 @@ from flock_envs.sensing import SenseParams, Sensing, SortedSwarm, _sense_kernel,
 from flock_envs.state import Series, SwarmState  # noqa: E402
 
 
-def snapshots(n: int, b: int, count: int, cfg: SimConfig) -> tuple[list[SwarmState], Simulator]:
+def snapshots(n: int, b: int, count: int, cfg: SimConfig, scenario: str = "tunnel") -> tuple[list[SwarmState], Simulator]:
     """States of the flight at ``count`` steps spread over the episode (copies), and the simulator."""
     seeds = list(range(b))
-    layouts = resolve_layouts("tunnel", n, cfg, seeds)
+    layouts = resolve_layouts(scenario, n, cfg, seeds)
     sim = Simulator(layouts, cfg, spawn_batch(layouts, n, cfg, seeds))
     w = np.tile(BREAM, (b, 1))
     keep = set(np.linspace(1, cfg.max_steps // 2, count).astype(int).tolist())
@@ -131,11 +131,12 @@ def act_parts(states, sim: Simulator, cfg: SimConfig, repeats: int) -> tuple[flo
     return median_time(collisions, repeats), median_time(metrics, repeats)
 
 
-def step_split(n: int, b: int, cfg: SimConfig, steps: int, repeats: int) -> tuple[float, float, float]:
+def step_split(n: int, b: int, cfg: SimConfig, steps: int, repeats: int,
+               scenario: str = "tunnel") -> tuple[float, float, float]:
     """ns per active agent-step of (sensing, act kernel) in a Python loop of ``steps`` steps from the
     start, and of the compiled run loop over the same steps (at least 1 s), medians of ``repeats``."""
     seeds = list(range(b))
-    layouts = resolve_layouts("tunnel", n, cfg, seeds)
+    layouts = resolve_layouts(scenario, n, cfg, seeds)
     w = np.tile(BREAM, (b, 1))
     short = dataclasses.replace(cfg, time_limit=max(1.0, (steps + 1) * cfg.dt))
     sense, act, run = [], [], []
@@ -163,7 +164,8 @@ def step_split(n: int, b: int, cfg: SimConfig, steps: int, repeats: int) -> tupl
     return float(np.median(sense)), float(np.median(act)), float(np.median(run))
 
 
-@nb.njit(cache=True, fastmath=True)
+# not cached: the tests load this file under another module name, which a cached entry records
+@nb.njit(fastmath=True)
 def _fma_loop(a, x, y, turns):
     """``turns`` passes of 8 independent multiply-add chains over ``a`` (in L1): 2 flops each."""
     for _ in range(turns):
@@ -172,7 +174,7 @@ def _fma_loop(a, x, y, turns):
     return a[0]
 
 
-@nb.njit(cache=True)
+@nb.njit
 def _triad(a, b, c, s):
     for i in range(a.shape[0]):
         a[i] = b[i] + s * c[i]
@@ -222,7 +224,7 @@ def work_counts(states, layouts: LayoutBatch, cfg: SimConfig) -> dict[str, float
             edges += int((layouts.grid_start[c + 1] - layouts.grid_start[c]).sum())
             robots += len(p)
     return {"window": pairs / robots, "within": within / robots, "edges": edges / robots,
-            "static_edges": float(layouts.layout_seg[1] - layouts.layout_seg[0])}
+            "static_edges": float(np.mean(np.diff(layouts.layout_seg)))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -230,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=100)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--snapshots", type=int, default=8)
+    parser.add_argument("--scenario", default="tunnel", help="a registered scenario name (default tunnel)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--steps", type=int, default=60, help="steps of the sense / act split")
     parser.add_argument("--memory-mb", type=float, default=160.0, help="size of each array of the memory triad")
@@ -249,9 +252,9 @@ def _profile(args: argparse.Namespace) -> int:
     cfg = SimConfig()
     with open("/proc/loadavg") as fh:
         load = fh.read().split()[:3]
-    print(f"profile N={n} B={b}, BREAM on tunnel, {nb.get_num_threads()} numba thread(s), load {' '.join(load)} "
+    print(f"profile N={n} B={b}, BREAM on {args.scenario}, {nb.get_num_threads()} numba thread(s), load {' '.join(load)} "
           f"(+{args.load} busy competitors), median of {args.repeats}")
-    states, sim = snapshots(n, b, args.snapshots, cfg)
+    states, sim = snapshots(n, b, args.snapshots, cfg, args.scenario)
     robots = float(sum(s.active.sum() for s in states))  # active agent-steps per pass over the snapshots
     layouts = sim.layout_batch
     empty = Scenario.from_polygons("empty", [], layouts.layouts[0].start_low, layouts.layouts[0].start_high,
@@ -268,7 +271,7 @@ def _profile(args: argparse.Namespace) -> int:
     t_sort = sort_time(states, args.repeats)
     t_coll, t_metrics = act_parts(states, sim, cfg, args.repeats)
     ns = 1e9 / robots
-    s_sense, s_act, s_run = step_split(n, b, cfg, args.steps, args.repeats)
+    s_sense, s_act, s_run = step_split(n, b, cfg, args.steps, args.repeats, args.scenario)
     rows = [
         ("sort (x-order repair)", t_sort * ns),
         ("rows: headings, windows, target, context, writes", (t_floor - t_sort) * ns),
