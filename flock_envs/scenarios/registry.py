@@ -165,7 +165,8 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
 
     A :class:`Scenario` spec is every episode's layout. Equal layouts (a fixed builder such
     as ``tunnel``) come back as one shared object; a builder marked ``fixed_layout = True``
-    (the built-in fixed maps) or one without a generator argument is called once, not per seed.
+    (the built-in fixed maps), one without a generator argument, or one seen not to draw from
+    its generator is called once, not per seed.
     """
     _check_n_agents(n_agents)
     if isinstance(spec, Scenario):
@@ -175,24 +176,45 @@ def resolve_layouts(spec: ScenarioSpec, n_agents: int, config: SimConfig,
     seeds = list(seeds)
     # a fixed map (it ignores its generator): built once, whatever the number of seeds
     fixed = getattr(builder, "fixed_layout", False) or not _takes_rng(builder)
-    out = []
+    fixed_key = (spec if isinstance(spec, str) else None, builder, n_agents, config, None)
+    try:
+        hit = _BY_SEED.get(fixed_key)  # a builder seen never to draw: its one map
+    except TypeError:  # an unhashable builder: no memo
+        fixed_key, hit = None, None
+    if hit is not None:
+        _BY_SEED.move_to_end(fixed_key)
+        return (canonical(hit),) * len(seeds)
+    out: list[Scenario] = []
     for s in seeds[:1] if fixed else seeds:
-        key = (spec if isinstance(spec, str) else None, builder, n_agents, config, s)
-        try:
-            hit = _BY_SEED.get(key)
-        except TypeError:  # an unhashable builder: no memo
-            key, hit = None, None
+        key = None if fixed_key is None else fixed_key[:-1] + (s,)
+        hit = None if key is None else _BY_SEED.get(key)
         if hit is None:
-            hit = canonical(resolve_scenario(spec, n_agents, config, layout_rng(s)))
+            rng = layout_rng(s)
+            before = _rng_mark(rng)
+            hit = canonical(resolve_scenario(spec, n_agents, config, rng))
+            if fixed or _rng_mark(rng) == before:  # never drew: a pure builder gives this map for every seed
+                if fixed_key is not None:
+                    _remember(fixed_key, hit)
+                return tuple(out) + (hit,) * (len(seeds) - len(out))
             if key is not None:
-                _BY_SEED[key] = hit
-                if len(_BY_SEED) > _BY_SEED_SIZE:
-                    _BY_SEED.popitem(last=False)
+                _remember(key, hit)
         else:
             _BY_SEED.move_to_end(key)
             hit = canonical(hit)  # the one object of its geometry, even after the cache evicted it
         out.append(hit)
-    return tuple(out) * len(seeds) if fixed else tuple(out)
+    return tuple(out)
+
+
+def _remember(key: tuple, layout: Scenario) -> None:
+    _BY_SEED[key] = layout
+    if len(_BY_SEED) > _BY_SEED_SIZE:
+        _BY_SEED.popitem(last=False)
+
+
+def _rng_mark(rng: np.random.Generator) -> tuple:
+    """What changes when a builder uses ``rng``: its bit generator's state and its spawn count."""
+    seed_seq = getattr(rng.bit_generator, "seed_seq", None)
+    return repr(rng.bit_generator.state), getattr(seed_seq, "n_children_spawned", None)
 
 
 #: Layouts by (name, builder, n_agents, config, layout seed): a builder is a pure function
