@@ -46,19 +46,18 @@ from .evaluators import BatchResult, EpisodeSpec, InProcessEvaluator
 from .objectives import OBJECTIVES
 from .commands.common import add_sim_arguments, sim_config
 from .results import training_seeds
+from .tuning import check_new_run_dir, check_out_path, generation_record as batch_record, history_line, write_outputs
 
 
 def generation_record(generation: int, fitness: np.ndarray, metrics: Mapping[str, np.ndarray],
                       weights: np.ndarray, seeds: Sequence[int], *, episodes: int, best_so_far: float,
                       wall_s: float, elapsed_s: float) -> dict[str, Any]:
-    """One ``history.jsonl`` line in the GA's layout, for a batch of ``P`` candidates.
-
-    ``best_*`` describe the batch's best candidate (as in the GA); ``episodes`` (spent
-    so far) and ``best_so_far_fitness`` add what a convergence plot needs.
+    """The loop's ``history.jsonl`` line (:func:`optimizers.tuning.history_line`) for a batch scored
+    by ``fitness`` alone (a script that flies its own episodes, e.g. ``scripts/tune_gym_loop.py``).
 
     Args:
         generation: batch index (0-based).
-        fitness: ``(P,)`` fitness of the batch's candidates.
+        fitness: ``(P,)`` fitness of the batch's candidates (its objective).
         metrics: ``{name: (P,)}`` their metrics.
         weights: ``(P, 20)`` the candidates.
         seeds: the layout seeds flown.
@@ -66,20 +65,10 @@ def generation_record(generation: int, fitness: np.ndarray, metrics: Mapping[str
     """
     fitness = np.asarray(fitness, dtype=np.float64)
     best = int(np.argmin(fitness))
-    return results.to_jsonable({
-        "generation": int(generation),
-        "best_fitness": float(fitness[best]),
-        "mean_fitness": float(fitness.mean()),
-        "median_fitness": float(np.median(fitness)),
-        "worst_fitness": float(fitness.max()),
-        "best_metrics": {k: float(np.asarray(v)[best]) for k, v in metrics.items()},
-        "best_weights": np.asarray(weights, dtype=np.float64)[best],
-        "eval_seeds": [int(x) for x in seeds],
-        "episodes": int(episodes),
-        "best_so_far_fitness": float(best_so_far),
-        "wall_s": float(wall_s),
-        "elapsed_s": float(elapsed_s),
-    })
+    return history_line(generation, objective=fitness, fitness=fitness,
+                        best_metrics={k: float(np.asarray(v)[best]) for k, v in metrics.items()},
+                        weights=weights, seeds=seeds, wall_s=wall_s, elapsed_s=elapsed_s, best=best,
+                        extra={"episodes": int(episodes), "best_so_far_objective": float(best_so_far)})
 
 
 @dataclass(frozen=True)
@@ -130,7 +119,7 @@ class BatchObjective:
         clip: clip candidates into the bounds before flying them (for optimizers whose
             samples may step a rounding error outside ``[0, 1]``); otherwise an
             out-of-range candidate raises ``ValueError`` naming it.
-        history: append one GA-layout line per call (see :func:`generation_record`).
+        history: append one history line per call (the tuning loop's layout).
         **config: any :class:`flock_envs.SimConfig` field, e.g. ``time_limit=60``.
 
     Attributes:
@@ -196,9 +185,9 @@ class BatchObjective:
         self.last = res
         if self.history is not None:
             now = time.perf_counter()
-            self.history.append(generation_record(
-                self.calls - 1, res.objective, res.metrics, X, res.seeds, episodes=self.episodes,
-                best_so_far=self.best_fitness, wall_s=now - self._clock, elapsed_s=now - self._t0))
+            self.history.append(batch_record(
+                self.calls - 1, res, X, wall_s=now - self._clock, elapsed_s=now - self._t0,
+                extra={"episodes": self.episodes, "best_so_far_objective": self.best_fitness}))
             self._clock = now
         return res
 
@@ -250,10 +239,10 @@ def history_for(args: argparse.Namespace) -> results.History | None:
     """
     if args.out is None:
         return None
-    for name in (results.HISTORY_FILE, results.REPORT_FILE, results.BEST_RULES_FILE):
-        if (Path(args.out) / name).exists():
-            raise ValueError(f"{args.out} already holds {name}; choose another --out (nothing was touched)")
-    path = Path(args.out) / results.HISTORY_FILE
+    out = check_out_path(args.out)
+    if out.exists():
+        check_new_run_dir(out)
+    path = out / results.HISTORY_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
     return results.History(path)
 
@@ -288,32 +277,6 @@ def run_ask_tell(objective: BatchObjective, ask: Callable[[], Any], tell: Callab
             results.progress_postfix(bar, g, objective.best_fitness, float(np.mean(f)))
 
 
-def write_outputs(out_dir: str | Path, best_weights: Any, best_fitness: float, *, method: str, seed: int,
-                  n_agents: int, scenario: str, config: Mapping[str, Any], run_config: Mapping[str, Any],
-                  command: str, report: bool = True,
-                  extra_meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """``report.md`` (best vs BREAM on the held-out seeds) and ``best_rules.json`` of a run.
-
-    Returns:
-        The held-out summary of :func:`optimizers.results.write_report` (empty when
-        ``report`` is False).
-    """
-    held: dict[str, Any] = {}
-    if report:
-        held = results.write_report(out_dir, best_weights, n_agents=n_agents, scenario=scenario,
-                                    config=config, method=method, run_config=run_config,
-                                    best_fitness=best_fitness, command=command)
-    meta = {"method": method, "command": command, "seed": seed, "scenario": scenario_label(scenario), "n_agents": n_agents,
-            "config": dict(config), "run_config": dict(run_config), "best_fitness": best_fitness,
-            **dict(extra_meta or {})}
-    if held:
-        meta["held_out"] = {k: held[k] for k in ("seeds", "fitness", "bream_fitness")}
-        meta["held_out"]["sizes"] = {n: {k: v[k] for k in ("fitness", "bream_fitness", "beats_bream_on")}
-                                     for n, v in held["sizes"].items()}
-    results.write_best_rules(out_dir, best_weights, meta, name=f"{method}_n{n_agents}")
-    return held
-
-
 def finish(args: argparse.Namespace, best_weights: Any, best_fitness: float, *, method: str,
            episodes: int, run_config: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Print the best fitness; with ``--out`` write ``best_rules.json`` and ``report.md``.
@@ -327,9 +290,11 @@ def finish(args: argparse.Namespace, best_weights: Any, best_fitness: float, *, 
     run_config = {"method": method, "budget": args.budget, "population": args.population,
                   "eval_seeds": args.eval_seeds, "seed": args.seed, "episodes": episodes,
                   **dict(run_config or {})}
-    held = write_outputs(args.out, best_weights, best_fitness, method=method, seed=args.seed,
-                         n_agents=args.n_agents, scenario=args.scenario, config=sim_config(args),
-                         run_config=run_config, command=results.command_line())
+    spec = EpisodeSpec(scenario=args.scenario, sizes=(args.n_agents,), config=sim_config(args),
+                       objective=getattr(args, "objective", "fitness"))
+    held = write_outputs(args.out, best_weights, best_fitness, spec=spec, method=method, run_config=run_config,
+                         command=results.command_line(), meta={"seed": args.seed, "episodes": episodes,
+                                                               "best_fitness": best_fitness})
     print(f"held-out fitness {held['fitness']:.6g} vs BREAM {held['bream_fitness']:.6g}; "
           f"wrote {Path(args.out) / results.BEST_RULES_FILE}")
     return held

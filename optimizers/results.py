@@ -121,7 +121,9 @@ class History:
     def append(self, record: Mapping[str, Any]) -> None:
         line = json.dumps(to_jsonable(record), allow_nan=False) + "\n"
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.path, "a") as fh:
+        # never through a symbolic link (a planted link would send the history elsewhere)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
+        with os.fdopen(fd, "a") as fh:
             fh.write(line)
             fh.flush()
             os.fsync(fh.fileno())
@@ -250,7 +252,7 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
                  config: Mapping[str, Any] | None, method: str, run_config: Mapping[str, Any] | None = None,
                  best_fitness: float | None = None, command: str | None = None,
                  seeds: Sequence[int] = HELD_OUT_SEEDS, fitness: Any = None,
-                 objective: str | None = None) -> dict[str, Any]:
+                 objective: str | None = None, on_size: Any = None) -> dict[str, Any]:
     """Compare the best rules with BREAM on held-out seeds, paired, at every size; write ``report.md``.
 
     Args:
@@ -265,6 +267,7 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
         command: the command line that produced the run.
         seeds: held-out seeds (default :data:`HELD_OUT_SEEDS`, 30 layouts).
         objective: the objective's name, shown in the report.
+        on_size: called with each size once its held-out flights are done (progress).
 
     Returns:
         ``{"seeds", "fitness", "bream_fitness", "metrics", "bream_metrics", "sizes"}``: the
@@ -294,6 +297,8 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
         tables += [f"## {n} robots: held-out metrics (mean ± sd over {len(seeds)} layouts)", "",
                    comparison_table(per_seed, baseline="BREAM", metrics=(*METRIC_NAMES, "arrival_rate"), rng=rng),
                    ""]
+        if on_size is not None:
+            on_size(n)
     per_size = summary["sizes"].values()
     summary["fitness"] = float(np.mean([v["fitness"] for v in per_size]))
     summary["bream_fitness"] = float(np.mean([v["bream_fitness"] for v in per_size]))

@@ -114,29 +114,13 @@ def run_one(method: str, seed: int, setting: dict[str, Any], run_dir: str) -> di
                           final_seeds=setting["final_seeds"], objective=setting["objective"],
                           sim=setting["config"], **pareto)
         run_ga(config, run_dir, progress=False)
-    elif method == "ars":
-        from optimizers.sb3_tuner import run_sb3
+    elif method in ("ars", "random"):
+        from optimizers import tune
 
-        run_sb3(method="ars", generations=generations, population=population, seed=seed,
-                eval_episodes=k, out_dir=run_dir, n_agents=setting["n_agents"], scenario=setting["scenario"],
-                config=setting["config"], progress=False, objective=setting["objective"])
-    elif method == "random":
-        from optimizers.external import BatchObjective, run_ask_tell
-
-        objective = BatchObjective(scenario=setting["scenario"], n_agents=setting["n_agents"], seeds_per_call=k,
-                                   seed=seed, objective=setting["objective"],
-                                   history=History(Path(run_dir) / "history.jsonl"), **setting["config"])
-        rng = np.random.default_rng(seed)
-        first = [True]
-
-        def ask() -> np.ndarray:
-            X = rng.uniform(objective.lower, objective.upper, size=(population, len(objective.names)))
-            if first[0]:
-                X[0], first[0] = objective.x0, False
-            return X
-
-        Path(run_dir).mkdir(parents=True, exist_ok=True)
-        run_ask_tell(objective, ask, lambda X, f: None, generations=generations, desc="random", progress=False)
+        # the one tuning loop; its own final selection is redone below on the same seeds
+        tune(method, run_dir, generations=generations, population=population, seed=seed, eval_seeds=k,
+             final_seeds=0, sizes=(setting["n_agents"],), scenario=setting["scenario"], sim=setting["config"],
+             objective=setting["objective"], progress=False)
     else:
         common = ["--budget", str(budget), "--population", str(population), "--eval-seeds", str(k),
                   "--seed", str(seed), "--objective", setting["objective"],

@@ -106,10 +106,10 @@ def test_cma_resume_refuses_a_history_from_another_run(tmp_path):
     rec = json.loads(lines[0])
     rec["population"][0][0] = 0.123
     (out / "history.jsonl").write_text(json.dumps(rec) + "\n" + lines[1] + "\n")
-    with pytest.raises(ValueError, match="generation 0 does not match"):
+    with pytest.raises(ValueError, match="line 1 does not match"):
         resume_cma(out, progress=False)
     (out / "history.jsonl").write_text('{"generation": 1}\n')
-    with pytest.raises(ValueError, match="record 1 is not generation 0"):
+    with pytest.raises(ValueError, match="line 1 is not generation 0"):
         resume_cma(out, progress=False)
     with pytest.raises(ValueError, match="already holds run.json"):
         run_cma(cfg, out, progress=False)
@@ -122,8 +122,7 @@ def test_nsga2_tiny_run_ranks_fronts_of_the_six_metrics(tmp_path):
     assert main(["optimize", "--method", "nsga2", "--sizes", "5", "6", "--generations", "2", "--population", "6",
                  "--eval-seeds", "2", "--final-seeds", "2", "--time-limit", "15", "--no-progress", "--out", str(out)]) == 0
     meta = load_results(out).meta
-    assert meta["config"]["selection_type"] == "nsga2" and meta["objective"] == "dominance"
-    assert meta["config"]["init"] == "bream"
+    assert meta["config"]["method"] == "nsga2" and meta["objective"] == "dominance"
     # PyGAD saw one objective per (size, metric): 2 x 6 values per individual.
     for record in load_results(out).history:
         assert np.asarray(record["pygad_fitness"]).shape == (6, 12)
@@ -134,19 +133,26 @@ def test_nsga2_tiny_run_ranks_fronts_of_the_six_metrics(tmp_path):
 @pytest.mark.parametrize("objective", ["log_fitness", "dominance"])
 def test_sb3_tuner_takes_the_objective(objective, tmp_path):
     pytest.importorskip("sb3_contrib")
-    from optimizers.sb3_tuner import make_tuning_env, run_sb3
+    from optimizers.sb3_tuner import SB3Strategy, run_sb3
 
     res = run_sb3(method="ars", generations=2, population=4, seed=0, out_dir=tmp_path / "ars", sizes=(5, 6),
                   config=SIM, objective=objective, progress=False)
     meta = load_results(res.out_dir).meta
     assert meta["objective"] == objective and set(meta["held_out"]["sizes"]) == {"5", "6"}
-    # The env's reward is minus the objective of the episode's own layout, at both sizes.
-    env = make_tuning_env(n_agents=5, config=SIM, objective=objective, sizes=(5, 6))
-    env.reset(seed=3)
-    _, reward, *_, info = env.step(np.zeros(20, dtype=np.float32))  # action 0 = weights 0.5
+    # The loop flew the round on its common layouts at both sizes and scored it with the objective.
+    last = res.history[-1]
     spec = EpisodeSpec(sizes=(5, 6), config=SIM, objective=objective)
-    expect = InProcessEvaluator(spec)(np.full(20, 0.5), [info["layout_seed"]]).objective[0]
-    assert reward == pytest.approx(-expect, rel=1e-12) and info["objective"] == pytest.approx(expect, rel=1e-12)
+    expect = InProcessEvaluator(spec)(last["best_weights"], last["eval_seeds"]).objective[0]
+    assert last["best_objective"] == pytest.approx(expect, rel=1e-12)
+    # SB3's reward is minus the objective (minus log F for the fitness objective).
+    strategy = SB3Strategy("ars", 20, np.array([[0.0, 1.0]] * 20), population=2, generations=1, seed=0,
+                           objective=objective)
+    np.testing.assert_array_equal(strategy.rewards(np.array([0.5, -2.0])), [-0.5, 2.0])
+    strategy.close()
+    fit = SB3Strategy("ars", 20, np.array([[0.0, 1.0]] * 20), population=2, generations=1, seed=0,
+                      objective="fitness")
+    np.testing.assert_allclose(fit.rewards(np.array([np.e, 1.0])), [-1.0, 0.0])
+    fit.close()
 
 
 @pytest.mark.parametrize("method", ["ga", "cma"])

@@ -111,7 +111,7 @@ def test_best_rules_round_trip_with_provenance(tiny_run, tmp_path):
     assert sorted(f"{r}.{t}" for r, terms in doc["weights"].items() for t in terms) == sorted(WEIGHT_NAMES)
     assert meta["command"] == "test tiny run" and meta["seed"] == 0
     assert meta["flock_envs_version"] == flock_envs.__version__
-    assert meta["config"] == GAConfig(**TINY).to_dict()
+    assert meta["config"] == GAConfig(**TINY).run_config().to_dict()
     assert meta["best_fitness"] == tiny_run.best_fitness
     loaded = load_results(tiny_run.out_dir)
     np.testing.assert_array_equal(loaded.best_weights, vec)
@@ -146,13 +146,13 @@ def _with_rules(tmp_path: Path, doc: dict) -> Path:
 
 
 def test_out_of_range_gene_is_a_clear_error(tmp_path, monkeypatch):
-    def bad_population(config):
-        pop = np.vstack([BREAM] * config.population)
+    def bad_population(config=None, *, population, **_):
+        pop = np.vstack([BREAM] * population)
         pop[1, 3] = 1.5
         return pop
 
     monkeypatch.setattr(ga_module, "initial_population", bad_population)
-    with pytest.raises(ValueError, match=r"population\[1\] free_flight\.obstacle_avoidance = 1\.5 is outside"):
+    with pytest.raises(ValueError, match=r"tuner 'ga', round 0: population\[1\] free_flight\.obstacle_avoidance = 1\.5 is outside"):
         run_ga(GAConfig(**TINY), tmp_path / "run", progress=False)
 
 
@@ -173,7 +173,7 @@ def test_a_history_that_is_not_this_runs_is_refused_naming_the_line(tiny_run, tm
         resume_with(0, lambda r: r.update(eval_seeds=[10001, 10002]))
     with pytest.raises(ValueError, match="line 3 is not generation 2"):
         resume_with(2, lambda r: r.update(generation=7))
-    with pytest.raises(ValueError, match="generation 1 does not match this run's GA"):
+    with pytest.raises(ValueError, match="line 2 does not match this run's ga"):
         def tamper(r):
             r["population"][3][0] = 0.123
         resume_with(1, tamper)

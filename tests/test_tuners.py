@@ -25,9 +25,7 @@ from optimizers.results import HELD_OUT_SEEDS, TRAIN_SEED_LOW, History
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("sb3_contrib")
 
-from stable_baselines3.common.env_checker import check_env  # noqa: E402
-
-from optimizers.sb3_tuner import INSTALL_HINT, make_tuning_env, run_sb3  # noqa: E402
+from optimizers.sb3_tuner import INSTALL_HINT, SB3Strategy, run_sb3  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {"time_limit": 15.0}
@@ -47,64 +45,60 @@ def reproduces(weights, fitness: float, seeds) -> bool:
     return bool(np.isclose(np.diag(ev.per_seed["fitness"]), fitness, rtol=1e-9).any())
 
 
+def reproduces_mean(weights, fitness: float, seeds) -> bool:
+    """``fitness`` is the mean fitness ``weights`` score on ``seeds``."""
+    ev = evaluate(weights, n_agents=5, seeds=list(seeds), **TINY)
+    return bool(np.isclose(ev.per_seed["fitness"][0].mean(), fitness, rtol=1e-9))
+
+
 # --------------------------------------------------------------------------- SB3 tuners
 
-def test_wrapped_param_env_passes_sb3_check_env():
-    env = make_tuning_env(n_agents=5, config=TINY)
-    check_env(env, warn=True)
-    assert env.action_space.low.min() == -1.0 and env.action_space.high.max() == 1.0
-    env.reset(seed=3)
-    action = np.linspace(-1.0, 1.0, 20, dtype=np.float32)
-    _, reward, terminated, _, info = env.step(action)
-    # RescaleAction maps [-1, 1] onto the weights' [0, 1]; the wrapper reports what was flown.
-    np.testing.assert_allclose(info["weights"], (action + 1.0) / 2.0, atol=1e-6)
-    assert terminated and reward == pytest.approx(-np.log(info["fitness"]))
-    assert reproduces(info["weights"], info["fitness"], [info["layout_seed"]])
+def test_sb3_actions_map_onto_the_bounds():
+    strategy = SB3Strategy("ppo", 3, np.array([[0.0, 1.0], [0.0, 2.0], [-1.0, 1.0]]), population=2,
+                           generations=1, seed=0)
+    np.testing.assert_array_equal(strategy.to_weights([[-1.0, -1.0, -1.0], [1.0, 0.0, 0.5], [3.0, -3.0, 0.0]]),
+                                  [[0.0, 0.0, -1.0], [1.0, 1.0, 0.5], [1.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(strategy.to_action([0.5, 2.0, -1.0]), [0.0, 1.0, -1.0])
+    strategy.close()
 
 
 @pytest.mark.parametrize("method", ["ars", "ppo", "sac"])
-def test_tiny_sb3_run_writes_ga_outputs(method, tmp_path):
+def test_tiny_sb3_run_writes_the_loops_outputs(method, tmp_path):
     res = run_sb3(method=method, generations=2, population=4, seed=0, out_dir=tmp_path, n_agents=5,
-                  config=TINY, progress=True)
-    assert res.episodes == 8
+                  config=TINY, final_seeds=0, progress=True)
     history = History(tmp_path / "history.jsonl").read()
     assert [r["generation"] for r in history] == [0, 1] and [r["episodes"] for r in history] == [4, 8]
-    assert all(len(r["eval_seeds"]) == 4 and min(r["eval_seeds"]) >= 0 for r in history)
-    # The best seen is the best of the recorded generations, and its fitness is real:
-    # flying its weights on its own layout gives it back.
-    gen_best = min(history, key=lambda r: r["best_fitness"])
-    assert res.best_fitness == gen_best["best_fitness"] == history[-1]["best_so_far_fitness"]
-    np.testing.assert_array_equal(res.best_weights, gen_best["best_weights"])
-    assert reproduces(res.best_weights, res.best_fitness, gen_best["eval_seeds"])
+    assert all(len(r["eval_seeds"]) == 1 and min(r["eval_seeds"]) >= TRAIN_SEED_LOW for r in history)
+    assert all(np.shape(r["population"]) == (4, 20) for r in history)
+    # final_seeds=0: the answer is the last round's best, and its score is real: flying its
+    # weights on that round's layout gives it back.
+    assert res.best_objective == history[-1]["best_objective"]
+    np.testing.assert_array_equal(res.best_weights, history[-1]["best_weights"])
+    assert reproduces_mean(res.best_weights, res.best_objective, history[-1]["eval_seeds"])
     vec, meta = load_rules(tmp_path / "best_rules.json")
     np.testing.assert_array_equal(vec, res.best_weights)
-    assert meta["method"] == method and meta["best_fitness"] == res.best_fitness
+    assert meta["method"] == method and meta["name"] == f"{method}_n5"
     assert meta["held_out"]["seeds"] == list(HELD_OUT_SEEDS)
     assert meta["held_out"]["fitness"] == pytest.approx(res.held_out["fitness"])
     assert f"# Tuning report ({method}" in (tmp_path / "report.md").read_text()
-    assert res.model_path.is_file()
+    assert json.loads((tmp_path / "run.json").read_text())["method"] == method
 
 
-def test_ars_starts_at_bream_through_the_bias_entry(tmp_path):
-    # With (almost) no exploration noise every candidate is BREAM, so the policy's
-    # starting point is BREAM itself and not the zero action (all weights 0.5).
+def test_ars_starts_at_bream(tmp_path):
+    # With (almost) no exploration noise every candidate is BREAM: the start is BREAM itself,
+    # not the zero action (all weights 0.5).
     res = run_sb3(method="ars", generations=1, population=2, seed=1, out_dir=tmp_path, n_agents=5,
-                  config=TINY, progress=False, report=False, hyperparams={"delta_std": 1e-7})
-    np.testing.assert_allclose(res.best_weights, BREAM, atol=1e-5)
-    assert not (tmp_path / "report.md").exists()
+                  config=TINY, progress=False, final_seeds=0, hyperparams={"delta_std": 1e-7})
+    np.testing.assert_allclose(res.history[0]["population"], [BREAM, BREAM], atol=1e-5)
 
 
-def test_ars_candidate_fitness_is_the_mean_over_its_episodes(tmp_path):
-    res = run_sb3(method="ars", generations=1, population=2, eval_episodes=2, seed=2, out_dir=tmp_path,
-                  n_agents=5, config=TINY, progress=False, report=False)
+def test_ars_candidate_score_is_the_mean_over_the_rounds_layouts(tmp_path):
+    res = run_sb3(method="ars", generations=1, population=2, eval_seeds=2, seed=2, out_dir=tmp_path,
+                  n_agents=5, config=TINY, progress=False, final_seeds=0)
     (record,) = res.history
-    assert res.episodes == record["episodes"] == 4 and len(record["eval_seeds"]) == 4
-    seeds = record["eval_seeds"]  # candidate 0 flew the first two, candidate 1 the last two
-    ev = evaluate(np.tile(res.best_weights, (4, 1)), n_agents=5, seeds=seeds, **TINY)
-    per_episode = np.diag(ev.per_seed["fitness"])
-    assert np.isclose(res.best_fitness, [per_episode[:2].mean(), per_episode[2:].mean()], rtol=1e-9).any()
-    with pytest.raises(ValueError, match="eval_episodes=2"):
-        run_sb3(method="ppo", generations=1, population=4, eval_episodes=2, out_dir=tmp_path)
+    assert record["episodes"] == 4 and len(record["eval_seeds"]) == 2
+    ev = evaluate(np.array(record["population"]), n_agents=5, seeds=record["eval_seeds"], **TINY)
+    np.testing.assert_allclose(record["objective"], ev.per_seed["fitness"].mean(axis=1), rtol=1e-12)
 
 
 def test_sb3_bad_input_and_missing_extra(tmp_path, monkeypatch):
@@ -116,6 +110,7 @@ def test_sb3_bad_input_and_missing_extra(tmp_path, monkeypatch):
         run_sb3(method="ppo", generations=1, population=4, out_dir=tmp_path, config={"warp": 9})
     with pytest.raises(ValueError, match="generations"):
         run_sb3(method="sac", generations=0, population=4, out_dir=tmp_path)
+    assert not any(tmp_path.iterdir())  # refused before anything was written
     monkeypatch.setitem(sys.modules, "sb3_contrib", None)  # as if the extra were not installed
     with pytest.raises(ImportError, match=r'pip install "flock-envs\[sb3\]"'):
         run_sb3(method="ars", generations=1, population=4, out_dir=tmp_path)
@@ -152,7 +147,7 @@ def test_batch_objective_is_evaluate_on_fresh_common_layouts(tmp_path):
     assert [e for e, _ in obj.trace] == [6, 10]
     lines = history.read()
     assert [r["generation"] for r in lines] == [0, 1] and lines[0]["eval_seeds"] == list(seeds1)
-    assert lines[0]["best_fitness"] == f1.min() and lines[1]["best_so_far_fitness"] == obj.best_fitness
+    assert lines[0]["best_fitness"] == f1.min() and lines[1]["best_so_far_objective"] == obj.best_fitness
     fixed = BatchObjective(n_agents=5, seeds=[7, 8], **TINY)
     fixed(BREAM)
     assert fixed.last.seeds == (7, 8)
@@ -184,7 +179,7 @@ def test_tune_optuna_script(tmp_path, capsys):
     history = History(tmp_path / "history.jsonl").read()
     assert len(history) == 1 and len(history[0]["eval_seeds"]) == 2 and history[0]["episodes"] == 8
     vec, meta = load_rules(tmp_path / "best_rules.json")
-    assert meta["method"] == "optuna" and meta["run_config"]["eval_seeds"] == 2
+    assert meta["method"] == "optuna" and meta["config"]["eval_seeds"] == 2
 
 
 def test_scripts_say_what_to_install(monkeypatch, capsys):
