@@ -60,24 +60,34 @@ def config():
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def kill_then_resume(flags: list[str], out: Path, *, after_lines: int = 2) -> subprocess.CompletedProcess:
-    """Run ``gflock optimize FLAGS --out OUT``, SIGKILL it once its history holds ``after_lines``
-    generations, check it died before finishing, then ``--resume`` it; returns the resume's result."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    gflock = [sys.executable, "-m", "optimizers.cli", "optimize"]
+def kill_after_lines(cmd: list[str], out: Path, *, after_lines: int = 2, env: dict | None = None,
+                     on_kill=None) -> None:
+    """Start ``cmd``, SIGKILL it once ``OUT/history.jsonl`` holds ``after_lines`` lines, check it
+    died before finishing (no ``best_rules.json``). ``on_kill(proc)`` runs just before the kill."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
     history = out / "history.jsonl"
-    proc = subprocess.Popen([*gflock, *flags, "--out", str(out)], cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
     while proc.poll() is None and time.monotonic() < deadline:
         if history.exists() and history.read_text().count("\n") >= after_lines:
+            if on_kill is not None:
+                on_kill(proc)
             proc.send_signal(signal.SIGKILL)
             break
         time.sleep(0.002)
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()
     assert not (out / "best_rules.json").exists()
-    done = subprocess.run([*gflock, "--resume", str(out), "--no-progress"], cwd=ROOT, env=env,
+
+
+def kill_then_resume(flags: list[str], out: Path, *, after_lines: int = 2, on_kill=None,
+                     resume_flags: list[str] = ()) -> subprocess.CompletedProcess:
+    """Run ``gflock optimize FLAGS --out OUT``, SIGKILL it once its history holds ``after_lines``
+    generations, check it died before finishing, then ``--resume`` it; returns the resume's result."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    gflock = [sys.executable, "-m", "optimizers.cli", "optimize"]
+    kill_after_lines([*gflock, *flags, "--out", str(out)], out, after_lines=after_lines, on_kill=on_kill)
+    done = subprocess.run([*gflock, "--resume", str(out), "--no-progress", *resume_flags], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     return done
