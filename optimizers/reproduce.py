@@ -137,19 +137,21 @@ def load_brian(sizes: Sequence[int], brian_dir: str | Path | None, *,
 
 def _run_or_resume(method: str, config: Any, run_dir: Path, progress: bool) -> np.ndarray:
     """Run ``config`` into ``run_dir``, or resume / re-finalise the same run found there."""
-    from . import cma_es, ga
+    from .tuning import MACHINE_FIELDS, RUN_FILE, resume_tuning, run_tuning
 
-    module = cma_es if method == "cma" else ga
-    if (run_dir / module.RUN_FILE).exists():
-        stored = read_json(run_dir / module.RUN_FILE, what="run description").get("config") or {}
-        wanted = config.to_dict()
-        differ = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
+    run_config = config.run_config()
+    if (run_dir / RUN_FILE).exists():
+        stored = read_json(run_dir / RUN_FILE, what="run description").get("config") or {}
+        wanted = run_config.to_dict()
+        differ = {k: (stored.get(k), v) for k, v in wanted.items()
+                  if stored.get(k) != v and k not in MACHINE_FIELDS}
         if differ:
             raise ValueError(f"{run_dir} holds a run with another config (key: run's, asked): "
                              f"{differ}; choose another --out or remove it")
-        result = (cma_es.resume_cma if method == "cma" else ga.resume_ga)(run_dir, progress=progress)
+        result = resume_tuning(run_dir, progress=progress, workers=config.workers, backend=config.backend,
+                               ray_address=config.ray_address)
     else:
-        result = (cma_es.run_cma if method == "cma" else ga.run_ga)(config, run_dir, progress=progress)
+        result = run_tuning(run_config, run_dir, progress=progress)
     return np.asarray(result.best_weights, dtype=np.float64)
 
 

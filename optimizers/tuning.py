@@ -153,15 +153,19 @@ def sim_overrides(sim: SimConfig) -> dict[str, Any]:
             if getattr(sim, f.name) != getattr(default, f.name)}
 
 
-def as_sim_config(sim: Any) -> SimConfig:
-    """A :class:`SimConfig`, or a mapping of its keyword arguments validated once."""
+def as_sim_config(sim: Any) -> tuple[SimConfig, tuple[str, ...]]:
+    """``(SimConfig, the keys set)`` of a SimConfig or of a mapping of its keyword arguments (validated once).
+
+    The keys set are the mapping's keys (what the user asked for, recorded even where it equals
+    the default), or a SimConfig's fields that differ from the defaults.
+    """
     if isinstance(sim, SimConfig):
-        return sim
+        return sim, tuple(sim_overrides(sim))
     if sim is None:
-        return SimConfig()
+        return SimConfig(), ()
     if not isinstance(sim, Mapping):
         raise TypeError(f"sim must be a SimConfig or a mapping of its keyword arguments, got {sim!r}")
-    return SimConfig.from_kwargs(**dict(sim))
+    return SimConfig.from_kwargs(**dict(sim)), tuple(sim)
 
 
 @dataclass(frozen=True)
@@ -198,6 +202,7 @@ class TuningConfig:
     ray_address: str | None = None
     objective: Any = "fitness"
     sim: Any = field(default_factory=SimConfig)
+    sim_keys: tuple[str, ...] = field(default=(), init=False, repr=False)
 
     def __post_init__(self) -> None:
         check_int("generations", self.generations, 1)
@@ -208,7 +213,9 @@ class TuningConfig:
             raise ValueError(f"seed must be < 2**31, got {self.seed}")
         check_workers(self.workers, self.backend)
         check_backend(self.backend, self.ray_address)
-        object.__setattr__(self, "sim", as_sim_config(self.sim))
+        sim, keys = as_sim_config(self.sim)
+        object.__setattr__(self, "sim", sim)
+        object.__setattr__(self, "sim_keys", keys)
         object.__setattr__(self, "objective", make_objective(self.objective))
         sizes = (self.sizes,) if isinstance(self.sizes, (int, np.integer)) else tuple(self.sizes)
         object.__setattr__(self, "sizes", sizes)
@@ -217,17 +224,23 @@ class TuningConfig:
     @property
     def episode(self) -> EpisodeSpec:
         """What every candidate flies: scenario, sizes, the SimConfig overrides, objective."""
-        return EpisodeSpec(scenario=self.scenario, sizes=self.sizes, config=sim_overrides(self.sim),
+        return EpisodeSpec(scenario=self.scenario, sizes=self.sizes, config=self.sim_settings,
                            objective=self.objective)
 
+    @property
+    def sim_settings(self) -> dict[str, Any]:
+        """The SimConfig settings of the run (the keys given), as keyword arguments."""
+        return {k: getattr(self.sim, k) for k in self.sim_keys}
+
     def shared(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in _SHARED}
+        """The shared settings as keyword arguments (the SimConfig as the settings given)."""
+        return {**{k: getattr(self, k) for k in _SHARED}, "sim": self.sim_settings}
 
     def to_dict(self) -> dict[str, Any]:
         """JSON of the config (objective described, the SimConfig as its overrides, a scenario object by label)."""
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
         d["objective"] = describe(self.objective)
-        d["sim"] = sim_overrides(self.sim)
+        d["sim"] = self.sim_settings
         if not isinstance(d["scenario"], str):
             d["scenario"] = scenario_label(d["scenario"])
         d["sizes"] = list(self.sizes)
@@ -236,7 +249,7 @@ class TuningConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> "TuningConfig":
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
-        known = {f.name for f in dataclasses.fields(cls)}
+        known = {f.name for f in dataclasses.fields(cls) if f.init}
         unknown = sorted(set(values) - known)
         if unknown:
             raise ValueError(f"unknown {cls.__name__} key(s) {unknown}; valid keys: {sorted(known)}")
@@ -248,7 +261,7 @@ class TuningConfig:
         return cls(**values)
 
 
-_SHARED = tuple(f.name for f in dataclasses.fields(TuningConfig))
+_SHARED = tuple(f.name for f in dataclasses.fields(TuningConfig) if f.init)
 
 
 @dataclass(frozen=True)

@@ -148,10 +148,10 @@ def test_quick_tune_runs_the_three_robust_recipes(tmp_path):
     for name in ("robust_brian", "robust_brian_nolag", "robust_brian_nolag_vsbrian"):
         assert (out / "tune" / name / "best_rules.json").is_file()
         runs[name] = json.loads((out / "tune" / name / "run.json").read_text())["config"]
-    assert runs["robust_brian"]["sim"] == preset and runs["robust_brian"]["x0"] == "bream"
+    assert runs["robust_brian"]["sim"] == preset and runs["robust_brian"]["options"]["x0"] == "bream"
     assert runs["robust_brian_nolag"]["sim"] == nolag and runs["robust_brian_nolag"]["objective"]["mean_weight"] == 0.3
     vs = runs["robust_brian_nolag_vsbrian"]
-    assert vs["sim"] == nolag and vs["x0"] == generalist and vs["objective"]["reference"] == generalist
+    assert vs["sim"] == nolag and vs["options"]["x0"] == generalist and vs["objective"]["reference"] == generalist
     assert vs["objective"]["mean_weight"] == 0.0
     rows = [line.split("|")[1].strip() for line in (out / "robustness.md").read_text().splitlines()
             if line.startswith("| all |")]
