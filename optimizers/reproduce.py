@@ -48,6 +48,17 @@ PAPER_CHANGE_PCT: dict[str, float] = {"aggregation": -56.0, "anisotropy": -88.61
 FULL_SEEDS, QUICK_SEEDS = len(HELD_OUT_SEEDS), 3
 
 
+def check_seed_count(count: int, sizes: Sequence[int], **config: Any) -> None:
+    """Refuse up front (one line naming ``--seeds`` and the estimate) a held-out comparison too
+    big for the memory limit: BREAM and BRIAN on ``count`` layouts at the largest size, one batch."""
+    from .tuning import refuse_batch
+
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"number of held-out seeds must be an int >= 1, got {count!r}")
+    steps = SimConfig.from_kwargs(**config).max_steps
+    refuse_batch(f"--seeds {count}", 2 * count, max(sizes) if sizes else 1, steps)
+
+
 def held_out_seeds(count: int = FULL_SEEDS, start: int = HELD_OUT_SEEDS[0]) -> tuple[int, ...]:
     """``count`` consecutive start-layout seeds from ``start``; the defaults give ``results.HELD_OUT_SEEDS``.
 
@@ -546,7 +557,10 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
     sizes = tuple(sizes)
     if not sizes:
         raise ValueError("sizes must name at least one swarm size")
+    if seeds is not None and hasattr(seeds, "__len__"):
+        check_seed_count(len(seeds), sizes, **config)  # before a huge range is listed
     seeds = HELD_OUT_SEEDS if seeds is None else tuple(seeds)
+    check_seed_count(len(seeds), sizes, **config)
     trained_on = [s for s in seeds if s >= TRAIN_SEED_LOW]
     if trained_on:
         raise ValueError(f"held-out seeds must be below {TRAIN_SEED_LOW} (tuners train on the seeds above), "

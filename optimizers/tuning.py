@@ -220,6 +220,8 @@ class TuningConfig:
         sizes = (self.sizes,) if isinstance(self.sizes, (int, np.integer)) else tuple(self.sizes)
         object.__setattr__(self, "sizes", sizes)
         object.__setattr__(self, "sizes", self.episode.sizes)  # validates scenario, sizes (once)
+        # before anything is allocated (a strategy's population, the layouts): GA adds a round
+        check_budget(self, self.population, self.generations + 1)
 
     @property
     def episode(self) -> EpisodeSpec:
@@ -310,30 +312,31 @@ def check_workers(workers: Any, backend: Any = "local") -> int:
     return int(workers)
 
 
-def check_budget(config: TuningConfig, population: int, rounds: int) -> None:
-    """Refuse up front a round or a selection too big for the memory limit (one line naming the flag)."""
+def refuse_batch(what: str, episodes: int, n_agents: int, steps: int, extra_bytes: float = 0.0) -> None:
+    """Raise :class:`~flock_envs.params.MemoryLimitError` (one line naming ``what`` and the estimate)
+    if ``episodes`` episodes of ``n_agents`` robots and ``steps`` steps flown as one batch would
+    need more than the memory limit."""
+    from flock_envs.params import MemoryLimitError
+
+    need = memory_estimate(int(episodes), int(n_agents), int(steps)) + float(extra_bytes)
+    limit = memory_limit()
+    if need > limit:
+        raise MemoryLimitError(f"{what}: {int(episodes):,} episodes of {n_agents} robots in one batch would need "
+                               f"{format_bytes(need)}, above the memory limit of {format_bytes(limit)} "
+                               "(flock_envs.params.MEMORY_LIMIT_BYTES or FLOCK_ENVS_MEMORY_LIMIT); ask for less")
+
+
+def check_budget(config: "TuningConfig", population: int, rounds: int) -> None:
+    """Refuse up front a round or a final selection too big for the memory limit (one line naming the flag)."""
     steps = config.sim.max_steps
     n = max(config.sizes)
     ref = 1 if config.objective.reference is not None else 0
     dim = search_space()[0]
-    for flag, candidates, seeds in (("population x eval_seeds", population, config.eval_seeds),
-                                    ("final_seeds", rounds, config.final_seeds)):
-        if seeds == 0:
-            continue
-        episodes = (candidates + ref) * seeds
-        need = memory_estimate(episodes, n, steps) + 8.0 * candidates * dim + 8.0 * seeds
-        limit = memory_limit()
-        if need > limit:
-            values = (f"--population {population} x --eval-seeds {config.eval_seeds}" if flag.startswith("pop")
-                      else f"--final-seeds {config.final_seeds} (x {rounds} champions)")
-            raise check_memory_error(f"{values}: {episodes:,} episodes of {n} robots in one batch would need "
-                                     f"{format_bytes(need)}, above the memory limit of {format_bytes(limit)}")
-
-
-def check_memory_error(message: str) -> Exception:
-    from flock_envs.params import MemoryLimitError
-
-    return MemoryLimitError(message + " (flock_envs.params.MEMORY_LIMIT_BYTES or FLOCK_ENVS_MEMORY_LIMIT)")
+    refuse_batch(f"--population {population} x --eval-seeds {config.eval_seeds}", (population + ref) * config.eval_seeds,
+                 n, steps, extra_bytes=8.0 * population * dim * 4)
+    if config.final_seeds:
+        refuse_batch(f"--final-seeds {config.final_seeds} (x up to {rounds} round champions)",
+                     (rounds + ref) * config.final_seeds, n, steps)
 
 
 # --------------------------------------------------------------------------- run folder
@@ -719,8 +722,6 @@ def run_tuning(config: RunConfig, out_dir: Any, *, progress: bool = True, comman
         check_new_run_dir(out)  # early, cheap; checked again under the lock
     strategy = make_strategy(config)  # bad method options fail before anything is written
     try:
-        rounds = _rounds(config, strategy)
-        check_budget(config, config.population, rounds)
         with make_evaluator(config.episode, config.workers, config.backend, config.ray_address) as evaluator:
             out.mkdir(parents=True, exist_ok=True)
             lock = RunLock(out)
@@ -769,7 +770,6 @@ def resume_tuning(out_dir: Any, *, progress: bool = True, command: str | None = 
     strategy = make_strategy(config)
     try:
         rounds = _rounds(config, strategy)
-        check_budget(config, config.population, rounds)
         lock = RunLock(out)
         try:
             log = History(out / HISTORY_FILE)

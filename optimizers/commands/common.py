@@ -65,6 +65,35 @@ def sim_config(args: argparse.Namespace) -> dict[str, Any]:
             if getattr(args, f"cfg_{f.name}", None) is not None}
 
 
+#: Largest rules file read (a rules file is a few kB).
+MAX_RULES_FILE_BYTES = 2**20
+
+
+def check_input_file(path: Any, what: str, limit: int = MAX_RULES_FILE_BYTES) -> Path:
+    """An input file to read whole: a regular file (not a FIFO, a device or a folder) of at most ``limit`` bytes.
+
+    Checked before any read, so ``/dev/zero`` or a FIFO is refused at once instead of read for ever.
+    """
+    import os
+    import stat
+
+    from flock_envs.params import format_bytes
+
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(2, f"{what} {path}: no such file") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise IsADirectoryError(21, f"{what} {path} is a folder, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{what} {path} is not a regular file (a device, FIFO or socket); refusing to read it")
+    if st.st_size > limit:
+        raise ValueError(f"{what} {path} is {format_bytes(st.st_size)}, more than a rules file can be "
+                         f"({format_bytes(limit)})")
+    return path
+
+
 def check_outputs(paths: dict[str, Any], force: bool) -> None:
     """Check every named output file before any work: no folder in the way, writable,
     and no existing file unless ``force`` (see :func:`flock_envs.fileio.refuse_overwrite`).

@@ -43,6 +43,13 @@ def _defaults(name: str) -> str:
     return ", ".join(f"{m} {v}" for m, v in values.items())
 
 
+def _folder(text: str) -> Path:
+    """An argparse ``type``: a folder path, never empty (``Path("")`` would be the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("is empty; name the run folder (e.g. runs/n20)")
+    return Path(text)
+
+
 def register(subparsers) -> None:
     methods = list(TUNERS)
     p = subparsers.add_parser(
@@ -52,8 +59,8 @@ def register(subparsers) -> None:
     p.add_argument("--method", choices=methods, default="ga",
                    help=f"tuner, one of the registered methods: {tuners_help()} (default: %(default)s)")
     where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--out", type=Path, help="output directory of a new run")
-    where.add_argument("--resume", type=Path, metavar="DIR",
+    where.add_argument("--out", type=_folder, help="output directory of a new run")
+    where.add_argument("--resume", type=_folder, metavar="DIR",
                        help=f"continue the killed run in DIR, of any method ({', '.join(methods)}; "
                             "GA, NSGA-II, CMA-ES and the SB3 tuners included): only the generations still owed; "
                             "--workers, --backend and --ray-address are this machine's and may be given")

@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
     names = [*OUTPUT_FILES, *(() if args.no_figures else FIGURE_FILES),
              *((*(f"n{n}" for n in args.sizes), rp.GENERALIST) if args.optimize else ())]
+    rp.check_seed_count(n_seeds, args.sizes, **sim_config(args))  # before the seeds are even listed
     check_output_folder(out, names, args.force)
     rep = rp.reproduce(out, sizes=args.sizes, seeds=rp.held_out_seeds(n_seeds, args.first_seed),
                        scenario=args.scenario, brian_dir=args.brian_dir, optimize=args.optimize,

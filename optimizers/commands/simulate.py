@@ -21,7 +21,7 @@ from flock_envs.rulesets import resolve_rules
 
 from ..reproduce import draw_traces, markdown_table, sample_sd
 from ..results import atomic_write_text, to_jsonable
-from .common import add_force_argument, add_sim_arguments, check_outputs, int_in, sim_config
+from .common import add_force_argument, add_sim_arguments, check_input_file, check_outputs, int_in, sim_config
 
 #: Most GIF frames.
 MAX_FRAMES = 10_000
@@ -138,6 +138,8 @@ def run(args: argparse.Namespace) -> int:
                              record_trajectory=record, **cfg)
         label = f"policy {Path(args.policy).name}"
     else:
+        if str(args.rules).lower() not in ("bream", "brian", "brian-generalist"):
+            check_input_file(args.rules, "--rules")
         weights, label = resolve_rules(args.rules, args.n_agents)
         ev = evaluate(weights, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
                       record_trajectory=record, **cfg)
