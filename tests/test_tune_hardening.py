@@ -86,3 +86,43 @@ def test_out_that_is_empty_or_a_dangling_history_link_is_refused(tmp_path, capsy
     _refused(["optimize", "--generations", "1", "--population", "4", "--eval-seeds", "1", "--final-seeds", "0",
               *TINY, "--out", str(out)], capsys, "already holds history.jsonl")
     assert not outside.exists() and not (out / "run.json").exists()
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (from /proc)."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = dict(line.split(":\t", 1) for line in (entry / "status").read_text().splitlines()
+                              if ":\t" in line)
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(fields.get("PPid", "0").strip())
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, pp in parents.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = [line for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith("State:")]
+    except OSError:
+        return False
+    return not state or "Z" not in state[0].split(":", 1)[1]  # a zombie has exited
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc")
+def test_a_sigkilled_run_leaves_no_pool_worker_or_resource_tracker(tmp_path):
+    out = tmp_path / "run"
+    children: set[int] = set()
+    cmd = [sys.executable, "-m", "optimizers.cli", "optimize", "--workers", "2", "--generations", "30",
+           "--population", "4", "--eval-seeds", "2", "--final-seeds", "0", *TINY, "--out", str(out)]
+    kill_after_lines(cmd, out, after_lines=1, on_kill=lambda proc: children.update(_descendants(proc.pid)))
+    assert len(children) >= 2  # the two workers (and the resource tracker)
+    deadline = time.monotonic() + 15
+    while any(_alive(p) for p in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [p for p in children if _alive(p)]
