@@ -126,3 +126,109 @@ def test_a_sigkilled_run_leaves_no_pool_worker_or_resource_tracker(tmp_path):
     while any(_alive(p) for p in children) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not [p for p in children if _alive(p)]
+
+
+RUN = dict(generations=2, population=4, eval_seeds=1, final_seeds=0, sizes=(5,), sim={"time_limit": 10.0})
+
+
+@pytest.fixture(scope="module")
+def finished_runs(tmp_path_factory):
+    """A finished tiny CMA-ES and GA run (copied by each test that damages one)."""
+    base = tmp_path_factory.mktemp("runs")
+    return {m: optimizers.tune(m, base / m, progress=False, **RUN).out_dir for m in ("cma", "ga")}
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_a_run_folder_in_use_is_refused(tmp_path, capsys):
+    from optimizers.tuning import RunLock
+
+    out = tmp_path / "run"
+    out.mkdir()
+    lock = RunLock(out)  # another run holds the folder
+    try:
+        _refused(["optimize", "--generations", "1", "--population", "4", "--eval-seeds", "1", "--final-seeds", "0",
+                  *TINY, "--out", str(out)], capsys, "in use by another run")
+        assert not (out / "run.json").exists() and not (out / "history.jsonl").exists()
+    finally:
+        lock.release()
+
+
+def test_two_runs_started_together_into_one_folder_one_is_refused(tmp_path):
+    out = tmp_path / "same"
+    cmd = [sys.executable, "-m", "optimizers.cli", "optimize", "--generations", "3", "--population", "4",
+           "--eval-seeds", "1", "--final-seeds", "0", *TINY, "--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    procs = [subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    codes = sorted(p.wait(timeout=120) for p in procs)
+    errors = " ".join(p.stderr.read() for p in procs)
+    assert codes == [0, 2], errors
+    assert "in use by another run" in errors or "already holds" in errors
+    lines = (out / "history.jsonl").read_text().splitlines()
+    assert [json.loads(line)["generation"] for line in lines] == [0, 1, 2, 3]  # the GA: 0 + 3; one run's history, not two
+
+
+@pytest.mark.parametrize("method, key, value", [("cma", "objective", "NaN"), ("cma", "objective", "Infinity"),
+                                                 ("ga", "pygad_fitness", "NaN"), ("ga", "scores", "-Infinity")])
+def test_a_history_line_with_a_non_finite_number_is_refused_naming_the_line(finished_runs, tmp_path, method, key,
+                                                                              value):
+    run = _copy(finished_runs[method], tmp_path / "run")
+    lines = (run / "history.jsonl").read_text().splitlines()
+    rec = json.loads(lines[1])
+    rec[key][0] = 0.0  # placeholder, replaced by the bare JSON token below
+    text = json.dumps(rec).replace(f'"{key}": [0.0', f'"{key}": [{value}', 1)
+    (run / "history.jsonl").write_text("\n".join([lines[0], text, *lines[2:]]) + "\n")
+    with pytest.raises(ValueError, match=rf"history.jsonl: line 2: {key} holds a value that is not a finite number"):
+        optimizers.tune(None, run, resume=True, progress=False)
+
+
+def test_cma_resume_checks_the_best_is_in_the_population_and_the_seeds(finished_runs, tmp_path):
+    run = _copy(finished_runs["cma"], tmp_path / "run")
+    lines = (run / "history.jsonl").read_text().splitlines()
+
+    def resume_with(change) -> None:
+        rec = json.loads(lines[0])
+        change(rec)
+        (run / "history.jsonl").write_text("\n".join([json.dumps(rec), *lines[1:]]) + "\n")
+        optimizers.tune(None, run, resume=True, progress=False)
+
+    with pytest.raises(ValueError, match="line 1: best_weights is not a member"):
+        resume_with(lambda r: r.update(best_weights=[0.5] * 20))
+    with pytest.raises(ValueError, match="line 1: its eval_seeds are not this run's"):
+        resume_with(lambda r: r.update(eval_seeds=[10001]))
+
+
+def test_resume_takes_the_machine_settings_from_the_command_line_never_from_run_json(finished_runs, tmp_path,
+                                                                                      monkeypatch):
+    run = _copy(finished_runs["cma"], tmp_path / "run")
+    info = json.loads((run / "run.json").read_text())
+    info["config"].update(backend="ray", ray_address="10.255.255.1:6379", workers=1000000)
+    (run / "run.json").write_text(json.dumps(info))
+    seen = []
+    import optimizers.tuning as tuning
+
+    real = tuning.make_evaluator
+    monkeypatch.setattr(tuning, "make_evaluator", lambda spec, workers, backend, address: (
+        seen.append((workers, backend, address)), real(spec, workers, backend, address))[1])
+    before = json.loads((finished_runs["cma"] / "best_rules.json").read_text())["weights"]
+    res = optimizers.tune(None, run, resume=True, progress=False)  # a finished run: re-finalised, locally
+    assert seen == [(1, "local", None)] and res.method == "cma"
+    assert json.loads((run / "best_rules.json").read_text())["weights"] == before
+    assert main(["optimize", "--resume", str(run), "--workers", "2", "--no-progress"]) == 0
+    assert seen[-1] == (2, "local", None)
+
+
+def test_a_refused_evaluator_leaves_no_run_json(tmp_path, monkeypatch):
+    import optimizers.tuning as tuning
+
+    def refuse(*args):  # what RayEvaluator does with more actors than the cluster has CPUs
+        raise ValueError("8 Ray actors x 1 CPU need 8 CPUs, but the Ray cluster has 2")
+
+    monkeypatch.setattr(tuning, "make_evaluator", refuse)
+    with pytest.raises(ValueError, match="8 CPUs"):
+        optimizers.tune("cma", tmp_path / "run", progress=False, **RUN)
+    assert not (tmp_path / "run").exists()
