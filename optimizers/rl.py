@@ -374,26 +374,96 @@ def single_threaded():
 
 
 # Saving, loading, training ---------------------------------------------------------
+#: Format of the manifest :func:`save_policy` writes beside each policy (``<file>.manifest.json``).
+MANIFEST_FORMAT = "optimizers.rl.policy-manifest/1"
+#: Largest policy file :func:`load_policy` hashes (a swarm policy is well under a megabyte).
+MAX_POLICY_BYTES = 256 * 2**20
+
+
+def manifest_path(path: str | os.PathLike) -> Path:
+    """The manifest beside a policy file: ``ppo.zip`` -> ``ppo.zip.manifest.json``."""
+    path = Path(path)
+    return path.with_name(path.name + ".manifest.json")
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(2**20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def save_policy(model: PPO, path: str | os.PathLike, meta: dict[str, Any]) -> Path:
-    """Save ``model`` with ``meta`` (attribute ``gflock_meta``) to ``path`` atomically."""
+    """Save ``model`` with ``meta`` (attribute ``gflock_meta``) to ``path`` atomically, and its manifest
+    (the zip's SHA-256) beside it: :func:`load_policy` loads only files this package wrote."""
+    import json
+
+    from flock_envs.fileio import atomic_write_text
+
     model.gflock_meta = {**meta, "num_timesteps": int(model.num_timesteps)}
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as fh:  # a file object: SB3 neither renames nor appends ".zip"
             model.save(fh)
 
-    return atomic_write(path, write)
+    out = atomic_write(path, write)
+    atomic_write_text(manifest_path(out), json.dumps({"format": MANIFEST_FORMAT, "file": Path(out).name,
+                                                      "sha256": _sha256(Path(out)),
+                                                      "flock_envs": __version__}, indent=2) + "\n")
+    return out
+
+
+def check_manifest(path: str | os.PathLike) -> None:
+    """Refuse a policy file this package did not write, before SB3 reads (and unpickles) it.
+
+    An SB3 ``.zip`` holds pickled Python objects, and loading one can run code. So a policy
+    loads only if it is a regular file and the manifest :func:`save_policy` wrote beside it
+    holds its SHA-256 (a file from elsewhere, or changed since, is refused unread).
+    """
+    import json
+    import stat
+
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"policy file {str(path)!r} does not exist") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{path}: not a regular file; refusing to read it as a policy")
+    if st.st_size > MAX_POLICY_BYTES:
+        raise ValueError(f"{path}: {st.st_size} bytes, larger than any policy this package writes")
+    manifest = manifest_path(path)
+    hint = ("only policies written by gflock train-rl / optimizers.rl.train_ppo load, since an SB3 .zip "
+            "can run code when loaded")
+    try:
+        mst = os.stat(manifest)
+        if not stat.S_ISREG(mst.st_mode) or mst.st_size > 2**16:
+            raise ValueError
+        doc = json.loads(manifest.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no manifest {manifest.name} beside it (not written by this package); "
+                         f"{hint}") from None
+    except (OSError, ValueError, UnicodeDecodeError):
+        raise ValueError(f"{manifest}: not a policy manifest of this package; {hint}") from None
+    if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT or not isinstance(doc.get("sha256"), str):
+        raise ValueError(f"{manifest}: not a policy manifest of this package; {hint}")
+    if _sha256(path) != doc["sha256"]:
+        raise ValueError(f"{path}: its SHA-256 is not the one in {manifest.name} (changed since this package "
+                         f"wrote it); {hint}")
 
 
 def load_policy(path: str | os.PathLike) -> PPO:
     """Load a policy written by :func:`train_ppo`; a wrong file raises a clear error.
 
-    An SB3 ``.zip`` holds pickled Python objects, and loading one can run code: load
-    only policies from a trusted source.
+    An SB3 ``.zip`` holds pickled Python objects, and loading one can run code: the file's
+    SHA-256 must match the manifest :func:`save_policy` wrote beside it (:func:`check_manifest`),
+    checked before SB3 opens it.
     """
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"policy file {str(path)!r} does not exist")
+    check_manifest(path)
     try:
         model = PPO.load(path, device="cpu")
     except Exception as exc:  # SB3 raises many kinds for a foreign file
@@ -412,7 +482,7 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
               out_path: str | os.PathLike = "ppo_swarm.zip", *, scenario: str = "tunnel", n_swarms: int = 4,
               reward: RewardConfig | None = None, ppo_kwargs: dict[str, Any] | None = None,
               progress: bool = True, checkpoint_every: int | None = None, resume: bool = False,
-              **config: Any) -> Path:
+              overwrite: bool = False, **config: Any) -> Path:
     """Train one PPO policy shared by all robots; save it to ``out_path`` (a ``.zip``).
 
     Args:
@@ -429,6 +499,8 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
         resume: continue from ``<out>.ckpt.zip`` if it exists; its scenario, n_agents,
             n_swarms, config and reward must be this call's (a ValueError names each
             difference).
+        overwrite: replace an existing ``out_path`` (default: refuse, as ``gflock train-rl``
+            does without ``--force``).
         **config: any :class:`~flock_envs.params.SimConfig` field.
 
     Returns:
@@ -440,6 +512,9 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
     if out_path.suffix != ".zip":
         out_path = out_path.with_name(out_path.name + ".zip")
     ckpt = out_path.with_name(out_path.stem + ".ckpt.zip")
+    if not overwrite and os.path.lexists(out_path):  # as gflock train-rl without --force
+        raise FileExistsError(17, f"{out_path} already exists; pass overwrite=True to replace it "
+                                  "(nothing was touched)")
     reward = RewardConfig() if reward is None else reward
     env = SwarmVecEnv(n_agents, n_swarms, scenario=scenario, reward=reward, seed=seed, **config)
     meta = {"format": POLICY_FORMAT, "flock_envs": __version__, "scenario": scenario, "n_agents": int(n_agents),
@@ -476,6 +551,8 @@ def train_ppo(n_agents: int = 20, timesteps: int = 200_000, seed: int = 0,
     # other file of that name is left alone.
     if ckpt.exists() and (resumed or checkpoint_every):
         ckpt.unlink()
+        if manifest_path(ckpt).exists():
+            manifest_path(ckpt).unlink()
     return out_path
 
 

@@ -200,7 +200,7 @@ def load_ppo(args: argparse.Namespace, out: Path, base: dict[str, Any]):
         return rl.load_policy(args.policy), f"PPO policy {args.policy}"
     start = time.perf_counter()
     path = rl.train_ppo(args.n_agents, args.ppo_timesteps, seed=args.ppo_seed, out_path=out / PPO_FILE,
-                        progress=not args.no_progress, **base)
+                        progress=not args.no_progress, overwrite=True, **base)
     return rl.load_policy(path), (f"PPO trained here: {args.ppo_timesteps} timesteps, seed {args.ppo_seed}, "
                                   f"{time.perf_counter() - start:.0f} s -> {path}")
 

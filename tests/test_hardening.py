@@ -170,12 +170,13 @@ def test_episode_length_is_bounded():
 
 def test_train_rl_resume_refuses_other_settings(tmp_path):
     pytest.importorskip("stable_baselines3")
-    from optimizers.rl import train_ppo
+    from optimizers.rl import manifest_path, train_ppo
 
     kw = dict(n_agents=3, seed=1, out_path=tmp_path / "p.zip", n_swarms=1, time_limit=2.0, progress=False,
               ppo_kwargs=dict(n_steps=8, batch_size=8, n_epochs=1))
     first = train_ppo(timesteps=24, **kw)
     os.replace(first, tmp_path / "p.ckpt.zip")  # as if the run had stopped there
+    os.replace(manifest_path(first), manifest_path(tmp_path / "p.ckpt.zip"))
     from flock_envs.envs.parallel_env import RewardConfig
     with pytest.raises(ValueError, match=r"reward\.death_penalty=50\.0 \(asked for 5\.0\)"):
         train_ppo(timesteps=48, resume=True, **kw, reward=RewardConfig(death_penalty=5.0))

@@ -4,6 +4,7 @@ a tiny training run, evaluation of the policy at another swarm size, and the CLI
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from flock_envs.evaluate import spawn_batch  # noqa: E402
 from flock_envs.state import SwarmState  # noqa: E402
 from optimizers.commands import train_rl  # noqa: E402
 from optimizers.rl import (MaskedRolloutBuffer, SwarmVecEnv, action_to_dv, evaluate_policy,  # noqa: E402
-                           is_placeholder, load_policy, train_ppo)
+                           is_placeholder, load_policy, manifest_path, train_ppo)
 
 # A hand-made generation on the open field (top wall edge at y = 30, target (140, 0), r = 6),
 # dt = 0.2 s, 10 steps, zero actions so every robot keeps its velocity:
@@ -167,10 +168,12 @@ def test_resume_from_checkpoint(tmp_path):
               ppo_kwargs=dict(n_steps=8, batch_size=24, n_epochs=1))
     first = train_ppo(timesteps=48, **kw)
     os.replace(first, tmp_path / "p.ckpt.zip")  # pretend the run stopped after 48 steps
+    os.replace(manifest_path(first), manifest_path(tmp_path / "p.ckpt.zip"))
     out = train_ppo(timesteps=96, resume=True, **kw)
     resumed = load_policy(out)
     assert resumed.num_timesteps == 96 and resumed.rollout_buffer_class is MaskedRolloutBuffer
     os.replace(out, tmp_path / "p.ckpt.zip")
+    os.replace(manifest_path(out), manifest_path(tmp_path / "p.ckpt.zip"))
     with pytest.raises(ValueError, match="n_agents"):
         train_ppo(timesteps=96, resume=True, **{**kw, "n_agents": 4})
 
@@ -239,3 +242,41 @@ def test_a_scenario_family_flies_one_map_per_swarm_in_training_and_evaluation(tm
     ev = evaluate_policy(policy, scenario="random", n_agents=4, seeds=seeds, time_limit=5.0)
     expected = resolve_layouts("random", 4, flock_envs.SimConfig(time_limit=5.0), seeds)
     assert [sc.target.tolist() for sc in ev.layouts] == [sc.target.tolist() for sc in expected]
+
+
+def test_a_policy_not_written_by_this_package_is_refused_before_sb3_reads_it(tmp_path):
+    kw = dict(n_agents=2, timesteps=16, seed=0, n_swarms=1, time_limit=1.0, progress=False,
+              ppo_kwargs=dict(n_steps=8, batch_size=8, n_epochs=1))
+    ours = train_ppo(out_path=tmp_path / "ours.zip", **kw)
+    manifest = json.loads(manifest_path(ours).read_text())
+    assert len(manifest["sha256"]) == 64 and load_policy(ours).num_timesteps == 16
+    # a crafted zip: SB3 would unpickle its data (and run the code in it); it is never opened
+    crafted = tmp_path / "crafted.zip"
+    data = bytearray(ours.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    crafted.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="no manifest crafted.zip.manifest.json beside it"):
+        load_policy(crafted)
+    manifest_path(crafted).write_text(json.dumps(manifest))  # our manifest, another file
+    with pytest.raises(ValueError, match="its SHA-256 is not the one in"):
+        load_policy(crafted)
+    with pytest.raises(ValueError, match="not a regular file"):
+        load_policy("/dev/zero")
+    # train-rl --resume goes through the same check
+    os.replace(crafted, tmp_path / "p.ckpt.zip")
+    os.replace(manifest_path(crafted), manifest_path(tmp_path / "p.ckpt.zip"))
+    with pytest.raises(ValueError, match="SHA-256"):
+        train_ppo(out_path=tmp_path / "p.zip", resume=True, **kw)
+    assert not (tmp_path / "p.zip").exists()
+
+
+def test_train_ppo_refuses_to_overwrite_an_existing_policy(tmp_path):
+    kw = dict(n_agents=2, timesteps=16, seed=0, n_swarms=1, time_limit=1.0, progress=False,
+              ppo_kwargs=dict(n_steps=8, batch_size=8, n_epochs=1))
+    path = tmp_path / "ppo20.zip"
+    path.write_bytes(b"a 3M-step policy")
+    with pytest.raises(FileExistsError, match="ppo20.zip already exists"):
+        train_ppo(out_path=path, **kw)
+    assert path.read_bytes() == b"a 3M-step policy"
+    train_ppo(out_path=path, overwrite=True, **kw)
+    assert load_policy(path).num_timesteps == 16

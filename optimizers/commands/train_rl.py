@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     reward = RewardConfig(**{f.name: getattr(args, f"reward_{f.name}") for f in dataclasses.fields(RewardConfig)})
     path = train_ppo(args.n_agents, args.timesteps, args.seed, args.out, scenario=args.scenario,
                      n_swarms=args.n_swarms, reward=reward, progress=not args.no_progress,
-                     checkpoint_every=args.checkpoint_every, resume=args.resume, **config)
+                     checkpoint_every=args.checkpoint_every, resume=args.resume, overwrite=args.force,
+                     **config)
     print(f"policy written to {path}")
     if args.eval_seeds > 0:
         if args.eval_seeds > len(HELD_OUT_SEEDS):
