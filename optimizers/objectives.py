@@ -34,6 +34,8 @@ import numpy as np
 from flock_envs import BREAM, METRIC_NAMES
 from flock_envs.params import check_number, validate_weights
 
+from .stats import HIGHER_IS_BETTER
+
 
 @dataclass(frozen=True)
 class SizeScores:
@@ -84,7 +86,9 @@ class LogFitnessObjective:
 #: Floors of :class:`DominanceObjective` in each metric's unit: they keep the log ratio
 #: finite when a mean is 0 and make differences far below a floor count for little.
 DOMINANCE_FLOORS: dict[str, float] = {"aggregation": 1e-3, "anisotropy": 1e-3, "average_time": 1e-3,
-                                      "uniformity": 1e-3, "fitness": 1e-9}
+                                      "uniformity": 1e-3, "fitness": 1e-9, "arrival_rate": 1e-3}
+#: Metrics a :class:`DominanceObjective` can weigh: the episode metrics of :func:`flock_envs.evaluate`.
+DOMINANCE_METRICS = (*METRIC_NAMES, "arrival_rate", "failure_rate", "collision_rate")
 
 
 @dataclass(frozen=True)
@@ -92,7 +96,9 @@ class DominanceObjective:
     """Beat a reference rule set on every metric, at every size, on the same layouts.
 
     For size n and metric k: ``r_nk = log((c_nk + floor_k) / (b_nk + floor_k))``, ``c_nk``
-    the candidate's and ``b_nk`` the reference's mean over the layouts. Score:
+    the candidate's and ``b_nk`` the reference's mean over the layouts; for a metric where
+    higher is better (:data:`optimizers.stats.HIGHER_IS_BETTER`, the arrival rate) the ratio is
+    turned round, ``log((b_nk + floor_k) / (c_nk + floor_k))``, so a lower ``r`` is better for every metric. Score:
     ``max_nk r_nk + mean_weight * mean_nk r_nk``. Negative means better than the reference
     on everything; the max makes the worst metric the one to improve, the small mean term
     keeps improving the others where the max is flat (e.g. both lose nobody).
@@ -124,11 +130,14 @@ class DominanceObjective:
         object.__setattr__(self, "metrics", tuple(self.metrics))
         if not self.metrics:
             raise ValueError("DominanceObjective needs at least one metric")
+        unknown = [k for k in self.metrics if k not in DOMINANCE_METRICS]
+        if unknown:
+            raise ValueError(f"DominanceObjective: unknown metric(s) {unknown}; choose from {list(DOMINANCE_METRICS)}")
         check_number("mean_weight", self.mean_weight, 0.0)
         check_number("death_floor", self.death_floor, 0.0)
         floors = dict(self.floors)
         for k in self.metrics:
-            if k == "death_rate":
+            if k in ("death_rate", "failure_rate", "collision_rate"):  # robots per layout: the death floor
                 continue
             if k not in floors:
                 raise ValueError(f"DominanceObjective: no floor for metric {k!r}; give floors={{{k!r}: ...}}")
@@ -142,7 +151,7 @@ class DominanceObjective:
             if not 0.0 <= check_number(f"required[{k!r}]", v, 0.0) < 1.0:
                 raise ValueError(f"required[{k!r}] must be a fraction in [0, 1), got {v!r}")
         object.__setattr__(self, "required", required)
-        if "death_rate" in self.metrics and self.death_floor == 0.0:
+        if {"death_rate", "failure_rate", "collision_rate"} & set(self.metrics) and self.death_floor == 0.0:
             raise ValueError("death_floor must be > 0 (log of 0), got 0")
 
     def ratios(self, sizes: Sequence[SizeScores]) -> np.ndarray:
@@ -153,10 +162,12 @@ class DominanceObjective:
                 raise ValueError("DominanceObjective needs the reference's metrics on the same layouts")
             rows = []
             for k in self.metrics:
-                floor = self.death_floor / s.n_agents if k == "death_rate" else self.floors[k]
+                floor = (self.death_floor / s.n_agents if k in ("death_rate", "failure_rate", "collision_rate")
+                         else self.floors[k])
                 cand = np.asarray(s.candidates[k], dtype=np.float64).mean(axis=1)
                 ref = float(np.mean(s.reference[k]))
-                rows.append(np.log((cand + floor) / (ref + floor)) - math.log(1.0 - self.required.get(k, 0.0)))
+                ratio = (ref + floor) / (cand + floor) if k in HIGHER_IS_BETTER else (cand + floor) / (ref + floor)
+                rows.append(np.log(ratio) - math.log(1.0 - self.required.get(k, 0.0)))
             out.append(rows)
         return np.asarray(out, dtype=np.float64)
 

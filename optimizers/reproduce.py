@@ -223,7 +223,7 @@ def compare_size(n_agents: int, brian_weights: np.ndarray, brian_source: str, se
     # Fig. 3 need one seed only, so that seed is flown again (same layout, same result).
     traces = evaluate(weights, scenario=scenario, n_agents=n_agents, seeds=seeds[:1],
                       record_trajectory=True, **config)
-    comparison = {name: paired_comparison(v[0], v[1], rng=rng) for name, v in ev.per_seed.items()}
+    comparison = {name: paired_comparison(v[0], v[1], rng=rng, metric=name) for name, v in ev.per_seed.items()}
     return SizeResult(n_agents=n_agents, weights=weights, brian_source=brian_source, evaluation=ev,
                       traces=traces, comparison=comparison)
 

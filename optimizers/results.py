@@ -35,7 +35,7 @@ from flock_envs.params import WEIGHT_NAMES, validate_weights
 from flock_envs.rulesets import load_rules, save_rules
 from flock_envs.scenarios import scenario_label
 
-from .stats import Comparison, paired_comparison
+from .stats import HIGHER_IS_BETTER, Comparison, paired_comparison  # noqa: F401
 
 #: Start-layout seeds of the final comparison; never used while optimising.
 HELD_OUT_SEEDS: tuple[int, ...] = tuple(range(1000, 1030))
@@ -217,16 +217,6 @@ def _fmt_change(c: Comparison) -> str:
 
 
 #: Metrics where larger is better (every other one: smaller is better).
-HIGHER_IS_BETTER = frozenset({"arrival_rate"})
-_FLIPPED = {"better": "worse", "worse": "better", "better, n.s.": "worse, n.s.", "worse, n.s.": "better, n.s.",
-            "equal": "equal"}
-
-
-def _oriented(metric: str, c: Comparison) -> Comparison:
-    """``c`` with its verdict turned round for a metric where larger is better."""
-    return dataclasses.replace(c, verdict=_FLIPPED[c.verdict]) if metric in HIGHER_IS_BETTER else c
-
-
 def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseline: str,
                      metrics: Sequence[str] = METRIC_NAMES, rng: np.random.Generator | None = None) -> str:
     """Markdown: one row per metric, ``mean ± sd`` per label, paired change vs ``baseline``.
@@ -242,7 +232,7 @@ def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseli
     lines = [head, "|---" * (1 + len(labels) + len(others)) + "|"]
     for m in metrics:
         cells = [f"{np.mean(per_seed[lb][m]):.4g} ± {_sd(per_seed[lb][m]):.2g}" for lb in labels]
-        changes = [_fmt_change(_oriented(m, paired_comparison(per_seed[baseline][m], per_seed[lb][m], rng=rng)))
+        changes = [_fmt_change(paired_comparison(per_seed[baseline][m], per_seed[lb][m], rng=rng, metric=m))
                    for lb in others]
         lines.append(f"| {m} | " + " | ".join(cells) + " | " + " | ".join(changes) + " |")
     return "\n".join(lines)
@@ -284,8 +274,8 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
     for n in sizes:
         per_seed = held_out_comparison({"BREAM": BREAM, label: vec}, n_agents=n, scenario=scenario,
                                        config=config, seeds=seeds, fitness=fitness)
-        comp = {m: paired_comparison(per_seed["BREAM"][m], per_seed[label][m], rng=np.random.default_rng(0))
-                for m in (*METRIC_NAMES, "arrival_rate")}
+        comp = {m: paired_comparison(per_seed["BREAM"][m], per_seed[label][m], rng=np.random.default_rng(0),
+                                     metric=m) for m in (*METRIC_NAMES, "arrival_rate")}
         summary["sizes"][str(n)] = {
             "fitness": float(np.mean(per_seed[label]["fitness"])),
             "bream_fitness": float(np.mean(per_seed["BREAM"]["fitness"])),

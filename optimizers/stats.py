@@ -1,4 +1,8 @@
-"""Paired statistics for "rule set A vs rule set B on the same layouts" (smaller is better).
+"""Paired statistics for "rule set A vs rule set B on the same layouts".
+
+Smaller is better for every metric but those in :data:`HIGHER_IS_BETTER` (the arrival
+rate): pass ``metric=`` (or ``higher_is_better=``) and the verdict says "better" for a
+higher value there.
 
 Both rule sets fly the same start layouts, so each layout gives one paired difference.
 :func:`paired_comparison` reports the relative change of the means with a paired
@@ -13,6 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
+#: Metrics where a larger value is better (every other metric: smaller is better).
+HIGHER_IS_BETTER = frozenset({"arrival_rate"})
 #: Significance level of the paired test behind each verdict.
 ALPHA = 0.05
 #: Sign vectors are enumerated exactly up to this many seeds, sampled above it.
@@ -39,10 +45,13 @@ class Comparison:
     ci_high: float
     p_value: float
     verdict: str
+    higher_is_better: bool = False
 
     @property
     def improves(self) -> bool:
-        """BRIAN's seed mean is strictly lower than BREAM's."""
+        """BRIAN's seed mean is strictly better than BREAM's (lower, or higher where higher is better)."""
+        if self.higher_is_better:
+            return self.brian_mean > self.bream_mean
         return self.brian_mean < self.bream_mean
 
 
@@ -82,7 +91,8 @@ def sign_flip_p_value(diff: np.ndarray, rng: np.random.Generator, n_samples: int
 
 
 def paired_comparison(bream_values: Sequence[float], brian_values: Sequence[float], *,
-                      rng: np.random.Generator, n_boot: int = 4000, alpha: float = ALPHA) -> Comparison:
+                      rng: np.random.Generator, n_boot: int = 4000, alpha: float = ALPHA,
+                      metric: str | None = None, higher_is_better: bool | None = None) -> Comparison:
     """Compare per-seed values of BREAM and BRIAN flown on the same seeds.
 
     Args:
@@ -91,7 +101,12 @@ def paired_comparison(bream_values: Sequence[float], brian_values: Sequence[floa
         rng: the generator of the bootstrap and of a sampled sign-flip test.
         n_boot: bootstrap resamples of the seeds (pairs kept together).
         alpha: significance level of the verdict.
+        metric: the metric's name; a metric of :data:`HIGHER_IS_BETTER` makes a higher
+            value "better".
+        higher_is_better: say so directly (default: from ``metric``; else smaller is better).
     """
+    if higher_is_better is None:
+        higher_is_better = metric in HIGHER_IS_BETTER
     a = np.asarray(bream_values, dtype=np.float64)
     b = np.asarray(brian_values, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1 or a.size < 1:
@@ -107,9 +122,9 @@ def paired_comparison(bream_values: Sequence[float], brian_values: Sequence[floa
     if diff.mean() == 0:
         verdict = "equal"
     else:
-        verdict = "better" if diff.mean() < 0 else "worse"
+        verdict = "better" if (diff.mean() > 0) == bool(higher_is_better) else "worse"
         if p >= alpha:
             verdict += ", n.s."
     return Comparison(bream_mean=float(a.mean()), bream_sd=sample_sd(a), brian_mean=float(b.mean()),
                       brian_sd=sample_sd(b), change=change, ci_low=float(ci_low), ci_high=float(ci_high),
-                      p_value=p, verdict=verdict)
+                      p_value=p, verdict=verdict, higher_is_better=bool(higher_is_better))

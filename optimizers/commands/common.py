@@ -70,7 +70,8 @@ MAX_RULES_FILE_BYTES = 2**20
 
 
 def check_input_file(path: Any, what: str, limit: int = MAX_RULES_FILE_BYTES) -> Path:
-    """An input file to read whole: a regular file (not a FIFO, a device or a folder) of at most ``limit`` bytes.
+    """An input file to read whole: no FIFO or device, and at most ``limit`` bytes (a missing file or a
+    folder is left to the reader, whose error names it).
 
     Checked before any read, so ``/dev/zero`` or a FIFO is refused at once instead of read for ever.
     """
@@ -82,10 +83,10 @@ def check_input_file(path: Any, what: str, limit: int = MAX_RULES_FILE_BYTES) ->
     path = Path(path)
     try:
         st = os.stat(path)
-    except FileNotFoundError:
-        raise FileNotFoundError(2, f"{what} {path}: no such file") from None
+    except OSError:
+        return path  # missing or unreadable: the reader says so, naming the file
     if stat.S_ISDIR(st.st_mode):
-        raise IsADirectoryError(21, f"{what} {path} is a folder, not a file")
+        return path  # the reader names a folder as such
     if not stat.S_ISREG(st.st_mode):
         raise ValueError(f"{what} {path} is not a regular file (a device, FIFO or socket); refusing to read it")
     if st.st_size > limit:
