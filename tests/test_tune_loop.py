@@ -8,6 +8,7 @@ uninterrupted one, bit for bit.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -81,9 +82,27 @@ def test_registry_refuses_bad_registrations_and_lists_the_methods():
         optimizers.tune("nope", "x")
     help_text = subprocess.run([sys.executable, "-m", "optimizers.cli", "optimize", "--help"], cwd=ROOT,
                                capture_output=True, text=True, check=True).stdout
+    flat = " ".join(help_text.split())
     for method in ("ga", "nsga2", "cma", "ars", "ppo", "sac", "random"):
         assert method in help_text
-    assert "NSGA-II" in " ".join(help_text.split())
+    assert "NSGA-II" in flat.split("--resume DIR")[-1].split("--generations")[0]  # the --resume help
+    # --objective: every method takes it, and its help says so
+    assert "for every method (ga, nsga2, cma, ars, ppo, sac, random" in flat
+
+
+def test_the_final_selection_and_held_out_flights_show_as_progress(tmp_path, capsys):
+    optimizers.tune("nudge", tmp_path / "run", progress=True, **{**NUDGE, "generations": 1})
+    err = capsys.readouterr().err
+    assert "final selection and held-out flights" in err and "held-out n=6 done" in err
+    assert err.rindex("final selection") > err.rindex("nudge tunnel n=6")  # after the tuning bar
+
+
+def test_the_optimize_summary_names_the_method(tmp_path, capsys):
+    assert main(["optimize", "--method", "nsga2", "--sizes", "5", "--generations", "1", "--population", "4",
+                 "--eval-seeds", "1", "--final-seeds", "0", "--time-limit", "10", "--no-progress",
+                 "--out", str(tmp_path / "n")]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("method nsga2 (PyGAD NSGA-II") and "outputs in" in out
 
 
 def test_a_strategy_that_leaves_the_bounds_or_takes_a_wrong_option_is_refused_before_any_write(tmp_path):
@@ -124,3 +143,26 @@ def test_every_builtin_method_resumes_after_sigkill_to_the_uninterrupted_result(
 
 if __name__ == "__main__":  # the killed run of the user's-strategy test: registered here, in this module
     optimizers.tune("nudge", sys.argv[1], progress=False, **NUDGE)
+
+
+@pytest.mark.parametrize("method", ["cma", "ars"])
+def test_results_do_not_depend_on_thread_counts(method, tmp_path):
+    """numba's, OpenMP's and BLAS's thread counts (1 vs 2) change nothing but the wall times."""
+    if method == "ars":
+        pytest.importorskip("sb3_contrib")
+    else:
+        pytest.importorskip("cma")
+    outs = []
+    for threads in ("1", "2"):
+        out = tmp_path / f"t{threads}"
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_NUM_THREADS": threads, "OMP_NUM_THREADS": threads,
+               "OPENBLAS_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+        subprocess.run([sys.executable, "-m", "optimizers.cli", "optimize", "--method", method, "--sizes", "6",
+                        "--generations", "3", "--population", "4", "--eval-seeds", "3", "--final-seeds", "2",
+                        "--time-limit", "10", "--seed", "2", "--no-progress", "--out", str(out)],
+                       cwd=ROOT, env=env, check=True, capture_output=True, timeout=300)
+        outs.append(out)
+    assert _comparable_rules(outs[0]) == _comparable_rules(outs[1])
+    assert _comparable_history(outs[0]) == _comparable_history(outs[1])
+    report = [(o / "report.md").read_text().replace(str(o), "OUT") for o in outs]
+    assert report[0] == report[1]
