@@ -42,6 +42,8 @@ class EpisodeSpec:
         scenario: scenario name (``flock_envs.SCENARIOS``) or a scenario object.
         sizes: swarm sizes; every candidate flies every size on the same layouts.
         config: :class:`flock_envs.SimConfig` keyword arguments.
+        sim: the :class:`flock_envs.SimConfig` of ``config`` when the caller validated it already
+            (else built here, once).
         fitness: the episode fitness (default :class:`flock_envs.ProductFitness`).
         objective: what the tuner minimises (:mod:`optimizers.objectives`; a name,
             an objective object or a callable).
@@ -52,10 +54,14 @@ class EpisodeSpec:
     config: Mapping[str, Any] = field(default_factory=dict)
     fitness: Fitness | None = None
     objective: Any = "fitness"
+    sim: SimConfig | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
+        # The SimConfig, validated once (a run config passes the one it validated as ``sim``).
+        if self.sim is None:
+            object.__setattr__(self, "sim", SimConfig.from_kwargs(**self.config))
         # A name, a Scenario or a builder: fail here, not in a worker (resolving builds layout 0).
-        resolve_scenario(self.scenario, 1, SimConfig.from_kwargs(**self.config))
+        resolve_scenario(self.scenario, 1, self.sim)
         if isinstance(self.scenario, str) and self.scenario not in BUILT_IN_SCENARIOS:
             # A name the user registered in this process: carry the builder itself, so that spawned
             # workers (which never ran the registration) fly it too; files still show the name.
@@ -67,7 +73,6 @@ class EpisodeSpec:
         if len(set(sizes)) != len(sizes):
             raise ValueError(f"sizes must be distinct, got {list(sizes)}")
         object.__setattr__(self, "sizes", sizes)
-        SimConfig.from_kwargs(**self.config)  # unknown keys / bad values fail here, not in a worker
         object.__setattr__(self, "config", dict(self.config))
         object.__setattr__(self, "objective", make_objective(self.objective))
 

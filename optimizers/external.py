@@ -35,7 +35,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from flock_envs import BREAM, WEIGHT_NAMES, SimConfig, make_scenario, weight_bounds
+from flock_envs import BREAM, WEIGHT_NAMES, weight_bounds
 from flock_envs.evaluate import resolve_seeds
 from flock_envs.metrics import Fitness
 from flock_envs.params import check_int
@@ -160,8 +160,6 @@ class BatchObjective:
         self.history = history
         self._evaluator = InProcessEvaluator(self.spec)
         self._t0 = self._clock = time.perf_counter()
-        # Fail now, not at the first call, on a bad scenario / n_agents / config key.
-        make_scenario(scenario, self.n_agents, SimConfig.from_kwargs(**self.config))
 
     def draw_seeds(self) -> tuple[int, ...]:
         """The layout seeds of the next call: the fixed ones, or call ``c``'s fresh training seeds."""

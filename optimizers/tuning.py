@@ -203,6 +203,7 @@ class TuningConfig:
     objective: Any = "fitness"
     sim: Any = field(default_factory=SimConfig)
     sim_keys: tuple[str, ...] = field(default=(), init=False, repr=False)
+    _episode: Any = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         check_int("generations", self.generations, 1)
@@ -219,15 +220,17 @@ class TuningConfig:
         object.__setattr__(self, "objective", make_objective(self.objective))
         sizes = (self.sizes,) if isinstance(self.sizes, (int, np.integer)) else tuple(self.sizes)
         object.__setattr__(self, "sizes", sizes)
-        object.__setattr__(self, "sizes", self.episode.sizes)  # validates scenario, sizes (once)
+        spec = EpisodeSpec(scenario=self.scenario, sizes=self.sizes, config=self.sim_settings,
+                           objective=self.objective, sim=self.sim)  # validates scenario and sizes, once
+        object.__setattr__(self, "_episode", spec)
+        object.__setattr__(self, "sizes", spec.sizes)
         # before anything is allocated (a strategy's population, the layouts): GA adds a round
         check_budget(self, self.population, self.generations + 1)
 
     @property
     def episode(self) -> EpisodeSpec:
-        """What every candidate flies: scenario, sizes, the SimConfig overrides, objective."""
-        return EpisodeSpec(scenario=self.scenario, sizes=self.sizes, config=self.sim_settings,
-                           objective=self.objective)
+        """What every candidate flies: scenario, sizes, the SimConfig settings, objective."""
+        return self._episode
 
     @property
     def sim_settings(self) -> dict[str, Any]:
