@@ -137,3 +137,18 @@ def test_missing_ray_says_how_to_install_it(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(ImportError, match=r'pip install "flock-envs\[ray\]"'):
         import_ray()
+
+
+def test_a_refused_ray_run_leaves_no_run_json(local_ray, tmp_path, capsys):
+    from optimizers.cli import main
+
+    import ray
+
+    cpus = int(ray.cluster_resources().get("CPU", 0))
+    out = tmp_path / "run"
+    flags = ["--generations", "1", "--population", "4", "--eval-seeds", "1", "--final-seeds", "0",
+             "--time-limit", "10", "--backend", "ray", "--n-agents", "4", "--no-progress", "--out", str(out)]
+    assert main(["optimize", *flags, "--workers", str(cpus + 6)]) == 2
+    assert "CPUs" in capsys.readouterr().err
+    assert not (out / "run.json").exists()
+    assert main(["optimize", *flags, "--workers", "1"]) == 0  # the same command, fewer workers: no leftovers
