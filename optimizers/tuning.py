@@ -815,10 +815,11 @@ def tune(method: str, out_dir: Any, resume: bool = False, *, progress: bool = Tr
         extra = sorted(set(options) - set(MACHINE_FIELDS))
         if extra:
             raise ValueError(f"a resume takes the settings of the run it continues; drop {extra}")
-        result = resume_tuning(out_dir, progress=progress, command=command, **options)
-        if method is not None and result.method != method:
-            raise ValueError(f"{out_dir} holds a {result.method} run, not {method}")
-        return result
+        if method is not None:
+            recorded = read_run(out_dir)[2].method
+            if recorded != method:
+                raise ValueError(f"{out_dir} holds a {recorded} run, not {method} (nothing was touched)")
+        return resume_tuning(out_dir, progress=progress, command=command, **options)
     return run_tuning(RunConfig.make(method, **options), out_dir, progress=progress, command=command)
 
 

@@ -67,8 +67,10 @@ def test_a_users_strategy_runs_through_the_loop_and_resumes_after_sigkill(tmp_pa
     assert _comparable_rules(killed) == _comparable_rules(tmp_path / "reference")
     assert _comparable_history(killed) == _comparable_history(tmp_path / "reference")
     assert [r["generation"] for r in resumed.history] == list(range(6))
-    # the strategy learnt: the centre moved from BREAM to the best candidate told
     assert (killed / "report.md").read_text().startswith("# Tuning report (nudge")
+    assert json.loads((killed / "best_rules.json").read_text())["name"] == "nudge_n6"  # named after its run
+    with pytest.raises(ValueError, match="holds a nudge run, not cma"):
+        optimizers.tune("cma", killed, resume=True, progress=False)
 
 
 def test_registry_refuses_bad_registrations_and_lists_the_methods():
