@@ -285,3 +285,15 @@ def test_mutation_really_perturbs_within_bounds(mutation_type):
     assert mutated.min() >= 0.0 and mutated.max() <= 1.0
     if mutation_type == "polynomial":  # local steps, not redraws
         assert np.median(np.abs(mutated - BREAM)[changed]) < 0.1
+
+
+def test_the_ga_uses_no_private_pygad_member(tmp_path, monkeypatch):
+    # PyGAD's run() reaches the loop through the public cal_pop_fitness / fitness_func only.
+    import pygad
+
+    def private(*args, **kwargs):
+        raise AssertionError("PyGAD's private _evaluate_fitness was called")
+
+    monkeypatch.setattr(pygad.GA, "_evaluate_fitness", private, raising=False)
+    res = run_ga(GAConfig(**{**TINY, "final_seeds": 0}), tmp_path / "run", progress=False)
+    assert [r["generation"] for r in res.history] == [0, 1, 2]
