@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, is_dataclass
 from typing import Any, Mapping, Sequence
@@ -41,6 +42,8 @@ class EpisodeSpec:
         scenario: scenario name (``flock_envs.SCENARIOS``) or a scenario object.
         sizes: swarm sizes; every candidate flies every size on the same layouts.
         config: :class:`flock_envs.SimConfig` keyword arguments.
+        sim: the :class:`flock_envs.SimConfig` of ``config`` when the caller validated it already
+            (else built here, once).
         fitness: the episode fitness (default :class:`flock_envs.ProductFitness`).
         objective: what the tuner minimises (:mod:`optimizers.objectives`; a name,
             an objective object or a callable).
@@ -51,10 +54,14 @@ class EpisodeSpec:
     config: Mapping[str, Any] = field(default_factory=dict)
     fitness: Fitness | None = None
     objective: Any = "fitness"
+    sim: SimConfig | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
+        # The SimConfig, validated once (a run config passes the one it validated as ``sim``).
+        if self.sim is None:
+            object.__setattr__(self, "sim", SimConfig.from_kwargs(**self.config))
         # A name, a Scenario or a builder: fail here, not in a worker (resolving builds layout 0).
-        resolve_scenario(self.scenario, 1, SimConfig.from_kwargs(**self.config))
+        resolve_scenario(self.scenario, 1, self.sim)
         if isinstance(self.scenario, str) and self.scenario not in BUILT_IN_SCENARIOS:
             # A name the user registered in this process: carry the builder itself, so that spawned
             # workers (which never ran the registration) fly it too; files still show the name.
@@ -66,7 +73,6 @@ class EpisodeSpec:
         if len(set(sizes)) != len(sizes):
             raise ValueError(f"sizes must be distinct, got {list(sizes)}")
         object.__setattr__(self, "sizes", sizes)
-        SimConfig.from_kwargs(**self.config)  # unknown keys / bad values fail here, not in a worker
         object.__setattr__(self, "config", dict(self.config))
         object.__setattr__(self, "objective", make_objective(self.objective))
 
@@ -180,7 +186,41 @@ class InProcessEvaluator:
         self.close()
 
 
-def _init_worker(threads: int) -> None:
+def exit_with_parent(parent_pid: int) -> None:
+    """Make this (worker) process end when ``parent_pid`` dies, even by SIGKILL.
+
+    On Linux the kernel delivers SIGKILL on the parent's death (``prctl(PR_SET_PDEATHSIG)``);
+    everywhere a daemon thread also checks once a second that the parent is still ours. So a
+    killed run leaves no worker behind, and with them gone the pool's resource tracker sees
+    its pipe close and ends too.
+    """
+    import signal
+    import threading
+    import time
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _init_worker(threads: int, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        exit_with_parent(parent_pid)
     # Each worker gets its share of the cores, so the pool does not oversubscribe them.
     import numba
 
@@ -204,7 +244,7 @@ class PoolEvaluator(InProcessEvaluator):
         self.workers = workers
         threads = max(1, (os.cpu_count() or 1) // workers)
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_init_worker, initargs=(threads,))
+                                         initializer=_init_worker, initargs=(threads, os.getpid()))
 
     def fly(self, rows: np.ndarray, seeds: tuple[int, ...]) -> dict[int, dict[str, np.ndarray]]:
         chunks = split_rows(rows, self.workers)

@@ -48,6 +48,17 @@ PAPER_CHANGE_PCT: dict[str, float] = {"aggregation": -56.0, "anisotropy": -88.61
 FULL_SEEDS, QUICK_SEEDS = len(HELD_OUT_SEEDS), 3
 
 
+def check_seed_count(count: int, sizes: Sequence[int], **config: Any) -> None:
+    """Refuse up front (one line naming ``--seeds`` and the estimate) a held-out comparison too
+    big for the memory limit: BREAM and BRIAN on ``count`` layouts at the largest size, one batch."""
+    from .tuning import refuse_batch
+
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ValueError(f"number of held-out seeds must be an int >= 1, got {count!r}")
+    steps = SimConfig.from_kwargs(**config).max_steps
+    refuse_batch(f"--seeds {count}", 2 * count, max(sizes) if sizes else 1, steps)
+
+
 def held_out_seeds(count: int = FULL_SEEDS, start: int = HELD_OUT_SEEDS[0]) -> tuple[int, ...]:
     """``count`` consecutive start-layout seeds from ``start``; the defaults give ``results.HELD_OUT_SEEDS``.
 
@@ -137,19 +148,21 @@ def load_brian(sizes: Sequence[int], brian_dir: str | Path | None, *,
 
 def _run_or_resume(method: str, config: Any, run_dir: Path, progress: bool) -> np.ndarray:
     """Run ``config`` into ``run_dir``, or resume / re-finalise the same run found there."""
-    from . import cma_es, ga
+    from .tuning import MACHINE_FIELDS, RUN_FILE, resume_tuning, run_tuning
 
-    module = cma_es if method == "cma" else ga
-    if (run_dir / module.RUN_FILE).exists():
-        stored = read_json(run_dir / module.RUN_FILE, what="run description").get("config") or {}
-        wanted = config.to_dict()
-        differ = {k: (stored.get(k), v) for k, v in wanted.items() if stored.get(k) != v}
+    run_config = config.run_config()
+    if (run_dir / RUN_FILE).exists():
+        stored = read_json(run_dir / RUN_FILE, what="run description").get("config") or {}
+        wanted = run_config.to_dict()
+        differ = {k: (stored.get(k), v) for k, v in wanted.items()
+                  if stored.get(k) != v and k not in MACHINE_FIELDS}
         if differ:
             raise ValueError(f"{run_dir} holds a run with another config (key: run's, asked): "
                              f"{differ}; choose another --out or remove it")
-        result = (cma_es.resume_cma if method == "cma" else ga.resume_ga)(run_dir, progress=progress)
+        result = resume_tuning(run_dir, progress=progress, workers=config.workers, backend=config.backend,
+                               ray_address=config.ray_address)
     else:
-        result = (cma_es.run_cma if method == "cma" else ga.run_ga)(config, run_dir, progress=progress)
+        result = run_tuning(run_config, run_dir, progress=progress)
     return np.asarray(result.best_weights, dtype=np.float64)
 
 
@@ -210,7 +223,7 @@ def compare_size(n_agents: int, brian_weights: np.ndarray, brian_source: str, se
     # Fig. 3 need one seed only, so that seed is flown again (same layout, same result).
     traces = evaluate(weights, scenario=scenario, n_agents=n_agents, seeds=seeds[:1],
                       record_trajectory=True, **config)
-    comparison = {name: paired_comparison(v[0], v[1], rng=rng) for name, v in ev.per_seed.items()}
+    comparison = {name: paired_comparison(v[0], v[1], rng=rng, metric=name) for name, v in ev.per_seed.items()}
     return SizeResult(n_agents=n_agents, weights=weights, brian_source=brian_source, evaluation=ev,
                       traces=traces, comparison=comparison)
 
@@ -544,7 +557,10 @@ def reproduce(out_dir: str | Path, *, sizes: Sequence[int] = PAPER_SIZES, seeds:
     sizes = tuple(sizes)
     if not sizes:
         raise ValueError("sizes must name at least one swarm size")
+    if seeds is not None and hasattr(seeds, "__len__"):
+        check_seed_count(len(seeds), sizes, **config)  # before a huge range is listed
     seeds = HELD_OUT_SEEDS if seeds is None else tuple(seeds)
+    check_seed_count(len(seeds), sizes, **config)
     trained_on = [s for s in seeds if s >= TRAIN_SEED_LOW]
     if trained_on:
         raise ValueError(f"held-out seeds must be below {TRAIN_SEED_LOW} (tuners train on the seeds above), "

@@ -18,10 +18,11 @@ from flock_envs.envs.render import MAX_TRAIL, MAX_WIDTH
 from flock_envs.fileio import atomic_savefig
 from flock_envs.params import SimConfig, weights_to_dict
 from flock_envs.rulesets import ruleset
+from flock_envs.text import printable
 
 from ..reproduce import draw_traces, markdown_table, sample_sd
 from ..results import atomic_write_text, to_jsonable
-from .common import add_force_argument, add_sim_arguments, check_outputs, int_in, sim_config
+from .common import add_force_argument, add_sim_arguments, check_input_file, check_outputs, int_in, sim_config
 
 #: Most GIF frames.
 MAX_FRAMES = 10_000
@@ -138,8 +139,10 @@ def run(args: argparse.Namespace) -> int:
                              record_trajectory=record, **cfg)
         label = f"policy {Path(args.policy).name}"
     else:
+        if str(args.rules).lower() not in ("bream", "brian", "brian-generalist", "brian-robust"):
+            check_input_file(args.rules, "--rules")
         rules = ruleset(args.rules, args.n_agents)  # its model and controller settings apply; flags override
-        weights, label = rules.vector, rules.name
+        weights, label = rules.vector, printable(rules.name)
         ev = evaluate(rules, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds,
                       record_trajectory=record, **cfg)
     per_seed = {k: v[0] for k, v in ev.per_seed.items()}  # one row: the rules or the policy
