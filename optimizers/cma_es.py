@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from flock_envs import BREAM
-from flock_envs.params import check_number, validate_weights
+from flock_envs.params import as_real_array, check_number
 
 from .tuning import RunConfig, TuneResult, TuningConfig, is_run, register_tuner, resume_tuning, run_tuning
 
@@ -46,7 +46,10 @@ def _check_x0(x0: Any) -> Any:
         if x0 != "bream":
             raise ValueError(f"x0 must be 'bream' or a 20-vector, got {x0!r}")
         return x0
-    return [float(v) for v in validate_weights(x0, name="x0")[0]]
+    vec = as_real_array(x0, name="x0").ravel()
+    if vec.size < 1 or not np.isfinite(vec).all():
+        raise ValueError(f"x0 must be 'bream' or a finite vector, got {x0!r}")
+    return [float(v) for v in vec]
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,8 @@ class CMAStrategy:
         check_options(population, sigma0=sigma0)
         start = np.array(BREAM if x0 is None or isinstance(_check_x0(x0), str) else x0, dtype=np.float64)
         self.lower, self.upper = np.asarray(bounds, dtype=np.float64)[:, 0], np.asarray(bounds, dtype=np.float64)[:, 1]
+        if start.shape != (dim,) or (start < self.lower).any() or (start > self.upper).any():
+            raise ValueError(f"x0 must be a vector of {dim} values within the bounds, got {start.tolist()}")
         # cma takes seed 0 to mean "from the clock": shift by one so every run seed is reproducible.
         opts = {"popsize": population, "bounds": [self.lower.tolist(), self.upper.tolist()], "seed": seed + 1,
                 "verbose": -9, "maxiter": generations + 1, "tolfun": 0.0, "tolx": 0.0, "tolfunhist": 0.0,

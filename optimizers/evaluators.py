@@ -25,7 +25,8 @@ import numpy as np
 
 from flock_envs import evaluate
 from flock_envs.metrics import Fitness
-from flock_envs.params import SimConfig, check_int, check_number, validate_weights
+from flock_envs.models import get_rule_model
+from flock_envs.params import SimConfig, check_int, check_number
 from flock_envs.scenarios import SCENARIOS, resolve_scenario, scenario_label
 
 #: The scenarios every process knows by name (the package registers them on import).
@@ -47,6 +48,9 @@ class EpisodeSpec:
         fitness: the episode fitness (default :class:`flock_envs.ProductFitness`).
         objective: what the tuner minimises (:mod:`optimizers.objectives`; a name,
             an objective object or a callable).
+        model: the rule model of the flown vectors (``flock_envs.models``; default the paper's);
+            the objective's reference (BREAM) flies as that model with its own parameters at
+            their defaults.
     """
 
     scenario: Any = "tunnel"
@@ -55,8 +59,10 @@ class EpisodeSpec:
     fitness: Fitness | None = None
     objective: Any = "fitness"
     sim: SimConfig | None = field(default=None, compare=False, repr=False)
+    model: Any = "gflock"
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "model", get_rule_model(self.model))
         # The SimConfig, validated once (a run config passes the one it validated as ``sim``).
         if self.sim is None:
             object.__setattr__(self, "sim", SimConfig.from_kwargs(**self.config))
@@ -99,7 +105,7 @@ class EpisodeSpec:
         return {"scenario": self.scenario_name, "sizes": list(self.sizes), "config": dict(self.config),
                 "fitness": None if fit is None else {"type": type(fit).__name__,
                                                       **(asdict(fit) if is_dataclass(fit) else {})},
-                "objective": describe(self.objective)}
+                "objective": describe(self.objective), "model": self.model.name}
 
 
 @dataclass(frozen=True)
@@ -143,8 +149,8 @@ def fly_rows(spec: EpisodeSpec, weights: np.ndarray, seeds: Sequence[int]) -> di
     """Per-seed metrics ``{n: {metric: (P, S)}}`` of every row at every size of ``spec``."""
     out = {}
     for n in spec.sizes:
-        ev = evaluate(weights, scenario=spec.scenario, n_agents=n, seeds=list(seeds), fitness=spec.fitness,
-                      **spec.config)
+        ev = evaluate(weights, model=spec.model, scenario=spec.scenario, n_agents=n, seeds=list(seeds),
+                      fitness=spec.fitness, **spec.config)
         out[n] = ev.per_seed
     return out
 
@@ -159,6 +165,15 @@ def score_rows(spec: EpisodeSpec, flown: Mapping[int, Mapping[str, np.ndarray]],
     return BatchResult(objective=score(spec.objective, sizes), per_size=cand, reference=ref, seeds=tuple(seeds))
 
 
+def population_rows(spec: EpisodeSpec, weights: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """The validated ``(P, dim)`` population of ``spec``'s rule model and its objective's reference row (or None)."""
+    w = spec.model.validate(weights, name="population")
+    ref = spec.objective.reference
+    if ref is not None and not spec.model.is_paper and np.size(ref) != spec.model.dim:
+        ref = spec.model.embed(ref)[0]  # BREAM as the model, its own terms off
+    return w, ref
+
+
 class InProcessEvaluator:
     """Evaluate a whole population in one batched simulation in this process."""
 
@@ -167,8 +182,7 @@ class InProcessEvaluator:
 
     def __call__(self, weights: Any, seeds: Sequence[int]) -> BatchResult:
         """Fly ``weights (P, 20)`` (plus the objective's reference) on ``seeds`` at every size."""
-        w = validate_weights(weights, name="population")
-        ref = self.spec.objective.reference
+        w, ref = population_rows(self.spec, weights)
         rows = w if ref is None else np.vstack([w, ref])
         return score_rows(self.spec, self.fly(rows, tuple(int(s) for s in seeds)), len(w), seeds)
 

@@ -30,7 +30,8 @@ from tqdm.auto import tqdm
 import flock_envs
 from flock_envs.fileio import atomic_write_text  # noqa: F401 -- re-exported for the tuners
 from flock_envs import BREAM, METRIC_NAMES, evaluate
-from flock_envs.params import WEIGHT_NAMES, validate_weights
+from flock_envs.params import WEIGHT_NAMES
+from flock_envs.models import get_rule_model
 from flock_envs.rulesets import load_rules, save_rules
 from flock_envs.scenarios import scenario_label
 
@@ -189,15 +190,21 @@ def progress_postfix(bar: tqdm, generation: int, best: float, mean: float) -> No
 
 def held_out_comparison(weights: Mapping[str, Any], *, n_agents: int, scenario: Any,
                         config: Mapping[str, Any] | None = None,
-                        seeds: Iterable[int] = HELD_OUT_SEEDS, fitness: Any = None) -> dict[str, dict[str, np.ndarray]]:
-    """Fly each labelled 20-vector on the held-out seeds, all in one batch.
+                        seeds: Iterable[int] = HELD_OUT_SEEDS, fitness: Any = None,
+                        model: Any = None) -> dict[str, dict[str, np.ndarray]]:
+    """Fly each labelled vector of ``model`` on the held-out seeds, all in one batch.
+
+    A 20-vector (BREAM) beside the vectors of a model with own parameters flies as that model
+    with its parameters at their defaults (the paper's model, bit for bit, for the shipped ones).
 
     Returns:
         ``{label: {metric: (S,) per-seed values}}``.
     """
+    m = get_rule_model(model)
     labels = list(weights)
-    stack = np.vstack([validate_weights(weights[k], name=k) for k in labels])
-    ev = evaluate(stack, scenario=scenario, n_agents=n_agents, seeds=list(seeds), fitness=fitness,
+    stack = np.vstack([m.embed(weights[k])[0] if not m.is_paper and np.size(weights[k]) == len(WEIGHT_NAMES)
+                       else m.validate(weights[k], name=k)[0] for k in labels])
+    ev = evaluate(stack, model=m, scenario=scenario, n_agents=n_agents, seeds=list(seeds), fitness=fitness,
                   **dict(config or {}))
     return {label: {k: v[i] for k, v in ev.per_seed.items()} for i, label in enumerate(labels)}
 
@@ -241,7 +248,7 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
                  config: Mapping[str, Any] | None, method: str, run_config: Mapping[str, Any] | None = None,
                  best_fitness: float | None = None, command: str | None = None,
                  seeds: Sequence[int] = HELD_OUT_SEEDS, fitness: Any = None,
-                 objective: str | None = None, on_size: Any = None) -> dict[str, Any]:
+                 objective: str | None = None, on_size: Any = None, model: Any = None) -> dict[str, Any]:
     """Compare the best rules with BREAM on held-out seeds, paired, at every size; write ``report.md``.
 
     Args:
@@ -267,12 +274,12 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
     seeds = list(seeds)
     label = f"best ({method})"
     rng = np.random.default_rng(0)
-    vec = validate_weights(best_weights)[0]
+    vec = get_rule_model(model).validate(best_weights)[0]
     summary: dict[str, Any] = {"seeds": seeds, "sizes": {}}
     tables = []
     for n in sizes:
         per_seed = held_out_comparison({"BREAM": BREAM, label: vec}, n_agents=n, scenario=scenario,
-                                       config=config, seeds=seeds, fitness=fitness)
+                                       config=config, seeds=seeds, fitness=fitness, model=model)
         comp = {m: paired_comparison(per_seed["BREAM"][m], per_seed[label][m], rng=np.random.default_rng(0),
                                      metric=m) for m in (*METRIC_NAMES, "arrival_rate")}
         summary["sizes"][str(n)] = {
@@ -328,10 +335,11 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
 
 
 def write_best_rules(out_dir: str | os.PathLike, weights: Any, meta: Mapping[str, Any], *,
-                     name: str) -> Path:
-    """Write ``best_rules.json`` (atomic); ``meta`` gets the package version added."""
+                     name: str, model: Any = None, config: Any = None) -> Path:
+    """Write ``best_rules.json`` (atomic): the vector of ``model`` and the controller settings of
+    ``config`` (the run's SimConfig) it was tuned with; ``meta`` gets the package version added."""
     full = {"flock_envs_version": flock_envs.__version__, **to_jsonable(dict(meta))}
-    return save_rules(Path(out_dir) / BEST_RULES_FILE, weights, name=name, meta=full)
+    return save_rules(Path(out_dir) / BEST_RULES_FILE, weights, name=name, meta=full, model=model, config=config)
 
 
 @dataclass

@@ -63,7 +63,9 @@ import numpy as np
 import flock_envs
 from flock_envs import BREAM
 from flock_envs.dynamics import memory_estimate
-from flock_envs.params import WEIGHTS, SimConfig, check_int, format_bytes, memory_limit, validate_weights
+from flock_envs.models import get_rule_model
+from flock_envs.platforms import platform_fields
+from flock_envs.params import SimConfig, check_int, format_bytes, memory_limit
 from flock_envs.scenarios import scenario_label
 
 from . import results
@@ -139,11 +141,11 @@ def tuners_help() -> str:
 
 # --------------------------------------------------------------------------- the run config
 
-def search_space() -> tuple[int, np.ndarray, np.ndarray]:
-    """``(dim, lower, upper)`` of the tuned vector: the rule weights (``flock_envs.params.WEIGHTS``)."""
-    lower = np.array([w.low for w in WEIGHTS], dtype=np.float64)
-    upper = np.array([w.high for w in WEIGHTS], dtype=np.float64)
-    return len(WEIGHTS), lower, upper
+def search_space(model: Any = None) -> tuple[int, np.ndarray, np.ndarray]:
+    """``(dim, lower, upper)`` of the tuned vector: the rule model's (default the paper's 20 weights,
+    ``flock_envs.params.WEIGHTS``; ``flock_envs.models``)."""
+    m = get_rule_model(model)
+    return m.dim, m.low.astype(np.float64), m.high.astype(np.float64)
 
 
 def sim_overrides(sim: SimConfig) -> dict[str, Any]:
@@ -165,7 +167,11 @@ def as_sim_config(sim: Any) -> tuple[SimConfig, tuple[str, ...]]:
         return SimConfig(), ()
     if not isinstance(sim, Mapping):
         raise TypeError(f"sim must be a SimConfig or a mapping of its keyword arguments, got {sim!r}")
-    return SimConfig.from_kwargs(**dict(sim)), tuple(sim)
+    given = dict(sim)
+    if given.get("platform") is not None:  # a platform: its fields are recorded, the flags over them
+        given = platform_fields(given.pop("platform"), **given)
+    given.pop("platform", None)
+    return SimConfig.from_kwargs(**given), tuple(given)
 
 
 @dataclass(frozen=True)
@@ -188,6 +194,8 @@ class TuningConfig:
         objective: what is minimised (:mod:`optimizers.objectives`: a name or an object).
         sim: a :class:`flock_envs.SimConfig`, or a mapping of its keyword arguments
             (validated once, here; ``sim`` then holds the SimConfig).
+        model: the name of the rule model tuned (``flock_envs.RULE_MODELS``; default the
+            paper's 20 weights): the search space, what is flown, what the rules file names.
     """
 
     scenario: Any = "tunnel"
@@ -202,6 +210,7 @@ class TuningConfig:
     ray_address: str | None = None
     objective: Any = "fitness"
     sim: Any = field(default_factory=SimConfig)
+    model: str = "gflock"
     sim_keys: tuple[str, ...] = field(default=(), init=False, repr=False)
     _episode: Any = field(default=None, init=False, repr=False, compare=False)
 
@@ -214,6 +223,9 @@ class TuningConfig:
             raise ValueError(f"seed must be < 2**31, got {self.seed}")
         check_workers(self.workers, self.backend)
         check_backend(self.backend, self.ray_address)
+        if not isinstance(self.model, str):
+            raise TypeError(f"model must be the name of a registered rule model, got {self.model!r}")
+        get_rule_model(self.model)  # an unknown name is named with the known ones
         sim, keys = as_sim_config(self.sim)
         object.__setattr__(self, "sim", sim)
         object.__setattr__(self, "sim_keys", keys)
@@ -221,7 +233,7 @@ class TuningConfig:
         sizes = (self.sizes,) if isinstance(self.sizes, (int, np.integer)) else tuple(self.sizes)
         object.__setattr__(self, "sizes", sizes)
         spec = EpisodeSpec(scenario=self.scenario, sizes=self.sizes, config=self.sim_settings,
-                           objective=self.objective, sim=self.sim)  # validates scenario and sizes, once
+                           objective=self.objective, sim=self.sim, model=self.model)  # validates scenario and sizes, once
         object.__setattr__(self, "_episode", spec)
         object.__setattr__(self, "sizes", spec.sizes)
         # before anything is allocated (a strategy's population, the layouts): GA adds a round
@@ -334,7 +346,7 @@ def check_budget(config: "TuningConfig", population: int, rounds: int) -> None:
     steps = config.sim.max_steps
     n = max(config.sizes)
     ref = 1 if config.objective.reference is not None else 0
-    dim = search_space()[0]
+    dim = search_space(config.model)[0]
     refuse_batch(f"--population {population} x --eval-seeds {config.eval_seeds}", (population + ref) * config.eval_seeds,
                  n, steps, extra_bytes=8.0 * population * dim * 4)
     if config.final_seeds:
@@ -466,7 +478,7 @@ def check_history(history: Sequence[Mapping[str, Any]], config: TuningConfig, pa
     Raises:
         ValueError: naming the file and the first bad line.
     """
-    dim, lower, upper = search_space()
+    dim, lower, upper = search_space(config.model)
     if len(history) > rounds:
         raise ValueError(f"{path}: holds {len(history)} rounds, the run has {rounds}")
     for g, record in enumerate(history):
@@ -551,7 +563,7 @@ def write_outputs(out_dir: str | Path, best: np.ndarray, best_objective: float, 
         held = results.write_report(out_dir, best, n_agents=spec.sizes, scenario=spec.scenario, config=spec.config,
                                     method=method, run_config=run_config, best_fitness=best_objective,
                                     command=command, fitness=spec.fitness, objective=spec.objective.name,
-                                    on_size=on_size)
+                                    on_size=on_size, model=spec.model)
     full = {"method": method, "command": command, "episode": spec.to_dict(), "n_agents": list(spec.sizes),
             "scenario": spec.scenario_name, "config": dict(run_config), "objective": spec.objective.name,
             "best_objective": best_objective, **dict(meta)}
@@ -559,7 +571,7 @@ def write_outputs(out_dir: str | Path, best: np.ndarray, best_objective: float, 
         full["held_out"] = {"seeds": held["seeds"], "fitness": held["fitness"], "bream_fitness": held["bream_fitness"],
                             "sizes": {n: {k: v[k] for k in ("fitness", "bream_fitness", "beats_bream_on")}
                                       for n, v in held["sizes"].items()}}
-    results.write_best_rules(out_dir, best, full, name=rules_name(spec, method))
+    results.write_best_rules(out_dir, best, full, name=rules_name(spec, method), model=spec.model, config=spec.sim)
     return held
 
 
@@ -584,7 +596,7 @@ class TuneResult:
 def _context_options(factory: Callable[..., Any], config: RunConfig) -> dict[str, Any]:
     """The run-context arguments ``factory`` names (population, generations, seed, x0, objective)."""
     offered = {"population": config.population, "generations": config.generations, "seed": config.seed,
-               "x0": np.array(BREAM, dtype=np.float64), "objective": config.objective}
+               "x0": get_rule_model(config.model).embed(BREAM)[0], "objective": config.objective}
     try:
         params = inspect.signature(factory).parameters
     except (TypeError, ValueError):
@@ -595,11 +607,14 @@ def _context_options(factory: Callable[..., Any], config: RunConfig) -> dict[str
 def make_strategy(config: RunConfig) -> Any:
     """The strategy of ``config``, fresh from its seed (bad method options fail here, before any write)."""
     tuner = get_tuner(config.method)
-    dim, lower, upper = search_space()
+    dim, lower, upper = search_space(config.model)
     bounds = np.stack([lower, upper], axis=1)
+    options = dict(config.options)
+    if isinstance(options.get("x0"), str) and options["x0"] == "bream":  # BREAM as the run's model
+        options["x0"] = get_rule_model(config.model).embed(BREAM)[0]
     try:
         strategy = tuner.factory(dim, bounds, np.random.default_rng(config.seed),
-                                 **_context_options(tuner.factory, config), **config.options)
+                                 **_context_options(tuner.factory, config), **options)
     except TypeError as exc:
         raise ValueError(f"--method {config.method}: {exc}") from None
     for name in ("ask", "tell"):
@@ -612,22 +627,19 @@ def _rounds(config: RunConfig, strategy: Any) -> int:
     return config.generations + check_int("extra_rounds", getattr(strategy, "extra_rounds", 0), 0)
 
 
-def _check_candidates(X: Any, g: int, method: str) -> np.ndarray:
+def _check_candidates(X: Any, g: int, method: str, model: Any = None) -> np.ndarray:
     """The asked ``(P, dim)`` candidates, or a ValueError naming the method, round, candidate and gene."""
-    dim, lower, upper = search_space()
+    dim, lower, upper = search_space(model)
     try:
         arr = np.asarray(X, dtype=np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"tuner {method!r}, round {g}: ask() returned {type(X).__name__}, not numbers") from None
     if arr.ndim != 2 or arr.shape[1] != dim or len(arr) < 1:
         raise ValueError(f"tuner {method!r}, round {g}: ask() returned shape {arr.shape}, expected (P, {dim})")
-    if dim == len(WEIGHTS):  # the rule weights: name the gene
-        try:
-            validate_weights(arr, name="population")
-        except ValueError as exc:
-            raise ValueError(f"tuner {method!r}, round {g}: {exc}") from None
-    elif not np.all(np.isfinite(arr)) or (arr < lower).any() or (arr > upper).any():
-        raise ValueError(f"tuner {method!r}, round {g}: a candidate leaves the bounds")
+    try:  # names the candidate and the parameter
+        get_rule_model(model).validate(arr, name="population")
+    except ValueError as exc:
+        raise ValueError(f"tuner {method!r}, round {g}: {exc}") from None
     return arr.copy()
 
 
@@ -650,7 +662,7 @@ def _drive(config: RunConfig, out: Path, strategy: Any, evaluator: Any, replay: 
     with progress_bar(rounds, initial=len(replay), desc=f"{config.method} {spec.label}", enabled=progress) as bar:
         for g in range(rounds):
             clock = time.perf_counter()
-            X = _check_candidates(strategy.ask(), g, config.method)
+            X = _check_candidates(strategy.ask(), g, config.method, config.model)
             if g < len(replay):  # resumed: tell the strategy what this round scored, fly nothing
                 record = replay[g]
                 if not np.array_equal(X, np.asarray(record["population"], dtype=np.float64)):

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import flock_envs
+from flock_envs.models import RULE_MODELS
 
 from .. import TUNERS
 from ..ga import CROSSOVER_TYPES, GA_OPTIONS, INIT_TYPES, MUTATION_TYPES, SELECTION_TYPES
@@ -69,6 +70,9 @@ def register(subparsers) -> None:
                                                         "the GA's initial population is generation 0 on top)")
     budget.add_argument("--population", type=int, help=f"candidates per generation (default {_defaults('population')})")
     budget.add_argument("--seed", type=int, help="random seed of the run (default 0)")
+    budget.add_argument("--model", choices=sorted(RULE_MODELS),
+                        help="the rule model tuned: gflock (the paper's 20 weights, default) or gflock-brake (its 20 "
+                             "weights and 14 braking parameters; flock_envs.models)")
     budget.add_argument("--objective", choices=sorted(OBJECTIVES),
                         help="what is minimised, for every method (" + ", ".join(methods) + "): fitness (mean F), "
                              "log_fitness (mean log F) or dominance (beat BREAM on all six metrics at every size, "
@@ -134,6 +138,8 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
         settings["sizes"] = (args.n_agents,)
     if args.scenario is not None:
         settings["scenario"] = args.scenario
+    if args.model is not None:
+        settings["model"] = args.model
     settings["sim"] = sim_config(args)
     return settings
 
@@ -144,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
     progress = not args.no_progress
     try:
         if args.resume is not None:
-            given = _given(args, [*SHARED, *_ALL_METHOD_FLAGS, "scenario", "n_agents"])
+            given = _given(args, [*SHARED, *_ALL_METHOD_FLAGS, "scenario", "n_agents", "model"])
             given = [g for g in given if g not in [_flag(m) for m in MACHINE_FIELDS]]
             given += [_flag(k) for k in sim_config(args)]
             if given:
