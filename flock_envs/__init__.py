@@ -15,6 +15,7 @@ from gymnasium.envs.registration import register, registry
 from .evaluate import Evaluation, evaluate
 from .metrics import METRIC_NAMES, ProductFitness
 from .params import RULES, TERMS, WEIGHT_NAMES, WEIGHTS, SimConfig, weight_bounds
+from .robot import RobotController
 from .rulesets import BREAM, brian, load_rules, save_rules
 from .scenarios import (SCENARIOS, FlowChannel, Scenario, make_scenario, register_scenario, resolve_layouts,
                         resolve_scenario, scenario_label)
@@ -23,7 +24,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BREAM", "ENV_IDS", "METRIC_NAMES", "RULES", "SCENARIOS", "TERMS", "WEIGHTS", "WEIGHT_NAMES",
-    "Evaluation", "FlowChannel", "ProductFitness", "Scenario", "SimConfig", "brian", "evaluate", "load_rules",
+    "Evaluation", "FlowChannel", "ProductFitness", "RobotController", "Scenario", "SimConfig", "brian", "evaluate", "load_rules",
     "make_scenario", "parallel_env", "register_scenario", "resolve_layouts", "resolve_scenario",
     "save_rules", "scenario_label", "weight_bounds",
 ]

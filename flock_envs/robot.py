@@ -1,0 +1,510 @@
+"""The rule model for ONE robot, from what a robot has: its own fix and its neighbours' messages.
+
+:class:`RobotController` is what a real robot (or a robot in another simulator) runs: plain
+numpy, no batch arrays and no compiled kernels. It computes the five rule vectors of eq. (1)
+and the context of :mod:`flock_envs.sensing` for one robot, asks a rule *model* for the
+velocity change (the paper's 20-weight model: :class:`RuleModel`) and applies the action
+layer's acceleration limit, so that under ideal conditions its result equals the batched
+simulator's for that robot (``tests/test_robot_controller.py`` flies whole episodes both ways
+and holds them to 1e-9 m/s; the sensing kernel is compiled with fastmath, so the two agree to
+rounding, not bit for bit).
+
+Two ways to call it:
+
+* stateless, :meth:`RobotController.command`: ``dv = ctl.command(position, velocity,
+  neighbours, t)`` with ``neighbours`` a ``(k, 4)`` array ``[x, y, vx, vy]`` of the robots
+  whose messages it received (it applies its own ranges);
+* stateful, :meth:`RobotController.receive` then :meth:`RobotController.step`: messages carry
+  time stamps; late ones are dead-reckoned (``delay_compensation``), stale ones forgotten,
+  and perception is held between refreshes (``sense_period``), as the simulator's realism
+  options do.
+
+Only :mod:`numpy` and the pure-Python parts of the package (configs, scenarios as data, rule
+sets) are used: the geometry below is small numpy twins of the kernels' scalar functions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from .params import N_RULES, N_TERMS, RULES, TERMS, SimConfig, as_real_array, validate_weights
+from .rulesets import resolve_rules
+from .scenarios import Scenario, ScenarioSpec, layout_rng, resolve_scenario
+
+#: Context codes, indices into ``params.RULES`` (the same as ``flock_envs.sensing``'s).
+FREE_FLIGHT, OBSTACLE_SIDE, CONFINED, NEAR_TARGET = (RULES.index(name) for name in
+                                                     ("free_flight", "obstacle_side", "confined", "near_target"))
+#: Rule-vector rows of :attr:`RobotPercept.features`, indices into ``params.TERMS``.
+REPULSION, ALIGNMENT, ATTRACTION, OBSTACLE_AVOIDANCE, TARGET = (TERMS.index(name) for name in (
+    "repulsion", "alignment", "attraction", "obstacle_avoidance", "target"))
+
+
+@dataclass(frozen=True)
+class RobotPercept:
+    """What one robot senses at one instant: the input of a rule model.
+
+    Attributes:
+        features: ``(5, 2)`` the rule vectors of eq. (1), in ``params.TERMS`` order.
+        context: the context rule, an index into ``params.RULES``.
+        position, velocity: ``(2,)`` the robot's own fix.
+        neighbours: ``(k, 4)`` ``[x, y, vx, vy]`` of the neighbours it perceived (after its
+            ranges were applied: those within ``r_attraction``), for models that want more
+            than the five rule vectors.
+        t: the time it was sensed at (s).
+    """
+
+    features: np.ndarray
+    context: int
+    position: np.ndarray
+    velocity: np.ndarray
+    neighbours: np.ndarray
+    t: float
+
+    @property
+    def context_name(self) -> str:
+        return RULES[self.context]
+
+    def terms(self) -> dict[str, np.ndarray]:
+        """``{term name: (2,)}``."""
+        return {name: self.features[k] for k, name in enumerate(TERMS)}
+
+
+class Model(Protocol):
+    """A rule model: the per-robot maths from a percept to the velocity change (before the limit)."""
+
+    def velocity_change(self, percept: RobotPercept, config: SimConfig) -> np.ndarray: ...
+
+
+class RuleModel:
+    """The paper's model: 20 weights, five per context rule; ``dv = dt * gain * sum_k w_k f_k``.
+
+    Args:
+        weights: one 20-vector in ``[0, 1]`` (rule-major, ``params.WEIGHT_NAMES`` order).
+    """
+
+    def __init__(self, weights: Any):
+        w = validate_weights(weights)
+        if w.shape[0] != 1:
+            raise ValueError(f"RuleModel takes one 20-vector, got {w.shape[0]} rows")
+        self.weights = w[0].copy()
+        self.weights.setflags(write=False)
+        self.table = self.weights.reshape(N_RULES, N_TERMS)
+
+    def velocity_change(self, percept: RobotPercept, config: SimConfig) -> np.ndarray:
+        """``(2,)`` the rule's weighted sum of the percept's rule vectors, times ``dt * gain``.
+
+        The sum runs term by term in the order of ``dynamics.combine`` (same rounding).
+        """
+        w = self.table[percept.context]
+        f = percept.features
+        total = w[0] * f[0]
+        for k in range(1, N_TERMS):
+            total = total + w[k] * f[k]
+        return (config.dt * config.gain) * total
+
+
+def _motion_offset(kind: int, par: np.ndarray, t: float) -> tuple[float, float]:
+    """Translation of a moving obstacle at time t (pure Python twin of ``geometry.motion_offset``)."""
+    if kind == 0:
+        dx = par[2] - par[0]
+        dy = par[3] - par[1]
+        length = math.sqrt(dx * dx + dy * dy)
+        u = t * par[4] / (2.0 * length) + par[5]
+        u = u - math.floor(u)
+        w = 2.0 * u if u < 0.5 else 2.0 - 2.0 * u
+        return par[0] + w * dx, par[1] + w * dy
+    theta = 2.0 * math.pi * par[4] + t * par[3] / par[2]
+    return par[0] + par[2] * math.cos(theta), par[1] + par[2] * math.sin(theta)
+
+
+class _Edges:
+    """A set of polygon edges, with what the per-robot queries need precomputed."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, normal: np.ndarray, start: np.ndarray):
+        self.a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 2)
+        self.b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1, 2)
+        self.ab = self.b - self.a
+        self.denom = self.ab[:, 0] * self.ab[:, 0] + self.ab[:, 1] * self.ab[:, 1]
+        self.safe = np.where(self.denom > 0.0, self.denom, 1.0)
+        self.normal = np.ascontiguousarray(normal, dtype=np.float64).reshape(-1, 2)
+        self.start = np.asarray(start, dtype=np.int64)  # (P + 1,): polygon p's edges are start[p]:start[p+1]
+        self.poly = np.repeat(np.arange(len(self.start) - 1), np.diff(self.start))
+
+    def nearest(self, px: float, py: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(S,)`` offsets ``ex, ey`` from each edge's nearest point to p, and their squares' sum."""
+        t = ((px - self.a[:, 0]) * self.ab[:, 0] + (py - self.a[:, 1]) * self.ab[:, 1]) / self.safe
+        t = np.where(self.denom > 0.0, np.clip(t, 0.0, 1.0), 0.0)
+        ex = px - (self.a[:, 0] + t * self.ab[:, 0])
+        ey = py - (self.a[:, 1] + t * self.ab[:, 1])
+        return ex, ey, ex * ex + ey * ey
+
+    def crossed(self, px: float, py: float, qx: float, qy: float) -> bool:
+        """Whether the segment p -> q crosses or touches an edge (twin of ``sensing._line_blocked``)."""
+        if len(self.a) == 0:
+            return False
+        dx = qx - px
+        dy = qy - py
+        fx = self.ab[:, 0]
+        fy = self.ab[:, 1]
+        den = dx * fy - dy * fx
+        wx = self.a[:, 0] - px
+        wy = self.a[:, 1] - py
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (wx * fy - wy * fx) / den
+            u = (wx * dy - wy * dx) / den
+        return bool(((den != 0.0) & (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)).any())
+
+
+class _Mover:
+    """A moving obstacle in its own frame: edges, bounding box and motion."""
+
+    def __init__(self, obstacle):
+        shape = np.asarray(obstacle.shape, dtype=np.float64)
+        b = np.roll(shape, -1, axis=0)
+        edge = b - shape
+        length = np.linalg.norm(edge, axis=1, keepdims=True)
+        normal = np.where(length > 0, np.stack([edge[:, 1], -edge[:, 0]], axis=1) / np.where(length > 0, length, 1),
+                          0.0)
+        self.edges = _Edges(shape, b, normal, [0, len(shape)])
+        self.bbox = (shape[:, 0].min(), shape[:, 1].min(), shape[:, 0].max(), shape[:, 1].max())
+        self.kind = obstacle.motion_index
+        self.par = np.asarray(obstacle.params, dtype=np.float64)
+
+
+def _vector(value: Any, name: str) -> np.ndarray:
+    arr = as_real_array(value, name=name)
+    if arr.shape != (2,):
+        raise ValueError(f"{name} must have shape (2,) [x, y], got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} is {arr.tolist()} (must be finite)")
+    return arr
+
+
+def _neighbours(value: Any) -> np.ndarray:
+    if value is None:
+        return np.zeros((0, 4))
+    arr = as_real_array(value, name="neighbours")
+    if arr.size == 0:
+        return np.zeros((0, 4))
+    if arr.ndim != 2 or arr.shape[1] != 4:
+        raise ValueError(f"neighbours must have shape (k, 4) [x, y, vx, vy], got shape {arr.shape}")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        j, c = (int(x) for x in np.argwhere(bad)[0])
+        raise ValueError(f"neighbours[{j}] {('x', 'y', 'vx', 'vy')[c]} is {float(arr[j, c])} (must be finite)")
+    return arr
+
+
+def _time(value: Any, name: str = "t") -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(float(value)):
+        raise ValueError(f"{name} must be a finite number of seconds, got {value!r}")
+    return float(value)
+
+
+def speed_limited(v: np.ndarray, v_max: float) -> np.ndarray:
+    """``v`` scaled down to speed ``v_max`` if faster (the action layer's speed limit)."""
+    vx, vy = float(v[0]), float(v[1])
+    sp = math.sqrt(vx * vx + vy * vy)
+    if sp > v_max:
+        vx *= v_max / sp
+        vy *= v_max / sp
+    return np.array([vx, vy])
+
+
+def acceleration_limited(dv: np.ndarray, dv_max: float) -> np.ndarray:
+    """``dv`` scaled down to length ``dv_max = a_max * dt`` if longer (the action layer's limit)."""
+    ddx, ddy = float(dv[0]), float(dv[1])
+    m = math.sqrt(ddx * ddx + ddy * ddy)
+    if m > dv_max:
+        if m == math.inf:  # the squares overflowed: scale down first (exact, a power of 2)
+            ddx *= 2.0 ** -600
+            ddy *= 2.0 ** -600
+            m = math.sqrt(ddx * ddx + ddy * ddy)
+        ddx *= dv_max / m
+        ddy *= dv_max / m
+    return np.array([ddx, ddy])
+
+
+def _make_config(platform: str | None, fields: dict[str, Any]) -> SimConfig:
+    if platform is None:
+        return SimConfig.from_kwargs(**fields)
+    try:
+        from .platforms import sim_config  # the platform table (name -> SimConfig overrides)
+    except ImportError:
+        raise ValueError(f"platform {platform!r}: this version of flock_envs has no platform table; "
+                         f"pass platform=None and the SimConfig fields") from None
+    return sim_config(platform, **fields)
+
+
+class RobotController:
+    """The rule model for one robot: sensing, decision and the acceleration limit of :mod:`flock_envs.dynamics`.
+
+    Args:
+        rules: ``"bream"``, ``"brian"`` (the shipped rules for ``n_agents``), a rules-file path,
+            a 20-vector (see :func:`flock_envs.rulesets.resolve_rules`), or a model object with
+            ``velocity_change(percept, config) -> (2,)`` (see :class:`RuleModel`).
+        scenario: the map the robot flies: a registered name, a :class:`~flock_envs.Scenario`,
+            or a builder (resolved for ``n_agents`` robots and ``layout_seed``); the robot
+            knows its static and moving obstacles and the target, as the simulator's robots do.
+        platform: a platform name (its SimConfig values; explicit fields override them), or None.
+        n_agents: the swarm size, for ``"brian"`` and for scenarios whose layout depends on it.
+        layout_seed: the layout seed of a scenario family (``"random"``).
+        robot_id: this robot's id: breaks the tie of a neighbour at exactly its own position
+            (the simulator pushes the lower index along +x). Default: treated as lower.
+        max_age: the stateful variant forgets messages older than this (s); default
+            ``comm_delay`` (rounded to steps) plus half a step: in the simulator a robot
+            perceives exactly the neighbours that broadcast ``comm_delay`` ago.
+        **sim_fields: any :class:`~flock_envs.SimConfig` field (ranges, ``dt``, ``gain``,
+            ``a_max``, ``blocked_lookahead``, ``delay_compensation``, ``sense_period``, ...).
+
+    Example:
+        >>> ctl = RobotController("bream", scenario="tunnel")
+        >>> dv = ctl.command([0.0, 0.0], [1.0, 0.0], [[1.5, 0.0, 1.0, 0.0]])
+    """
+
+    def __init__(self, rules: Any, scenario: ScenarioSpec = "tunnel", platform: str | None = None, *,
+                 n_agents: int = 20, layout_seed: int = 0, robot_id: int | None = None,
+                 max_age: float | None = None, **sim_fields: Any):
+        self.config = _make_config(platform, sim_fields)
+        self.platform = platform
+        if hasattr(rules, "velocity_change"):
+            self.model, self.label = rules, type(rules).__name__
+        else:
+            weights, self.label = resolve_rules(rules, n_agents)
+            self.model = RuleModel(weights)
+        if isinstance(scenario, Scenario):
+            self.scenario = scenario
+        else:
+            self.scenario = resolve_scenario(scenario, n_agents, self.config, layout_rng(layout_seed))
+        self.robot_id = robot_id
+        seg = self.scenario.segments
+        self._static = _Edges(seg.a, seg.b, seg.normal, seg.start)
+        self._movers = tuple(_Mover(m) for m in self.scenario.moving)
+        self._target = np.asarray(self.scenario.target, dtype=np.float64)
+        c = self.config
+        self._dv_max = c.a_max * c.dt
+        self.max_age = (c.comm_delay_steps * c.dt + 0.5 * c.dt) if max_age is None else _time(max_age, "max_age")
+        self.reset()
+
+    # ------------------------------------------------------------------ stateless
+    def sense(self, position: Any, velocity: Any, neighbours: Any = None, t: float = 0.0, *,
+              neighbour_ids: Any = None) -> RobotPercept:
+        """The rule vectors and context of a robot at ``position`` moving at ``velocity`` (time ``t``).
+
+        Args:
+            position, velocity: ``(2,)`` the robot's own fix (m, m/s).
+            neighbours: ``(k, 4)`` ``[x, y, vx, vy]`` of the robots whose messages it received
+                (any distance: its ranges R0..R2 are applied here); None or empty: none.
+            t: the time (s): where the moving obstacles are.
+            neighbour_ids: ``(k,)`` their ids, only to break the tie of a neighbour at
+                exactly this robot's position (see ``robot_id``).
+        """
+        p = _vector(position, "position")
+        v = _vector(velocity, "velocity")
+        nb = _neighbours(neighbours)
+        t = _time(t)
+        c = self.config
+        px, py = float(p[0]), float(p[1])
+        features = np.zeros((N_TERMS, 2))
+        # --- neighbours: repulsion, alignment, attraction (disjoint rings)
+        dx = nb[:, 0] - px
+        dy = nb[:, 1] - py
+        rsq = dx * dx + dy * dy
+        r0, r1, r2 = c.r_repulsion, c.r_alignment, c.r_attraction
+        rep = rsq < r0 * r0
+        ali = (rsq >= r0 * r0) & (rsq < r1 * r1)
+        att = (rsq >= r1 * r1) & (rsq < r2 * r2)
+        inv = 1.0 / np.sqrt(np.maximum(rsq, 1e-300))  # finite for a coincident neighbour
+        s_rep = np.where(rep, r0 * inv - 1.0, 0.0)  # (R0 - r) / r
+        s_att = np.where(att, r2 * inv - 1.0, 0.0)
+        features[REPULSION] = (-(s_rep * dx).sum(), -(s_rep * dy).sum())
+        same = rep & (rsq == 0.0)
+        if same.any():  # coincident: pushed apart along x by id order (the simulator's rule)
+            ids = np.full(len(nb), np.inf) if neighbour_ids is None else np.asarray(neighbour_ids, dtype=float)
+            own = -np.inf if self.robot_id is None else self.robot_id
+            features[REPULSION, 0] += (np.where(own < ids, r0, -r0) * same).sum()
+        features[ATTRACTION] = ((s_att * dx).sum(), (s_att * dy).sum())
+        n_ali = int(ali.sum())
+        if n_ali:
+            vn = nb[ali, 2:4]
+            sp = np.sqrt(vn[:, 0] * vn[:, 0] + vn[:, 1] * vn[:, 1])
+            moving = sp > c.heading_min_speed  # a neighbour without a heading counts, adds nothing
+            head = np.where(moving[:, None], vn / np.where(moving, sp, 1.0)[:, None], 0.0)
+            features[ALIGNMENT] = head.sum(axis=0) / n_ali
+        # --- obstacles: nearest boundary point per polygon within R3; the edge directions
+        r3 = c.r_obstacle
+        r3sq = r3 * r3
+        ob = np.zeros(2)
+        sums = np.zeros(2)
+        n_near = 0
+        near_any = False
+        for edges, qx, qy in self._obstacle_frames(px, py, t, r3):
+            ex, ey, dsq = edges.nearest(qx, qy)
+            close = dsq < r3sq
+            if close.any():
+                n_near += int(close.sum())
+                d = np.sqrt(dsq[close])
+                on = d == 0.0  # exactly on an edge: its outward normal is the direction
+                dirs = np.where(on[:, None], edges.normal[close],
+                                np.stack([ex[close], ey[close]], axis=1) / np.where(on, 1.0, d)[:, None])
+                sums += dirs.sum(axis=0)
+                # per polygon, its nearest edge (the first of equals, as the kernel's strict <)
+                order = np.lexsort((dsq, edges.poly))
+                for s_ in order[edges.start[:-1]]:
+                    if dsq[s_] < r3sq:
+                        near_any = True
+                        if dsq[s_] > 0.0:
+                            dd = math.sqrt(dsq[s_])
+                            g = (r3 - dd) / dd
+                            ob += (g * ex[s_], g * ey[s_])
+                        else:
+                            ob += r3 * edges.normal[s_]
+        features[OBSTACLE_AVOIDANCE] = ob
+        # --- target
+        tx = float(self._target[0]) - px
+        ty = float(self._target[1]) - py
+        rt = math.sqrt(tx * tx + ty * ty)
+        if rt > 0.0:
+            tx /= rt
+            ty /= rt
+        else:
+            tx = ty = 0.0
+        features[TARGET] = (tx, ty)
+        # --- context, in precedence order: near_target, confined, obstacle_side, free_flight
+        near_target = rt < c.r_near_target
+        confined = n_near >= 2 and math.sqrt(sums[0] * sums[0] + sums[1] * sums[1]) <= c.confined_cos_half * n_near
+        if near_target:
+            context = NEAR_TARGET
+        elif confined:
+            context = CONFINED
+        else:
+            if c.blocked_lookahead > 0.0:
+                reach = min(c.blocked_lookahead, rt)
+                blocked = self.sight_blocked(px, py, px + reach * tx, py + reach * ty, t)
+            else:
+                blocked = near_any
+            context = OBSTACLE_SIDE if blocked else FREE_FLIGHT
+        return RobotPercept(features=features, context=context, position=p, velocity=v,
+                            neighbours=nb[rsq < r2 * r2], t=t)
+
+    def _obstacle_frames(self, px: float, py: float, t: float, reach: float):
+        """The edge sets within reach and the robot's position in each one's frame."""
+        yield self._static, px, py
+        for m in self._movers:
+            ox, oy = _motion_offset(m.kind, m.par, t)
+            lx, ly = px - ox, py - oy
+            x0, y0, x1, y1 = m.bbox
+            if x0 - reach <= lx <= x1 + reach and y0 - reach <= ly <= y1 + reach:
+                yield m.edges, lx, ly
+
+    def sight_blocked(self, px: float, py: float, qx: float, qy: float, t: float = 0.0) -> bool:
+        """Whether a static or moving obstacle edge (where it is at ``t``) crosses the segment p -> q."""
+        if self._static.crossed(px, py, qx, qy):
+            return True
+        for m in self._movers:
+            ox, oy = _motion_offset(m.kind, m.par, t)
+            if m.edges.crossed(px - ox, py - oy, qx - ox, qy - oy):
+                return True
+        return False
+
+    def rule_dv(self, percept: RobotPercept) -> np.ndarray:
+        """``(2,)`` the model's velocity change for ``percept``, before the acceleration limit."""
+        dv = np.asarray(self.model.velocity_change(percept, self.config), dtype=np.float64)
+        if dv.shape != (2,) or not np.isfinite(dv).all():
+            raise ValueError(f"model {self.label} returned velocity change {dv!r} (must be 2 finite numbers)")
+        return dv
+
+    def command(self, position: Any, velocity: Any, neighbours: Any = None, t: float = 0.0, *,
+                neighbour_ids: Any = None) -> np.ndarray:
+        """``(2,)`` the velocity change (m/s) the simulator would apply: the rule's, limited to ``a_max * dt``.
+
+        Args: as :meth:`sense`.
+        """
+        percept = self.sense(position, velocity, neighbours, t, neighbour_ids=neighbour_ids)
+        return acceleration_limited(self.rule_dv(percept), self._dv_max)
+
+    def next_velocity(self, position: Any, velocity: Any, neighbours: Any = None, t: float = 0.0, *,
+                      commanded: Any = None) -> np.ndarray:
+        """``(2,)`` the velocity to command next: ``(commanded or velocity) + dv``, speed-limited to ``v_max``.
+
+        ``commanded``: the previous command, with inertia (``relaxation_time > 0``: the
+        simulator adds dv to the command, which the velocity follows); default ``velocity``.
+        """
+        dv = self.command(position, velocity, neighbours, t)
+        base = _vector(velocity if commanded is None else commanded, "commanded")
+        return speed_limited(base + dv, self.config.v_max)
+
+    # ------------------------------------------------------------------ stateful
+    def reset(self) -> None:
+        """Forget every message and the held perception (a new episode)."""
+        self._inbox: dict[Any, tuple[np.ndarray, float]] = {}
+        self._held: np.ndarray | None = None
+        self._next_refresh = -math.inf
+        self.commanded: np.ndarray | None = None
+        self.last_percept: RobotPercept | None = None
+
+    def receive(self, robot_id: Any, message: Any, stamp: float) -> None:
+        """Take in a neighbour's message ``[x, y, vx, vy]`` fixed at time ``stamp`` (s); the newest per robot is kept."""
+        if robot_id == self.robot_id and robot_id is not None:
+            return  # its own broadcast
+        msg = as_real_array(message, name=f"message from robot {robot_id!r}")
+        if msg.shape not in ((4,), (1, 4)):
+            raise ValueError(f"message from robot {robot_id!r} must be [x, y, vx, vy], got shape {msg.shape}")
+        msg = _neighbours(msg.reshape(1, 4))
+        stamp = _time(stamp, f"stamp of the message from robot {robot_id!r}")
+        old = self._inbox.get(robot_id)
+        if old is None or stamp >= old[1]:
+            self._inbox[robot_id] = (msg[0], stamp)
+
+    def forget(self, robot_id: Any) -> None:
+        """Drop robot ``robot_id``'s message (e.g. it said it arrived)."""
+        self._inbox.pop(robot_id, None)
+
+    def perceived(self, t: float) -> tuple[np.ndarray, list]:
+        """``(k, 4)`` the neighbours as perceived at ``t`` from the messages, and their ids.
+
+        Messages older than ``max_age`` are dropped; the others are moved on by
+        ``delay_compensation`` times their velocity times their age (dead reckoning).
+        """
+        t = _time(t)
+        comp = self.config.delay_compensation
+        rows, ids = [], []
+        for rid in list(self._inbox):
+            msg, stamp = self._inbox[rid]
+            age = t - stamp
+            if age > self.max_age + 1e-9:
+                del self._inbox[rid]
+                continue
+            age = max(age, 0.0)
+            rows.append([msg[0] + comp * age * msg[2], msg[1] + comp * age * msg[3], msg[2], msg[3]])
+            ids.append(rid)
+        return (np.array(rows, dtype=np.float64).reshape(-1, 4), ids)
+
+    def step(self, position: Any, velocity: Any, t: float) -> np.ndarray:
+        """The stateful control step at time ``t``: ``(2,)`` the limited velocity change.
+
+        At a refresh (every ``sense_period``, at least every call when it is 0) the robot
+        senses from its messages (:meth:`perceived`) and its own fix; in between it holds
+        that decision, as the simulator holds its perception. The command it keeps
+        (:attr:`commanded`, speed-limited ``commanded + dv`` with inertia, else ``velocity + dv``)
+        is what a velocity loop should track.
+        """
+        t = _time(t)
+        v = _vector(velocity, "velocity")
+        if self._held is None or t >= self._next_refresh - 1e-9:
+            nb, ids = self.perceived(t)
+            self.last_percept = self.sense(position, v, nb, t, neighbour_ids=ids)
+            self._held = self.rule_dv(self.last_percept)
+            period = self.config.sense_period_steps * self.config.dt
+            self._next_refresh = (t if self._next_refresh == -math.inf else self._next_refresh) + period
+            while self._next_refresh <= t + 1e-9:
+                self._next_refresh += period
+        dv = acceleration_limited(self._held, self._dv_max)
+        base = self.commanded if (self.config.relaxation_time > 0 and self.commanded is not None) else v
+        self.commanded = speed_limited(base + dv, self.config.v_max)
+        return dv
