@@ -1,0 +1,1 @@
+"""Other physics engines to fly the swarm in (optional extras, imported lazily)."""
