@@ -32,7 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from .params import N_RULES, N_TERMS, RULES, TERMS, SimConfig, as_real_array, validate_weights
-from .rulesets import resolve_rules
+from .rulesets import RuleSet, ruleset
 from .scenarios import Scenario, ScenarioSpec, layout_rng, resolve_scenario
 
 #: Context codes, indices into ``params.RULES`` (the same as ``flock_envs.sensing``'s).
@@ -73,14 +73,19 @@ class RobotPercept:
         return {name: self.features[k] for k, name in enumerate(TERMS)}
 
 
-class Model(Protocol):
-    """A rule model: the per-robot maths from a percept to the velocity change (before the limit)."""
+class RobotModel(Protocol):
+    """A rule model's per-robot maths: from a percept to the velocity change (before the limit).
+
+    The paper's is :class:`PaperRobotModel`. A :class:`flock_envs.models.RuleModel` supplies its
+    own through a method ``robot_model(vector) -> RobotModel``; any object with this
+    ``velocity_change`` can also be passed to :class:`RobotController` as ``robot_model=``.
+    """
 
     def velocity_change(self, percept: RobotPercept, config: SimConfig) -> np.ndarray: ...
 
 
-class RuleModel:
-    """The paper's model: 20 weights, five per context rule; ``dv = dt * gain * sum_k w_k f_k``.
+class PaperRobotModel:
+    """The paper's model (``"gflock"``) for one robot: 20 weights, five per context rule; ``dv = dt * gain * sum_k w_k f_k``.
 
     Args:
         weights: one 20-vector in ``[0, 1]`` (rule-major, ``params.WEIGHT_NAMES`` order).
@@ -89,7 +94,7 @@ class RuleModel:
     def __init__(self, weights: Any):
         w = validate_weights(weights)
         if w.shape[0] != 1:
-            raise ValueError(f"RuleModel takes one 20-vector, got {w.shape[0]} rows")
+            raise ValueError(f"PaperRobotModel takes one 20-vector, got {w.shape[0]} rows")
         self.weights = w[0].copy()
         self.weights.setflags(write=False)
         self.table = self.weights.reshape(N_RULES, N_TERMS)
@@ -230,28 +235,37 @@ def acceleration_limited(dv: np.ndarray, dv_max: float) -> np.ndarray:
     return np.array([ddx, ddy])
 
 
-def _make_config(platform: str | None, fields: dict[str, Any]) -> SimConfig:
-    if platform is None:
-        return SimConfig.from_kwargs(**fields)
-    try:
-        from .platforms import sim_config  # the platform table (name -> SimConfig overrides)
-    except ImportError:
-        raise ValueError(f"platform {platform!r}: this version of flock_envs has no platform table; "
-                         f"pass platform=None and the SimConfig fields") from None
-    return sim_config(platform, **fields)
+def robot_model_of(rules: RuleSet) -> RobotModel:
+    """The per-robot maths of a rule set: the paper's, or what its model's ``robot_model(vector)`` gives.
+
+    Raises:
+        ValueError: a rule model without per-robot maths, named.
+    """
+    if rules.model.is_paper:
+        return PaperRobotModel(rules.weights)
+    make = getattr(rules.model, "robot_model", None)
+    if make is None:
+        raise ValueError(f"rule model {rules.model.name!r} has no per-robot maths for RobotController yet "
+                         f"(it needs a method robot_model(vector)); the paper's model 'gflock' has")
+    return make(rules.vector)
 
 
 class RobotController:
     """The rule model for one robot: sensing, decision and the acceleration limit of :mod:`flock_envs.dynamics`.
 
     Args:
-        rules: ``"bream"``, ``"brian"`` (the shipped rules for ``n_agents``), a rules-file path,
-            a 20-vector (see :func:`flock_envs.rulesets.resolve_rules`), or a model object with
-            ``velocity_change(percept, config) -> (2,)`` (see :class:`RuleModel`).
+        rules: ``"bream"``, ``"brian"`` (the shipped rules for ``n_agents``), ``"brian-robust"``, a
+            rules-file path, a :class:`~flock_envs.rulesets.RuleSet` or a vector of ``model`` (see
+            :func:`flock_envs.rulesets.ruleset`); a rules file's controller settings apply, the
+            ``sim_fields`` override them.
         scenario: the map the robot flies: a registered name, a :class:`~flock_envs.Scenario`,
             or a builder (resolved for ``n_agents`` robots and ``layout_seed``); the robot
             knows its static and moving obstacles and the target, as the simulator's robots do.
-        platform: a platform name (its SimConfig values; explicit fields override them), or None.
+        platform: a platform name (``flock_envs.platforms.PLATFORMS``: its SimConfig values
+            first; the rule set's settings and ``sim_fields`` override them), or None.
+        model: the rule model of a plain vector (default the paper's ``"gflock"``).
+        robot_model: per-robot maths to use instead of the rule set's (an object with
+            ``velocity_change(percept, config) -> (2,)``, see :class:`RobotModel`).
         n_agents: the swarm size, for ``"brian"`` and for scenarios whose layout depends on it.
         layout_seed: the layout seed of a scenario family (``"random"``).
         robot_id: this robot's id: breaks the tie of a neighbour at exactly its own position
@@ -269,14 +283,16 @@ class RobotController:
 
     def __init__(self, rules: Any, scenario: ScenarioSpec = "tunnel", platform: str | None = None, *,
                  n_agents: int = 20, layout_seed: int = 0, robot_id: int | None = None,
-                 max_age: float | None = None, **sim_fields: Any):
-        self.config = _make_config(platform, sim_fields)
+                 max_age: float | None = None, model: Any = None, robot_model: RobotModel | None = None,
+                 **sim_fields: Any):
+        self.rules = ruleset(rules, n_agents, model=model)
+        self.config = SimConfig.from_kwargs(platform=platform, **self.rules.fields(**sim_fields))
         self.platform = platform
-        if hasattr(rules, "velocity_change"):
-            self.model, self.label = rules, type(rules).__name__
-        else:
-            weights, self.label = resolve_rules(rules, n_agents)
-            self.model = RuleModel(weights)
+        self.label = self.rules.name or "custom"
+        self.model = robot_model_of(self.rules) if robot_model is None else robot_model
+        if not callable(getattr(self.model, "velocity_change", None)):
+            raise TypeError(f"robot_model must have a method velocity_change(percept, config), got "
+                            f"{type(self.model).__name__}")
         if isinstance(scenario, Scenario):
             self.scenario = scenario
         else:

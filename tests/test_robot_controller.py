@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 import flock_envs
+import flock_envs.platforms
 from flock_envs import RobotController, SimConfig
 from flock_envs.dynamics import Simulator, decide
 from flock_envs.evaluate import spawn_batch
-from flock_envs.robot import RuleModel, acceleration_limited
+from flock_envs.robot import PaperRobotModel, acceleration_limited
 from flock_envs.scenarios import resolve_layouts
 
 from conftest import make_test_scenario, rect
@@ -133,11 +134,11 @@ def test_a_custom_model_object_supplies_its_own_maths():
         def velocity_change(self, percept, config):
             return 0.1 * percept.features[4]  # only the target term
 
-    ctl = RobotController(Straight(), scenario="open")
+    ctl = RobotController("bream", scenario="open", robot_model=Straight())
     dv = ctl.command([0.0, 0.0], [0.0, 0.0])
     target = ctl.scenario.target
     np.testing.assert_allclose(dv, 0.1 * target / np.linalg.norm(target))
-    assert isinstance(RobotController("bream").model, RuleModel)
+    assert isinstance(RobotController("bream").model, PaperRobotModel)
 
 
 @pytest.mark.parametrize("call,match", [
@@ -172,3 +173,17 @@ def test_stale_messages_are_forgotten_and_late_ones_dead_reckoned():
     np.testing.assert_allclose(nb, [[10.4, 0.0, 1.0, 0.0]])
     ctl.receive(1, [0.0, 0.0, 0.0, 0.0], stamp=0.9)  # older than the one held: ignored
     np.testing.assert_allclose(ctl.perceived(1.4)[0], [[10.4, 0.0, 1.0, 0.0]])
+
+
+def test_platform_values_come_first_and_fields_override_them():
+    ctl = RobotController("bream", platform="ground_robot", packet_loss=0.0)
+    assert ctl.config.relaxation_time == flock_envs.platforms.PLATFORMS["ground_robot"].overrides["relaxation_time"]
+    assert ctl.config.packet_loss == 0.0
+    with pytest.raises(ValueError, match="unknown platform 'mars_rover'"):
+        RobotController("bream", platform="mars_rover")
+
+
+def test_a_rule_model_without_per_robot_maths_is_named():
+    from flock_envs.models import BRAKE
+    with pytest.raises(ValueError, match="rule model 'gflock-brake' has no per-robot maths"):
+        RobotController(BRAKE.embed(flock_envs.BREAM)[0], model="gflock-brake")

@@ -45,7 +45,7 @@ from ..evaluate import Evaluation, resolve_seeds, spawn_batch
 from ..metrics import Fitness, episode_metrics
 from ..params import SimConfig, check_int, check_number
 from ..robot import RobotController, _motion_offset, speed_limited
-from ..rulesets import resolve_rules
+from ..rulesets import ruleset
 from ..scenarios import Scenario, ScenarioSpec, resolve_layouts
 from ..state import Series, SwarmState
 
@@ -242,7 +242,7 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     """Fly one episode in MuJoCo: the start layout of ``seed`` (the simulator's), each robot's controller.
 
     Args:
-        rules: anything :class:`~flock_envs.RobotController` takes (a 20-vector, a name, a model).
+        rules: anything :class:`~flock_envs.RobotController` takes (a name, a file, a ``RuleSet``, a 20-vector).
         scenario: the map (one layout).
         n_agents: robots.
         seed: the start-layout seed (``np.random.default_rng(seed)``, as ``evaluate``), also
@@ -262,6 +262,8 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     mujoco.mj_forward(model, data)
     c, dt, h = config, config.dt, config.dt / params.substeps
     stateful = not c.perception_ideal
+    # the controllers get the episode's whole config (it already holds the rule set's settings)
+    rules = ruleset(rules, N)
     ctls = [RobotController(rules, scenario=scenario, n_agents=N, robot_id=i, **c.to_dict())
             for i in range(N if stateful else 1)]
     rng = np.random.default_rng([0x4D4A_C0, seed])  # the engine's own noise, apart from the spawn's
@@ -396,22 +398,22 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     return Episode(series=series, state=final, trajectory=trajectory, death_cause=cause)
 
 
-def transfer(rules: Any, *, scenario: ScenarioSpec = "tunnel", n_agents: int = 20,
+def transfer(rules: Any, *, model: Any = None, scenario: ScenarioSpec = "tunnel", n_agents: int = 20,
              seeds: int | Iterable[int] | None = None, params: MujocoParams = MujocoParams(),
              fitness: Fitness | None = None, record_trajectory: bool = False, **config: Any) -> Evaluation:
     """Fly one rule set in MuJoCo on every seed: an :class:`~flock_envs.Evaluation` of one row, like ``evaluate``'s.
 
     Args:
-        rules: a 20-vector, ``"bream"``, ``"brian"``, a rules file, or a model object.
-        scenario, n_agents, seeds, fitness, **config: as :func:`flock_envs.evaluate` (episode
-            ``s`` flies the layout and start positions of seed ``s``).
+        rules: anything :func:`flock_envs.rulesets.ruleset` takes: ``"bream"``, ``"brian"``,
+            ``"brian-robust"``, a rules file, a ``RuleSet`` or a vector of ``model``.
+        model, scenario, n_agents, seeds, fitness, **config: as :func:`flock_envs.evaluate`
+            (``platform=`` included; episode ``s`` flies the layout and start positions of seed ``s``).
         params: the robots' physical model in MuJoCo.
         record_trajectory: keep the first seed's trajectory (``Evaluation.trajectory``).
     """
-    cfg = SimConfig.from_kwargs(**config)
+    rules = ruleset(rules, n_agents, model=model)
+    cfg = SimConfig.from_kwargs(**rules.fields(**config))  # a rules file's controller settings, then config
     seed_list = resolve_seeds(seeds)
-    if isinstance(rules, (str, bytes)) or not hasattr(rules, "velocity_change"):
-        rules, _ = resolve_rules(rules, n_agents)
     layouts = resolve_layouts(scenario, n_agents, cfg, seed_list)
     per: list[dict[str, np.ndarray]] = []
     trajectory = None
