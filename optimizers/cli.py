@@ -21,7 +21,7 @@ import importlib
 import os
 import sys
 
-COMMANDS = ("simulate", "optimize", "reproduce", "train_rl")
+COMMANDS = ("simulate", "optimize", "reproduce", "train_rl", "transfer")
 
 #: Exit statuses.
 EXIT_USAGE = 2

@@ -85,6 +85,9 @@ class MujocoParams:
         drag: linear drag per unit mass (1/s): the damping of each slide joint is ``mass * drag``.
         substeps: physics steps per control period (MuJoCo's timestep is ``dt / substeps``).
         track_time: time constant (s) of the velocity loop when ``relaxation_time`` is 0.
+        thrust: the force limit as a multiple of ``mass * a_max`` (1: the robot accelerates at
+            most at ``a_max``; our simulator's velocity jump of up to ``a_max * dt`` at the start
+            of a step is, in position, closer to 2).
         integrator: MuJoCo's integrator (``"implicitfast"``: the joint damping is implicit).
         kinematic: a check mode: no forces and no drag; each robot's velocity is *set* to its
             command at every control period, so MuJoCo integrates our kinematic model (the
@@ -95,6 +98,7 @@ class MujocoParams:
     drag: float = 0.5
     substeps: int = 20
     track_time: float = 0.05
+    thrust: float = 1.0
     integrator: str = "implicitfast"
     kinematic: bool = False
 
@@ -103,6 +107,7 @@ class MujocoParams:
         check_number("drag (1/s)", self.drag, 0.0)
         check_int("substeps", self.substeps, 1, 10_000)
         check_number("track_time (s)", self.track_time, 1e-6)
+        check_number("thrust", self.thrust, 1e-6)
         if self.integrator not in ("Euler", "RK4", "implicit", "implicitfast"):
             raise ValueError(f"integrator must be Euler, RK4, implicit or implicitfast, got {self.integrator!r}")
 
@@ -238,7 +243,8 @@ class Episode:
 
 
 def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config: SimConfig,
-                params: MujocoParams = MujocoParams(), record_trajectory: bool = False) -> Episode:
+                params: MujocoParams = MujocoParams(), record_trajectory: bool = False,
+                start: tuple[np.ndarray, np.ndarray] | None = None) -> Episode:
     """Fly one episode in MuJoCo: the start layout of ``seed`` (the simulator's), each robot's controller.
 
     Args:
@@ -250,10 +256,14 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
         config: the simulation constants (see :data:`SUPPORTED_OPTIONS`).
         params: the robot's physical model.
         record_trajectory: keep every control step's ``(pos, alive, arrived)`` (batch of one).
+        start: ``(pos, vel)`` ``(N, 2)`` each, instead of the spawn of ``seed``.
     """
     mujoco = import_mujoco()
     check_config(config, scenario)
     state = spawn_batch(scenario, n_agents, config, [seed])
+    if start is not None:
+        state = SwarmState.initial(np.asarray(start[0], dtype=np.float64).reshape(1, n_agents, 2),
+                                   np.asarray(start[1], dtype=np.float64).reshape(1, n_agents, 2))
     model = mujoco.MjModel.from_xml_string(build_mjcf(scenario, n_agents, config, params))
     data = mujoco.MjData(model)
     N = n_agents
@@ -282,7 +292,7 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     cause = np.zeros(N, dtype=np.int64)  # DEATH_CAUSES index
     cmd = state.vel[0].copy()  # the commanded velocities
     tau = c.relaxation_time if c.relaxation_time > 0 else params.track_time
-    f_max = params.mass * c.a_max
+    f_max = params.mass * c.a_max * params.thrust
     rr2, cd2, tr2 = c.robot_radius ** 2, c.collision_distance ** 2, scenario.target_radius ** 2
     series = Series.empty(1, min(c.max_steps, 1024))
     trajectory = [] if record_trajectory else None
