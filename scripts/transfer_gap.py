@@ -1,0 +1,127 @@
+"""The sim-to-sim gap: the same rules in our simulator and in MuJoCo, on the held-out layouts.
+
+Flies BREAM and BRIAN (and ``brian-robust`` where it ships) with 20 robots on the 30 held-out
+layouts 1000..1029 (``optimizers.reproduce.held_out_seeds``) in our simulator
+(``flock_envs.evaluate``) and in MuJoCo (``flock_envs.engines.mujoco``: every robot's
+``RobotController`` on MuJoCo's state), under each condition (``--conditions``: ``ideal``, or a
+platform name of ``flock_envs.platforms.PLATFORMS``) and each MuJoCo physics (``--physics``:
+``default`` = mass 1 kg, drag 0.5 /s, force limit mass * a_max; ``thrust2`` = the same with
+twice that force limit; ``kinematic`` = MuJoCo integrating our kinematic model, a check of the
+bookkeeping). Writes a Markdown table (arrival, deaths, average time, ours against MuJoCo, and
+MuJoCo's deaths by cause) and a CSV of every episode.
+
+Usage::
+
+    python scripts/transfer_gap.py                                   # ideal, default physics (~6 min)
+    python scripts/transfer_gap.py --conditions ideal ground_robot --physics default thrust2
+    python scripts/transfer_gap.py --seeds 3 --out /tmp/gap          # a quick try
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flock_envs import SimConfig, evaluate
+from flock_envs.engines.mujoco import MujocoParams, fly_episode
+from flock_envs.metrics import episode_metrics
+from flock_envs.platforms import PLATFORMS
+from flock_envs.rulesets import ruleset
+from flock_envs.scenarios import resolve_layouts
+from optimizers.reproduce import held_out_seeds
+
+PHYSICS = {"default": MujocoParams(), "thrust2": MujocoParams(thrust=2.0),
+           "kinematic": MujocoParams(kinematic=True, integrator="Euler")}
+COLUMNS = ("arrival_rate", "death_rate", "average_time")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--rules", nargs="+", default=["bream", "brian", "brian-robust"],
+                   help="rule sets (a missing shipped one is skipped with a note)")
+    p.add_argument("--conditions", nargs="+", default=["ideal"], help="'ideal' or platform names")
+    p.add_argument("--physics", nargs="+", default=["default"], choices=sorted(PHYSICS))
+    p.add_argument("--n-agents", type=int, default=20)
+    p.add_argument("--seeds", type=int, default=30, help="held-out layouts from 1000 (default 30)")
+    p.add_argument("--scenario", default="tunnel")
+    p.add_argument("--out", default="scripts/results", help="folder of transfer_gap.md / .csv")
+    args = p.parse_args(argv)
+    for cond in args.conditions:
+        if cond != "ideal" and cond not in PLATFORMS:
+            p.error(f"unknown condition {cond!r}: 'ideal' or one of {sorted(PLATFORMS)}")
+    seeds = held_out_seeds(args.seeds)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    rows, table, notes = [], [], []
+    for rules_name in args.rules:
+        try:
+            rules = ruleset(rules_name, args.n_agents)
+        except (ValueError, OSError) as exc:
+            notes.append(f"{rules_name}: skipped ({exc})")
+            continue
+        label = rules.name or rules_name
+        for cond in args.conditions:
+            fields = {} if cond == "ideal" else {"platform": cond}
+            cfg = SimConfig.from_kwargs(**rules.fields(**fields))
+            ours = evaluate(rules, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds, **fields)
+            for s_i, seed in enumerate(seeds):
+                rows.append({"rules": label, "condition": cond, "engine": "ours", "physics": "", "seed": seed,
+                             **{k: float(ours.per_seed[k][0, s_i]) for k in COLUMNS},
+                             "deaths_obstacle": "", "deaths_robot": ""})
+            layouts = resolve_layouts(args.scenario, args.n_agents, cfg, seeds)
+            for phys in args.physics:
+                t0 = time.time()
+                mj = {k: [] for k in COLUMNS}
+                causes = {"obstacle": 0, "robot": 0}
+                for seed, layout in zip(seeds, layouts):
+                    ep = fly_episode(rules, layout, args.n_agents, seed, cfg, PHYSICS[phys])
+                    m = episode_metrics(ep.series, ep.state, cfg)
+                    by = ep.deaths_by_cause()
+                    for k in COLUMNS:
+                        mj[k].append(float(m[k][0]))
+                    for k in causes:
+                        causes[k] += by[k]
+                    rows.append({"rules": label, "condition": cond, "engine": "mujoco", "physics": phys, "seed": seed,
+                                 **{k: float(m[k][0]) for k in COLUMNS},
+                                 "deaths_obstacle": by["obstacle"], "deaths_robot": by["robot"]})
+                a = {k: float(np.mean(ours.per_seed[k][0])) for k in COLUMNS}
+                b = {k: float(np.mean(v)) for k, v in mj.items()}
+                total = args.n_agents * len(seeds)
+                table.append(f"| {label} | {cond} | {phys} | {100 * a['arrival_rate']:.1f} | "
+                             f"{100 * b['arrival_rate']:.1f} | {100 * (b['arrival_rate'] - a['arrival_rate']):+.1f} | "
+                             f"{100 * a['death_rate']:.2f} | {100 * b['death_rate']:.2f} | "
+                             f"{causes['obstacle']} / {causes['robot']} | {a['average_time']:.1f} | "
+                             f"{b['average_time']:.1f} |")
+                print(table[-1], f"({time.time() - t0:.0f} s, {total} robots)", flush=True)
+    command = "python scripts/transfer_gap.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    md = io.StringIO()
+    md.write(f"# Sim-to-sim gap: our simulator against MuJoCo\n\n"
+             f"{args.n_agents} robots, scenario `{args.scenario}`, held-out layouts {seeds[0]}..{seeds[-1]} "
+             f"({len(seeds)}); the same start layouts in both engines. Arrival and deaths in % of all robots, "
+             f"average time in s (a robot that never arrives counts the time limit). MuJoCo deaths by cause: "
+             f"obstacle / robot-robot, summed over the layouts.\n\n"
+             "| rules | condition | MuJoCo physics | arrival ours | arrival MuJoCo | difference (points) | "
+             "deaths ours | deaths MuJoCo | MuJoCo deaths obstacle / robot | avg time ours | avg time MuJoCo |\n"
+             "|---|---|---|---|---|---|---|---|---|---|---|\n")
+    md.write("\n".join(table) + "\n\n")
+    for n in notes:
+        md.write(f"- {n}\n")
+    md.write(f"\nCommand: `{command.strip()}` ({time.time() - t_start:.0f} s on one core).\n")
+    (out / "transfer_gap.md").write_text(md.getvalue())
+    with open(out / "transfer_gap.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {out / 'transfer_gap.md'} and {out / 'transfer_gap.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
