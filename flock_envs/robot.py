@@ -136,8 +136,22 @@ class _Edges:
         self.denom = self.ab[:, 0] * self.ab[:, 0] + self.ab[:, 1] * self.ab[:, 1]
         self.safe = np.where(self.denom > 0.0, self.denom, 1.0)
         self.normal = np.ascontiguousarray(normal, dtype=np.float64).reshape(-1, 2)
-        self.start = np.asarray(start, dtype=np.int64)  # (P + 1,): polygon p's edges are start[p]:start[p+1]
-        self.poly = np.repeat(np.arange(len(self.start) - 1), np.diff(self.start))
+        start = np.asarray(start, dtype=np.int64)  # (P + 1,): polygon p's edges are start[p]:start[p+1]
+        self.poly = np.repeat(np.arange(len(start) - 1), np.diff(start))
+        self._groups()
+
+    def _groups(self) -> None:
+        # where each polygon's run of edges begins (the edges come grouped by polygon)
+        self.first = np.flatnonzero(np.r_[True, self.poly[1:] != self.poly[:-1]]) if len(self.poly) \
+            else np.zeros(0, dtype=np.int64)
+
+    def subset(self, idx: np.ndarray) -> "_Edges":
+        """The edges ``idx`` (ascending) alone, with their polygons."""
+        out = object.__new__(_Edges)
+        for name in ("a", "b", "ab", "denom", "safe", "normal", "poly"):
+            setattr(out, name, getattr(self, name)[idx])
+        out._groups()
+        return out
 
     def nearest(self, px: float, py: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(S,)`` offsets ``ex, ey`` from each edge's nearest point to p, and their squares' sum."""
@@ -158,10 +172,11 @@ class _Edges:
         den = dx * fy - dy * fx
         wx = self.a[:, 0] - px
         wy = self.a[:, 1] - py
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (wx * fy - wy * fx) / den
-            u = (wx * dy - wy * dx) / den
-        return bool(((den != 0.0) & (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)).any())
+        par = den == 0.0  # parallel: a grazing edge is seen by the obstacle term anyway
+        safe = np.where(par, 1.0, den)
+        t = (wx * fy - wy * fx) / safe
+        u = (wx * dy - wy * dx) / safe
+        return bool((~par & (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)).any())
 
 
 class _Mover:
@@ -301,6 +316,8 @@ class RobotController:
         seg = self.scenario.segments
         self._static = _Edges(seg.a, seg.b, seg.normal, seg.start)
         self._movers = tuple(_Mover(m) for m in self.scenario.moving)
+        self._grid = self.scenario.edge_grid(self.config.r_obstacle)  # numpy data: which edges are near a cell
+        self._cells: dict[int, Any] = {}
         self._target = np.asarray(self.scenario.target, dtype=np.float64)
         c = self.config
         self._dv_max = c.a_max * c.dt
@@ -371,7 +388,7 @@ class RobotController:
                 sums += dirs.sum(axis=0)
                 # per polygon, its nearest edge (the first of equals, as the kernel's strict <)
                 order = np.lexsort((dsq, edges.poly))
-                for s_ in order[edges.start[:-1]]:
+                for s_ in order[edges.first]:
                     if dsq[s_] < r3sq:
                         near_any = True
                         if dsq[s_] > 0.0:
@@ -408,9 +425,26 @@ class RobotController:
         return RobotPercept(features=features, context=context, position=p, velocity=v,
                             neighbours=nb[rsq < r2 * r2], t=t)
 
+    def _static_near(self, px: float, py: float) -> "_Edges | None":
+        """The static edges the scenario's edge grid lists for the robot's cell (every edge
+        within R3 is listed; outside the grid none is within R3), cached per cell."""
+        g = self._grid
+        fx = (px - g.origin[0]) / g.cell
+        fy = (py - g.origin[1]) / g.cell
+        if not (fx >= 0.0 and fy >= 0.0 and fx < g.nx and fy < g.ny):
+            return None
+        c = int(fx) * g.ny + int(fy)
+        hit = self._cells.get(c)
+        if hit is None:
+            idx = g.edges[g.start[c]:g.start[c + 1]]
+            hit = self._cells[c] = self._static.subset(idx) if len(idx) else False
+        return hit or None
+
     def _obstacle_frames(self, px: float, py: float, t: float, reach: float):
         """The edge sets within reach and the robot's position in each one's frame."""
-        yield self._static, px, py
+        near = self._static_near(px, py)
+        if near is not None:
+            yield near, px, py
         for m in self._movers:
             ox, oy = _motion_offset(m.kind, m.par, t)
             lx, ly = px - ox, py - oy
