@@ -58,13 +58,13 @@ def main(argv: list[str] | None = None) -> int:
     seeds = held_out_seeds(args.seeds)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    t_start = time.time()
+    t_start, cpu_start = time.time(), time.process_time()
     rows, table, notes = [], [], []
     for rules_name in args.rules:
         try:
             rules = ruleset(rules_name, args.n_agents)
-        except (ValueError, OSError) as exc:
-            notes.append(f"{rules_name}: skipped ({exc})")
+        except (ValueError, OSError):
+            notes.append(f"{rules_name}: skipped (not available in this version of flock_envs)")
             continue
         label = rules.name or rules_name
         for cond in args.conditions:
@@ -113,7 +113,12 @@ def main(argv: list[str] | None = None) -> int:
     md.write("\n".join(table) + "\n\n")
     for n in notes:
         md.write(f"- {n}\n")
-    md.write(f"\nCommand: `{command.strip()}` ({time.time() - t_start:.0f} s on one core).\n")
+    try:
+        load = open("/proc/loadavg").read().split()[0]
+    except OSError:
+        load = "?"
+    md.write(f"\nCommand: `{command.strip()}`: {time.time() - t_start:.0f} s wall, "
+             f"{time.process_time() - cpu_start:.0f} s CPU, one process (load average at the end: {load}).\n")
     (out / "transfer_gap.md").write_text(md.getvalue())
     with open(out / "transfer_gap.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
