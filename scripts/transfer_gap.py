@@ -6,8 +6,9 @@ layouts 1000..1029 (``optimizers.reproduce.held_out_seeds``) in our simulator
 ``RobotController`` on MuJoCo's state), under each condition (``--conditions``: ``ideal``, or a
 platform name of ``flock_envs.platforms.PLATFORMS``) and each MuJoCo physics (``--physics``:
 ``default`` = mass 1 kg, drag 0.5 /s, force limit mass * a_max; ``thrust2`` = the same with
-twice that force limit; ``kinematic`` = MuJoCo integrating our kinematic model, a check of the
-bookkeeping). Writes a Markdown table (arrival, deaths, average time, ours against MuJoCo, and
+twice that force limit; ``stiff`` = no drag, five times the force limit, a 0.01 s velocity loop,
+close to an instant actuator; ``kinematic`` = MuJoCo integrating our kinematic model, a check of
+the bookkeeping, ideal conditions only). Writes a Markdown table (arrival, deaths, average time, ours against MuJoCo, and
 MuJoCo's deaths by cause) and a CSV of every episode.
 
 Usage::
@@ -37,6 +38,7 @@ from flock_envs.scenarios import resolve_layouts
 from optimizers.reproduce import held_out_seeds
 
 PHYSICS = {"default": MujocoParams(), "thrust2": MujocoParams(thrust=2.0),
+           "stiff": MujocoParams(thrust=5.0, drag=0.0, track_time=0.01),
            "kinematic": MujocoParams(kinematic=True, integrator="Euler")}
 COLUMNS = ("arrival_rate", "death_rate", "average_time")
 

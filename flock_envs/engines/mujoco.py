@@ -260,6 +260,9 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     """
     mujoco = import_mujoco()
     check_config(config, scenario)
+    if params.kinematic and (config.relaxation_time > 0 or config.accel_noise > 0):
+        raise ValueError("the kinematic check mode sets each velocity to its command: it models neither "
+                         "relaxation_time nor accel_noise (set them to 0)")
     state = spawn_batch(scenario, n_agents, config, [seed])
     if start is not None:
         state = SwarmState.initial(np.asarray(start[0], dtype=np.float64).reshape(1, n_agents, 2),
