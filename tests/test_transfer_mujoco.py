@@ -103,3 +103,18 @@ def test_mjcf_has_a_box_per_edge_a_mocap_body_per_mover_and_two_joints_per_robot
 def test_transfer_returns_an_evaluation_like_evaluate():
     ev = transfer("bream", n_agents=3, seeds=[0, 1], time_limit=4.0)
     assert ev.per_seed["death_rate"].shape == (1, 2) and ev.metrics["episode_steps"][0] == 20
+
+
+def test_importing_flock_envs_never_imports_mujoco():
+    import subprocess
+    import sys
+    code = "import sys, flock_envs, flock_envs.engines.mujoco; assert 'mujoco' not in sys.modules, 'imported'"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+def test_a_missing_mujoco_gives_the_install_hint(monkeypatch):
+    import sys
+    from flock_envs.engines.mujoco import import_mujoco
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # what an uninstalled package looks like to import
+    with pytest.raises(ImportError, match=r'pip install "flock-envs\[mujoco\]"'):
+        import_mujoco()
