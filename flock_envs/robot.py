@@ -26,7 +26,7 @@ sets) are used: the geometry below is small numpy twins of the kernels' scalar f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -55,6 +55,9 @@ class RobotPercept:
             ranges were applied: those within ``r_attraction``), for models that want more
             than the five rule vectors.
         t: the time it was sensed at (s).
+        walls: ``(m, 4)`` per obstacle within R3: the robot minus its nearest point (in the
+            obstacle's frame) and that edge's outward normal ``[ex, ey, nx, ny]`` (for models that
+            brake before walls, such as ``gflock-brake``).
     """
 
     features: np.ndarray
@@ -63,6 +66,7 @@ class RobotPercept:
     velocity: np.ndarray
     neighbours: np.ndarray
     t: float
+    walls: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
     @property
     def context_name(self) -> str:
@@ -376,6 +380,7 @@ class RobotController:
         sums = np.zeros(2)
         n_near = 0
         near_any = False
+        walls = []
         for edges, qx, qy in self._obstacle_frames(px, py, t, r3):
             ex, ey, dsq = edges.nearest(qx, qy)
             close = dsq < r3sq
@@ -391,6 +396,7 @@ class RobotController:
                 for s_ in order[edges.first]:
                     if dsq[s_] < r3sq:
                         near_any = True
+                        walls.append((ex[s_], ey[s_], edges.normal[s_, 0], edges.normal[s_, 1]))
                         if dsq[s_] > 0.0:
                             dd = math.sqrt(dsq[s_])
                             g = (r3 - dd) / dd
@@ -423,7 +429,7 @@ class RobotController:
                 blocked = near_any
             context = OBSTACLE_SIDE if blocked else FREE_FLIGHT
         return RobotPercept(features=features, context=context, position=p, velocity=v,
-                            neighbours=nb[rsq < r2 * r2], t=t)
+                            neighbours=nb[rsq < r2 * r2], t=t, walls=np.array(walls, dtype=np.float64).reshape(-1, 4))
 
     def _static_near(self, px: float, py: float) -> "_Edges | None":
         """The static edges the scenario's edge grid lists for the robot's cell (every edge

@@ -184,6 +184,46 @@ def test_platform_values_come_first_and_fields_override_them():
 
 
 def test_a_rule_model_without_per_robot_maths_is_named():
+    from flock_envs.models import RuleModel
+
+    class NoRobot(RuleModel):
+        name = "test-no-robot"
+        extra = flock_envs.models.BRAKE.extra
+
+        def velocity_change(self, sim, sensing, weights, extra):
+            return np.zeros((sim.state.batch_size, sim.state.n_agents, 2))
+
+    with pytest.raises(ValueError, match="rule model 'test-no-robot' has no per-robot maths"):
+        RobotController(flock_envs.models.BRAKE.embed(flock_envs.BREAM)[0], model=NoRobot())
+
+
+@pytest.mark.parametrize("scenario,seed,noise", [("tunnel", 0, 0.0), ("moving", 1, 0.0), ("random", 3, 0.0),
+                                                 ("tunnel", 2, 0.05)])
+def test_brake_model_controller_equals_the_simulator_for_every_robot_at_every_step(scenario, seed, noise):
+    # gflock-brake (its terms on, as brian-robust) one robot at a time against the braking kernel;
+    # with fix errors, the controller is fed what the kernel perceived
     from flock_envs.models import BRAKE
-    with pytest.raises(ValueError, match="rule model 'gflock-brake' has no per-robot maths"):
-        RobotController(BRAKE.embed(flock_envs.BREAM)[0], model="gflock-brake")
+
+    rules = flock_envs.brian_robust()
+    cfg = SimConfig.from_kwargs(position_noise=noise, velocity_noise=noise, **rules.config)
+    layouts = resolve_layouts(scenario, 20, cfg, [seed])
+    ctl = RobotController(rules, scenario=layouts[0])
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, 20, cfg, [seed]))
+    w, x = BRAKE.split(rules.vector[None])
+    worst, calls = 0.0, 0
+    dv_max = cfg.a_max * cfg.dt
+    while not sim.done:
+        k = sim.state.steps
+        sensing = sim.sensing()
+        kernel = BRAKE.velocity_change(sim, sensing, w, x)[0]
+        pos, vel, active, _, _ = sim.perceived()
+        act = np.flatnonzero(active[0])
+        for i in act:
+            others = act[act != i]
+            neighbours = np.concatenate([pos[0, others], vel[0, others]], axis=1)
+            dv = ctl.command(pos[0, i], vel[0, i], neighbours, t=k * cfg.dt)
+            worst = max(worst, float(np.abs(dv - acceleration_limited(kernel[i], dv_max)).max()))
+            calls += 1
+        sim.step(dv=kernel[None])
+    assert calls > 20 * 50
+    assert worst <= TOLERANCE, f"{scenario}: max |dv difference| {worst:.3g} m/s"
