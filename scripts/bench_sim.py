@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+import flock_envs
+
 from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator
 from flock_envs.evaluate import spawn_batch
@@ -252,6 +254,29 @@ def realism_comparison(n: int, b: int, steps: int, repeats: int) -> None:
               f"{m_on:,.0f} ({min(on) / 1e6:.2f}-{max(on) / 1e6:.2f} M): {m_off / m_on:.2f}x the time per agent-step")
 
 
+def rule_models_comparison(n: int, b: int, repeats: int, time_limit: float = 40.0) -> None:
+    """Print the throughput of the paper's model (BRIAN(20)) and of ``gflock-brake`` (brian-robust), interleaved.
+
+    Both fly ``b`` episodes of ``n`` robots on the paper's map through ``evaluate`` (the compiled
+    loop); throughput counts the robots still in the flock at each step, so the models' different
+    swarms are compared per agent-step actually flown.
+    """
+    robust = flock_envs.brian_robust()
+    rows = {"gflock (BRIAN)": (flock_envs.brian(20), "gflock"), "gflock-brake (brian-robust)": (robust.vector, robust.model)}
+    for v, model in rows.values():  # compile / load both loops
+        evaluate(v, model=model, n_agents=n, seeds=1, time_limit=2.0)
+    rates: dict[str, list[float]] = {k: [] for k in rows}
+    for _ in range(repeats):
+        for name, (v, model) in rows.items():
+            start = time.perf_counter()
+            ev = evaluate(np.tile(v, (b, 1)), model=model, n_agents=n, seeds=1, time_limit=time_limit,
+                          return_series=True, **robust.config)
+            rates[name].append(float(ev.series.n_active.sum()) / (time.perf_counter() - start))
+    paper, brake = (float(np.median(r)) for r in rates.values())
+    print(f"rule models N={n} B={b} (run loop, {time_limit:g} s episodes): gflock {paper:,.0f} agent-steps/s, "
+          f"gflock-brake {brake:,.0f}: {paper / brake:.2f}x the time per agent-step")
+
+
 #: Layout seeds of the fresh-map comparison start here and move on each repeat: never seen
 #: by this process, so every map is generated and checked inside the timing.
 FRESH_SEED0 = 1_000_000
@@ -356,6 +381,7 @@ def _measure(args: argparse.Namespace) -> int:
     targets = [f"fresh maps: {fresh_maps_comparison(n, b, max(3, args.repeats)):.2f}x the paper's map's time "
                f"(target <= 1.3)"]
     realism_comparison(n, b, steps, args.repeats)
+    rule_models_comparison(n, b, args.repeats)
     swarms = {}
     for n_big in args.big_swarms:
         r = swarms[n_big] = big_swarm(n_big, 20 if args.quick else 100)
