@@ -64,7 +64,9 @@ nav:
   - Platforms and realism: platforms-and-realism.md
   - Platforms: platforms.md
   - Rule models: rule-models.md
+  - MuJoCo transfer: transfer.md
   - Tuning: tuning.md
+  - Tuners: tuners.md
   - Results: results.md
   - Performance: performance.md
   - Extending: extending.md
