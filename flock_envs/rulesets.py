@@ -165,13 +165,13 @@ def parse_ruleset(doc: Any, *, source: str = "<rules>") -> RuleSet:
 def parse_rules(doc: Any, *, source: str = "<rules>") -> tuple[np.ndarray, dict[str, Any]]:
     """Validate a rules document; return ``(vector, meta)`` (meta with its name, model and config)."""
     rs = parse_ruleset(doc, source=source)
-    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "config": dict(rs.config)}
+    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "controller": dict(rs.config)}
 
 
 def load_rules(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
     """Read and validate a rules file: ``(vector, meta)``; errors name the file and the problem."""
     rs = load_ruleset(path)
-    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "config": dict(rs.config)}
+    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "controller": dict(rs.config)}
 
 
 def load_ruleset(path: str | os.PathLike) -> RuleSet:
@@ -220,7 +220,7 @@ def brian_rules(n_agents: int | None = None) -> tuple[np.ndarray, dict[str, Any]
                              "(brian() without a size is the generalist, tuned on all of them at once)")
         name = f"brian_n{n_agents}.json"
     rs = _shipped(name)
-    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "config": dict(rs.config)}
+    return rs.vector, {"name": rs.name, **rs.meta, "model": rs.model.name, "controller": dict(rs.config)}
 
 
 def brian(n_agents: int | None = None) -> np.ndarray:

@@ -115,18 +115,19 @@ def test_readme_and_docs_have_runnable_snippets():
 
 @pytest.fixture
 def isolated_registries(tmp_path, monkeypatch):
-    """A temporary working directory, and the scenario and Gymnasium registries restored after."""
+    """A temporary working directory, and every registry (scenarios and their Gymnasium ids, rule
+    models, platforms, tuners) restored after."""
     import flock_envs
+    import optimizers
     from gymnasium.envs.registration import registry
 
     monkeypatch.chdir(tmp_path)
-    scenarios = dict(flock_envs.SCENARIOS)
-    env_ids = dict(registry)
+    kept = [(table, dict(table)) for table in (flock_envs.SCENARIOS, flock_envs.ENV_IDS, registry,
+                                               flock_envs.RULE_MODELS, flock_envs.PLATFORMS, optimizers.TUNERS)]
     yield tmp_path
-    flock_envs.SCENARIOS.clear()
-    flock_envs.SCENARIOS.update(scenarios)
-    registry.clear()
-    registry.update(env_ids)
+    for table, saved in kept:
+        table.clear()
+        table.update(saved)
 
 
 @pytest.mark.parametrize("where, line, code", [pytest.param(p, n, c, id=f"{p}:{n}") for p, n, c, _ in RUNNABLE])

@@ -151,7 +151,7 @@ def test_bad_config_and_scenario_are_named():
         evaluate(BREAM, n_agents=2, speed=3)
     with pytest.raises(ValueError, match="unknown scenario 'maze'"):
         evaluate(BREAM, scenario="maze")
-    with pytest.raises(ValueError, match=r"n_agents must be in 1\.\.100000 .*got 0"):
+    with pytest.raises(ValueError, match=r"n_agents must be in 1\.\.1000000 .*got 0"):
         evaluate(BREAM, n_agents=0)
     with pytest.raises(ValueError, match="dt = -1"):
         SimConfig(dt=-1)

@@ -65,7 +65,7 @@ def test_rules_file_round_trip(tmp_path):
     back, meta = load_rules(path)
     np.testing.assert_array_equal(back, vec)
     # the model and the controller settings it was saved with (the defaults) come back with it
-    assert meta == {"name": "mine", "note": "x", "model": "gflock", "config": controller_settings(None)}
+    assert meta == {"name": "mine", "note": "x", "model": "gflock", "controller": controller_settings(None)}
     doc = json.loads(path.read_text())
     assert doc["weights"]["confined"]["target"] == vec[14]
     assert resolve_rules(path)[1] == "mine" and resolve_rules("bream")[1] == "BREAM"
