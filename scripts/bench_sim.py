@@ -390,7 +390,8 @@ def _measure(args: argparse.Namespace) -> int:
     if 1_000_000 in swarms and 100_000 in swarms:
         big, ref = swarms[1_000_000], swarms[100_000]
         targets.append(f"a million robots: {big['ns_per_agent_step'] / ref['ns_per_agent_step']:.2f}x the cost per "
-                       f"agent-step of 100,000 (target <= 1.5), peak RSS {big['peak_rss_mib']:,.0f} MiB (target < 4096)")
+                       f"agent-step of 100,000 (target <= 1.5), peak RSS {big['peak_rss_mib']:,.0f} MiB "
+                       f"(target < 4096)")
     if args.cold_start != "none":
         for warm in (False, True) if args.cold_start == "both" else (args.cold_start == "warmup",):
             setup, first, cpu = cold_start(warm)

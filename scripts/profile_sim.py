@@ -49,7 +49,8 @@ from flock_envs.sensing import SenseParams, Sensing, SortedSwarm, _sense_kernel,
 from flock_envs.state import Series, SwarmState  # noqa: E402
 
 
-def snapshots(n: int, b: int, count: int, cfg: SimConfig, scenario: str = "tunnel") -> tuple[list[SwarmState], Simulator]:
+def snapshots(n: int, b: int, count: int, cfg: SimConfig,
+              scenario: str = "tunnel") -> tuple[list[SwarmState], Simulator]:
     """States of the flight at ``count`` steps spread over the episode (copies), and the simulator."""
     seeds = list(range(b))
     layouts = resolve_layouts(scenario, n, cfg, seeds)
@@ -252,7 +253,8 @@ def _profile(args: argparse.Namespace) -> int:
     cfg = SimConfig()
     with open("/proc/loadavg") as fh:
         load = fh.read().split()[:3]
-    print(f"profile N={n} B={b}, BREAM on {args.scenario}, {nb.get_num_threads()} numba thread(s), load {' '.join(load)} "
+    print(f"profile N={n} B={b}, BREAM on {args.scenario}, {nb.get_num_threads()} numba thread(s), "
+          f"load {' '.join(load)} "
           f"(+{args.load} busy competitors), median of {args.repeats}")
     states, sim = snapshots(n, b, args.snapshots, cfg, args.scenario)
     robots = float(sum(s.active.sum() for s in states))  # active agent-steps per pass over the snapshots
@@ -308,7 +310,8 @@ def _profile(args: argparse.Namespace) -> int:
           f"{dram:.1f} GB/s from memory")
     print(f"  work per active agent-step: {work['window']:.1f} robots in the x-window, {work['within']:.1f} within R2, "
           f"{work['edges']:.1f} listed edges, {work['static_edges']:.0f} edges per sight test")
-    print(f"  about {flops:.0f} flops and {bytes_:.0f} bytes (from L1/L2) per agent-step: {flops / bytes_:.2f} flop/byte")
+    print(f"  about {flops:.0f} flops and {bytes_:.0f} bytes (from L1/L2) per agent-step: "
+          f"{flops / bytes_:.2f} flop/byte")
     print(f"  at peak: {flops / gflops:.1f} ns (compute), {bytes_ / l2:.1f} ns (L2 bandwidth) per agent-step; "
           f"measured {t_step_ns:.0f} ns (run loop): {t_step_ns / bound:.0f}x above the roofline bound")
     return 0

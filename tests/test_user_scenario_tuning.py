@@ -68,8 +68,8 @@ def test_a_name_registered_in_this_process_reaches_spawned_workers():
         assert spec.scenario is pillars and spec.scenario_name == "pillars-test"
         with PoolEvaluator(spec, workers=2) as pool:  # the workers never ran register_scenario
             res = pool(np.vstack([BREAM, BREAM]), (1,))
-        np.testing.assert_array_equal(res.per_seed["fitness"][0],
-                                      evaluate(BREAM, scenario=pillars, n_agents=6, seeds=[1], **SIM).per_seed["fitness"][0])
+        direct = evaluate(BREAM, scenario=pillars, n_agents=6, seeds=[1], **SIM)
+        np.testing.assert_array_equal(res.per_seed["fitness"][0], direct.per_seed["fitness"][0])
     finally:
         SCENARIOS.pop("pillars-test", None)
 

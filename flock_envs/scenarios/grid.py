@@ -110,7 +110,8 @@ def _free_cells(xs, ys, seg_a, seg_b, poly_start, bbox, need):
     return free
 
 
-def free_grid(scenario: Scenario, clearance: float, cell: float = GRID_CELL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def free_grid(scenario: Scenario, clearance: float,
+              cell: float = GRID_CELL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The grid :func:`solvable` walks: ``(xs, ys, free)``.
 
     ``xs`` ``(nx,)`` and ``ys`` ``(ny,)`` are the cell centres (``cell`` m apart from the
