@@ -9,7 +9,7 @@ from conftest import alive_robots_are_in_free_space, make_test_scenario, rect
 from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator, decide, validate_dv
 from flock_envs.evaluate import spawn_batch
-from flock_envs.params import SimConfig, validate_weights
+from flock_envs.params import MAX_AGENTS, SimConfig, validate_weights
 from flock_envs.scenarios import make_scenario
 from flock_envs.sensing import sense
 from flock_envs.state import SwarmState
@@ -151,7 +151,7 @@ def test_bad_config_and_scenario_are_named():
         evaluate(BREAM, n_agents=2, speed=3)
     with pytest.raises(ValueError, match="unknown scenario 'maze'"):
         evaluate(BREAM, scenario="maze")
-    with pytest.raises(ValueError, match=r"n_agents must be in 1\.\.100000 .*got 0"):
+    with pytest.raises(ValueError, match=rf"n_agents must be in 1\.\.{MAX_AGENTS} .*got 0"):
         evaluate(BREAM, n_agents=0)
     with pytest.raises(ValueError, match="dt = -1"):
         SimConfig(dt=-1)

@@ -155,7 +155,7 @@ def test_numbers_beyond_float_range_are_named_not_overflow_errors():
         ProductFitness(kappa=10**400)
     with pytest.raises(ValueError, match="must be an int in"):
         check_int("n_agents", 10**30, 1, MAX_AGENTS)
-    with pytest.raises(ValueError, match=r"n_agents must be an int in \[1, 100000\], got an int of 31 digits"):
+    with pytest.raises(ValueError, match=rf"n_agents must be an int in \[1, {MAX_AGENTS}\], got an int of 31 digits"):
         flock_envs.parallel_env(n_agents=10**30)
     with pytest.raises(ValueError, match="n_agents must be an int in"):
         flock_envs.parallel_env(n_agents=2**63)
@@ -213,8 +213,8 @@ def test_version():
     (["train-rl", "--out", "{file}/p.zip"], "--out {file}/p.zip: {file} is a file, not a folder"),
     (["reproduce", "--out", "{file}", "--quick"], "--out {file} is a file, not a folder"),
     (["reproduce", "--out", "{file}/below", "--quick"], "{file} is a file, not a folder"),
-    (["simulate", "--n-agents", str(10**30)], "--n-agents: must be an int in [1, 100000]"),
-    (["simulate", "--n-agents", str(2**63)], "--n-agents: must be an int in [1, 100000]"),
+    (["simulate", "--n-agents", str(10**30)], f"--n-agents: must be an int in [1, {MAX_AGENTS}]"),
+    (["simulate", "--n-agents", str(2**63)], f"--n-agents: must be an int in [1, {MAX_AGENTS}]"),
     (["simulate", "--time-limit", "1e400", "--no-gif"], "time_limit = inf must be finite"),
     (["simulate", "--width", str(10**6)], "--width: must be an int in [16, 8192]"),
     (["simulate", "--rules", "{huge}", "--no-gif", *SHORT], "must be a number in [0, 1], got an int of 401 digits"),
@@ -538,5 +538,5 @@ def test_change_table_reports_the_absolute_change_where_bream_lost_nobody():
 
 @pytest.mark.parametrize("n", [10**30, 2**63, 0])
 def test_absurd_swarm_sizes_are_named_from_python_too(n):
-    with pytest.raises(ValueError, match=f"n_agents must be in 1..100000.*got {n}"):
+    with pytest.raises(ValueError, match=rf"n_agents must be in 1\.\.{MAX_AGENTS} .*got {n}"):
         flock_envs.evaluate(flock_envs.BREAM, n_agents=n)

@@ -19,12 +19,13 @@ one layout, :func:`resolve_layouts` into the layout of each episode (layout seed
 same layout). Scenarios and builders are picklable when the builders are
 module-level functions or classes.
 
-The package: :mod:`~flock_envs.scenarios.model` (the data model and its checks),
+The package, in import order (each module imports only those before it):
+:mod:`~flock_envs.scenarios.grid` (the compiled free-cell grid and 4-connected flood fill),
+:mod:`~flock_envs.scenarios.model` (the data model and its checks),
 :mod:`~flock_envs.scenarios.builtin` (the built-in maps), :mod:`~flock_envs.scenarios.procedural`
-(the ``random`` family), :mod:`~flock_envs.scenarios.grid` (the compiled free-cell grid and
-flood fill), :mod:`~flock_envs.scenarios.registry` (names, Gymnasium ids, resolving specs) and
-:mod:`~flock_envs.scenarios.packing` (a batch's layouts as flat arrays for the kernels). Each
-imports only the ones listed before it; every name is also importable from here.
+(the ``random`` family), :mod:`~flock_envs.scenarios.registry` (names, Gymnasium ids, resolving
+specs) and :mod:`~flock_envs.scenarios.packing` (a batch's layouts as flat arrays for the
+kernels). Every name is also importable from here.
 """
 
 from __future__ import annotations
