@@ -15,6 +15,8 @@ Usage::
 
     python scripts/transfer_gap.py                                   # ideal, default physics (~6 min)
     python scripts/transfer_gap.py --conditions ideal ground_robot --physics default thrust2
+    python scripts/transfer_gap.py --rules brian --conditions relaxation_time=0.15 ground_robot,relaxation_time=0 \
+        --physics default stiff --out scripts/results/transfer_gap_isolate   # which option makes the gap
     python scripts/transfer_gap.py --seeds 3 --out /tmp/gap          # a quick try
 """
 
@@ -43,11 +45,30 @@ PHYSICS = {"default": MujocoParams(), "thrust2": MujocoParams(thrust=2.0),
 COLUMNS = ("arrival_rate", "death_rate", "average_time")
 
 
+def condition_fields(cond: str) -> dict:
+    """``"ideal"``, a platform name, ``field=value`` or a comma-separated mix -> SimConfig keywords."""
+    fields: dict = {}
+    for part in cond.split(","):
+        if part == "ideal":
+            continue
+        if "=" in part:
+            key, _, value = part.partition("=")
+            fields[key] = float(value)
+        elif part in PLATFORMS:
+            fields["platform"] = part
+        else:
+            raise ValueError(f"unknown condition {part!r}: 'ideal', a platform ({sorted(PLATFORMS)}) or field=value")
+    SimConfig.from_kwargs(**fields)  # an unknown field or a bad value is named
+    return fields
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--rules", nargs="+", default=["bream", "brian", "brian-robust"],
                    help="rule sets (a missing shipped one is skipped with a note)")
-    p.add_argument("--conditions", nargs="+", default=["ideal"], help="'ideal' or platform names")
+    p.add_argument("--conditions", nargs="+", default=["ideal"],
+                   help="'ideal', platform names, field=value, or comma-separated mixes "
+                        "('ground_robot,relaxation_time=0')")
     p.add_argument("--physics", nargs="+", default=["default"], choices=sorted(PHYSICS))
     p.add_argument("--n-agents", type=int, default=20)
     p.add_argument("--seeds", type=int, default=30, help="held-out layouts from 1000 (default 30)")
@@ -55,8 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="scripts/results", help="folder of transfer_gap.md / .csv")
     args = p.parse_args(argv)
     for cond in args.conditions:
-        if cond != "ideal" and cond not in PLATFORMS:
-            p.error(f"unknown condition {cond!r}: 'ideal' or one of {sorted(PLATFORMS)}")
+        try:
+            condition_fields(cond)
+        except ValueError as exc:
+            p.error(str(exc))
     seeds = held_out_seeds(args.seeds)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -70,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         label = rules.name or rules_name
         for cond in args.conditions:
-            fields = {} if cond == "ideal" else {"platform": cond}
+            fields = condition_fields(cond)
             cfg = SimConfig.from_kwargs(**rules.fields(**fields))
             ours = evaluate(rules, scenario=args.scenario, n_agents=args.n_agents, seeds=seeds, **fields)
             for s_i, seed in enumerate(seeds):
