@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, is_dataclass
 from typing import Any, Mapping, Sequence
@@ -24,7 +25,8 @@ import numpy as np
 
 from flock_envs import evaluate
 from flock_envs.metrics import Fitness
-from flock_envs.params import SimConfig, check_int, check_number, validate_weights
+from flock_envs.models import get_rule_model
+from flock_envs.params import SimConfig, check_int, check_number
 from flock_envs.scenarios import SCENARIOS, resolve_scenario, scenario_label
 
 #: The scenarios every process knows by name (the package registers them on import).
@@ -41,9 +43,14 @@ class EpisodeSpec:
         scenario: scenario name (``flock_envs.SCENARIOS``) or a scenario object.
         sizes: swarm sizes; every candidate flies every size on the same layouts.
         config: :class:`flock_envs.SimConfig` keyword arguments.
+        sim: the :class:`flock_envs.SimConfig` of ``config`` when the caller validated it already
+            (else built here, once).
         fitness: the episode fitness (default :class:`flock_envs.ProductFitness`).
         objective: what the tuner minimises (:mod:`optimizers.objectives`; a name,
             an objective object or a callable).
+        model: the rule model of the flown vectors (``flock_envs.models``; default the paper's);
+            the objective's reference (BREAM) flies as that model with its own parameters at
+            their defaults.
     """
 
     scenario: Any = "tunnel"
@@ -51,10 +58,16 @@ class EpisodeSpec:
     config: Mapping[str, Any] = field(default_factory=dict)
     fitness: Fitness | None = None
     objective: Any = "fitness"
+    sim: SimConfig | None = field(default=None, compare=False, repr=False)
+    model: Any = "gflock"
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "model", get_rule_model(self.model))
+        # The SimConfig, validated once (a run config passes the one it validated as ``sim``).
+        if self.sim is None:
+            object.__setattr__(self, "sim", SimConfig.from_kwargs(**self.config))
         # A name, a Scenario or a builder: fail here, not in a worker (resolving builds layout 0).
-        resolve_scenario(self.scenario, 1, SimConfig.from_kwargs(**self.config))
+        resolve_scenario(self.scenario, 1, self.sim)
         if isinstance(self.scenario, str) and self.scenario not in BUILT_IN_SCENARIOS:
             # A name the user registered in this process: carry the builder itself, so that spawned
             # workers (which never ran the registration) fly it too; files still show the name.
@@ -66,7 +79,6 @@ class EpisodeSpec:
         if len(set(sizes)) != len(sizes):
             raise ValueError(f"sizes must be distinct, got {list(sizes)}")
         object.__setattr__(self, "sizes", sizes)
-        SimConfig.from_kwargs(**self.config)  # unknown keys / bad values fail here, not in a worker
         object.__setattr__(self, "config", dict(self.config))
         object.__setattr__(self, "objective", make_objective(self.objective))
 
@@ -93,7 +105,7 @@ class EpisodeSpec:
         return {"scenario": self.scenario_name, "sizes": list(self.sizes), "config": dict(self.config),
                 "fitness": None if fit is None else {"type": type(fit).__name__,
                                                       **(asdict(fit) if is_dataclass(fit) else {})},
-                "objective": describe(self.objective)}
+                "objective": describe(self.objective), "model": self.model.name}
 
 
 @dataclass(frozen=True)
@@ -137,8 +149,8 @@ def fly_rows(spec: EpisodeSpec, weights: np.ndarray, seeds: Sequence[int]) -> di
     """Per-seed metrics ``{n: {metric: (P, S)}}`` of every row at every size of ``spec``."""
     out = {}
     for n in spec.sizes:
-        ev = evaluate(weights, scenario=spec.scenario, n_agents=n, seeds=list(seeds), fitness=spec.fitness,
-                      **spec.config)
+        ev = evaluate(weights, model=spec.model, scenario=spec.scenario, n_agents=n, seeds=list(seeds),
+                      fitness=spec.fitness, **spec.config)
         out[n] = ev.per_seed
     return out
 
@@ -153,6 +165,15 @@ def score_rows(spec: EpisodeSpec, flown: Mapping[int, Mapping[str, np.ndarray]],
     return BatchResult(objective=score(spec.objective, sizes), per_size=cand, reference=ref, seeds=tuple(seeds))
 
 
+def population_rows(spec: EpisodeSpec, weights: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """The validated ``(P, dim)`` population of ``spec``'s rule model and its objective's reference row (or None)."""
+    w = spec.model.validate(weights, name="population")
+    ref = spec.objective.reference
+    if ref is not None and not spec.model.is_paper and np.size(ref) != spec.model.dim:
+        ref = spec.model.embed(ref)[0]  # BREAM as the model, its own terms off
+    return w, ref
+
+
 class InProcessEvaluator:
     """Evaluate a whole population in one batched simulation in this process."""
 
@@ -161,8 +182,7 @@ class InProcessEvaluator:
 
     def __call__(self, weights: Any, seeds: Sequence[int]) -> BatchResult:
         """Fly ``weights (P, 20)`` (plus the objective's reference) on ``seeds`` at every size."""
-        w = validate_weights(weights, name="population")
-        ref = self.spec.objective.reference
+        w, ref = population_rows(self.spec, weights)
         rows = w if ref is None else np.vstack([w, ref])
         return score_rows(self.spec, self.fly(rows, tuple(int(s) for s in seeds)), len(w), seeds)
 
@@ -180,7 +200,41 @@ class InProcessEvaluator:
         self.close()
 
 
-def _init_worker(threads: int) -> None:
+def exit_with_parent(parent_pid: int) -> None:
+    """Make this (worker) process end when ``parent_pid`` dies, even by SIGKILL.
+
+    On Linux the kernel delivers SIGKILL on the parent's death (``prctl(PR_SET_PDEATHSIG)``);
+    everywhere a daemon thread also checks once a second that the parent is still ours. So a
+    killed run leaves no worker behind, and with them gone the pool's resource tracker sees
+    its pipe close and ends too.
+    """
+    import signal
+    import threading
+    import time
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _init_worker(threads: int, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        exit_with_parent(parent_pid)
     # Each worker gets its share of the cores, so the pool does not oversubscribe them.
     import numba
 
@@ -204,7 +258,7 @@ class PoolEvaluator(InProcessEvaluator):
         self.workers = workers
         threads = max(1, (os.cpu_count() or 1) // workers)
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_init_worker, initargs=(threads,))
+                                         initializer=_init_worker, initargs=(threads, os.getpid()))
 
     def fly(self, rows: np.ndarray, seeds: tuple[int, ...]) -> dict[int, dict[str, np.ndarray]]:
         chunks = split_rows(rows, self.workers)

@@ -15,7 +15,6 @@ used by the report are never seen during optimisation.
 
 from __future__ import annotations
 
-import dataclasses
 
 import json
 import os
@@ -31,11 +30,12 @@ from tqdm.auto import tqdm
 import flock_envs
 from flock_envs.fileio import atomic_write_text  # noqa: F401 -- re-exported for the tuners
 from flock_envs import BREAM, METRIC_NAMES, evaluate
-from flock_envs.params import WEIGHT_NAMES, validate_weights
+from flock_envs.params import WEIGHT_NAMES
+from flock_envs.models import get_rule_model
 from flock_envs.rulesets import load_rules, save_rules
 from flock_envs.scenarios import scenario_label
 
-from .stats import Comparison, paired_comparison
+from .stats import HIGHER_IS_BETTER, Comparison, paired_comparison  # noqa: F401
 
 #: Start-layout seeds of the final comparison; never used while optimising.
 HELD_OUT_SEEDS: tuple[int, ...] = tuple(range(1000, 1030))
@@ -121,7 +121,9 @@ class History:
     def append(self, record: Mapping[str, Any]) -> None:
         line = json.dumps(to_jsonable(record), allow_nan=False) + "\n"
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.path, "a") as fh:
+        # never through a symbolic link (a planted link would send the history elsewhere)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
+        with os.fdopen(fd, "a") as fh:
             fh.write(line)
             fh.flush()
             os.fsync(fh.fileno())
@@ -188,15 +190,21 @@ def progress_postfix(bar: tqdm, generation: int, best: float, mean: float) -> No
 
 def held_out_comparison(weights: Mapping[str, Any], *, n_agents: int, scenario: Any,
                         config: Mapping[str, Any] | None = None,
-                        seeds: Iterable[int] = HELD_OUT_SEEDS, fitness: Any = None) -> dict[str, dict[str, np.ndarray]]:
-    """Fly each labelled 20-vector on the held-out seeds, all in one batch.
+                        seeds: Iterable[int] = HELD_OUT_SEEDS, fitness: Any = None,
+                        model: Any = None) -> dict[str, dict[str, np.ndarray]]:
+    """Fly each labelled vector of ``model`` on the held-out seeds, all in one batch.
+
+    A 20-vector (BREAM) beside the vectors of a model with own parameters flies as that model
+    with its parameters at their defaults (the paper's model, bit for bit, for the shipped ones).
 
     Returns:
         ``{label: {metric: (S,) per-seed values}}``.
     """
+    m = get_rule_model(model)
     labels = list(weights)
-    stack = np.vstack([validate_weights(weights[k], name=k) for k in labels])
-    ev = evaluate(stack, scenario=scenario, n_agents=n_agents, seeds=list(seeds), fitness=fitness,
+    stack = np.vstack([m.embed(weights[k])[0] if not m.is_paper and np.size(weights[k]) == len(WEIGHT_NAMES)
+                       else m.validate(weights[k], name=k)[0] for k in labels])
+    ev = evaluate(stack, model=m, scenario=scenario, n_agents=n_agents, seeds=list(seeds), fitness=fitness,
                   **dict(config or {}))
     return {label: {k: v[i] for k, v in ev.per_seed.items()} for i, label in enumerate(labels)}
 
@@ -215,16 +223,6 @@ def _fmt_change(c: Comparison) -> str:
 
 
 #: Metrics where larger is better (every other one: smaller is better).
-HIGHER_IS_BETTER = frozenset({"arrival_rate"})
-_FLIPPED = {"better": "worse", "worse": "better", "better, n.s.": "worse, n.s.", "worse, n.s.": "better, n.s.",
-            "equal": "equal"}
-
-
-def _oriented(metric: str, c: Comparison) -> Comparison:
-    """``c`` with its verdict turned round for a metric where larger is better."""
-    return dataclasses.replace(c, verdict=_FLIPPED[c.verdict]) if metric in HIGHER_IS_BETTER else c
-
-
 def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseline: str,
                      metrics: Sequence[str] = METRIC_NAMES, rng: np.random.Generator | None = None) -> str:
     """Markdown: one row per metric, ``mean ± sd`` per label, paired change vs ``baseline``.
@@ -240,7 +238,7 @@ def comparison_table(per_seed: Mapping[str, Mapping[str, np.ndarray]], *, baseli
     lines = [head, "|---" * (1 + len(labels) + len(others)) + "|"]
     for m in metrics:
         cells = [f"{np.mean(per_seed[lb][m]):.4g} ± {_sd(per_seed[lb][m]):.2g}" for lb in labels]
-        changes = [_fmt_change(_oriented(m, paired_comparison(per_seed[baseline][m], per_seed[lb][m], rng=rng)))
+        changes = [_fmt_change(paired_comparison(per_seed[baseline][m], per_seed[lb][m], rng=rng, metric=m))
                    for lb in others]
         lines.append(f"| {m} | " + " | ".join(cells) + " | " + " | ".join(changes) + " |")
     return "\n".join(lines)
@@ -250,7 +248,7 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
                  config: Mapping[str, Any] | None, method: str, run_config: Mapping[str, Any] | None = None,
                  best_fitness: float | None = None, command: str | None = None,
                  seeds: Sequence[int] = HELD_OUT_SEEDS, fitness: Any = None,
-                 objective: str | None = None) -> dict[str, Any]:
+                 objective: str | None = None, on_size: Any = None, model: Any = None) -> dict[str, Any]:
     """Compare the best rules with BREAM on held-out seeds, paired, at every size; write ``report.md``.
 
     Args:
@@ -265,6 +263,7 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
         command: the command line that produced the run.
         seeds: held-out seeds (default :data:`HELD_OUT_SEEDS`, 30 layouts).
         objective: the objective's name, shown in the report.
+        on_size: called with each size once its held-out flights are done (progress).
 
     Returns:
         ``{"seeds", "fitness", "bream_fitness", "metrics", "bream_metrics", "sizes"}``: the
@@ -275,14 +274,14 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
     seeds = list(seeds)
     label = f"best ({method})"
     rng = np.random.default_rng(0)
-    vec = validate_weights(best_weights)[0]
+    vec = get_rule_model(model).validate(best_weights)[0]
     summary: dict[str, Any] = {"seeds": seeds, "sizes": {}}
     tables = []
     for n in sizes:
         per_seed = held_out_comparison({"BREAM": BREAM, label: vec}, n_agents=n, scenario=scenario,
-                                       config=config, seeds=seeds, fitness=fitness)
-        comp = {m: paired_comparison(per_seed["BREAM"][m], per_seed[label][m], rng=np.random.default_rng(0))
-                for m in (*METRIC_NAMES, "arrival_rate")}
+                                       config=config, seeds=seeds, fitness=fitness, model=model)
+        comp = {m: paired_comparison(per_seed["BREAM"][m], per_seed[label][m], rng=np.random.default_rng(0),
+                                     metric=m) for m in (*METRIC_NAMES, "arrival_rate")}
         summary["sizes"][str(n)] = {
             "fitness": float(np.mean(per_seed[label]["fitness"])),
             "bream_fitness": float(np.mean(per_seed["BREAM"]["fitness"])),
@@ -294,6 +293,8 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
         tables += [f"## {n} robots: held-out metrics (mean ± sd over {len(seeds)} layouts)", "",
                    comparison_table(per_seed, baseline="BREAM", metrics=(*METRIC_NAMES, "arrival_rate"), rng=rng),
                    ""]
+        if on_size is not None:
+            on_size(n)
     per_size = summary["sizes"].values()
     summary["fitness"] = float(np.mean([v["fitness"] for v in per_size]))
     summary["bream_fitness"] = float(np.mean([v["bream_fitness"] for v in per_size]))
@@ -334,10 +335,11 @@ def write_report(out_dir: str | os.PathLike, best_weights: Any, *, n_agents: int
 
 
 def write_best_rules(out_dir: str | os.PathLike, weights: Any, meta: Mapping[str, Any], *,
-                     name: str) -> Path:
-    """Write ``best_rules.json`` (atomic); ``meta`` gets the package version added."""
+                     name: str, model: Any = None, config: Any = None) -> Path:
+    """Write ``best_rules.json`` (atomic): the vector of ``model`` and the controller settings of
+    ``config`` (the run's SimConfig) it was tuned with; ``meta`` gets the package version added."""
     full = {"flock_envs_version": flock_envs.__version__, **to_jsonable(dict(meta))}
-    return save_rules(Path(out_dir) / BEST_RULES_FILE, weights, name=name, meta=full)
+    return save_rules(Path(out_dir) / BEST_RULES_FILE, weights, name=name, meta=full, model=model, config=config)
 
 
 @dataclass

@@ -11,6 +11,7 @@ faces share a single code path to :class:`~flock_envs.dynamics.Simulator` and
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Any, Callable, Sequence
 
 import gymnasium as gym
@@ -21,9 +22,10 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from ..dynamics import Simulator
-from ..evaluate import spawn_batch
+from ..evaluate import check_batch_memory, spawn_batch
 from ..metrics import Fitness, episode_metrics
-from ..params import N_WEIGHTS, WEIGHT_HIGH, WEIGHT_LOW, SimConfig, validate_weights
+from ..models import get_rule_model
+from ..params import SimConfig
 from ..scenarios import Scenario, ScenarioSpec, resolve_layouts, resolve_scenario, scenario_label
 from .render import HumanViewer, Renderer
 
@@ -34,6 +36,8 @@ RENDER_MODES = ["rgb_array", "human"]
 RENDER_FPS = 20
 #: Start-layout seeds are drawn from the env's ``np_random`` in ``[0, LAYOUT_SEED_HIGH)``.
 LAYOUT_SEED_HIGH = 2**31 - 1
+#: Layouts kept by layout seed (least recently used dropped first; a larger batch keeps all of its own).
+LAYOUT_CACHE = 1024
 
 
 def _config_feature(field: str, scale: float, meaning: str):
@@ -80,11 +84,14 @@ class ParamEpisodes:
         render_mode: ``None``, ``"rgb_array"`` or ``"human"``; any mode records trajectories.
         reward_mode: one of :data:`REWARD_MODES`.
         fitness: fitness object (default :class:`~flock_envs.metrics.ProductFitness`).
-        **config: :class:`~flock_envs.params.SimConfig` fields; unknown keys raise ``ValueError``.
+        model: the rule model whose vector is the action (:mod:`flock_envs.models`; default the
+            paper's 20 weights): the action space is its box.
+        **config: :class:`~flock_envs.params.SimConfig` fields (and ``platform``); unknown keys
+            raise ``ValueError``.
     """
 
     def __init__(self, scenario: ScenarioSpec = "tunnel", n_agents: int = 20, render_mode: str | None = None,
-                 reward_mode: str = "neg", fitness: Fitness | None = None, **config: Any):
+                 reward_mode: str = "neg", fitness: Fitness | None = None, model: Any = None, **config: Any):
         if reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
         if render_mode is not None and render_mode not in RENDER_MODES:
@@ -101,11 +108,12 @@ class ParamEpisodes:
         self.fitness = fitness
         self.observation_space = spaces.Box(np.zeros_like(OBSERVATION_HIGH), OBSERVATION_HIGH, dtype=np.float32)
         self.observation = self.observe(self.scenario)  # of layout seed 0 (every episode's, for a fixed map)
-        self.action_space = spaces.Box(WEIGHT_LOW.astype(np.float32), WEIGHT_HIGH.astype(np.float32),
-                                       shape=(N_WEIGHTS,), dtype=np.float32)
+        self.model = get_rule_model(model)
+        self.action_space = spaces.Box(self.model.low.astype(np.float32), self.model.high.astype(np.float32),
+                                       shape=(self.model.dim,), dtype=np.float32)
         self.trajectory: list | None = None  # of the last flown batch, when rendering
         self.flown: tuple[Scenario, ...] = ()  # the layouts of the last flown batch
-        self._by_seed: dict[int, Scenario] = {}
+        self._by_seed: OrderedDict[int, Scenario] = OrderedDict()
         self._renderers: dict[int, Renderer] = {}
         self._viewer: HumanViewer | None = None
 
@@ -118,25 +126,48 @@ class ParamEpisodes:
         return obs
 
     def layouts(self, seeds: Sequence[int]) -> tuple[Scenario, ...]:
-        """The layout of each layout seed (the same object for a fixed map; the last few kept)."""
-        missing = [s for s in dict.fromkeys(seeds) if s not in self._by_seed]
+        """The layout of each layout seed (the same object for a fixed map).
+
+        The layouts of the last :data:`LAYOUT_CACHE` seeds used are kept, and always all
+        of this call's (a batch of more sub-envs than that keeps its own), so the
+        ``reset`` that shows a batch its observations and the ``step`` that flies it
+        build each layout once.
+        """
+        wanted = list(dict.fromkeys(seeds))
+        missing = [s for s in wanted if s not in self._by_seed]
         if missing:
-            if len(self._by_seed) + len(missing) > 1024:
-                self._by_seed.clear()
             self._by_seed.update(zip(missing, resolve_layouts(self.spec, self.n_agents, self.config, missing)))
+        for s in wanted:  # least recently used first
+            self._by_seed.move_to_end(s)
+        while len(self._by_seed) > max(LAYOUT_CACHE, len(wanted)):
+            self._by_seed.popitem(last=False)
         return tuple(self._by_seed[s] for s in seeds)
+
+    def observe_layouts(self, layouts: Sequence[Scenario]) -> np.ndarray:
+        """``(len(layouts), 9)`` float32: :meth:`observe` of each layout, once per distinct one."""
+        rows: dict[int, np.ndarray] = {}
+        for sc in layouts:
+            if id(sc) not in rows:
+                rows[id(sc)] = self.observe(sc)
+        return np.stack([rows[id(sc)] for sc in layouts])
 
     def observations(self, seeds: Sequence[int]) -> np.ndarray:
         """``(len(seeds), 9)`` float32: the observation of each layout seed's episode."""
-        return np.stack([self.observe(sc) for sc in self.layouts(seeds)])
+        return self.observe_layouts(self.layouts(seeds))
+
+    def check_memory(self, episodes: int) -> None:
+        """Refuse (:class:`~flock_envs.params.MemoryLimitError`) a batch of ``episodes`` that
+        cannot fit, before any of its layouts is built or robot spawned."""
+        check_batch_memory(episodes, self.n_agents, self.config, record_trajectory=self.render_mode is not None)
 
     def check_actions(self, actions: Any, batch: int | None) -> np.ndarray:
-        """Validated float64 weights: ``(20,)`` -> ``(1, 20)`` when ``batch`` is None, else ``(batch, 20)``."""
+        """Validated float64 vectors: ``(dim,)`` -> ``(1, dim)`` when ``batch`` is None, else ``(batch, dim)``."""
         shape = np.shape(actions)
-        expected = (N_WEIGHTS,) if batch is None else (batch, N_WEIGHTS)
+        dim = self.model.dim
+        expected = (dim,) if batch is None else (batch, dim)
         if shape != expected:
             raise ValueError(f"action must have shape {expected}, got shape {shape}")
-        return validate_weights(actions, name="action" if batch is None else "actions")
+        return self.model.validate(actions, name="action" if batch is None else "actions")
 
     def fly(self, weights: np.ndarray, seeds: Sequence[int]) -> dict[str, np.ndarray]:
         """Fly row ``k`` of ``weights (K, 20)`` from start layout ``seeds[k]``, all as one batch.
@@ -144,10 +175,14 @@ class ParamEpisodes:
         Returns:
             ``{metric: (K,)}``: every order parameter, the fitness and its factors.
         """
+        self.check_memory(len(seeds))
         layouts = self.layouts(seeds)
         state = spawn_batch(layouts, self.n_agents, self.config, list(seeds))
         sim = Simulator(layouts, self.config, state, record_trajectory=self.render_mode is not None)
-        sim.run(weights)
+        if self.model.is_paper:
+            sim.run(weights)
+        else:
+            sim.fly(self.model, *self.model.split(weights))
         self.trajectory = sim.trajectory
         self.flown = layouts
         return episode_metrics(sim.series, sim.state, self.config, self.fitness)
@@ -219,6 +254,10 @@ _DOC_ARGUMENTS = """
     * ``render_mode``: ``None``, ``"rgb_array"`` or ``"human"``.
     * ``reward_mode``: ``"neg"`` (default, reward ``-F``) or ``"neg_log"`` (reward ``-log F``).
     * ``fitness``: a fitness object (default :class:`flock_envs.metrics.ProductFitness`).
+    * ``model``: the rule model whose vector is the action (``"gflock"``, the paper's 20
+      weights, by default; ``"gflock-brake"``: 34 parameters; see :mod:`flock_envs.models`).
+    * ``platform``: a platform profile (``flock_envs.platforms.PLATFORMS``); the fields
+      below override its values.
     * any :class:`flock_envs.params.SimConfig` field as a keyword, e.g. ``time_limit=60``,
       ``dt=0.1``; an unknown keyword raises ``ValueError`` naming it. The realism options
       (``position_noise``, ``latency``, ``packet_loss``, ``wind_speed``, ``failure_rate``, ...;
@@ -245,7 +284,8 @@ class GFlockParamEnv(gym.Env):
 
     ``Box(0, 1, (20,), float32)``: the weights in ``flock_envs.params.WEIGHTS`` order,
     index ``rule * 5 + term`` (``WEIGHT_NAMES[i]`` names entry ``i``). NaN/inf, a wrong
-    shape or a value outside ``[0, 1]`` raises ``ValueError`` naming it. For agents that
+    shape or a value outside ``[0, 1]`` raises ``ValueError`` naming it. With ``model=``, the
+    box of that rule model (its 20 weights, then its own parameters). For agents that
     want ``[-1, 1]`` use ``gymnasium.wrappers.RescaleAction(env, -1.0, 1.0)``.
 
     ## Observation Space
@@ -325,7 +365,9 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
     :class:`GFlockParamEnv` reset with seed ``seed + i`` (or ``seed[i]`` for a list):
     it has its own generator from which its layout seeds are drawn, so the results equal
     those of ``gym.make_vec(..., vectorization_mode="sync")`` -- without K separate
-    simulations.
+    simulations. A ``num_envs`` whose batch cannot fit in memory is refused when the env
+    is made (``flock_envs.params.MemoryLimitError``, naming the estimate); a fixed map
+    is built once for all sub-envs.
 
     ## Action Space
 
@@ -367,6 +409,7 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         self.core = ParamEpisodes(scenario, n_agents, render_mode, reward_mode, fitness, **config)
+        self.core.check_memory(int(num_envs))  # refused here, before reset builds num_envs layouts
         self.num_envs = int(num_envs)
         self.render_mode = render_mode
         self.single_observation_space = self.core.observation_space
@@ -413,8 +456,8 @@ class GFlockParamVectorEnv(gym.vector.VectorEnv):
         metrics = self.core.fly(weights, flown)
         rewards = self.core.rewards(metrics)
         final_obs = np.empty(self.num_envs, dtype=object)
-        for i in range(self.num_envs):  # K small observation rows, not robots
-            final_obs[i] = self.core.observe(self.core.flown[i])
+        for i, row in enumerate(self.core.observe_layouts(self.core.flown)):  # K small rows, not robots
+            final_obs[i] = row
         final_info = {name: np.asarray(v, dtype=np.float64) for name, v in metrics.items()}
         final_info["layout_seed"] = np.array(flown, dtype=np.int64)
         final_info.update({f"_{name}": np.ones(self.num_envs, dtype=bool) for name in list(final_info)})

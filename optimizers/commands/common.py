@@ -69,6 +69,36 @@ def sim_config(args: argparse.Namespace) -> dict[str, Any]:
     return {name: getattr(args, f"cfg_{name}") for name in names if getattr(args, f"cfg_{name}", None) is not None}
 
 
+#: Largest rules file read (a rules file is a few kB).
+MAX_RULES_FILE_BYTES = 2**20
+
+
+def check_input_file(path: Any, what: str, limit: int = MAX_RULES_FILE_BYTES) -> Path:
+    """An input file to read whole: no FIFO or device, and at most ``limit`` bytes (a missing file or a
+    folder is left to the reader, whose error names it).
+
+    Checked before any read, so ``/dev/zero`` or a FIFO is refused at once instead of read for ever.
+    """
+    import os
+    import stat
+
+    from flock_envs.params import format_bytes
+
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except OSError:
+        return path  # missing or unreadable: the reader says so, naming the file
+    if stat.S_ISDIR(st.st_mode):
+        return path  # the reader names a folder as such
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{what} {path} is not a regular file (a device, FIFO or socket); refusing to read it")
+    if st.st_size > limit:
+        raise ValueError(f"{what} {path} is {format_bytes(st.st_size)}, more than a rules file can be "
+                         f"({format_bytes(limit)})")
+    return path
+
+
 def check_outputs(paths: dict[str, Any], force: bool) -> None:
     """Check every named output file before any work: no folder in the way, writable,
     and no existing file unless ``force`` (see :func:`flock_envs.fileio.refuse_overwrite`).
