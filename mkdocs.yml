@@ -69,6 +69,7 @@ nav:
   - Tuners: tuners.md
   - Results: results.md
   - Performance: performance.md
+  - Speed profile: performance-profile.md
   - Extending: extending.md
   - Architecture: architecture.md
   - API reference:
