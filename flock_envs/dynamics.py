@@ -487,6 +487,9 @@ def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, 
     no_weights = np.zeros((0, weights.shape[1]))
     n_active = series.n_active
     sample = brake.sample[0]
+    # the clearance may skip far robots' contact tests (the loop starts after a checked step). A
+    # run-time bool, not the literal True: numba would compile _act_kernel a second time for it
+    use_clearance = k >= 0
     while k < max_steps:
         left = 0
         for b in range(B):
@@ -505,10 +508,10 @@ def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, 
         if brake.extra.shape[0] > 0:
             _brake_kernel(weights, brake.extra, S, Q, order, L, brake.par, real_params, sample,
                           sample * act_params.dt, context, features, brake.dv)
-            _act_kernel(k, S, brake.dv, no_weights, context, features, clearance, sensed_pos, True, order,
+            _act_kernel(k, S, brake.dv, no_weights, context, features, clearance, sensed_pos, use_clearance, order,
                         act_params, real_params, L, series)
         else:
-            _act_kernel(k, S, no_dv, weights, context, features, clearance, sensed_pos, True, order, act_params,
+            _act_kernel(k, S, no_dv, weights, context, features, clearance, sensed_pos, use_clearance, order, act_params,
                         real_params, L, series)
     brake.sample[0] = sample
     return k

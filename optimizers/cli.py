@@ -21,7 +21,7 @@ import importlib
 import os
 import sys
 
-COMMANDS = ("simulate", "optimize", "reproduce", "train_rl", "transfer")
+COMMANDS = ("simulate", "optimize", "reproduce", "train_rl", "transfer", "warmup")
 
 #: Exit statuses.
 EXIT_USAGE = 2

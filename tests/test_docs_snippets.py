@@ -124,6 +124,10 @@ def isolated_registries(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     kept = [(table, dict(table)) for table in (flock_envs.SCENARIOS, flock_envs.ENV_IDS, registry,
                                                flock_envs.RULE_MODELS, flock_envs.PLATFORMS, optimizers.TUNERS)]
+    # a snippet meets the shipped tuners only, not those another test registered in this process
+    for name in [n for n, t in optimizers.TUNERS.items()
+                 if not getattr(t.factory, "__module__", "").startswith("optimizers")]:
+        del optimizers.TUNERS[name]
     yield tmp_path
     for table, saved in kept:
         table.clear()

@@ -27,3 +27,9 @@ def test_an_unknown_warmup_part_is_named():
 
     with pytest.raises(ValueError, match="unknown warm-up part 'everything'; parts: \\['act'\\]"):
         compile_part("everything")
+
+
+def test_gflock_warmup_command():
+    from optimizers.cli import main
+
+    assert main(["warmup"]) == 0
