@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from .geometry import motion_offset
 from .params import N_RULES, N_TERMS, RULES, TERMS, SimConfig, as_real_array, validate_weights
 from .rulesets import RuleSet, ruleset
 from .scenarios import Scenario, ScenarioSpec, layout_rng, resolve_scenario
@@ -116,18 +117,9 @@ class PaperRobotModel:
         return (config.dt * config.gain) * total
 
 
-def _motion_offset(kind: int, par: np.ndarray, t: float) -> tuple[float, float]:
-    """Translation of a moving obstacle at time t (pure Python twin of ``geometry.motion_offset``)."""
-    if kind == 0:
-        dx = par[2] - par[0]
-        dy = par[3] - par[1]
-        length = math.sqrt(dx * dx + dy * dy)
-        u = t * par[4] / (2.0 * length) + par[5]
-        u = u - math.floor(u)
-        w = 2.0 * u if u < 0.5 else 2.0 - 2.0 * u
-        return par[0] + w * dx, par[1] + w * dy
-    theta = 2.0 * math.pi * par[4] + t * par[3] / par[2]
-    return par[0] + par[2] * math.cos(theta), par[1] + par[2] * math.sin(theta)
+#: Translation of a moving obstacle at time t: the simulator's own function, run as plain Python
+#: (its ``py_func``: no compiled code on the robot).
+_motion_offset = motion_offset.py_func
 
 
 class _Edges:
