@@ -274,12 +274,12 @@ def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: 
             return RuleSet(BREAM.copy(), name="BREAM")
         if low == "brian":  # the per-size rules where they ship, else the generalist
             if n_agents in shipped_sizes():
-                vec, meta = brian_rules(n_agents)
-                return RuleSet(vec, name=f"BRIAN (n={n_agents})", meta=meta)
+                rs = _shipped(f"brian_n{n_agents}.json")
+                return RuleSet(rs.vector, rs.model, rs.config, f"BRIAN (n={n_agents})", rs.meta)
             low = "brian-generalist"
         if low == "brian-generalist":
-            vec, meta = brian_rules(None)
-            return RuleSet(vec, name="BRIAN (generalist)", meta=meta)
+            rs = _shipped(GENERALIST_FILE)
+            return RuleSet(rs.vector, rs.model, rs.config, "BRIAN (generalist)", rs.meta)
         if low == "brian-robust":
             rs = brian_robust()
             return RuleSet(rs.vector, rs.model, rs.config, "BRIAN-robust", rs.meta)

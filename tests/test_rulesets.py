@@ -107,3 +107,15 @@ def test_package_exports():
     env = flock_envs.parallel_env(n_agents=3, time_limit=2.0)
     assert env.possible_agents == ["robot_0", "robot_1", "robot_2"] and env.config.time_limit == 2.0
     assert flock_envs.ENV_IDS["tunnel"] in __import__("gymnasium").registry
+
+
+@pytest.mark.parametrize("n", [None, 20, 60, 100])
+def test_shipped_brian_files_record_the_controller_settings_they_were_tuned_with(n):
+    # the context model the rules need (blocked_lookahead = 10 m) is written in the file and applied
+    from flock_envs.rulesets import CONTROLLER_FIELDS, ruleset
+
+    _, meta = brian_rules(n)
+    assert set(meta["controller"]) == set(CONTROLLER_FIELDS) and meta["controller"]["blocked_lookahead"] == 10.0
+    assert meta["model"] == "gflock"
+    rs = ruleset("brian" if n else "brian-generalist", n or 20)
+    assert rs.config["blocked_lookahead"] == 10.0
