@@ -114,6 +114,17 @@ def _excess(rvx, rvy, allowed):
 
 
 @nb.njit(cache=True, inline="always")
+def _closer(px, py, seg_a, seg_b, s_, best, bqx, bqy, bs):
+    """The nearest point so far ``(best squared distance, x, y, edge)``, with edge ``s_`` considered
+    (strictly closer only: the first of equals stays, as in the sensing kernel)."""
+    qx, qy = seg_nearest(px, py, seg_a[s_, 0], seg_a[s_, 1], seg_b[s_, 0], seg_b[s_, 1])
+    dsq = (px - qx) ** 2 + (py - qy) ** 2
+    if dsq < best:
+        return dsq, qx, qy, s_
+    return best, bqx, bqy, bs
+
+
+@nb.njit(cache=True, inline="always")
 def _shill(vx, vy, ex, ey, d, nx, ny, x):
     """The wall-braking excess against one obstacle whose nearest point is ``d`` away along ``(ex, ey) / d``.
 
@@ -230,15 +241,8 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                 bqy = 0.0
                 bs = 0
                 while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
-                    s_ = L.grid_edges[q]
+                    best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
                     q += 1
-                    qx, qy = seg_nearest(px, py, L.seg_a[s_, 0], L.seg_a[s_, 1], L.seg_b[s_, 0], L.seg_b[s_, 1])
-                    dsq = (px - qx) ** 2 + (py - qy) ** 2
-                    if dsq < best:
-                        best = dsq
-                        bqx = qx
-                        bqy = qy
-                        bs = s_
                 if best < r3sq:
                     ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
                     sx += ex
@@ -252,13 +256,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
             bqy = 0.0
             bs = 0
             for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
-                qx, qy = seg_nearest(lx, ly, L.mv_a[s_, 0], L.mv_a[s_, 1], L.mv_b[s_, 0], L.mv_b[s_, 1])
-                dsq = (lx - qx) ** 2 + (ly - qy) ** 2
-                if dsq < best:
-                    best = dsq
-                    bqx = qx
-                    bqy = qy
-                    bs = s_
+                best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
             if best < r3sq:
                 ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
                                 L.mv_normal[bs, 1], x)

@@ -182,6 +182,20 @@ def _polygon_contact(sx, sy, ex, ey, seg_a, seg_b, lo, hi, radius, end_radius2):
 
 
 @nb.njit(cache=True, inline="always")
+def _dv_limited(ddx, ddy, dv_max):
+    """``(ddx, ddy)`` scaled down to length ``dv_max = a_max * dt`` if longer (the acceleration limit)."""
+    m = math.sqrt(ddx * ddx + ddy * ddy)
+    if m > dv_max:
+        if m == math.inf:  # the squares overflowed: scale down first (exact, a power of 2)
+            ddx *= 2.0 ** -600
+            ddy *= 2.0 ** -600
+            m = math.sqrt(ddx * ddx + ddy * ddy)
+        ddx *= dv_max / m
+        ddy *= dv_max / m
+    return ddx, ddy
+
+
+@nb.njit(cache=True, inline="always")
 def _speed_limited(vx, vy, v_max):
     """``(vx, vy)`` scaled down to speed ``v_max`` if faster."""
     sp = math.sqrt(vx * vx + vy * vy)
@@ -297,14 +311,7 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, sensed_pos, use
             else:
                 ddx = dv[b, i, 0]
                 ddy = dv[b, i, 1]
-            m = math.sqrt(ddx * ddx + ddy * ddy)
-            if m > dv_max:
-                if m == math.inf:  # the squares overflowed: scale down first (exact, a power of 2)
-                    ddx *= 2.0 ** -600
-                    ddy *= 2.0 ** -600
-                    m = math.sqrt(ddx * ddx + ddy * ddy)
-                ddx *= dv_max / m
-                ddy *= dv_max / m
+            ddx, ddy = _dv_limited(ddx, ddy, dv_max)
             x0[i] = pos[b, i, 0]
             y0[i] = pos[b, i, 1]
             if R.on:

@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from .dynamics import _dv_limited
 from .geometry import motion_offset
 from .params import N_RULES, N_TERMS, RULES, TERMS, SimConfig, as_real_array, validate_weights
 from .rulesets import RuleSet, ruleset
@@ -233,17 +234,9 @@ def speed_limited(v: np.ndarray, v_max: float) -> np.ndarray:
 
 
 def acceleration_limited(dv: np.ndarray, dv_max: float) -> np.ndarray:
-    """``dv`` scaled down to length ``dv_max = a_max * dt`` if longer (the action layer's limit)."""
-    ddx, ddy = float(dv[0]), float(dv[1])
-    m = math.sqrt(ddx * ddx + ddy * ddy)
-    if m > dv_max:
-        if m == math.inf:  # the squares overflowed: scale down first (exact, a power of 2)
-            ddx *= 2.0 ** -600
-            ddy *= 2.0 ** -600
-            m = math.sqrt(ddx * ddx + ddy * ddy)
-        ddx *= dv_max / m
-        ddy *= dv_max / m
-    return np.array([ddx, ddy])
+    """``dv`` scaled down to length ``dv_max = a_max * dt`` if longer: the action layer's own limit
+    (``dynamics._dv_limited``), run as plain Python."""
+    return np.array(_dv_limited.py_func(float(dv[0]), float(dv[1]), dv_max))
 
 
 def robot_model_of(rules: RuleSet) -> RobotModel:
