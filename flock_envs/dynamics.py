@@ -226,6 +226,162 @@ def _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R):
     return vx, vy
 
 
+@nb.njit(cache=True, inline="always")
+def _fails(b, i, k, t_now, alive, failed, death_time, vel, fail_index, fail_count, keys, R):
+    """Whether robot ``i`` suffers a hardware failure at step ``k`` (realism option
+    ``failure_rate``): it then stops where it is and is an obstacle from now on."""
+    if not (R.on and R.fail_p > 0.0 and uniform(keys[b], STREAM_FAILURE, k, i, 0) < R.fail_p):
+        return False
+    alive[b, i] = False
+    failed[b, i] = True
+    death_time[b, i] = t_now
+    vel[b, i, 0] = 0.0
+    vel[b, i, 1] = 0.0
+    fail_index[b, fail_count[b]] = i
+    fail_count[b] += 1
+    return True
+
+
+@nb.njit(cache=True, inline="always")
+def _move(b, i, k, lay, dv, weights, context, features, pos, vel, cmd, gust, keys, P, R, L):
+    """Robot ``i``'s step: its velocity change (eq. (1)'s weighted sum of its context rule,
+    or ``dv``'s), limited to ``a_max * dt``, added to its velocity (speed-limited; under the
+    realism options through :func:`_real_velocity`, and the air carries it), and the move."""
+    if weights.shape[0] > 0:
+        ddx = _rule_dv(weights, context, features, P.scale, b, i, 0)  # Eq. (1)
+        ddy = _rule_dv(weights, context, features, P.scale, b, i, 1)
+    else:
+        ddx = dv[b, i, 0]
+        ddy = dv[b, i, 1]
+    ddx, ddy = _dv_limited(ddx, ddy, P.a_max * P.dt)
+    if R.on:
+        vx, vy = _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R)
+        wx, wy = flow_at(pos[b, i, 0], pos[b, i, 1], b, lay, gust, R, L)
+        vel[b, i, 0] = vx
+        vel[b, i, 1] = vy
+        pos[b, i, 0] += (vx + wx) * P.dt
+        pos[b, i, 1] += (vy + wy) * P.dt
+        return
+    vx, vy = _speed_limited(vel[b, i, 0] + ddx, vel[b, i, 1] + ddy, P.v_max)
+    vel[b, i, 0] = vx
+    vel[b, i, 1] = vy
+    pos[b, i, 0] += vx * P.dt
+    pos[b, i, 1] += vy * P.dt
+
+
+@nb.njit(cache=True, inline="always")
+def _far_from_walls(b, i, sx, sy, pos, vel, clearance, sensed_pos, P, R):
+    """Whether the clearance sensed before the step proves robot ``i``'s path from ``(sx, sy)``
+    reaches no edge: it exceeds ``robot_radius`` plus the step (it was outside every polygon)."""
+    if R.on:
+        # sensed at sensed_pos (what the robot perceived, maybe long ago): a lower bound
+        # here is it minus the distance from there; the step is the real displacement
+        # (the air carries the robot too)
+        gap = clearance[b, i] - math.sqrt((sx - sensed_pos[b, i, 0]) ** 2 + (sy - sensed_pos[b, i, 1]) ** 2)
+        step = math.sqrt((pos[b, i, 0] - sx) ** 2 + (pos[b, i, 1] - sy) ** 2)
+        return gap > P.robot_radius + step + 1e-6
+    step = math.sqrt(vel[b, i, 0] ** 2 + vel[b, i, 1] ** 2) * P.dt
+    return clearance[b, i] > P.robot_radius + step + 1e-6
+
+
+@nb.njit(cache=True, inline="always")
+def _wall_contact(lay, sx, sy, px, py, P, L):
+    """The first contact of the path ``(sx, sy) -> (px, py)`` with the static polygons of
+    layout ``lay`` (:func:`_polygon_contact`; polygons whose bounding box the path cannot
+    reach are skipped whole): a path fraction, 2.0 for none."""
+    rr = P.robot_radius
+    lo_x = min(px, sx) - rr
+    hi_x = max(px, sx) + rr
+    lo_y = min(py, sy) - rr
+    hi_y = max(py, sy) + rr
+    t_hit = 2.0
+    for p in range(L.layout_poly[lay], L.layout_poly[lay + 1]):
+        if hi_x < L.bbox[p, 0] or lo_x > L.bbox[p, 2] or hi_y < L.bbox[p, 1] or lo_y > L.bbox[p, 3]:
+            continue
+        t_hit = min(t_hit, _polygon_contact(sx, sy, px, py, L.seg_a, L.seg_b, L.poly_start[p],
+                                            L.poly_start[p + 1], rr, rr * rr))
+    return t_hit
+
+
+@nb.njit(cache=True, inline="always")
+def _mover_contact(m_lo, m_hi, o0, o1, sx0, sy0, px, py, P, L):
+    """The first contact with the moving obstacles ``m_lo:m_hi`` of a path ``(sx0, sy0) ->
+    (px, py)``, swept in each obstacle's own frame, where the robot moves from ``x0 - o(t_prev)``
+    to ``pos - o(t_now)`` (``o0``, ``o1``: the offsets), so a robot dies whether it runs into
+    the obstacle or the obstacle into it. No end-point test: the sweep covers the motion."""
+    rr = P.robot_radius
+    t_hit = 2.0
+    for mp in range(m_lo, m_hi):
+        sx = sx0 - o0[mp - m_lo, 0]
+        sy = sy0 - o0[mp - m_lo, 1]
+        ex = px - o1[mp - m_lo, 0]
+        ey = py - o1[mp - m_lo, 1]
+        if (max(sx, ex) + rr < L.mv_bbox[mp, 0] or min(sx, ex) - rr > L.mv_bbox[mp, 2]
+                or max(sy, ey) + rr < L.mv_bbox[mp, 1] or min(sy, ey) - rr > L.mv_bbox[mp, 3]):
+            continue
+        t_hit = min(t_hit, _polygon_contact(sx, sy, ex, ey, L.mv_a, L.mv_b, L.mv_start[mp],
+                                            L.mv_start[mp + 1], rr, 0.0))
+    return t_hit
+
+
+@nb.njit(cache=True, inline="always")
+def _stop_at(b, i, t_hit, sx, sy, pos, dies):
+    """A contact at path fraction ``t_hit`` (<= 1) kills robot ``i``; one before the step's
+    end (< 1) stops it at the first contact."""
+    if t_hit <= 1.0:
+        dies[i] = True
+        if t_hit < 1.0:
+            px = pos[b, i, 0]
+            py = pos[b, i, 1]
+            pos[b, i, 0] = sx + t_hit * (px - sx)
+            pos[b, i, 1] = sy + t_hit * (py - sy)
+
+
+@nb.njit(cache=True, inline="always")
+def _mover_offsets(lay, t_now, dt, L):
+    """Where the moving obstacles of layout ``lay`` are at the step's start and end."""
+    m_lo = L.layout_mv[lay]
+    m_hi = L.layout_mv[lay + 1]
+    o0 = np.empty((m_hi - m_lo, 2))
+    o1 = np.empty((m_hi - m_lo, 2))
+    for mp in range(m_lo, m_hi):
+        ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_now - dt)
+        o0[mp - m_lo, 0] = ox
+        o0[mp - m_lo, 1] = oy
+        ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_now)
+        o1[mp - m_lo, 0] = ox
+        o1[mp - m_lo, 1] = oy
+    return o0, o1
+
+
+@nb.njit(cache=True, inline="always")
+def _hits_failed(b, i, pos, fail_index, fail_count, cd2):
+    """Whether robot ``i`` ends within the collision distance of a failed robot."""
+    for q in range(fail_count[b]):
+        f = fail_index[b, q]
+        if (pos[b, i, 0] - pos[b, f, 0]) ** 2 + (pos[b, i, 1] - pos[b, f, 1]) ** 2 < cd2:
+            return True
+    return False
+
+
+@nb.njit(cache=True, inline="always")
+def _settle(b, i, t_now, dead, tr2, lay, pos, vel, alive, arrived, death_time, arrival_time, L):
+    """Robot ``i``'s fate at the step's end: it dies (``dead``) or arrives in the target
+    circle (radius^2 ``tr2``); either way it stops."""
+    if dead:
+        alive[b, i] = False
+        death_time[b, i] = t_now
+    else:
+        dx = pos[b, i, 0] - L.target[lay, 0]
+        dy = pos[b, i, 1] - L.target[lay, 1]
+        if not dx * dx + dy * dy <= tr2:
+            return
+        arrived[b, i] = True
+        arrival_time[b, i] = t_now
+    vel[b, i, 0] = 0.0
+    vel[b, i, 1] = 0.0
+
+
 @nb.njit(parallel=True, cache=True)
 def _act_kernel(k, S, dv, weights, context, features, clearance, sensed_pos, use_clearance, order, P, R, L,
                 series):
@@ -248,195 +404,67 @@ def _act_kernel(k, S, dv, weights, context, features, clearance, sensed_pos, use
             kick, the air carries them, and a robot that comes within the collision distance
             of a failed one dies. Otherwise none of this code runs (the ideal step, bit for bit).
         series: the :class:`~flock_envs.state.SeriesColumns`, column ``k`` written.
+
+    A robot dies if its path over the step comes within ``robot_radius`` of an obstacle edge
+    (swept, so no step jumps over an edge), ends inside a polygon, or comes within the
+    collision distance of another robot (or of a failed one).
     """
-    # The arrays are bound to locals: numba 0.68's parfors drop writes made through a named
-    # tuple's field inside prange (``t.b[i] = x`` is lost), so every array written below is a
-    # local name; the read-only ones used in the inner loops are bound too, for brevity.
+    # Written arrays are bound to locals: numba 0.68's parfors drop writes made through a
+    # named tuple's field inside prange (``t.b[i] = x`` is lost).
     pos = S.pos
     vel = S.vel
     alive = S.alive
     arrived = S.arrived
+    failed = S.failed
     death_time = S.death_time
     arrival_time = S.arrival_time
-    failed = S.failed
     fail_index = S.fail_index
     fail_count = S.fail_count
     cmd = S.cmd
     gust = S.gust
-    keys = S.key
     index = order.index
     count = order.count
     xs = order.x
-    scale = P.scale
-    dt = P.dt
-    robot_radius = P.robot_radius
-    seg_a = L.seg_a
-    seg_b = L.seg_b
-    bbox = L.bbox
-    mv_a = L.mv_a
-    mv_b = L.mv_b
-    mv_bbox = L.mv_bbox
     B, N = alive.shape
-    t_now = k * dt
-    dv_max = P.a_max * dt
+    t_now = k * P.dt
     cd2 = P.collision_distance * P.collision_distance
-    rr2 = robot_radius * robot_radius
     for b in nb.prange(B):
         lay = L.member[b]  # the member's layout: its polygons and target
-        tr2 = L.target_radius[lay] * L.target_radius[lay]
         was_active = np.empty(N, dtype=np.bool_)
         dies = np.zeros(N, dtype=np.bool_)
         x0 = np.empty(N)  # (N,) position before the step: the contact test sweeps x0 -> pos
         y0 = np.empty(N)
         if R.on and R.gust_sd > 0.0:
-            gust_step(b, k, keys, gust, R)
+            gust_step(b, k, S.key, gust, R)
         for i in range(N):
             was_active[i] = alive[b, i] and not arrived[b, i]
-            if not was_active[i]:
-                continue
-            if R.on and R.fail_p > 0.0 and uniform(keys[b], STREAM_FAILURE, k, i, 0) < R.fail_p:
-                # a hardware failure: the robot stops where it is and is an obstacle from now on
+            if was_active[i] and _fails(b, i, k, t_now, alive, failed, death_time, vel, fail_index, fail_count,
+                                        S.key, R):
                 was_active[i] = False
-                alive[b, i] = False
-                failed[b, i] = True
-                death_time[b, i] = t_now
-                vel[b, i, 0] = 0.0
-                vel[b, i, 1] = 0.0
-                fail_index[b, fail_count[b]] = i
-                fail_count[b] += 1
-                continue
-            if weights.shape[0] > 0:
-                ddx = _rule_dv(weights, context, features, scale, b, i, 0)
-                ddy = _rule_dv(weights, context, features, scale, b, i, 1)
-            else:
-                ddx = dv[b, i, 0]
-                ddy = dv[b, i, 1]
-            ddx, ddy = _dv_limited(ddx, ddy, dv_max)
-            x0[i] = pos[b, i, 0]
-            y0[i] = pos[b, i, 1]
-            if R.on:
-                vx, vy = _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R)
-                wx, wy = flow_at(x0[i], y0[i], b, lay, gust, R, L)
-                vel[b, i, 0] = vx
-                vel[b, i, 1] = vy
-                pos[b, i, 0] += (vx + wx) * dt  # the air carries the robot
-                pos[b, i, 1] += (vy + wy) * dt
-                continue
-            vx, vy = _speed_limited(vel[b, i, 0] + ddx, vel[b, i, 1] + ddy, P.v_max)
-            vel[b, i, 0] = vx
-            vel[b, i, 1] = vy
-            pos[b, i, 0] += vx * dt
-            pos[b, i, 1] += vy * dt
-        # obstacle contact, swept over the step: the robot dies if its path x0 -> pos comes
-        # within robot_radius of an edge (so no step, however long, jumps over an edge), if it
-        # ends within robot_radius of one or inside a polygon (even-odd per polygon); a robot
-        # that dies on an edge stops at its first contact. Polygons whose bounding box is
-        # out of reach of the path are skipped whole, and so is every robot whose clearance
-        # before the step exceeds robot_radius plus its step length (it was outside every
-        # polygon, so its path cannot reach or cross an edge).
-        for i in range(N):
-            if not was_active[i]:
-                continue
-            if use_clearance and R.on:
-                # the clearance was sensed at sensed_pos (what the robot perceived, maybe long
-                # ago): a lower bound here is it minus the distance from there; the step is the
-                # real displacement (the air carries the robot too)
-                gap = clearance[b, i] - math.sqrt((x0[i] - sensed_pos[b, i, 0]) ** 2
-                                                  + (y0[i] - sensed_pos[b, i, 1]) ** 2)
-                step = math.sqrt((pos[b, i, 0] - x0[i]) ** 2 + (pos[b, i, 1] - y0[i]) ** 2)
-                if gap > robot_radius + step + 1e-6:
-                    continue
-            elif use_clearance:
-                step = math.sqrt(vel[b, i, 0] ** 2 + vel[b, i, 1] ** 2) * dt
-                if clearance[b, i] > robot_radius + step + 1e-6:
-                    continue
-            px = pos[b, i, 0]
-            py = pos[b, i, 1]
-            sx = x0[i]
-            sy = y0[i]
-            lo_x = min(px, sx) - robot_radius
-            hi_x = max(px, sx) + robot_radius
-            lo_y = min(py, sy) - robot_radius
-            hi_y = max(py, sy) + robot_radius
-            t_hit = 2.0
-            for p in range(L.layout_poly[lay], L.layout_poly[lay + 1]):
-                if (hi_x < bbox[p, 0] or lo_x > bbox[p, 2] or hi_y < bbox[p, 1] or lo_y > bbox[p, 3]):
-                    continue
-                t_hit = min(t_hit, _polygon_contact(sx, sy, px, py, seg_a, seg_b, L.poly_start[p],
-                                                    L.poly_start[p + 1], robot_radius, rr2))
-            if t_hit <= 1.0:
-                dies[i] = True
-                if t_hit < 1.0:  # stopped at the first contact
-                    pos[b, i, 0] = sx + t_hit * (px - sx)
-                    pos[b, i, 1] = sy + t_hit * (py - sy)
-        # moving obstacles: the same swept test in each obstacle's own frame, where the
-        # robot moves from x0 - o(t_prev) to pos - o(t_now) (both move linearly within the
-        # step), so a robot dies whether it runs into the obstacle or the obstacle into it.
-        # No clearance shortcut: the obstacle moves too (and there are few of them).
-        m_lo = L.layout_mv[lay]
-        m_hi = L.layout_mv[lay + 1]
-        if m_hi > m_lo:
-            o0 = np.empty((m_hi - m_lo, 2))
-            o1 = np.empty((m_hi - m_lo, 2))
-            for mp in range(m_lo, m_hi):
-                ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_now - dt)
-                o0[mp - m_lo, 0] = ox
-                o0[mp - m_lo, 1] = oy
-                ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_now)
-                o1[mp - m_lo, 0] = ox
-                o1[mp - m_lo, 1] = oy
-            for i in range(N):
-                if not was_active[i] or dies[i]:
-                    continue
-                px = pos[b, i, 0]
-                py = pos[b, i, 1]
-                t_hit = 2.0
-                for mp in range(m_lo, m_hi):
-                    sx = x0[i] - o0[mp - m_lo, 0]
-                    sy = y0[i] - o0[mp - m_lo, 1]
-                    ex = px - o1[mp - m_lo, 0]
-                    ey = py - o1[mp - m_lo, 1]
-                    if (max(sx, ex) + robot_radius < mv_bbox[mp, 0] or min(sx, ex) - robot_radius > mv_bbox[mp, 2]
-                            or max(sy, ey) + robot_radius < mv_bbox[mp, 1]
-                            or min(sy, ey) - robot_radius > mv_bbox[mp, 3]):
-                        continue
-                    # (no end-point test: the swept test covers the obstacle's own motion)
-                    t_hit = min(t_hit, _polygon_contact(sx, sy, ex, ey, mv_a, mv_b, L.mv_start[mp],
-                                                        L.mv_start[mp + 1], robot_radius, 0.0))
-                if t_hit <= 1.0:
-                    dies[i] = True
-                    if t_hit < 1.0:
-                        pos[b, i, 0] = x0[i] + t_hit * (px - x0[i])
-                        pos[b, i, 1] = y0[i] + t_hit * (py - y0[i])
-        # robot-robot collisions among the robots that moved this step, swept in x order
-        # (last step's order, re-sorted: the robots moved little)
-        if cd2 > 0.0:
-            m = _sort_by_x(b, pos, was_active, index, count, xs)
-            _collisions(b, pos, index, xs, m, cd2, dies)
-        if R.on:  # running into a failed robot
+            if was_active[i]:
+                x0[i] = pos[b, i, 0]
+                y0[i] = pos[b, i, 1]
+                _move(b, i, k, lay, dv, weights, context, features, pos, vel, cmd, gust, S.key, P, R, L)
+        for i in range(N):  # static obstacles
+            if was_active[i] and not (use_clearance and _far_from_walls(b, i, x0[i], y0[i], pos, vel, clearance,
+                                                                        sensed_pos, P, R)):
+                _stop_at(b, i, _wall_contact(lay, x0[i], y0[i], pos[b, i, 0], pos[b, i, 1], P, L),
+                         x0[i], y0[i], pos, dies)
+        if L.layout_mv[lay + 1] > L.layout_mv[lay]:  # moving obstacles (few: no clearance shortcut)
+            o0, o1 = _mover_offsets(lay, t_now, P.dt, L)
             for i in range(N):
                 if was_active[i] and not dies[i]:
-                    for q in range(fail_count[b]):
-                        f = fail_index[b, q]
-                        if (pos[b, i, 0] - pos[b, f, 0]) ** 2 + (pos[b, i, 1] - pos[b, f, 1]) ** 2 < cd2:
-                            dies[i] = True
-                            break
+                    t_hit = _mover_contact(L.layout_mv[lay], L.layout_mv[lay + 1], o0, o1, x0[i], y0[i],
+                                           pos[b, i, 0], pos[b, i, 1], P, L)
+                    _stop_at(b, i, t_hit, x0[i], y0[i], pos, dies)
+        if cd2 > 0.0:  # robot-robot, swept in x order (last step's, re-sorted: robots moved little)
+            m = _sort_by_x(b, pos, was_active, index, count, xs)
+            _collisions(b, pos, index, xs, m, cd2, dies)
+        tr2 = L.target_radius[lay] * L.target_radius[lay]
         for i in range(N):
-            if not was_active[i]:
-                continue
-            if dies[i]:
-                alive[b, i] = False
-                death_time[b, i] = t_now
-                vel[b, i, 0] = 0.0
-                vel[b, i, 1] = 0.0
-            else:
-                dx = pos[b, i, 0] - L.target[lay, 0]
-                dy = pos[b, i, 1] - L.target[lay, 1]
-                if dx * dx + dy * dy <= tr2:
-                    arrived[b, i] = True
-                    arrival_time[b, i] = t_now
-                    vel[b, i, 0] = 0.0
-                    vel[b, i, 1] = 0.0
+            if was_active[i]:
+                dead = dies[i] or (R.on and _hits_failed(b, i, pos, fail_index, fail_count, cd2))
+                _settle(b, i, t_now, dead, tr2, lay, pos, vel, alive, arrived, death_time, arrival_time, L)
         _record(b, k, pos, vel, alive, arrived, P.min_speed, series)
 
 

@@ -6,8 +6,8 @@ and the context of :mod:`flock_envs.sensing` for one robot, asks a rule *model* 
 velocity change (the paper's 20-weight model: :class:`RuleModel`) and applies the action
 layer's acceleration limit, so that under ideal conditions its result equals the batched
 simulator's for that robot (``tests/test_robot_controller.py`` flies whole episodes both ways
-and holds them to 1e-9 m/s; the sensing kernel is compiled with fastmath, so the two agree to
-rounding, not bit for bit).
+and holds them to 1e-9 m/s; the controller sums in numpy's order and the kernel in neighbour
+order, so the two agree to rounding, not bit for bit).
 
 Two ways to call it:
 

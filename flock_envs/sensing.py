@@ -162,29 +162,61 @@ class Sensing:
         return {name: self.features[:, :, k] for k, name in enumerate(TERMS)}
 
 
-#: Floating-point licence of the sensing kernel: reassociation (so LLVM vectorises the
-#: neighbour sums), no signed zeros, reciprocals, contraction (FMA). Not nnan/ninf.
-FASTMATH = {"reassoc", "nsz", "arcp", "contract"}
 
 
-@nb.njit(cache=True, fastmath=FASTMATH, inline="always")
-def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2, key, sample, R):
-    """Repulsion, alignment (sum and count) and attraction of robot i at (px, py).
+#: Rows of the scratch of :func:`_pair_terms`: each neighbour's five pair factors.
+N_PAIR_ROWS = 5
+#: Robots per task of the sensing kernel's second pass (each task allocates one scratch).
+ROBOTS_PER_TASK = 64
 
-    Branch-free over the neighbours, with the zones as 0/1 factors, so that LLVM
-    vectorises the loop (reassociated sums). Inlined into the kernel at numba level and
-    compiled with the kernel's own flags as one unit: the same machine code whether
-    freshly compiled or loaded from numba's cache (a separately compiled fastmath
-    callee was not), and a robot's terms depend on its episode only, never on the
-    batch around it. (R - r)/r is written R/r - 1 with one reciprocal square root.
 
-    With ``R.links`` (comm range or packet loss, :class:`~flock_envs.realism.RealParams`),
-    a neighbour whose message does not arrive (:func:`~flock_envs.realism.link_kept`,
-    episode ``key``, refresh ``sample``) counts in no zone.
+@nb.njit(cache=True, inline="always")
+def _pair_factors(bx_, by_, id_, nn, i, px, py, r0, r1, r2, key, sample, R, links, work):
+    """Each neighbour m's share of robot i's eq. (1) pair terms, into ``work[:, m]``.
+
+    Rows: repulsion x and y (f1), attraction x and y (f3), and the 0/1 alignment factor
+    (f2: the zone test). An elementwise loop (no sum), so it vectorises without any
+    floating-point licence. (R - r)/r is written R/r - 1 with one reciprocal square root;
+    coincident robots (rare) are pushed apart along x, by index order. With ``links``, a
+    neighbour whose message does not arrive (:func:`~flock_envs.realism.link_kept`) counts
+    in no zone.
     """
     r0sq = r0 * r0
     r1sq = r1 * r1
     r2sq = r2 * r2
+    for m in range(nn):
+        dx = bx_[m] - px
+        dy = by_[m] - py
+        rsq = dx * dx + dy * dy
+        other = id_[m] != i
+        if links:
+            other = other & link_kept(key, sample, i, id_[m], rsq, R)
+        w_rep = 1.0 if (rsq < r0sq) & other else 0.0
+        w_att = 1.0 if (rsq >= r1sq) & (rsq < r2sq) & other else 0.0
+        inv = 1.0 / math.sqrt(max(rsq, 1e-300))  # finite even for coincident robots
+        s_rep = (r0 * inv - 1.0) * w_rep
+        s_att = (r2 * inv - 1.0) * w_att
+        kick = (r0 if i < id_[m] else -r0) if (rsq == 0.0) & other else 0.0
+        work[0, m] = kick - s_rep * dx
+        work[1, m] = -s_rep * dy
+        work[2, m] = s_att * dx
+        work[3, m] = s_att * dy
+        work[4, m] = 1.0 if (rsq >= r0sq) & (rsq < r1sq) & other else 0.0
+
+
+@nb.njit(cache=True, inline="always")
+def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2, key, sample, R, work):
+    """Repulsion, alignment (sum and count) and attraction of robot i at (px, py): eq. (1)'s f1-f3.
+
+    The factors of every neighbour first (:func:`_pair_factors`, in ``work``, this task's
+    scratch), then their sums in neighbour order: plain IEEE arithmetic in a fixed order, so
+    a robot's terms are the same on every CPU (AVX-512, AVX2, SSE2), whatever the compiler
+    vectorises, and depend on its episode only, never on the batch around it.
+    """
+    if R.links:  # two copies: without links the factor loop is straight-line code
+        _pair_factors(bx_, by_, id_, nn, i, px, py, r0, r1, r2, key, sample, R, True, work)
+    else:
+        _pair_factors(bx_, by_, id_, nn, i, px, py, r0, r1, r2, key, sample, R, False, work)
     repx = 0.0
     repy = 0.0
     alx = 0.0
@@ -193,27 +225,13 @@ def _pair_terms(bx_, by_, hx_, hy_, id_, nn, i, px, py, r0, r1, r2, key, sample,
     atx = 0.0
     aty = 0.0
     for m in range(nn):
-        dx = bx_[m] - px
-        dy = by_[m] - py
-        rsq = dx * dx + dy * dy
-        other = id_[m] != i
-        if R.links:
-            other = other & link_kept(key, sample, i, id_[m], rsq, R)
-        w_rep = 1.0 if (rsq < r0sq) & other else 0.0
-        w_ali = 1.0 if (rsq >= r0sq) & (rsq < r1sq) & other else 0.0
-        w_att = 1.0 if (rsq >= r1sq) & (rsq < r2sq) & other else 0.0
-        inv = 1.0 / math.sqrt(max(rsq, 1e-300))  # finite even for coincident robots
-        s_rep = (r0 * inv - 1.0) * w_rep
-        s_att = (r2 * inv - 1.0) * w_att
-        repx -= s_rep * dx
-        repy -= s_rep * dy
-        alx += hx_[m] * w_ali
-        aly += hy_[m] * w_ali
-        n_alif += w_ali
-        atx += s_att * dx
-        aty += s_att * dy
-        # coincident robots (rare): push apart along x, by index order
-        repx += (r0 if i < id_[m] else -r0) if (rsq == 0.0) & other else 0.0
+        repx += work[0, m]
+        repy += work[1, m]
+        atx += work[2, m]
+        aty += work[3, m]
+        alx += hx_[m] * work[4, m]
+        aly += hy_[m] * work[4, m]
+        n_alif += work[4, m]
     return repx, repy, alx, aly, int(n_alif), atx, aty
 
 
@@ -334,7 +352,193 @@ def _near_segment(qx, qy, ax, ay, bx, by, radius):
     return (qx - nx) ** 2 + (qy - ny) ** 2 < radius * radius
 
 
-@nb.njit(parallel=True, cache=True, fastmath=FASTMATH)
+@nb.njit(cache=True, inline="always")
+def _near_edge(ex, ey, dsq, nx_, ny_, r3sq, near):
+    """Fold one obstacle edge into the confinement test and the clearance: ``near`` is
+    ``(n_near, clear, sumx, sumy)``, the edges within R3, the distance to the nearest, and
+    the sum of the unit vectors from them to the robot (eq. (1)'s contexts, the module
+    docstring). ``(ex, ey)`` is the robot minus the edge's nearest point, ``dsq`` its square;
+    on the edge, its outward normal ``(nx_, ny_)`` is the direction."""
+    n_near, clear, sumx, sumy = near
+    if dsq < r3sq:
+        n_near += 1
+        if dsq > 0.0:
+            d = math.sqrt(dsq)
+            clear = min(clear, d)
+            sumx += ex / d
+            sumy += ey / d
+        else:
+            clear = 0.0
+            sumx += nx_
+            sumy += ny_
+    return n_near, clear, sumx, sumy
+
+
+@nb.njit(cache=True, inline="always")
+def _obstacle_push(ex, ey, dsq, nx_, ny_, r3):
+    """Eq. (1)'s f4 from one obstacle: (R3 - d) along the unit vector from its nearest point
+    to the robot (``(ex, ey)``, ``dsq`` = d^2 < R3^2), or R3 along ``(nx_, ny_)`` on it."""
+    if dsq > 0.0:
+        d = math.sqrt(dsq)
+        g = (r3 - d) / d
+        return g * ex, g * ey
+    return r3 * nx_, r3 * ny_
+
+
+@nb.njit(cache=True, inline="always")
+def _polygon_edges(px, py, a, b_, normal, edges, q, q_end, by_poly, seg_poly, r3, near, push):
+    """The edges ``q:q_end`` of one polygon (``edges[q]`` their rows in ``a, b_, normal``, or the
+    rows themselves when ``edges`` is empty; with ``by_poly``, the run stops where the next
+    polygon's edges begin): fold each into ``near`` (:func:`_near_edge`) and the nearest into
+    f4 (``push``: ``(obx, oby, near_any)``). Returns ``(q, near, push)``, q where the run ended."""
+    r3sq = r3 * r3
+    poly = seg_poly[edges[q]] if by_poly else 0
+    best = np.inf
+    bqx = 0.0
+    bqy = 0.0
+    bs = 0
+    while q < q_end and (not by_poly or seg_poly[edges[q]] == poly):
+        s_ = edges[q] if by_poly else q
+        q += 1
+        qx, qy = seg_nearest(px, py, a[s_, 0], a[s_, 1], b_[s_, 0], b_[s_, 1])
+        ex = px - qx
+        ey = py - qy
+        dsq = ex * ex + ey * ey
+        near = _near_edge(ex, ey, dsq, normal[s_, 0], normal[s_, 1], r3sq, near)
+        if dsq < best:
+            best = dsq
+            bqx = qx
+            bqy = qy
+            bs = s_
+    obx, oby, near_any = push
+    if best < r3sq:
+        gx, gy = _obstacle_push(px - bqx, py - bqy, best, normal[bs, 0], normal[bs, 1], r3)
+        obx += gx
+        oby += gy
+        near_any = True
+    return q, near, (obx, oby, near_any)
+
+
+@nb.njit(cache=True, inline="always")
+def _obstacle_terms(b, px, py, lay, t_sense, L, R, S, r3):
+    """Eq. (1)'s f4 of a robot at (px, py) and its obstacle statistics, from every obstacle
+    of episode ``b``: the static polygons (the edges the member's grid lists for its cell,
+    grouped by polygon), the moving ones where they are at ``t_sense`` (in each one's own
+    frame, every edge), and the failed robots (points, when ``R.on``).
+
+    Returns:
+        ``(obx, oby, near_any, n_near, clear, sumx, sumy)``: f4, whether any obstacle is
+        within R3, and the :func:`_near_edge` statistics.
+    """
+    near = (0, r3, 0.0, 0.0)
+    push = (0.0, 0.0, False)
+    no_rows = L.grid_edges[:0]
+    fx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
+    fy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
+    if fx >= 0.0 and fy >= 0.0 and fx < L.grid_nx[lay] and fy < L.grid_ny[lay]:
+        c = L.grid_first[lay] + int(fx) * L.grid_ny[lay] + int(fy)
+        q = L.grid_start[c]
+        while q < L.grid_start[c + 1]:  # one run of listed edges per polygon
+            q, near, push = _polygon_edges(px, py, L.seg_a, L.seg_b, L.normal, L.grid_edges, q,
+                                           L.grid_start[c + 1], True, L.seg_poly, r3, near, push)
+    for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):
+        ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
+        lx = px - ox
+        ly = py - oy
+        if (lx < L.mv_bbox[mp, 0] - r3 or lx > L.mv_bbox[mp, 2] + r3
+                or ly < L.mv_bbox[mp, 1] - r3 or ly > L.mv_bbox[mp, 3] + r3):
+            continue
+        _, near, push = _polygon_edges(lx, ly, L.mv_a, L.mv_b, L.mv_normal, no_rows, L.mv_start[mp],
+                                       L.mv_start[mp + 1], False, L.seg_poly, r3, near, push)
+    n_near, clear, sumx, sumy = near
+    obx, oby, near_any = push
+    if R.on:  # failed robots (realism option failure_rate): point obstacles where they stopped
+        for q in range(S.fail_count[b]):
+            f = S.fail_index[b, q]
+            ex = px - S.pos[b, f, 0]
+            ey = py - S.pos[b, f, 1]
+            dsq = ex * ex + ey * ey
+            if dsq < r3 * r3:
+                near_any = True
+                if dsq > 0.0:
+                    n_near, clear, sumx, sumy = _near_edge(ex, ey, dsq, 0.0, 0.0, r3 * r3,
+                                                           (n_near, clear, sumx, sumy))
+                    gx, gy = _obstacle_push(ex, ey, dsq, 0.0, 0.0, r3)
+                    obx += gx
+                    oby += gy
+                else:  # on it: no direction
+                    n_near += 1
+                    clear = 0.0
+    return obx, oby, near_any, n_near, clear, sumx, sumy
+
+
+@nb.njit(cache=True, inline="always")
+def _target_term(px, py, lay, L):
+    """Eq. (1)'s f5: the unit vector to the target centre (zero on it), and the distance."""
+    tx = L.target[lay, 0] - px
+    ty = L.target[lay, 1] - py
+    rt = math.sqrt(tx * tx + ty * ty)
+    if rt > 0.0:
+        return tx / rt, ty / rt, rt
+    return 0.0, 0.0, rt
+
+
+@nb.njit(cache=True, inline="always")
+def _context_of(b, px, py, tx, ty, rt, near_any, n_near, sumx, sumy, lay, t_sense, L, P, R, S):
+    """The context rule of a robot (the module docstring): its three tests, then
+    :func:`classify_context`. The line of sight (costly) is only tested when needed."""
+    near_target = rt < P.r_near_target
+    confined = n_near >= 2 and math.sqrt(sumx * sumx + sumy * sumy) <= P.cos_half_confined * n_near
+    if near_target or confined:
+        obstacle_side = False
+    elif P.lookahead > 0.0:
+        reach = min(P.lookahead, rt)
+        ex = px + reach * tx
+        ey = py + reach * ty
+        obstacle_side = _sight_blocked(px, py, ex, ey, lay, t_sense, L)
+        if R.on and not obstacle_side:  # a failed robot in the way blocks the line too
+            for q in range(S.fail_count[b]):
+                f = S.fail_index[b, q]
+                if _near_segment(S.pos[b, f, 0], S.pos[b, f, 1], px, py, ex, ey, R.fail_block):
+                    obstacle_side = True
+                    break
+    else:
+        obstacle_side = near_any
+    return classify_context(near_target, confined, obstacle_side)
+
+
+@nb.njit(cache=True, inline="always")
+def _sort_rows(b, pos, vel, active, index, count, cx, cy, hx, hy, wlo, whi, min_speed, r2):
+    """Pass 1 for episode ``b``: its active robots compacted into rows sorted by x (the
+    :class:`SortRows` arrays), with their unit headings (once per robot, not per pair) and
+    each one's neighbour window ``wlo:whi`` (the robots with |x_j - x_i| <= R2, by two
+    pointers). Returns the row count."""
+    m_b = _sort_by_x(b, pos, active[b], index, count, cx)
+    for m in range(m_b):
+        j = index[b, m]
+        cy[b, m] = pos[b, j, 1]
+        vx = vel[b, j, 0]
+        vy = vel[b, j, 1]
+        sp = math.sqrt(vx * vx + vy * vy)
+        if sp > min_speed:
+            hx[b, m] = vx / sp
+            hy[b, m] = vy / sp
+        else:  # no heading: counts in N_ali, adds nothing
+            hx[b, m] = 0.0
+            hy[b, m] = 0.0
+    lo = 0
+    hi = 0
+    for m in range(m_b):
+        while cx[b, lo] < cx[b, m] - r2:
+            lo += 1
+        while hi < m_b and cx[b, hi] <= cx[b, m] + r2:
+            hi += 1
+        wlo[b, m] = lo
+        whi[b, m] = hi
+    return m_b
+
+
+@nb.njit(parallel=True, cache=True)
 def _sense_kernel(t_sense, sample, pos, vel, active, own, L, P, R, S, order, features, context, clearance):
     """The sensing layer of a batch at time ``t_sense``, written into ``features, context, clearance``.
 
@@ -351,14 +555,12 @@ def _sense_kernel(t_sense, sample, pos, vel, active, own, L, P, R, S, order, fea
             at their true positions, when ``R.on``).
         order: the :class:`SortRows` of the x-order kept between steps (updated in place).
         features: (B, N, N_TERMS, 2); context: (B, N) int64; clearance: (B, N), the outputs.
+
+    Plain IEEE arithmetic throughout (no fastmath), so results are the same on every CPU.
     """
     B, N = active.shape
-    r0 = P.r0
-    r1 = P.r1
-    r2 = P.r2
-    r3 = P.r3
-    # the sorted rows (scratch between the two passes), bound to locals: numba 0.68's parfors
-    # drop writes made through a named tuple's field inside prange
+    # written inside prange, so bound to locals: numba 0.68's parfors drop writes made
+    # through a named tuple's field there
     index = order.index
     count = order.count
     cx = order.x
@@ -367,228 +569,58 @@ def _sense_kernel(t_sense, sample, pos, vel, active, own, L, P, R, S, order, fea
     hy = order.hy
     wlo = order.lo
     whi = order.hi
-    seg_a = L.seg_a
-    seg_b = L.seg_b
-    normal = L.normal
-    seg_poly = L.seg_poly
-    g_edges = L.grid_edges
-    mv_a = L.mv_a
-    mv_b = L.mv_b
-    mv_normal = L.mv_normal
-    r3sq = r3 * r3
-    # Pass 1: the active robots of each episode, compacted into contiguous rows sorted by
-    # x, with their unit headings computed once instead of once per neighbour pair, and
-    # each robot's neighbour window lo:hi (the robots with |x_j - x_i| <= R2), found by
-    # two pointers sweeping the sorted row.
-    for b in nb.prange(B):
-        m_b = _sort_by_x(b, pos, active[b], index, count, cx)
-        for m in range(m_b):
-            j = index[b, m]
-            cy[b, m] = pos[b, j, 1]
-            vx = vel[b, j, 0]
-            vy = vel[b, j, 1]
-            sp = math.sqrt(vx * vx + vy * vy)
-            if sp > P.min_speed:
-                hx[b, m] = vx / sp
-                hy[b, m] = vy / sp
-            else:  # no heading: counts in N_ali, adds nothing
-                hx[b, m] = 0.0
-                hy[b, m] = 0.0
-        lo = 0
-        hi = 0
-        for m in range(m_b):
-            while cx[b, lo] < cx[b, m] - r2:
-                lo += 1
-            while hi < m_b and cx[b, hi] <= cx[b, m] + r2:
-                hi += 1
-            wlo[b, m] = lo
-            whi[b, m] = hi
+    for b in nb.prange(B):  # pass 1: sorted rows; inactive robots sense nothing
+        _sort_rows(b, pos, vel, active, index, count, cx, cy, hx, hy, wlo, whi, P.min_speed, P.r2)
         for j in range(N):
             if not active[b, j]:
-                for k in range(N_TERMS):
-                    features[b, j, k, 0] = 0.0
-                    features[b, j, k, 1] = 0.0
+                features[b, j, :, :] = 0.0
                 context[b, j] = FREE_FLIGHT
-                clearance[b, j] = r3
-    # Pass 2: every active robot against the active robots of its episode.
-    for flat in nb.prange(B * N):
-        b = flat // N
-        m = flat - b * N
-        if m >= count[b]:
-            continue
-        i = index[b, m]
-        px = cx[b, m]
-        py = cy[b, m]
-        lo = wlo[b, m]
-        hi = whi[b, m]
-        if R.comm_lag > 0:  # its own fix is newer than the messages: the window around it
-            px = own[b, i, 0]
-            py = own[b, i, 1]
-            lo = np.searchsorted(cx[b, :count[b]], px - r2, side="left")
-            hi = np.searchsorted(cx[b, :count[b]], px + r2, side="right")
-        repx, repy, alx, aly, n_ali, atx, aty = _pair_terms(
-            cx[b, lo:hi], cy[b, lo:hi], hx[b, lo:hi], hy[b, lo:hi], index[b, lo:hi], hi - lo, i, px, py, r0, r1, r2,
-            S.key[b], sample, R)
-        if n_ali > 0:
-            alx /= n_ali
-            aly /= n_ali
-        # Obstacles: nearest boundary point per polygon, among the edges the grid of the
-        # member's layout lists for the robot's cell (every edge within R3 is listed; they
-        # come grouped by polygon).
-        lay = L.member[b]
-        obx = 0.0
-        oby = 0.0
-        near_any = False
-        sumx = 0.0
-        sumy = 0.0
-        n_near = 0
-        clear = r3
-        fx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
-        fy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
-        if fx >= 0.0 and fy >= 0.0 and fx < L.grid_nx[lay] and fy < L.grid_ny[lay]:
-            c = L.grid_first[lay] + int(fx) * L.grid_ny[lay] + int(fy)
-            q = L.grid_start[c]
-            q_end = L.grid_start[c + 1]
-            while q < q_end:  # one run of listed edges per polygon
-                poly = seg_poly[g_edges[q]]
-                best = np.inf
-                bqx = 0.0
-                bqy = 0.0
-                bs = 0
-                while q < q_end and seg_poly[g_edges[q]] == poly:
-                    s_ = g_edges[q]
-                    q += 1
-                    qx, qy = seg_nearest(px, py, seg_a[s_, 0], seg_a[s_, 1], seg_b[s_, 0], seg_b[s_, 1])
-                    ex = px - qx
-                    ey = py - qy
-                    dsq = ex * ex + ey * ey
-                    if dsq < r3sq:
-                        n_near += 1
-                        if dsq > 0.0:
-                            d = math.sqrt(dsq)
-                            clear = min(clear, d)
-                            sumx += ex / d
-                            sumy += ey / d
-                        else:  # on the edge: its outward normal is the direction
-                            clear = 0.0
-                            sumx += normal[s_, 0]
-                            sumy += normal[s_, 1]
-                    if dsq < best:
-                        best = dsq
-                        bqx = qx
-                        bqy = qy
-                        bs = s_
-                if best < r3sq:
-                    near_any = True
-                    if best > 0.0:
-                        d = math.sqrt(best)
-                        g = (r3 - d) / d
-                        obx += g * (px - bqx)
-                        oby += g * (py - bqy)
-                    else:
-                        obx += r3 * normal[bs, 0]
-                        oby += r3 * normal[bs, 1]
-        # Moving obstacles of the layout, where they are at t_sense: the same terms, in each
-        # obstacle's own frame (a translation), every edge tested (they are few).
-        for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):
-            ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
-            lx = px - ox
-            ly = py - oy
-            if (lx < L.mv_bbox[mp, 0] - r3 or lx > L.mv_bbox[mp, 2] + r3
-                    or ly < L.mv_bbox[mp, 1] - r3 or ly > L.mv_bbox[mp, 3] + r3):
+                clearance[b, j] = P.r3
+    # pass 2: every active robot against its episode, in tasks of ROBOTS_PER_TASK robots,
+    # each with its own scratch for the pair factors
+    n_tasks = (B * N + ROBOTS_PER_TASK - 1) // ROBOTS_PER_TASK
+    for task in nb.prange(n_tasks):
+        work = np.empty((N_PAIR_ROWS, min(N, 64)))
+        for flat in range(task * ROBOTS_PER_TASK, min(B * N, (task + 1) * ROBOTS_PER_TASK)):
+            b = flat // N
+            m = flat - b * N
+            if m >= count[b]:
                 continue
-            best = np.inf
-            bqx = 0.0
-            bqy = 0.0
-            bs = 0
-            for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
-                qx, qy = seg_nearest(lx, ly, mv_a[s_, 0], mv_a[s_, 1], mv_b[s_, 0], mv_b[s_, 1])
-                ex = lx - qx
-                ey = ly - qy
-                dsq = ex * ex + ey * ey
-                if dsq < r3sq:
-                    n_near += 1
-                    if dsq > 0.0:
-                        d = math.sqrt(dsq)
-                        clear = min(clear, d)
-                        sumx += ex / d
-                        sumy += ey / d
-                    else:
-                        clear = 0.0
-                        sumx += mv_normal[s_, 0]
-                        sumy += mv_normal[s_, 1]
-                if dsq < best:
-                    best = dsq
-                    bqx = qx
-                    bqy = qy
-                    bs = s_
-            if best < r3sq:
-                near_any = True
-                if best > 0.0:
-                    d = math.sqrt(best)
-                    g = (r3 - d) / d
-                    obx += g * (lx - bqx)
-                    oby += g * (ly - bqy)
-                else:
-                    obx += r3 * mv_normal[bs, 0]
-                    oby += r3 * mv_normal[bs, 1]
-        # Failed robots (realism option failure_rate): point obstacles where they stopped.
-        if R.on:
-            for q in range(S.fail_count[b]):
-                f = S.fail_index[b, q]
-                ex = px - S.pos[b, f, 0]
-                ey = py - S.pos[b, f, 1]
-                dsq = ex * ex + ey * ey
-                if dsq < r3sq:
-                    n_near += 1
-                    near_any = True
-                    if dsq > 0.0:
-                        d = math.sqrt(dsq)
-                        clear = min(clear, d)
-                        sumx += ex / d
-                        sumy += ey / d
-                        g = (r3 - d) / d
-                        obx += g * ex
-                        oby += g * ey
-                    else:
-                        clear = 0.0
-        tx = L.target[lay, 0] - px
-        ty = L.target[lay, 1] - py
-        rt = math.sqrt(tx * tx + ty * ty)
-        if rt > 0.0:
-            tx /= rt
-            ty /= rt
-        else:
-            tx = 0.0
-            ty = 0.0
-        features[b, i, REPULSION, 0] = repx
-        features[b, i, REPULSION, 1] = repy
-        features[b, i, ALIGNMENT, 0] = alx
-        features[b, i, ALIGNMENT, 1] = aly
-        features[b, i, ATTRACTION, 0] = atx
-        features[b, i, ATTRACTION, 1] = aty
-        features[b, i, OBSTACLE_AVOIDANCE, 0] = obx
-        features[b, i, OBSTACLE_AVOIDANCE, 1] = oby
-        features[b, i, TARGET, 0] = tx
-        features[b, i, TARGET, 1] = ty
-        clearance[b, i] = clear
-        near_target = rt < P.r_near_target
-        confined = n_near >= 2 and math.sqrt(sumx * sumx + sumy * sumy) <= P.cos_half_confined * n_near
-        if near_target or confined:  # the obstacle test is not needed (the line of sight costs)
-            obstacle_side = False
-        elif P.lookahead > 0.0:
-            reach = min(P.lookahead, rt)
-            obstacle_side = _sight_blocked(px, py, px + reach * tx, py + reach * ty, lay, t_sense, L)
-            if R.on and not obstacle_side:  # a failed robot in the way blocks the line too
-                for q in range(S.fail_count[b]):
-                    f = S.fail_index[b, q]
-                    if _near_segment(S.pos[b, f, 0], S.pos[b, f, 1], px, py, px + reach * tx, py + reach * ty,
-                                     R.fail_block):
-                        obstacle_side = True
-                        break
-        else:
-            obstacle_side = near_any
-        context[b, i] = classify_context(near_target, confined, obstacle_side)
+            i = index[b, m]
+            px = cx[b, m]
+            py = cy[b, m]
+            lo = wlo[b, m]
+            hi = whi[b, m]
+            if R.comm_lag > 0:  # its own fix is newer than the messages: the window around it
+                px = own[b, i, 0]
+                py = own[b, i, 1]
+                lo = np.searchsorted(cx[b, :count[b]], px - P.r2, side="left")
+                hi = np.searchsorted(cx[b, :count[b]], px + P.r2, side="right")
+            if hi - lo > work.shape[1]:
+                work = np.empty((N_PAIR_ROWS, hi - lo))
+            repx, repy, alx, aly, n_ali, atx, aty = _pair_terms(  # Eq. (1): f1, f2, f3
+                cx[b, lo:hi], cy[b, lo:hi], hx[b, lo:hi], hy[b, lo:hi], index[b, lo:hi],
+                hi - lo, i, px, py, P.r0, P.r1, P.r2, S.key[b], sample, R, work)
+            if n_ali > 0:
+                alx /= n_ali
+                aly /= n_ali
+            lay = L.member[b]
+            obx, oby, near_any, n_near, clear, sumx, sumy = _obstacle_terms(b, px, py, lay, t_sense,  # f4
+                                                                            L, R, S, P.r3)
+            tx, ty, rt = _target_term(px, py, lay, L)  # Eq. (1): f5
+            features[b, i, REPULSION, 0] = repx
+            features[b, i, REPULSION, 1] = repy
+            features[b, i, ALIGNMENT, 0] = alx
+            features[b, i, ALIGNMENT, 1] = aly
+            features[b, i, ATTRACTION, 0] = atx
+            features[b, i, ATTRACTION, 1] = aty
+            features[b, i, OBSTACLE_AVOIDANCE, 0] = obx
+            features[b, i, OBSTACLE_AVOIDANCE, 1] = oby
+            features[b, i, TARGET, 0] = tx
+            features[b, i, TARGET, 1] = ty
+            clearance[b, i] = clear
+            context[b, i] = _context_of(b, px, py, tx, ty, rt, near_any, n_near, sumx, sumy, lay, t_sense,
+                                        L, P, R, S)
 
 
 def sense(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,

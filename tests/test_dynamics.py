@@ -1,5 +1,7 @@
 """Action layer, deaths/arrivals, determinism, batching, bad input, no NaN."""
 
+import hashlib
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -184,18 +186,40 @@ def test_random_weights_and_layouts_never_give_nan(weights, seed, coincide, on_e
     assert np.isfinite(se.gamma).all() and np.isfinite(se.anisotropy).all()
 
 
-def test_fresh_compilation_gives_the_cached_result(tmp_path):
-    # numba's cache must not change results: a separately compiled fastmath callee once did.
+#: Episodes whose results must not depend on the CPU the kernels were compiled for: ideal,
+#: moving obstacles under a platform (noise, delay, inertia), wind and failures.
+_MACHINE_CASES = ("dict(n_agents=12, seeds=[3], time_limit=60.0)",
+                  "dict(scenario='moving', n_agents=10, seeds=[4], time_limit=30.0, platform='ground_robot')",
+                  "dict(n_agents=10, seeds=[5], time_limit=30.0, platform='robotsim_like')")
+
+
+def test_results_do_not_depend_on_the_cpu_or_the_cache(tmp_path):
+    # The kernels compiled afresh (an empty numba cache) for another CPU give this process's
+    # (cached, native) results bit for bit: version 1's fastmath sensing kernel did not (its
+    # vectorised sums followed the CPU's vector width), and a cached fastmath callee once
+    # differed from a fresh one. On x86-64 the fresh compile targets generic x86-64 (SSE2,
+    # no FMA), the oldest CPU a user may have.
+    import os
+    import platform
     import subprocess
     import sys
-    code = ("import flock_envs; r = flock_envs.evaluate(flock_envs.BREAM, n_agents=12, seeds=[3], "
-            "time_limit=60); print(repr(float(r.fitness[0])))")
-    env = {**__import__("os").environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    code = ("import flock_envs, hashlib\n"
+            f"for kw in ({', '.join(_MACHINE_CASES)},):\n"
+            "    r = flock_envs.evaluate(flock_envs.BREAM, **kw)\n"
+            "    s = r.final_state\n"
+            "    print(float(r.fitness[0]).hex(), hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest())\n")
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    if platform.machine() in ("x86_64", "AMD64"):
+        env["NUMBA_CPU_NAME"] = "x86-64"
     fresh = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    here = evaluate(BREAM, n_agents=12, seeds=[3], time_limit=60)
-    assert float(fresh.stdout.strip()) == float(here.fitness[0]), (
-        "cached kernels differ from freshly compiled ones: a stale numba cache? "
-        "touch flock_envs/dynamics.py (numba only watches each kernel's own file)")
+    here = []
+    for kw in map(eval, _MACHINE_CASES):
+        r = evaluate(BREAM, **kw)
+        s = r.final_state
+        here.append(f"{float(r.fitness[0]).hex()} {hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest()}")
+    assert fresh.stdout.split("\n")[:len(here)] == here, (
+        "kernels compiled afresh for generic x86-64 differ from this process's: a fastmath "
+        "licence back in a kernel, or a stale numba cache (touch the kernel's file)")
 
 
 def test_path_contact_matches_dense_sampling():

@@ -15,7 +15,7 @@ from flock_envs.scenarios import resolve_layouts
 
 from conftest import make_test_scenario, rect
 
-#: The sensing kernel is compiled with fastmath (reassociated sums, FMA): the two agree to rounding.
+#: numpy's sums and the kernel's (neighbour order) round differently: the two agree to rounding.
 TOLERANCE = 1e-9
 
 
