@@ -11,7 +11,8 @@ Every generation flies each candidate, and BREAM beside it, in every cell of the
 realism options drawn per layout) on the training layouts, and minimises
 :func:`~flock_envs.conditions.carry_over_score` (deaths and arrivals first, then the swarm's
 quality against BREAM under the same conditions). CMA-ES searches the model's box scaled to
-``[0, 1]^dim``, from BRIAN(20)'s weights with the model's own parameters mid-range.
+``[0, 1]^dim``, from BRIAN(20)'s weights (``--base``: or the generalist's, or BREAM's) with the
+model's own parameters mid-range.
 
 Seed sets (disjoint): training layouts ``--train-seeds`` (default 0..3, fixed for the run),
 validation ``VALIDATION_SEEDS`` (2000..2009: the final choice among the best candidates),
@@ -75,8 +76,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--population", type=int, default=16, help="candidates per generation (default: 16)")
     p.add_argument("--sigma", type=float, default=0.15, help="initial step size in the unit box (default: 0.15)")
     p.add_argument("--warm-start", type=int, default=48,
-                   help="random candidates (BRIAN(20)'s weights, the model's own parameters drawn in their box) "
+                   help="random candidates (the --base weights, the model's own parameters drawn in their box) "
                         "flown first; CMA-ES starts at the best (default: 48; 0 = start mid-box)")
+    p.add_argument("--base", default="brian20", choices=sorted(BASES),
+                   help="the 20 rule weights of the warm start and of CMA-ES's mean (default: brian20)")
     p.add_argument("--start", default=None, metavar="RULES",
                    help="a rules file of the same model to start CMA-ES at (a second stage; no warm start); "
                         "its vector is recorded in run.json")
@@ -99,10 +102,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 SETTINGS = ("preset", "model", "generations", "population", "sigma", "warm_start", "train_seeds", "validation_seeds",
             "finalists", "time_limit", "seed")
+#: Where the warm start's rule weights come from (``--base``): a shipped rule set.
+BASES = {"brian20": lambda: flock_envs.brian(20), "brian-generalist": lambda: flock_envs.brian(),
+         "bream": lambda: flock_envs.BREAM}
 
 
 def run_record(args: argparse.Namespace, conditions: Conditions, start: np.ndarray | None) -> dict:
-    return {"script": "scripts/tune_robust.py", **{k: getattr(args, k) for k in SETTINGS},
+    base = {} if args.base == "brian20" else {"base": args.base}  # runs before --base record none
+    return {"script": "scripts/tune_robust.py", **{k: getattr(args, k) for k in SETTINGS}, **base,
             "start": None if start is None else start.tolist(), "controller": CONTROLLER,
             "conditions": conditions.to_dict()}
 
@@ -146,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     extra_cfg = {} if args.time_limit is None else {"time_limit": args.time_limit}
     low, high = model.low, model.high
     u0 = np.full(model.dim, 0.5)
-    u0[:N_WEIGHTS] = (flock_envs.brian(20) - low[:N_WEIGHTS]) / (high[:N_WEIGHTS] - low[:N_WEIGHTS])
+    u0[:N_WEIGHTS] = (BASES[args.base]() - low[:N_WEIGHTS]) / (high[:N_WEIGHTS] - low[:N_WEIGHTS])
     caps = [k for k, n in enumerate(model.names) if n.startswith("speed_cap.")]
     u0[caps] = 0.8
     if start is not None:

@@ -125,3 +125,45 @@ def test_bench_vs_vmas_quick_with_vmas(capsys):
     (row,) = _vmas_rows(lines)
     assert float(row[3].replace(",", "")) > 0 and float(row[4].replace(",", "")) > 0
     assert lines[-1].startswith("ratio N=6 B=2: ") and float(lines[-1].split(": ")[1].replace(",", "")) > 0
+
+
+def test_remake_rules_re_makes_a_tuned_file_bit_for_bit_and_catches_a_changed_one(tmp_path, capsys):
+    # the mechanism behind "a fresh clone re-makes brian_n20.json from its meta.command",
+    # at a reduced budget: a tiny CMA-ES run's rules file, re-made from its own meta
+    import json
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-m", "optimizers.cli", "optimize", "--method", "cma", "--generations", "2",
+                    "--population", "4", "--eval-seeds", "1", "--final-seeds", "2", "--n-agents", "5",
+                    "--time-limit", "20", "--no-progress", "--out", str(tmp_path / "run")],
+                   cwd=ROOT, check=True, capture_output=True)
+    made = tmp_path / "run" / "best_rules.json"
+    remake = script("remake_rules")
+    assert remake.main([str(made), "--work", str(tmp_path / "again")]) == 0
+    assert "re-made bit for bit" in capsys.readouterr().out
+    doc = json.loads(made.read_text())
+    w = doc["weights"]["confined"]["target"]
+    doc["weights"]["confined"]["target"] = float(np.nextafter(w, 1.0 if w < 0.5 else 0.0))  # inside the box
+    changed = tmp_path / "changed.json"
+    changed.write_text(json.dumps(doc))
+    assert remake.main([str(changed), "--work", str(tmp_path / "third")]) == 1  # one ulp off: caught
+    assert "NOT re-made: largest weight difference" in capsys.readouterr().out
+    del doc["meta"]["command"]
+    changed.write_text(json.dumps(doc))
+    assert remake.main([str(changed)]) == 2
+    assert "meta records no command" in capsys.readouterr().err
+
+
+def test_remake_command_of_the_shipped_recipes():
+    remake = script("remake_rules")
+    argv, where = remake.remake_command("gflock reproduce --optimize --out runs/reproduce", {"n_agents": [20]},
+                                        Path("/w"))
+    assert argv[-6:] == ["reproduce", "--optimize", "--sizes", "20", "--out", "/w"] and where == Path("/w/n20/best_rules.json")
+    _, where = remake.remake_command("gflock reproduce --optimize --force --out runs/r", {"n_agents": [20, 60, 100]},
+                                     Path("/w"))
+    assert where == Path("/w/mixed/best_rules.json")
+    argv, where = remake.remake_command("python scripts/tune_robust.py --out runs/robust --generations 30", {},
+                                        Path("/w"))
+    assert argv[1].endswith("scripts/tune_robust.py") and argv[2:] == ["--generations", "30", "--out", "/w"]
+    assert where == Path("/w/best_rules.json")
