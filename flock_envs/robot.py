@@ -223,6 +223,17 @@ def _time(value: Any, name: str = "t") -> float:
     return float(value)
 
 
+def _wreck_on_line(wrecks: np.ndarray, px: float, py: float, qx: float, qy: float, radius: float) -> bool:
+    """Whether a wreck lies closer than ``radius`` to the segment p -> q (twin of ``sensing._near_segment``)."""
+    dx, dy = qx - px, qy - py
+    den = dx * dx + dy * dy
+    t = ((wrecks[:, 0] - px) * dx + (wrecks[:, 1] - py) * dy) / den if den > 0.0 else np.zeros(len(wrecks))
+    t = np.clip(t, 0.0, 1.0)
+    ex = wrecks[:, 0] - (px + t * dx)
+    ey = wrecks[:, 1] - (py + t * dy)
+    return bool((ex * ex + ey * ey < radius * radius).any())
+
+
 def speed_limited(v: np.ndarray, v_max: float) -> np.ndarray:
     """``v`` scaled down to speed ``v_max`` if faster (the action layer's speed limit)."""
     vx, vy = float(v[0]), float(v[1])
@@ -388,6 +399,21 @@ class RobotController:
                             ob += (g * ex[s_], g * ey[s_])
                         else:
                             ob += r3 * edges.normal[s_]
+        # failed robots it knows of (set_wrecks): point obstacles, as the sensing kernel's
+        wrecks = self.wrecks
+        if len(wrecks):
+            for wx_, wy_ in wrecks:
+                ex_ = px - wx_
+                ey_ = py - wy_
+                dsq_ = ex_ * ex_ + ey_ * ey_
+                if dsq_ < r3sq:
+                    n_near += 1
+                    near_any = True
+                    if dsq_ > 0.0:
+                        dd = math.sqrt(dsq_)
+                        sums += (ex_ / dd, ey_ / dd)
+                        g = (r3 - dd) / dd
+                        ob += (g * ex_, g * ey_)
         features[OBSTACLE_AVOIDANCE] = ob
         # --- target
         tx = float(self._target[0]) - px
@@ -410,6 +436,9 @@ class RobotController:
             if c.blocked_lookahead > 0.0:
                 reach = min(c.blocked_lookahead, rt)
                 blocked = self.sight_blocked(px, py, px + reach * tx, py + reach * ty, t)
+                if not blocked and len(wrecks):  # a failed robot in the way blocks the line too
+                    blocked = _wreck_on_line(wrecks, px, py, px + reach * tx, py + reach * ty,
+                                             c.collision_distance)
             else:
                 blocked = near_any
             context = OBSTACLE_SIDE if blocked else FREE_FLIGHT
@@ -480,9 +509,25 @@ class RobotController:
         base = _vector(velocity if commanded is None else commanded, "commanded")
         return speed_limited(base + dv, self.config.v_max)
 
+    def set_wrecks(self, points: Any) -> None:
+        """The failed robots this robot knows of: ``(m, 2)`` positions (m), point obstacles from now on.
+
+        As the simulator's robots sense failed robots (realism option ``failure_rate``): each
+        within ``r_obstacle`` adds to the obstacle term and counts towards 'confined', and one
+        within ``collision_distance`` of the line of sight blocks it. None or empty: none.
+        """
+        if points is None or np.size(points) == 0:
+            self.wrecks = np.zeros((0, 2))
+            return
+        arr = as_real_array(points, name="wrecks")
+        if arr.ndim != 2 or arr.shape[1] != 2 or not np.isfinite(arr).all():
+            raise ValueError(f"wrecks must be a finite (m, 2) array of positions, got shape {arr.shape}")
+        self.wrecks = arr.copy()
+
     # ------------------------------------------------------------------ stateful
     def reset(self) -> None:
-        """Forget every message and the held perception (a new episode)."""
+        """Forget every message, the held perception and the known wrecks (a new episode)."""
+        self.wrecks = np.zeros((0, 2))
         self._inbox: dict[Any, tuple[np.ndarray, float]] = {}
         self._held: np.ndarray | None = None
         self._next_refresh = -math.inf

@@ -99,12 +99,12 @@ def main(argv: list[str] | None = None) -> int:
             for s_i, seed in enumerate(seeds):
                 rows.append({"rules": label, "condition": cond, "engine": "ours", "physics": "", "seed": seed,
                              **{k: float(ours.per_seed[k][0, s_i]) for k in COLUMNS},
-                             "deaths_obstacle": "", "deaths_robot": ""})
+                             "deaths_obstacle": "", "deaths_robot": "", "deaths_failure": "", "deaths_wreck": ""})
             layouts = resolve_layouts(args.scenario, args.n_agents, cfg, seeds)
             for phys in args.physics:
                 t0 = time.time()
                 mj = {k: [] for k in COLUMNS}
-                causes = {"obstacle": 0, "robot": 0}
+                causes = {"obstacle": 0, "robot": 0, "failure": 0, "wreck": 0}
                 for seed, layout in zip(seeds, layouts):
                     ep = fly_episode(rules, layout, args.n_agents, seed, cfg, PHYSICS[phys])
                     m = episode_metrics(ep.series, ep.state, cfg)
@@ -115,14 +115,15 @@ def main(argv: list[str] | None = None) -> int:
                         causes[k] += by[k]
                     rows.append({"rules": label, "condition": cond, "engine": "mujoco", "physics": phys, "seed": seed,
                                  **{k: float(m[k][0]) for k in COLUMNS},
-                                 "deaths_obstacle": by["obstacle"], "deaths_robot": by["robot"]})
+                                 **{f"deaths_{k}": by[k] for k in causes}})
                 a = {k: float(np.mean(ours.per_seed[k][0])) for k in COLUMNS}
                 b = {k: float(np.mean(v)) for k, v in mj.items()}
                 total = args.n_agents * len(seeds)
                 table.append(f"| {label} | {cond} | {phys} | {100 * a['arrival_rate']:.1f} | "
                              f"{100 * b['arrival_rate']:.1f} | {100 * (b['arrival_rate'] - a['arrival_rate']):+.1f} | "
                              f"{100 * a['death_rate']:.2f} | {100 * b['death_rate']:.2f} | "
-                             f"{causes['obstacle']} / {causes['robot']} | {a['average_time']:.1f} | "
+                             f"{causes['obstacle']} / {causes['robot']} / {causes['failure']} / {causes['wreck']} | "
+                             f"{a['average_time']:.1f} | "
                              f"{b['average_time']:.1f} |")
                 print(table[-1], f"({time.time() - t0:.0f} s, {total} robots)", flush=True)
     command = "python scripts/transfer_gap.py " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -131,9 +132,10 @@ def main(argv: list[str] | None = None) -> int:
              f"{args.n_agents} robots, scenario `{args.scenario}`, held-out layouts {seeds[0]}..{seeds[-1]} "
              f"({len(seeds)}); the same start layouts in both engines. Arrival and deaths in % of all robots, "
              f"average time in s (a robot that never arrives counts the time limit). MuJoCo deaths by cause: "
-             f"obstacle / robot-robot, summed over the layouts.\n\n"
+             f"obstacle / robot-robot / hardware failure / ran into a failed robot, summed over the layouts.\n\n"
              "| rules | condition | MuJoCo physics | arrival ours | arrival MuJoCo | difference (points) | "
-             "deaths ours | deaths MuJoCo | MuJoCo deaths obstacle / robot | avg time ours | avg time MuJoCo |\n"
+             "deaths ours | deaths MuJoCo | MuJoCo deaths obstacle / robot / failure / wreck | avg time ours | "
+             "avg time MuJoCo |\n"
              "|---|---|---|---|---|---|---|---|---|---|---|\n")
     md.write("\n".join(table) + "\n\n")
     for n in notes:

@@ -35,6 +35,8 @@ def _fly_and_compare(scenario: str, weights: np.ndarray, seed: int, n_agents: in
         rule = decide(W, sensing, cfg)[0]  # the compiled decision layer (the act kernel's sum)
         act = np.flatnonzero(s.active[0])
         pos, vel = s.pos[0], s.vel[0]
+        if cfg.failure_rate > 0:  # the failed robots, in the order the kernel senses them
+            ctl.set_wrecks(pos[s.fail_index[0, :s.fail_count[0]]])
         for i in act:
             others = act[act != i]
             neighbours = np.concatenate([pos[others], vel[others]], axis=1)
@@ -61,6 +63,25 @@ def test_controller_equals_the_simulator_with_the_r3_context_model():
     worst, _, calls = _fly_and_compare("tunnel", flock_envs.brian(20), 2, n_agents=12, blocked_lookahead=0.0,
                                        time_limit=60.0)
     assert calls > 12 * 100 and worst <= TOLERANCE
+
+
+def test_controller_senses_failed_robots_as_the_simulator_does():
+    """failure_rate: the failed robots are point obstacles (obstacle term, confined, line of sight);
+    told where they are (set_wrecks), the controller equals the simulator again."""
+    worst, _, calls = _fly_and_compare("tunnel", flock_envs.brian(20), 0, failure_rate=0.05)
+    assert calls > 1000 and worst < TOLERANCE
+    assert flock_envs.evaluate(flock_envs.brian(20), seeds=[0], failure_rate=0.05).metrics["failure_rate"][0] > 0
+    # by hand: a wreck 1 m ahead (+x) in the tunnel's start region pushes back by (R3 - 1) / 1
+    ctl = RobotController("brian", scenario="tunnel")
+    free = ctl.sense([20.0, 0.0], [1.0, 0.0])
+    ctl.set_wrecks([[21.0, 0.0]])
+    hit = ctl.sense([20.0, 0.0], [1.0, 0.0])
+    r3 = ctl.config.r_obstacle
+    np.testing.assert_allclose(hit.features[3] - free.features[3], [-(r3 - 1.0), 0.0], atol=1e-12)
+    ctl.set_wrecks(None)
+    np.testing.assert_array_equal(ctl.sense([20.0, 0.0], [1.0, 0.0]).features, free.features)
+    with pytest.raises(ValueError, match="wrecks must be a finite"):
+        ctl.set_wrecks([[1.0, np.nan]])
 
 
 def test_stateful_controller_with_delay_compensation_and_held_perception_equals_the_simulator():

@@ -15,6 +15,29 @@ rule). The world is built from any :class:`~flock_envs.Scenario`:
   ``tau = relaxation_time`` where that is set (a first-order response with that time
   constant), else ``track_time``.
 
+The realism options of the environment and the hardware, modelled independently of ours:
+
+* wind (``wind_speed`` at ``wind_angle``, gusts ``wind_gust`` / ``wind_gust_time``): the air
+  moves at ``w = wind + gust`` (the gust: :class:`Gust`, the same Ornstein-Uhlenbeck law as ours,
+  from its own stream of the episode seed); the robot's drag acts on its velocity relative to
+  the air, ``-mass * drag * (v - w)`` (the joint damping plus an applied force
+  ``mass * drag * w``), while its velocity loop measures its ground velocity and feeds forward
+  only ``mass * drag * v``: the wind is a force its loop fights. (Ours: the air carries the robot,
+  ground velocity = own velocity + wind, a robot that holds its air speed.) With no drag
+  (``drag = 0``) the air cannot push the robot at all;
+* ``latency``: the velocity change the controller decides at control step ``k`` reaches the
+  actuator at step ``k + latency_steps`` (until then it gets none: it keeps its command); the
+  controller itself senses the current state. (Ours: the whole perception is that late; in the
+  feedback loop both are the same delay.)
+* ``failure_rate``: at every control step each active robot fails with chance
+  ``1 - exp(-failure_rate * dt)`` (its own stream of the episode seed), before it acts: it stops
+  where it is (held there), counts as dead (``failure_rate`` metric), and is an obstacle from then
+  on: every controller is told where it is (:meth:`~flock_envs.RobotController.set_wrecks`, sensed
+  as ours senses failed robots) and a robot that comes within ``collision_distance`` of it dies
+  (cause ``"wreck"``).
+
+A scenario's flow channels (local wind) are not modelled: such a scenario is refused by name.
+
 Each control period ``dt``, every active robot's controller is fed MuJoCo's own state (its
 position and velocity, and those of the other active robots: the messages it receives) and
 returns its velocity change; the command is ``v_cmd = speed_limited(base + dv)``, ``base`` the
@@ -25,7 +48,8 @@ Deaths and arrivals use our rules on MuJoCo's positions at every physics step: a
 ``robot_radius`` of an obstacle edge (static, or moving where it is then) dies, two robots
 closer than ``collision_distance`` both die, a robot inside the target circle arrives. Dead and
 arrived robots stop (their velocity is held at zero) and leave the flock. Contacts are
-therefore not needed (a robot dies at first touch) and are disabled in the model.
+therefore not needed (a robot dies at first touch) and are disabled in the model. A robot
+that comes within ``collision_distance`` of a failed robot dies too.
 
 The per-step series (``flock_envs.state.Series``) and the final state are recorded like the
 simulator's, so :func:`flock_envs.metrics.episode_metrics` computes the same metrics.
@@ -51,15 +75,23 @@ from ..state import Series, SwarmState
 
 INSTALL_HINT = 'the MuJoCo engine needs the mujoco package: pip install "flock-envs[mujoco]"'
 
-#: SimConfig realism options the MuJoCo engine models (the others are refused, by name).
+#: SimConfig realism options the MuJoCo engine models (see the module docstring for how).
 SUPPORTED_OPTIONS = ("relaxation_time", "comm_delay", "delay_compensation", "sense_period", "comm_range",
-                     "packet_loss", "position_noise", "velocity_noise", "accel_noise")
-#: Realism options it does not model (yet): a config that sets one is refused.
-UNSUPPORTED_OPTIONS = ("latency", "wind_speed", "wind_gust", "failure_rate")
+                     "packet_loss", "position_noise", "velocity_noise", "accel_noise", "latency", "wind_speed",
+                     "wind_angle", "wind_gust", "wind_gust_time", "failure_rate")
+#: Realism options it does not model (yet): a config that sets one is refused (none left: a
+#: scenario's flow channels are the one thing refused, by :func:`check_config`).
+UNSUPPORTED_OPTIONS: tuple[str, ...] = ()
 
-#: Why a robot died: ``Episode.death_cause`` indexes this.
-DEATH_CAUSES = ("none", "obstacle", "robot")
-NONE, OBSTACLE, ROBOT = range(3)
+#: Why a robot died: ``Episode.death_cause`` indexes this ("failure": its hardware failed;
+#: "wreck": it came within collision_distance of a failed robot).
+DEATH_CAUSES = ("none", "obstacle", "robot", "failure", "wreck")
+NONE, OBSTACLE, ROBOT, FAILURE, WRECK = range(5)
+
+#: Seeds of the engine's random streams, apart from the spawn's (``[tag, seed]``): the fixes,
+#: lost messages and kicks share the first (as before the other options were modelled), the
+#: gusts and the failures have their own, so turning one on does not change the others' draws.
+NOISE_TAG, GUST_TAG, FAILURE_TAG = 0x4D4A_C0, 0x4D4A_C5, 0x4D4A_C6
 
 #: Half thickness of the wall boxes along the edges (m): thin, inside the polygon.
 WALL_HALF_THICKNESS = 0.02
@@ -115,17 +147,21 @@ class MujocoParams:
         return asdict(self)
 
 
-def check_config(config: SimConfig, scenario: Scenario) -> None:
+def check_config(config: SimConfig, scenario: Scenario, params: "MujocoParams | None" = None) -> None:
     """Refuse what the engine does not model, naming it."""
     on = [name for name in UNSUPPORTED_OPTIONS if getattr(config, name) != 0]
-    if config.latency_steps == 0 and "latency" in on:
-        on.remove("latency")
     if on:
         raise ValueError(f"the MuJoCo engine does not model {', '.join(on)} (yet); it models "
                          f"{', '.join(SUPPORTED_OPTIONS)}")
     if scenario.flows:
-        raise ValueError(f"scenario {scenario.name!r} has flow channels (wind): the MuJoCo engine does not "
-                         f"model wind (yet)")
+        raise ValueError(f"scenario {scenario.name!r} has flow channels (local wind): the MuJoCo engine does "
+                         f"not model flow channels (yet); it models a uniform wind (wind_speed, wind_gust)")
+    if params is not None and params.kinematic:
+        bad = [name for name in ("relaxation_time", "accel_noise", "wind_speed", "wind_gust")
+               if getattr(config, name) > 0]
+        if bad:
+            raise ValueError(f"the kinematic check mode sets each velocity to its command: it models none of "
+                             f"{', '.join(bad)} (set them to 0)")
 
 
 def _edge_boxes(a: np.ndarray, b: np.ndarray, normal: np.ndarray, prefix: str, rgba: str) -> list[str]:
@@ -229,6 +265,34 @@ def _record(k: int, pos: np.ndarray, vel: np.ndarray, alive: np.ndarray, arrived
     series.length = k + 1
 
 
+class Gust:
+    """One episode's wind gust in MuJoCo: the same law as our simulator's, drawn from the episode seed.
+
+    An Ornstein-Uhlenbeck process per axis, stationary sd ``wind_gust``, correlation time
+    ``wind_gust_time``, the same for every robot (as ours), started from its stationary law and
+    advanced exactly over every physics step ``h`` (ours advances it once per control step:
+    the same process, sampled more finely). Its draws are its own stream (``[GUST_TAG, seed]``).
+
+    Args:
+        config: the episode's config (``wind_gust``, ``wind_gust_time``).
+        seed: the episode seed.
+        h: the step (s) of :meth:`advance`.
+    """
+
+    def __init__(self, config: SimConfig, seed: int, h: float):
+        self.sd = float(config.wind_gust)
+        self.decay = math.exp(-h / config.wind_gust_time)
+        self.kick = self.sd * math.sqrt(max(0.0, 1.0 - self.decay * self.decay))
+        self._rng = np.random.default_rng([GUST_TAG, seed]) if self.sd > 0 else None
+        self.value = self.sd * self._rng.standard_normal(2) if self._rng is not None else np.zeros(2)
+
+    def advance(self) -> np.ndarray:
+        """The gust one step ``h`` later (m/s, ``(2,)``)."""
+        if self._rng is not None:
+            self.value = self.decay * self.value + self.kick * self._rng.standard_normal(2)
+        return self.value
+
+
 @dataclass
 class Episode:
     """One episode flown in MuJoCo: the series and final state (batch of one), and the trajectory."""
@@ -259,10 +323,7 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
         start: ``(pos, vel)`` ``(N, 2)`` each, instead of the spawn of ``seed``.
     """
     mujoco = import_mujoco()
-    check_config(config, scenario)
-    if params.kinematic and (config.relaxation_time > 0 or config.accel_noise > 0):
-        raise ValueError("the kinematic check mode sets each velocity to its command: it models neither "
-                         "relaxation_time nor accel_noise (set them to 0)")
+    check_config(config, scenario, params)
     state = spawn_batch(scenario, n_agents, config, [seed])
     if start is not None:
         state = SwarmState.initial(np.asarray(start[0], dtype=np.float64).reshape(1, n_agents, 2),
@@ -279,7 +340,7 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     rules = ruleset(rules, N)
     ctls = [RobotController(rules, scenario=scenario, n_agents=N, robot_id=i, **c.to_dict())
             for i in range(N if stateful else 1)]
-    rng = np.random.default_rng([0x4D4A_C0, seed])  # the engine's own noise, apart from the spawn's
+    rng = np.random.default_rng([NOISE_TAG, seed])  # the engine's own noise, apart from the spawn's
     seg = scenario.segments
     s_a, s_ab = seg.a, seg.b - seg.a
     s_den = (s_ab * s_ab).sum(-1)
@@ -302,6 +363,17 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     inbox: list[tuple[np.ndarray, np.ndarray, np.ndarray, int]] = []  # broadcasts: (pos, vel, active, step)
     lag = c.comm_delay_steps
     kick = np.zeros((N, 2))
+    # wind: the air moves at wind + gust; the drag acts on the robot's velocity relative to it
+    wind = np.array([c.wind_speed * math.cos(c.wind_angle), c.wind_speed * math.sin(c.wind_angle)])
+    air_coupled = (c.wind_speed > 0 or c.wind_gust > 0) and not params.kinematic
+    gust = Gust(c, seed, h)
+    # hardware failures: a chance per robot and control step, as ours
+    fail_p = -math.expm1(-c.failure_rate * dt)
+    fail_rng = np.random.default_rng([FAILURE_TAG, seed]) if fail_p > 0 else None
+    failed = np.zeros(N, dtype=bool)
+    # latency: the velocity change decided at step k reaches the actuator at step k + latency_steps
+    latency = c.latency_steps
+    pending: list[np.ndarray] = []
 
     def positions():
         return data.qpos.reshape(N, 2).copy(), data.qvel.reshape(N, 2).copy()
@@ -313,7 +385,19 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     k = 0
     while k < c.max_steps and (alive & ~arrived).any():
         t = k * dt
+        if fail_rng is not None:
+            u = fail_rng.random(N)  # a draw per robot and step, active or not: reproducible streams
+            new = np.flatnonzero(alive & ~arrived & (u < fail_p))
+            if len(new):  # it stops where it is and is an obstacle from now on
+                failed[new] = True
+                alive[new] = False
+                death_time[new] = t
+                cause[new] = FAILURE
+                data.qvel.reshape(N, 2)[new] = 0.0
+                for ctl in ctls:
+                    ctl.set_wrecks(pos[failed])
         act = np.flatnonzero(alive & ~arrived)
+        dv_now = np.zeros((N, 2))
         # --- the control step: each robot's controller on MuJoCo's state
         fix_p = pos + (c.position_noise * rng.standard_normal((N, 2)) if c.position_noise > 0 else 0.0)
         fix_v = vel + (c.velocity_noise * rng.standard_normal((N, 2)) if c.velocity_noise > 0 else 0.0)
@@ -342,8 +426,13 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
                 d2 = ((pos[others] - pos[i]) ** 2).sum(axis=1)
                 near = others[d2 < c.r_attraction ** 2]
                 dv = ctls[0].command(pos[i], vel[i], np.concatenate([pos[near], vel[near]], axis=1), t)
+            dv_now[i] = dv
+        if latency:
+            pending.append(dv_now)
+            dv_now = pending.pop(0) if len(pending) > latency else np.zeros((N, 2))
+        for i in act:
             base = cmd[i] if c.relaxation_time > 0 else vel[i]
-            cmd[i] = speed_limited(base + dv, c.v_max)
+            cmd[i] = speed_limited(base + dv_now[i], c.v_max)
         # robots that may come within robot_radius of a static edge during this period (a
         # robot moves at most about v_max * dt; twice that and a metre of margin for kicks)
         near_wall = np.zeros(N, dtype=bool)
@@ -369,6 +458,11 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
             force += kick
             force[~act_mask] = 0.0
             data.ctrl[:] = 0.0 if params.kinematic else force.ravel()
+            if air_coupled:  # the joint damping is -mass drag v: this makes it -mass drag (v - air)
+                air = np.zeros((N, 2))
+                air[act_mask] = params.mass * params.drag * (wind + gust.value)
+                data.qfrc_applied[:] = air.ravel()
+            gust.advance()
             mujoco.mj_step(model, data)
             # stopped robots stay where they are
             qv = data.qvel.reshape(N, 2)
@@ -393,6 +487,12 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
                 crash = (d2 < cd2).any(axis=1)
                 cause[idx[crash & ~dies]] = ROBOT
                 dies |= crash
+            if failed.any():  # running into a failed robot
+                f = p_now[failed]
+                diff = p[:, None, :] - f[None, :, :]
+                hit = ((diff * diff).sum(-1) < cd2).any(axis=1)
+                cause[idx[hit & ~dies]] = WRECK
+                dies |= hit
             dead = idx[dies]
             alive[dead] = False
             death_time[dead] = ts
@@ -407,7 +507,8 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
         if trajectory is not None:
             trajectory.append((pos[None].copy(), alive[None].copy(), arrived[None].copy()))
     final = SwarmState(pos=pos[None], vel=vel[None], alive=alive[None], arrived=arrived[None],
-                       death_time=death_time[None], arrival_time=arrival_time[None], steps=k)
+                       death_time=death_time[None], arrival_time=arrival_time[None], steps=k,
+                       failed=failed[None])
     return Episode(series=series, state=final, trajectory=trajectory, death_cause=cause)
 
 
