@@ -7,8 +7,11 @@ layouts 1000..1029 (``optimizers.reproduce.held_out_seeds``) in our simulator
 platform name of ``flock_envs.platforms.PLATFORMS``) and each MuJoCo physics (``--physics``:
 ``default`` = mass 1 kg, drag 0.5 /s, force limit mass * a_max; ``thrust2`` = the same with
 twice that force limit; ``stiff`` = no drag, five times the force limit, a 0.01 s velocity loop,
-close to an instant actuator; ``kinematic`` = MuJoCo integrating our kinematic model, a check of
-the bookkeeping, ideal conditions only). Writes a Markdown table (arrival, deaths, average time, ours against MuJoCo, and
+close to an instant actuator; ``kinematic`` = MuJoCo integrating our kinematic model, with our
+sampled inertia and velocity kicks, a check of the bookkeeping (no wind); ``first_order`` = the
+continuous first-order response of ``relaxation_time`` with no drag and no force limit;
+``control_contact`` = the default robots with robot-robot contacts checked only at control steps,
+as ours; ``first_order_control_contact`` = both). Writes a Markdown table (arrival, deaths, average time, ours against MuJoCo, and
 MuJoCo's deaths by cause) and a CSV of every episode.
 
 Usage::
@@ -41,7 +44,12 @@ from optimizers.reproduce import held_out_seeds
 
 PHYSICS = {"default": MujocoParams(), "thrust2": MujocoParams(thrust=2.0),
            "stiff": MujocoParams(thrust=5.0, drag=0.0, track_time=0.01),
-           "kinematic": MujocoParams(kinematic=True, integrator="Euler")}
+           "kinematic": MujocoParams(kinematic=True, integrator="Euler"),
+           # the continuous first-order response of relaxation_time (no drag, no force limit)
+           "first_order": MujocoParams(thrust=100.0, drag=0.0),
+           # the default robots, robot-robot contacts checked only at control steps (as ours)
+           "control_contact": MujocoParams(robot_contact="control"),
+           "first_order_control_contact": MujocoParams(thrust=100.0, drag=0.0, robot_contact="control")}
 COLUMNS = ("arrival_rate", "death_rate", "average_time")
 
 
@@ -72,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--physics", nargs="+", default=["default"], choices=sorted(PHYSICS))
     p.add_argument("--n-agents", type=int, default=20)
     p.add_argument("--seeds", type=int, default=30, help="held-out layouts from 1000 (default 30)")
+    p.add_argument("--first-seed", type=int, default=None,
+                   help="fly layouts first-seed.. instead of the held-out ones (diagnostics off the held-out set)")
     p.add_argument("--scenario", default="tunnel")
     p.add_argument("--out", default="scripts/results", help="folder of transfer_gap.md / .csv")
     args = p.parse_args(argv)
@@ -80,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
             condition_fields(cond)
         except ValueError as exc:
             p.error(str(exc))
-    seeds = held_out_seeds(args.seeds)
+    seeds = held_out_seeds(args.seeds) if args.first_seed is None else list(range(args.first_seed,
+                                                                                   args.first_seed + args.seeds))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start, cpu_start = time.time(), time.process_time()

@@ -121,9 +121,15 @@ class MujocoParams:
             most at ``a_max``; our simulator's velocity jump of up to ``a_max * dt`` at the start
             of a step is, in position, closer to 2).
         integrator: MuJoCo's integrator (``"implicitfast"``: the joint damping is implicit).
-        kinematic: a check mode: no forces and no drag; each robot's velocity is *set* to its
-            command at every control period, so MuJoCo integrates our kinematic model (the
-            tests use it to check the engine's bookkeeping against our simulator).
+        kinematic: a check mode: no forces and no drag; each robot's velocity is *set* at every
+            control period to what our simulator gives it (its command; with ``relaxation_time``
+            our sampled first-order step ``v + (1 - exp(-dt / tau)) (v_cmd - v)``, with
+            ``accel_noise`` our velocity kick ``accel_noise * dt * z``), so MuJoCo integrates our
+            kinematic model (a check of the engine's bookkeeping against our simulator).
+        robot_contact: when robot-robot contacts (and contacts with failed robots) are checked:
+            ``"physics"`` at every physics step (the default), ``"control"`` only at the end of
+            each control period, as our simulator does (a diagnostic: obstacle contacts are
+            checked at every physics step either way).
     """
 
     mass: float = 1.0
@@ -133,8 +139,11 @@ class MujocoParams:
     thrust: float = 1.0
     integrator: str = "implicitfast"
     kinematic: bool = False
+    robot_contact: str = "physics"
 
     def __post_init__(self) -> None:
+        if self.robot_contact not in ("physics", "control"):
+            raise ValueError(f"robot_contact must be 'physics' or 'control', got {self.robot_contact!r}")
         check_number("mass (kg)", self.mass, 1e-6)
         check_number("drag (1/s)", self.drag, 0.0)
         check_int("substeps", self.substeps, 1, 10_000)
@@ -157,8 +166,7 @@ def check_config(config: SimConfig, scenario: Scenario, params: "MujocoParams | 
         raise ValueError(f"scenario {scenario.name!r} has flow channels (local wind): the MuJoCo engine does "
                          f"not model flow channels (yet); it models a uniform wind (wind_speed, wind_gust)")
     if params is not None and params.kinematic:
-        bad = [name for name in ("relaxation_time", "accel_noise", "wind_speed", "wind_gust")
-               if getattr(config, name) > 0]
+        bad = [name for name in ("wind_speed", "wind_gust") if getattr(config, name) > 0]
         if bad:
             raise ValueError(f"the kinematic check mode sets each velocity to its command: it models none of "
                              f"{', '.join(bad)} (set them to 0)")
@@ -356,6 +364,8 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     cause = np.zeros(N, dtype=np.int64)  # DEATH_CAUSES index
     cmd = state.vel[0].copy()  # the commanded velocities
     tau = c.relaxation_time if c.relaxation_time > 0 else params.track_time
+    relax = -math.expm1(-dt / c.relaxation_time) if c.relaxation_time > 0 else 1.0  # kinematic mode
+    robot_every_step = params.robot_contact == "physics"
     f_max = params.mass * c.a_max * params.thrust
     rr2, cd2, tr2 = c.robot_radius ** 2, c.collision_distance ** 2, scenario.target_radius ** 2
     series = Series.empty(1, min(c.max_steps, 1024))
@@ -438,10 +448,14 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
         near_wall = np.zeros(N, dtype=bool)
         near_wall[act] = _edge_distance_sq(pos[act], s_a, s_ab, s_den) < (
             c.robot_radius + 2.0 * c.v_max * dt + 1.0) ** 2
-        if params.kinematic:
+        if params.kinematic:  # our action layer's velocity, set
             qv = data.qvel.reshape(N, 2)
-            qv[act] = cmd[act]
-        if c.accel_noise > 0:  # a random acceleration held over the control period (ours: a kick per step)
+            new = qv[act] + relax * (cmd[act] - qv[act]) if c.relaxation_time > 0 else cmd[act].copy()
+            if c.accel_noise > 0:
+                new += c.accel_noise * dt * rng.standard_normal((len(act), 2))
+                new = np.array([speed_limited(v, c.v_max) for v in new]).reshape(-1, 2)
+            qv[act] = new
+        elif c.accel_noise > 0:  # a random acceleration held over the control period (ours: a kick per step)
             kick = params.mass * c.accel_noise * rng.standard_normal((N, 2))
         # --- the physics steps
         for sub in range(params.substeps):
@@ -480,14 +494,15 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
                 ox, oy = _motion_offset(kind, par, ts)
                 dies |= _edge_distance_sq(p - (ox, oy), shape, ab, den) < rr2
             cause[idx[dies]] = OBSTACLE
-            if cd2 > 0 and len(idx) > 1:
+            robots_now = robot_every_step or sub == params.substeps - 1
+            if cd2 > 0 and len(idx) > 1 and robots_now:
                 diff = p[:, None, :] - p[None, :, :]
                 d2 = (diff * diff).sum(-1)
                 np.fill_diagonal(d2, np.inf)
                 crash = (d2 < cd2).any(axis=1)
                 cause[idx[crash & ~dies]] = ROBOT
                 dies |= crash
-            if failed.any():  # running into a failed robot
+            if failed.any() and robots_now:  # running into a failed robot
                 f = p_now[failed]
                 diff = p[:, None, :] - f[None, :, :]
                 hit = ((diff * diff).sum(-1) < cd2).any(axis=1)
