@@ -233,6 +233,19 @@ def test_kinematic_mode_integrates_our_model_exactly():
     assert ep.series.length == ours.final_state.steps + 1
 
 
+def test_kinematic_mode_flies_our_inertia_exactly():
+    """relaxation_time in the check mode: our sampled first-order step, set as the velocity."""
+    cfg = SimConfig(time_limit=10.0, relaxation_time=0.3)
+    layout = flock_envs.resolve_layouts("moving", 8, cfg, [2])[0]
+    ep = fly_episode(flock_envs.brian(20), layout, 8, 2, cfg, MujocoParams(kinematic=True, integrator="Euler"))
+    ours = evaluate(flock_envs.brian(20), scenario="moving", n_agents=8, seeds=[2], time_limit=10.0,
+                    relaxation_time=0.3)
+    np.testing.assert_allclose(ep.state.pos[0], ours.final_state.pos[0], atol=1e-6)
+    plain = fly_episode(flock_envs.brian(20), layout, 8, 2, SimConfig(time_limit=10.0),
+                        MujocoParams(kinematic=True, integrator="Euler"))
+    assert np.abs(plain.state.pos[0] - ep.state.pos[0]).max() > 0.1  # the inertia does change the flight
+
+
 def test_mjcf_has_a_box_per_edge_a_mocap_body_per_mover_and_two_joints_per_robot():
     cfg = SimConfig()
     sc = flock_envs.resolve_scenario("moving", 3, cfg)
