@@ -9,23 +9,27 @@ brian-robust on ground_robot in MuJoCo with the continuous first-order response 
 limit) at tau = 0.15 s (the platform) and at tau = 0.072 s (ours' effective lag), on layouts
 100..114 (neither held-out nor sealed test layouts).
 
-Usage: ``PYTHONPATH=. python scripts/transfer_lag_check.py`` (~2 min).
+Usage: ``PYTHONPATH=. python scripts/transfer_lag_check.py [platform]`` (default ground_robot; ~2 min).
 """
-import math, time
+import math
+import sys
+import time
 import numpy as np
 from flock_envs import SimConfig, evaluate
 from flock_envs.engines.mujoco import MujocoParams, fly_episode
 from flock_envs.metrics import episode_metrics
 from flock_envs.rulesets import ruleset
 from flock_envs.scenarios import resolve_layouts
-dt, tau = 0.2, 0.15
+platform = sys.argv[1] if len(sys.argv) > 1 else "ground_robot"
+dt = 0.2
+tau = SimConfig.from_kwargs(platform=platform).relaxation_time
 r = -math.expm1(-dt / tau)
 lag = dt * (1 - r) / r
-print(f"ours' effective position lag of a velocity step: {lag:.4f} s (continuous first order: {tau} s)")
+print(f"{platform}: ours' effective position lag of a velocity step: {lag:.4f} s (continuous first order: {tau} s)")
 seeds = list(range(100, 115))
 rules = ruleset("brian-robust", 20)
 for t_mj, phys in ((lag, "first_order"), (tau, "first_order")):
-    cfg = SimConfig.from_kwargs(**rules.fields(platform="ground_robot", relaxation_time=t_mj))
+    cfg = SimConfig.from_kwargs(**rules.fields(platform=platform, relaxation_time=t_mj))
     layouts = resolve_layouts("tunnel", 20, cfg, seeds)
     t0 = time.time()
     res = [episode_metrics(*(lambda e: (e.series, e.state))(fly_episode(rules, lay, 20, s, cfg, MujocoParams(thrust=100.0, drag=0.0))), cfg)
