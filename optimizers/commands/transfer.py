@@ -41,7 +41,8 @@ def register(subparsers) -> None:
     phys = p.add_argument_group("the robots' physics in the engine")
     phys.add_argument("--mass", type=float, default=1.0, help="robot mass, kg (default: %(default)s)")
     phys.add_argument("--drag", type=float, default=0.5,
-                      help="linear drag per unit mass, 1/s (joint damping = mass * drag; default: %(default)s)")
+                      help="linear drag per unit mass, 1/s (joint damping = mass * drag, relative to the air in "
+                           "wind; default: %(default)s)")
     phys.add_argument("--substeps", type=int_in(1, 10_000), default=20,
                       help="physics steps per control period dt (default: %(default)s)")
     phys.add_argument("--track-time", type=float, default=0.05,
@@ -49,7 +50,11 @@ def register(subparsers) -> None:
     phys.add_argument("--thrust", type=float, default=1.0,
                       help="force limit as a multiple of mass * a_max (default: %(default)s)")
     phys.add_argument("--kinematic", action="store_true",
-                      help="check mode: set each velocity to its command, no forces (MuJoCo integrates our model)")
+                      help="check mode: set each velocity to what ours gives it (command, inertia, kicks), no "
+                           "forces (MuJoCo integrates our model; no wind)")
+    phys.add_argument("--robot-contact", choices=("physics", "control"), default="physics",
+                      help="check robot-robot contacts at every physics step or only at control steps, as ours "
+                           "(a diagnostic; default: %(default)s)")
     p.add_argument("--gif", default="transfer.gif", help="animation of the first seed (default: %(default)s)")
     p.add_argument("--no-gif", action="store_true", help="do not write the GIF")
     p.add_argument("--png", default=None, help="also write the final frame with every robot's trace (default: none)")
@@ -79,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < args.fps <= 100:
         raise ValueError(f"--fps must be in (0, 100], got {args.fps}")
     params = MujocoParams(mass=args.mass, drag=args.drag, substeps=args.substeps, track_time=args.track_time,
-                          thrust=args.thrust, kinematic=args.kinematic)
+                          thrust=args.thrust, kinematic=args.kinematic, robot_contact=args.robot_contact)
     import_mujoco()  # fail before any work when the extra is missing
     cfg = sim_config(args)
     seeds = tuple(args.seeds)
