@@ -7,8 +7,11 @@ layouts 1000..1029 (``optimizers.reproduce.held_out_seeds``) in our simulator
 platform name of ``flock_envs.platforms.PLATFORMS``) and each MuJoCo physics (``--physics``:
 ``default`` = mass 1 kg, drag 0.5 /s, force limit mass * a_max; ``thrust2`` = the same with
 twice that force limit; ``stiff`` = no drag, five times the force limit, a 0.01 s velocity loop,
-close to an instant actuator; ``kinematic`` = MuJoCo integrating our kinematic model, a check of
-the bookkeeping, ideal conditions only). Writes a Markdown table (arrival, deaths, average time, ours against MuJoCo, and
+close to an instant actuator; ``kinematic`` = MuJoCo integrating our kinematic model, with our
+sampled inertia and velocity kicks, a check of the bookkeeping (no wind); ``first_order`` = the
+continuous first-order response of ``relaxation_time`` with no drag and no force limit;
+``control_contact`` = the default robots with robot-robot contacts checked only at control steps,
+as ours; ``first_order_control_contact`` = both). Writes a Markdown table (arrival, deaths, average time, ours against MuJoCo, and
 MuJoCo's deaths by cause) and a CSV of every episode.
 
 Usage::
@@ -41,7 +44,12 @@ from optimizers.reproduce import held_out_seeds
 
 PHYSICS = {"default": MujocoParams(), "thrust2": MujocoParams(thrust=2.0),
            "stiff": MujocoParams(thrust=5.0, drag=0.0, track_time=0.01),
-           "kinematic": MujocoParams(kinematic=True, integrator="Euler")}
+           "kinematic": MujocoParams(kinematic=True, integrator="Euler"),
+           # the continuous first-order response of relaxation_time (no drag, no force limit)
+           "first_order": MujocoParams(thrust=100.0, drag=0.0),
+           # the default robots, robot-robot contacts checked only at control steps (as ours)
+           "control_contact": MujocoParams(robot_contact="control"),
+           "first_order_control_contact": MujocoParams(thrust=100.0, drag=0.0, robot_contact="control")}
 COLUMNS = ("arrival_rate", "death_rate", "average_time")
 
 
@@ -72,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--physics", nargs="+", default=["default"], choices=sorted(PHYSICS))
     p.add_argument("--n-agents", type=int, default=20)
     p.add_argument("--seeds", type=int, default=30, help="held-out layouts from 1000 (default 30)")
+    p.add_argument("--first-seed", type=int, default=None,
+                   help="fly layouts first-seed.. instead of the held-out ones (diagnostics off the held-out set)")
     p.add_argument("--scenario", default="tunnel")
     p.add_argument("--out", default="scripts/results", help="folder of transfer_gap.md / .csv")
     args = p.parse_args(argv)
@@ -80,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
             condition_fields(cond)
         except ValueError as exc:
             p.error(str(exc))
-    seeds = held_out_seeds(args.seeds)
+    seeds = held_out_seeds(args.seeds) if args.first_seed is None else list(range(args.first_seed,
+                                                                                   args.first_seed + args.seeds))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start, cpu_start = time.time(), time.process_time()
@@ -99,12 +110,12 @@ def main(argv: list[str] | None = None) -> int:
             for s_i, seed in enumerate(seeds):
                 rows.append({"rules": label, "condition": cond, "engine": "ours", "physics": "", "seed": seed,
                              **{k: float(ours.per_seed[k][0, s_i]) for k in COLUMNS},
-                             "deaths_obstacle": "", "deaths_robot": ""})
+                             "deaths_obstacle": "", "deaths_robot": "", "deaths_failure": "", "deaths_wreck": ""})
             layouts = resolve_layouts(args.scenario, args.n_agents, cfg, seeds)
             for phys in args.physics:
                 t0 = time.time()
                 mj = {k: [] for k in COLUMNS}
-                causes = {"obstacle": 0, "robot": 0}
+                causes = {"obstacle": 0, "robot": 0, "failure": 0, "wreck": 0}
                 for seed, layout in zip(seeds, layouts):
                     ep = fly_episode(rules, layout, args.n_agents, seed, cfg, PHYSICS[phys])
                     m = episode_metrics(ep.series, ep.state, cfg)
@@ -115,14 +126,15 @@ def main(argv: list[str] | None = None) -> int:
                         causes[k] += by[k]
                     rows.append({"rules": label, "condition": cond, "engine": "mujoco", "physics": phys, "seed": seed,
                                  **{k: float(m[k][0]) for k in COLUMNS},
-                                 "deaths_obstacle": by["obstacle"], "deaths_robot": by["robot"]})
+                                 **{f"deaths_{k}": by[k] for k in causes}})
                 a = {k: float(np.mean(ours.per_seed[k][0])) for k in COLUMNS}
                 b = {k: float(np.mean(v)) for k, v in mj.items()}
                 total = args.n_agents * len(seeds)
                 table.append(f"| {label} | {cond} | {phys} | {100 * a['arrival_rate']:.1f} | "
                              f"{100 * b['arrival_rate']:.1f} | {100 * (b['arrival_rate'] - a['arrival_rate']):+.1f} | "
                              f"{100 * a['death_rate']:.2f} | {100 * b['death_rate']:.2f} | "
-                             f"{causes['obstacle']} / {causes['robot']} | {a['average_time']:.1f} | "
+                             f"{causes['obstacle']} / {causes['robot']} / {causes['failure']} / {causes['wreck']} | "
+                             f"{a['average_time']:.1f} | "
                              f"{b['average_time']:.1f} |")
                 print(table[-1], f"({time.time() - t0:.0f} s, {total} robots)", flush=True)
     command = "python scripts/transfer_gap.py " + " ".join(argv if argv is not None else sys.argv[1:])
@@ -131,9 +143,10 @@ def main(argv: list[str] | None = None) -> int:
              f"{args.n_agents} robots, scenario `{args.scenario}`, held-out layouts {seeds[0]}..{seeds[-1]} "
              f"({len(seeds)}); the same start layouts in both engines. Arrival and deaths in % of all robots, "
              f"average time in s (a robot that never arrives counts the time limit). MuJoCo deaths by cause: "
-             f"obstacle / robot-robot, summed over the layouts.\n\n"
+             f"obstacle / robot-robot / hardware failure / ran into a failed robot, summed over the layouts.\n\n"
              "| rules | condition | MuJoCo physics | arrival ours | arrival MuJoCo | difference (points) | "
-             "deaths ours | deaths MuJoCo | MuJoCo deaths obstacle / robot | avg time ours | avg time MuJoCo |\n"
+             "deaths ours | deaths MuJoCo | MuJoCo deaths obstacle / robot / failure / wreck | avg time ours | "
+             "avg time MuJoCo |\n"
              "|---|---|---|---|---|---|---|---|---|---|---|\n")
     md.write("\n".join(table) + "\n\n")
     for n in notes:
