@@ -2,7 +2,8 @@
 
 Usage::
 
-    python scripts/tune_robust.py --out runs/robust                  # the run behind brian-robust
+    python scripts/tune_robust.py --out runs/robust_seeds --generations 30 --seeds 1 2 3   # brian-robust's recipe
+    python scripts/tune_robust.py --out runs/robust                  # one run (one CMA-ES seed)
     python scripts/tune_robust.py --out runs/robust --resume         # after a kill: replays history.jsonl
     python scripts/tune_robust.py --preset tiny --generations 2 --population 4 --out /tmp/r   # a tiny try
 
@@ -89,6 +90,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--finalists", type=int, default=5, help="best candidates re-flown on validation (default: 5)")
     p.add_argument("--time-limit", type=float, default=None, help="episode time limit (default: SimConfig's)")
     p.add_argument("--seed", type=int, default=1, help="CMA-ES seed (>= 1; default: 1)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                   help="one run per CMA-ES seed (into OUT/seed<SEED>, each resumable); the run with the best "
+                        "validation score is OUT/best_rules.json (the seed is a design choice made on validation)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     for name, low in (("generations", 1), ("population", 2), ("train_seeds", 1), ("validation_seeds", 1),
@@ -97,7 +101,52 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
     if not 0 < args.sigma <= 1:
         p.error(f"--sigma must be in (0, 1], got {args.sigma}")
+    if args.seeds is not None and (min(args.seeds) < 1 or len(set(args.seeds)) != len(args.seeds)):
+        p.error(f"--seeds must be distinct seeds >= 1, got {args.seeds}")
     return args
+
+
+def run_seeds(args: argparse.Namespace, argv: list[str]) -> int:
+    """``--seeds``: the recipe once per seed, then the best validation score of the runs ships.
+
+    Each run is this script with ``--seed S --out OUT/seedS`` (resumed if its folder holds an
+    unfinished run, reused if finished: runs are deterministic); ``OUT/best_rules.json`` is the
+    chosen run's file with this command and every run's validation score in ``meta``.
+    """
+    out = Path(args.out)
+    rest, k = [], 0
+    while k < len(argv):  # the shared settings: everything but --seeds, --seed, --out and --resume
+        a = argv[k]
+        k += 1
+        if a == "--seeds":
+            while k < len(argv) and argv[k].lstrip("-").isdigit():
+                k += 1
+        elif a in ("--seed", "--out"):
+            k += 1
+        elif not (a == "--resume" or a.startswith(("--seeds=", "--seed=", "--out="))):
+            rest.append(a)
+    scores = {}
+    for seed in args.seeds:
+        run = out / f"seed{seed}"
+        if not (run / "best_rules.json").is_file():
+            code = main([*rest, "--seed", str(seed), "--out", str(run),
+                         *(["--resume"] if (run / "run.json").is_file() else [])])
+            if code:
+                return code
+        scores[seed] = float(json.loads((run / "best_rules.json").read_text())["meta"]["validation_score"])
+    chosen = min(scores, key=lambda k: (scores[k], args.seeds.index(k)))
+    doc = json.loads((out / f"seed{chosen}" / "best_rules.json").read_text())
+    doc["meta"]["seed_run"] = doc["meta"]["command"]
+    doc["meta"]["command"] = "python scripts/tune_robust.py " + " ".join(a for a in argv if a != "--resume")
+    doc["meta"]["seed_scores"] = {str(k): v for k, v in scores.items()}
+    doc["meta"]["chosen_seed"] = chosen
+    atomic_write_text(out / "best_rules.json", json.dumps(doc, indent=2) + "\n")
+    lines = [f"# tune_robust: {len(scores)} seeds", "", "| seed | validation score |", "|---|---|"]
+    lines += [f"| {k} | {v:.4f}{' (chosen)' if k == chosen else ''} |" for k, v in scores.items()]
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    print(f"best_rules.json: seed {chosen}, validation score {scores[chosen]:.4f} "
+          f"(seeds: {', '.join(f'{k} {v:.4f}' for k, v in scores.items())})", file=sys.stderr)
+    return 0
 
 
 SETTINGS = ("preset", "model", "generations", "population", "sigma", "warm_start", "train_seeds", "validation_seeds",
@@ -115,7 +164,10 @@ def run_record(args: argparse.Namespace, conditions: Conditions, start: np.ndarr
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
+    if args.seeds is not None:
+        return run_seeds(args, argv)
     try:
         import cma
     except ImportError:

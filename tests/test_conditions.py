@@ -111,3 +111,22 @@ def test_tiny_mixed_run_tunes_and_resumes_after_sigkill_bit_identically(tmp_path
     evaluate(rs, n_agents=4, seeds=1, time_limit=5)  # flies with its model and settings
     bad = subprocess.run(_tune(killed, "--resume", "--population", "5"), env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "settings differ" in bad.stderr and "population" in bad.stderr
+
+
+def test_several_seeds_in_one_recipe_ship_the_best_validation_score(tmp_path):
+    # --seeds: one resumable run per seed, the best validation score becomes OUT/best_rules.json,
+    # with the multi-seed command (what re-makes it) and every seed's score in its meta
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = tmp_path / "multi"
+    subprocess.run(_tune(out, "--seeds", "1", "2"), check=True, env=env, capture_output=True, timeout=300)
+    subs = {s: json.loads((out / f"seed{s}" / "best_rules.json").read_text()) for s in (1, 2)}
+    scores = {s: d["meta"]["validation_score"] for s, d in subs.items()}
+    best = min(scores, key=lambda s: (scores[s], s))
+    doc = json.loads((out / "best_rules.json").read_text())
+    assert doc["weights"] == subs[best]["weights"] and doc["params"] == subs[best]["params"]
+    assert doc["meta"]["chosen_seed"] == best and doc["meta"]["seed_scores"] == {str(s): v for s, v in scores.items()}
+    assert doc["meta"]["command"].endswith(f"--out {out} --seeds 1 2")
+    assert doc["meta"]["seed_run"].endswith(f"--seed {best} --out {out / f'seed{best}'}")
+    single = tmp_path / "single"
+    subprocess.run(_tune(single, "--seed", str(best)), check=True, env=env, capture_output=True, timeout=300)
+    assert json.loads((single / "best_rules.json").read_text())["weights"] == doc["weights"]  # the same run
