@@ -796,9 +796,14 @@ class Simulator:
                 fly = functools.partial(self._fly_rows, k0, limit, weights, active, out, workers > 1, braking)
                 # always on the pool when there are workers (even for one group): only its threads
                 # are set to one numba thread, never the caller's
-                done = list(_pool(workers).map(fly, groups)) if workers > 1 else [fly(groups[0])]
+                flown = list(_pool(workers).map(fly, groups)) if workers > 1 else [fly(groups[0])]
+                done = [k for k, _ in flown]
                 for (lo, hi), k in zip(groups, done):
                     last[lo:hi] = k
+                # the step the perception was last read at (the packet-loss counter of the braking
+                # terms under sense_period): the next chunk starts from it, as one group would
+                self._sensed_step = max(sample for _, sample in flown)
+                braking.sample[0] = self._sensed_step
                 if not done or max(done) < limit or limit >= self.max_steps:  # every robot stopped, or the time limit
                     break
                 k0 = limit
@@ -877,8 +882,9 @@ class Simulator:
         return self._real_params
 
     def _fly_rows(self, k0: int, limit: int, weights: np.ndarray, active: np.ndarray, out: Sensing,
-                  on_pool: bool, braking: "Braking", rows: tuple[int, int]) -> int:
-        """The compiled loop over episodes ``lo:hi`` from column ``k0`` to ``limit``; returns its last column.
+                  on_pool: bool, braking: "Braking", rows: tuple[int, int]) -> tuple[int, int]:
+        """The compiled loop over episodes ``lo:hi`` from column ``k0`` to ``limit``; returns its last
+        column and the step its last sensing read.
 
         Every argument is the slice of the episodes (contiguous views): the episodes of a
         batch never interact, so a group flies exactly as it would in the whole batch.
@@ -897,8 +903,7 @@ class Simulator:
                         self._real_params, self._percept.rows(lo, hi),
                         self._layout_arrays._replace(member=self._layout_arrays.member[r]),
                         SeriesColumns(*(a[r] for a in self.series.columns())), brake)
-        self._sensed_step = int(brake.sample[0])  # every group senses the same steps
-        return k
+        return k, int(brake.sample[0])
 
     def _reserve(self, steps: int) -> None:
         """Grow the series (doubling, up to the time limit) so that step ``steps`` fits."""

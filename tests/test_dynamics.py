@@ -284,3 +284,28 @@ def test_no_live_robot_is_ever_outside_the_arena_or_inside_an_obstacle(
         else:  # arbitrary velocity changes, up to the limit
             sim.step(dv=rng.normal(size=(1, 30, 2)) * a_max * dt)
         alive_robots_are_in_free_space(sim)
+
+
+@pytest.mark.parametrize("model", ["gflock", "gflock-brake"])
+def test_episode_groups_and_their_chunks_change_no_result(model, monkeypatch):
+    # Simulator.run flies groups of episodes on a pool, REBALANCE_STEPS steps at a time. The
+    # braking terms read the step the perception was last sensed at (packet-loss draws); with
+    # perception held between refreshes (sense_period) a chunk starting between two refreshes
+    # once restarted that counter at the run's first value, so 2 workers gave other results.
+    import flock_envs
+    from flock_envs import dynamics
+    from flock_envs.models import get_rule_model
+
+    m = get_rule_model(model)
+    rng = np.random.default_rng(0)
+    rows = np.tile(m.embed(flock_envs.brian(20)) if model != "gflock" else flock_envs.brian(20), (8, 1))
+    if m.dim > 20:
+        rows[:, 20:] = m.low[20:] + rng.random((8, m.dim - 20)) * (m.high[20:] - m.low[20:])
+    kw = dict(model=m, n_agents=20, seeds=range(4), time_limit=30.0, sense_period=0.4, packet_loss=0.1,
+              delay_compensation=1.0)  # 32 episodes x 20 robots: above SERIAL_BELOW
+    out = []
+    for workers in (1, 2):
+        monkeypatch.setattr(dynamics, "episode_workers", lambda batch, robots, w=workers: w)
+        r = evaluate(rows, **kw)
+        out.append((r.fitness.tobytes(), r.final_state.pos.tobytes()))
+    assert out[0] == out[1]
