@@ -47,7 +47,14 @@ def register(subparsers) -> None:
                            "it holds pickled Python objects: load only files from a trusted source")
     add_sim_arguments(p)
     p.add_argument("--seeds", type=int_in(0), nargs="+", default=[0], help="start-layout seeds (default: 0)")
-    p.add_argument("--gif", default="simulate.gif", help="animation of the first seed (default: %(default)s)")
+    add_output_arguments(p, "simulate.gif")
+    p.set_defaults(func=run)
+
+
+def add_output_arguments(p: argparse.ArgumentParser, gif: str) -> None:
+    """The output flags of ``simulate`` and ``transfer``: the GIF (default ``gif``) and its
+    frames, size and trail, a PNG, the metrics JSON, ``--force``."""
+    p.add_argument("--gif", default=gif, help="animation of the first seed (default: %(default)s)")
     p.add_argument("--no-gif", action="store_true", help="do not write the GIF")
     p.add_argument("--png", default=None, help="also write the final frame with every robot's trace (default: none)")
     p.add_argument("--json", default=None, help="also write the metrics (mean and per seed) as JSON (default: none)")
@@ -59,7 +66,6 @@ def register(subparsers) -> None:
                    help=f"GIF width in pixels, 16..{MAX_WIDTH} (default: %(default)s)")
     p.add_argument("--trail", type=int_in(0, MAX_TRAIL), default=20,
                    help=f"GIF trail length in steps, 0..{MAX_TRAIL} (default: %(default)s)")
-    p.set_defaults(func=run)
 
 
 def metric_names(metrics: dict[str, Any]) -> list[str]:

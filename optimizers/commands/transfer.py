@@ -18,8 +18,8 @@ from flock_envs.rulesets import ruleset
 
 from ..reproduce import markdown_table, sample_sd
 from ..results import atomic_write_text, to_jsonable
-from .common import add_force_argument, add_sim_arguments, check_outputs, int_in, sim_config
-from .simulate import (MAX_FRAMES, check_trajectory_memory, metric_names, metrics_table, _write_gif,
+from .common import add_sim_arguments, check_outputs, int_in, sim_config
+from .simulate import (add_output_arguments, check_trajectory_memory, metric_names, metrics_table, _write_gif,
                        _write_png)
 
 ENGINES = ("mujoco",)
@@ -55,16 +55,7 @@ def register(subparsers) -> None:
     phys.add_argument("--robot-contact", choices=("physics", "control"), default="physics",
                       help="check robot-robot contacts at every physics step or only at control steps, as ours "
                            "(a diagnostic; default: %(default)s)")
-    p.add_argument("--gif", default="transfer.gif", help="animation of the first seed (default: %(default)s)")
-    p.add_argument("--no-gif", action="store_true", help="do not write the GIF")
-    p.add_argument("--png", default=None, help="also write the final frame with every robot's trace (default: none)")
-    p.add_argument("--json", default=None, help="also write the metrics (mean and per seed) as JSON (default: none)")
-    add_force_argument(p, "--gif, --png and --json files (default: refuse)")
-    p.add_argument("--max-frames", type=int_in(2, MAX_FRAMES), default=150,
-                   help=f"GIF frames at most, 2..{MAX_FRAMES} (default: %(default)s)")
-    p.add_argument("--fps", type=float, default=20.0, help="GIF frame rate, (0, 100] (default: %(default)s)")
-    p.add_argument("--width", type=int_in(16), default=720, help="GIF width in pixels (default: %(default)s)")
-    p.add_argument("--trail", type=int_in(0), default=20, help="GIF trail length in steps (default: %(default)s)")
+    add_output_arguments(p, "transfer.gif")
     p.set_defaults(func=run)
 
 
