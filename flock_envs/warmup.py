@@ -12,17 +12,37 @@ which compiles the run loop around them and loads the two from the cache. It onl
 on a machine with two idle cores: on a shared, busy one it measured slower than serial
 (``scripts/bench_sim.py --cold-start both``), so serial is the default. Results never
 depend on it: it only fills numba's cache.
+
+**The first simulator of a process compiles in a child process** (:func:`ensure_cached`).
+Kernels that numba compiled in the running process were measured to run about 1.5x slower
+than the same kernels loaded from its cache by a later process (this 2-core machine: the
+run loop at N=100, B=32 flew 1.64 M agent-steps/s in the process that compiled it, 2.52 M in
+the next one; the cause is not established). So when the cache lacks the kernels, the
+first :class:`~flock_envs.dynamics.Simulator` runs this module in a child process, waits
+for it and loads what it cached: a first session, a CI run or a tuning run started on a
+fresh install flies at full speed from its first episode, for about 2 s more of start-up.
+``FLOCK_ENVS_COMPILE=here`` compiles in the running process instead (numba's default).
+Processes that start together (pool workers, pytest-xdist) take turns through a lock file
+in numba's cache folder, so the kernels are compiled once.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
 import time
+import warnings
 
 import numpy as np
+
+#: Where the kernels are compiled when numba's cache lacks them: ``child`` (default: a child
+#: process fills the cache, this one loads it) or ``here`` (this process, numba's default).
+COMPILE_ENV = "FLOCK_ENVS_COMPILE"
+COMPILE_WHERE = ("child", "here")
+_ensured = False
 
 #: The parts :func:`warmup` may hand to a second process: name -> what it compiles.
 PARTS = {"act": "the action step (Simulator.step with a given velocity change)"}
@@ -39,8 +59,75 @@ def _tiny_simulator():
     return Simulator(layouts, cfg, spawn_batch(layouts, 4, cfg, [0]))
 
 
+def _cached(dispatcher) -> bool | None:
+    """Whether numba's cache holds code of ``dispatcher`` for this CPU and its current source.
+
+    None when that cannot be told (caching off, or numba's cache internals not as expected)."""
+    try:
+        index = dispatcher._cache._cache_file._load_index()  # {} when missing or stale
+        magic = dispatcher.targetctx.codegen().magic_tuple()
+        return any(key[1] == magic for key in index)
+    except Exception:
+        return None
+
+
+@contextlib.contextmanager
+def _turn(folder: str):
+    """Hold an exclusive lock on ``folder``/flock_envs_compile.lock (none where fcntl is missing)."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, "flock_envs_compile.lock"), "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def ensure_cached() -> None:
+    """Fill numba's cache in a child process when it lacks the kernels (see the module docstring).
+
+    Called by every :class:`~flock_envs.dynamics.Simulator`; only the first call of a process
+    does anything. With ``FLOCK_ENVS_COMPILE=here``, or where the cache state cannot be read,
+    it does nothing (numba then compiles in this process, as it would anyway). A child that
+    fails is reported in a warning, and this process compiles instead.
+    """
+    global _ensured
+    if _ensured:
+        return
+    _ensured = True
+    where = os.environ.get(COMPILE_ENV, "child")
+    if where not in COMPILE_WHERE:
+        raise ValueError(f"{COMPILE_ENV}={where!r}: expected one of {list(COMPILE_WHERE)}")
+    from .dynamics import _run_kernel
+
+    if where == "here" or _cached(_run_kernel) is not False:
+        return
+    with _turn(_run_kernel._cache._cache_path):
+        if _cached(_run_kernel):  # another process compiled them meanwhile
+            return
+        if sys.stderr.isatty():
+            print("flock_envs: compiling the simulator's kernels once, in a child process "
+                  "(about a minute; numba caches them) ...", file=sys.stderr, flush=True)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env = {**os.environ, COMPILE_ENV: "here",
+               "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+        out = subprocess.run([sys.executable, "-m", "flock_envs.warmup", "--quiet"], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if out.returncode != 0:
+        warnings.warn(f"flock_envs: compiling the kernels in a child process failed (exit {out.returncode}); "
+                      f"compiling them in this process instead: {out.stderr[-500:]}", RuntimeWarning,
+                      stacklevel=2)
+
+
 def compile_part(name: str) -> None:
     """Compile (or load) the kernels of part ``name`` of :data:`PARTS` in this process."""
+    global _ensured
+    _ensured = True  # this process is the compiler: no child of its own
     if name == "act":
         sim = _tiny_simulator()
         sim.step(dv=np.zeros((1, 4, 2)))
@@ -60,13 +147,17 @@ def warmup(parallel: bool | None = False) -> dict[str, float]:
         ``parallel``, else here), ``run`` (the compiled loop and one tiny episode), ``total``.
     """
     from . import BREAM, evaluate
+    from .params import SimConfig
+    from .scenarios import resolve_layouts
 
+    global _ensured
+    _ensured = True  # this process is the compiler: no child of its own
     if parallel is None:
         parallel = (os.cpu_count() or 1) > 1
     t0 = time.perf_counter()
     child = None
     if parallel:
-        env = dict(os.environ)
+        env = {**os.environ, COMPILE_ENV: "here"}
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
         child = subprocess.Popen([sys.executable, "-m", "flock_envs.warmup", "--part", "act"], env=env)
@@ -81,6 +172,7 @@ def warmup(parallel: bool | None = False) -> dict[str, float]:
         compile_part("act")
     times["act"] = time.perf_counter() - t0
     evaluate(BREAM, n_agents=4, seeds=1, time_limit=2.0)
+    resolve_layouts("random", 4, SimConfig(), [0])  # the procedural maps' generation and checks
     times["run"] = time.perf_counter() - t0
     times["total"] = times["run"]
     return times
@@ -91,13 +183,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parallel", action="store_true",
                         help="compile the action step in a second process meanwhile (pays with two idle cores)")
     parser.add_argument("--part", choices=sorted(PARTS), help=argparse.SUPPRESS)
+    parser.add_argument("--quiet", action="store_true", help="print nothing (the child of ensure_cached)")
     args = parser.parse_args(argv)
     if args.part:
         compile_part(args.part)
         return 0
     times = warmup(parallel=args.parallel)
-    print(f"flock_envs kernels ready in {times['total']:.1f} s "
-          f"(sensing {times['sense']:.1f} s, action {times['act']:.1f} s, run loop {times['run']:.1f} s, cumulative)")
+    if not args.quiet:
+        print(f"flock_envs kernels ready in {times['total']:.1f} s "
+              f"(sensing {times['sense']:.1f} s, action {times['act']:.1f} s, run loop {times['run']:.1f} s, "
+              f"cumulative)")
     return 0
 
 

@@ -203,11 +203,20 @@ def test_results_do_not_depend_on_the_cpu_or_the_cache(tmp_path):
     import platform
     import subprocess
     import sys
+    # The fresh process compiles nothing of the simulator itself: its first Simulator has a
+    # child process fill the cache, then loads it (flock_envs.warmup.ensure_cached).
     code = ("import flock_envs, hashlib\n"
+            "from numba.core import event\n"
+            "compiled = set()\n"
+            "class Seen(event.Listener):\n"
+            "    def on_start(self, ev): compiled.add(ev.data['dispatcher'].py_func.__name__)\n"
+            "    def on_end(self, ev): pass\n"
+            "event.register('numba:compile', Seen())\n"
             f"for kw in ({', '.join(_MACHINE_CASES)},):\n"
             "    r = flock_envs.evaluate(flock_envs.BREAM, **kw)\n"
             "    s = r.final_state\n"
-            "    print(float(r.fitness[0]).hex(), hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest())\n")
+            "    print(float(r.fitness[0]).hex(), hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest())\n"
+            "print('compiled here:', ' '.join(sorted(compiled)))\n")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     if platform.machine() in ("x86_64", "AMD64"):
         env["NUMBA_CPU_NAME"] = "x86-64"
@@ -220,6 +229,8 @@ def test_results_do_not_depend_on_the_cpu_or_the_cache(tmp_path):
     assert fresh.stdout.split("\n")[:len(here)] == here, (
         "kernels compiled afresh for generic x86-64 differ from this process's: a fastmath "
         "licence back in a kernel, or a stale numba cache (touch the kernel's file)")
+    compiled_there = fresh.stdout.split("\n")[len(here)].split()[2:]
+    assert not {"_run_kernel", "_sense_kernel", "_act_kernel", "_sense_step"} & set(compiled_there), compiled_there
 
 
 def test_path_contact_matches_dense_sampling():

@@ -5,9 +5,12 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
+
+import flock_envs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,3 +36,35 @@ def test_gflock_warmup_command():
     from optimizers.cli import main
 
     assert main(["warmup"]) == 0
+
+
+def test_a_bad_place_to_compile_is_named(monkeypatch):
+    import flock_envs.warmup as w
+
+    monkeypatch.setattr(w, "_ensured", False)
+    monkeypatch.setenv(w.COMPILE_ENV, "gpu")
+    with pytest.raises(ValueError, match=r"FLOCK_ENVS_COMPILE='gpu': expected one of \['child', 'here'\]"):
+        w.ensure_cached()
+
+
+@pytest.mark.skipif(not os.path.exists("/bin/false"), reason="needs /bin/false")
+def test_a_failing_compile_child_is_reported_and_this_process_goes_on(monkeypatch):
+    import flock_envs.warmup as w
+
+    monkeypatch.setattr(w, "_ensured", False)
+    monkeypatch.delenv(w.COMPILE_ENV, raising=False)
+    monkeypatch.setattr(w, "_cached", lambda dispatcher: False)  # as if numba's cache were empty
+    monkeypatch.setattr(w.sys, "executable", "/bin/false")
+    with pytest.warns(RuntimeWarning, match=r"compiling the kernels in a child process failed \(exit 1\)"):
+        w.ensure_cached()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        w.ensure_cached()  # once per process: no second child, no second warning
+
+
+def test_the_cache_check_sees_this_checkouts_kernels():
+    from flock_envs.dynamics import _run_kernel
+    from flock_envs.warmup import _cached
+
+    flock_envs.evaluate(flock_envs.BREAM, n_agents=4, seeds=1, time_limit=1.0)  # compiled or loaded by now
+    assert _cached(_run_kernel) is True
