@@ -286,26 +286,30 @@ def _sort_by_x(b, pos, mask, index, count, xs):
     return m
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def _line_blocked(px, py, ex, ey, seg_a, seg_b, lo, hi):
-    """Whether the segment ``(px, py) -> (ex, ey)`` crosses or touches any of the edges ``lo:hi``."""
+    """Whether the segment ``(px, py) -> (ex, ey)`` crosses or touches any of the edges ``lo:hi``.
+
+    Every edge is tested, with no early exit, so that the loop vectorises (the numpy error
+    model lets it divide by zero). A parallel edge (``den == 0``) then divides to an infinity
+    or a NaN, which no comparison below lets through: it never counts as a crossing, as
+    before (a grazing edge is seen by the obstacle term anyway).
+    """
     dx = ex - px
     dy = ey - py
+    hit = False
     for s_ in range(lo, hi):
         ax = seg_a[s_, 0]
         ay = seg_a[s_, 1]
         fx = seg_b[s_, 0] - ax
         fy = seg_b[s_, 1] - ay
         den = dx * fy - dy * fx
-        if den == 0.0:  # parallel: a grazing edge is seen by the obstacle term anyway
-            continue
         wx = ax - px
         wy = ay - py
         t = (wx * fy - wy * fx) / den  # along the line of sight
         u = (wx * dy - wy * dx) / den  # along the edge
-        if 0.0 <= t <= 1.0 and 0.0 <= u <= 1.0:
-            return True
-    return False
+        hit |= (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)
+    return hit
 
 
 @nb.njit(cache=True, inline="always")
