@@ -10,6 +10,9 @@ flow channel of wind across the route), one per registered scenario: a name adde
 from __future__ import annotations
 
 from . import threads  # noqa: F401 -- first: sets numba's OpenMP wait policy before numba starts
+from . import numba_cache
+
+numba_cache.install()  # before any kernel is decorated: one stamp for all the package's sources
 
 from .evaluate import Evaluation, evaluate
 from .metrics import METRIC_NAMES, ProductFitness

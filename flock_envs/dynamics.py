@@ -40,7 +40,6 @@ from .decision import BrakeParams, _brake_kernel, _rule_dv, combine, decide, rul
 from .scenarios import LayoutArrays, LayoutBatch, Scenario
 from .sensing import SenseParams, Sensing, SortRows, SortedSwarm, _sense_kernel, _sort_by_x
 from .state import Series, SeriesColumns, StateArrays, SwarmState
-from .warmup import ensure_cached
 # the thread and load policy lives in threads.py; its names stay importable from here
 from .threads import (LOAD_READING_TTL, OVERSUBSCRIPTION, PARALLEL_ENV, REBALANCE_STEPS,  # noqa: F401
                       SERIAL_BELOW, THREADS_ENV, _pool, _threads_for, episode_workers, other_runnable_threads,
@@ -636,7 +635,9 @@ class Simulator:
 
     def __init__(self, scenario: Scenario | Sequence[Scenario], config: SimConfig, state: SwarmState,
                  record_trajectory: bool = False):
-        ensure_cached()  # a fresh cache: compiled in a child process, loaded here (flock_envs.warmup)
+        from .warmup import ensure_cached  # (lazily: ``python -m flock_envs.warmup`` must not find it imported)
+
+        ensure_cached()  # a fresh cache: compiled in a child process, loaded here
         if isinstance(scenario, Scenario):
             layouts = (scenario,) * state.batch_size
         else:

@@ -208,6 +208,9 @@ def evaluate(weights: Any, *, model: str | RuleModel | None = None, scenario: Sc
                        shape=f"{w.shape[0]} weight vector(s) x {n_seeds} seed(s) x {n_agents} robot(s)")
     if seed_list is None:
         seed_list = resolve_seeds(seeds)
+    from .warmup import ensure_cached  # (lazily: ``python -m flock_envs.warmup`` must not find it imported)
+
+    ensure_cached()  # before the maps' kernels run: all compiled in one child process
     layouts = resolve_layouts(scenario, n_agents, cfg, seed_list)
     P, S = w.shape[0], len(seed_list)
     state = spawn_batch(layouts, n_agents, cfg, seed_list, repeat=P)

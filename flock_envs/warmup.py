@@ -73,39 +73,52 @@ def _cached(dispatcher) -> bool | None:
 
 @contextlib.contextmanager
 def _turn(folder: str):
-    """Hold an exclusive lock on ``folder``/flock_envs_compile.lock (none where fcntl is missing)."""
+    """Hold an exclusive lock on ``folder``/flock_envs_compile.lock; without one where fcntl is
+    missing (Windows) or the lock file cannot be opened or locked (another user's, NFS)."""
     try:
         import fcntl
-    except ImportError:
+
+        os.makedirs(folder, exist_ok=True)
+        fd = os.open(os.path.join(folder, "flock_envs_compile.lock"), os.O_RDONLY | os.O_CREAT, 0o666)
+    except (ImportError, OSError):
         yield
         return
-    os.makedirs(folder, exist_ok=True)
-    with open(os.path.join(folder, "flock_envs_compile.lock"), "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
+    try:
         try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            pass  # no lock to be had: processes starting together may then compile twice
+        yield
+    finally:
+        os.close(fd)  # (releases the lock)
+
+
+#: The longest a child may compile before this process gives up on it and compiles itself.
+CHILD_TIMEOUT_S = 1800.0
 
 
 def ensure_cached() -> None:
     """Fill numba's cache in a child process when it lacks the kernels (see the module docstring).
 
-    Called by every :class:`~flock_envs.dynamics.Simulator`; only the first call of a process
-    does anything. With ``FLOCK_ENVS_COMPILE=here``, or where the cache state cannot be read,
-    it does nothing (numba then compiles in this process, as it would anyway). A child that
-    fails is reported in a warning, and this process compiles instead.
+    Called by :func:`~flock_envs.evaluate` and every :class:`~flock_envs.dynamics.Simulator`;
+    only the first call of a process does anything. With ``FLOCK_ENVS_COMPILE=here``, where
+    the cache state cannot be read, or where no Python interpreter can be started (a frozen
+    application), it does nothing: numba then compiles in this process, as it would anyway. A
+    child that fails, times out or leaves the cache without the kernels is reported in a
+    warning, and this process compiles instead.
     """
     global _ensured
     if _ensured:
         return
-    _ensured = True
     where = os.environ.get(COMPILE_ENV, "child")
     if where not in COMPILE_WHERE:
         raise ValueError(f"{COMPILE_ENV}={where!r}: expected one of {list(COMPILE_WHERE)}")
+    _ensured = True
+    if where == "here" or not sys.executable or getattr(sys, "frozen", False):
+        return
     from .dynamics import _run_kernel
 
-    if where == "here" or _cached(_run_kernel) is not False:
+    if _cached(_run_kernel) is not False:
         return
     with _turn(_run_kernel._cache._cache_path):
         if _cached(_run_kernel):  # another process compiled them meanwhile
@@ -116,12 +129,20 @@ def ensure_cached() -> None:
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         env = {**os.environ, COMPILE_ENV: "here",
                "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
-        out = subprocess.run([sys.executable, "-m", "flock_envs.warmup", "--quiet"], env=env,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    if out.returncode != 0:
-        warnings.warn(f"flock_envs: compiling the kernels in a child process failed (exit {out.returncode}); "
-                      f"compiling them in this process instead: {out.stderr[-500:]}", RuntimeWarning,
-                      stacklevel=2)
+        # -P: not the working folder first, so the child imports this very checkout
+        isolate = ["-P"] if sys.version_info >= (3, 11) else []
+        try:
+            out = subprocess.run([sys.executable, *isolate, "-m", "flock_envs.warmup", "--quiet"], env=env,
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                 timeout=CHILD_TIMEOUT_S)
+            problem = f"failed (exit {out.returncode}): {out.stderr[-500:]}" if out.returncode else None
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            problem = f"could not finish ({exc})"
+    if problem is None and not _cached(_run_kernel):
+        problem = "finished, but numba's cache still lacks the kernels"
+    if problem is not None:
+        warnings.warn(f"flock_envs: compiling the kernels in a child process {problem}; "
+                      f"compiling them in this process instead", RuntimeWarning, stacklevel=2)
 
 
 def compile_part(name: str) -> None:
@@ -185,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--part", choices=sorted(PARTS), help=argparse.SUPPRESS)
     parser.add_argument("--quiet", action="store_true", help="print nothing (the child of ensure_cached)")
     args = parser.parse_args(argv)
+    os.environ[COMPILE_ENV] = "here"  # this process compiles (``-m`` loads this module twice: a flag would not do)
     if args.part:
         compile_part(args.part)
         return 0

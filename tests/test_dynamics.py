@@ -218,6 +218,7 @@ def test_results_do_not_depend_on_the_cpu_or_the_cache(tmp_path):
             "    print(float(r.fitness[0]).hex(), hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest())\n"
             "print('compiled here:', ' '.join(sorted(compiled)))\n")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    env.pop("FLOCK_ENVS_COMPILE", None)  # the default: a child compiles
     if platform.machine() in ("x86_64", "AMD64"):
         env["NUMBA_CPU_NAME"] = "x86-64"
     fresh = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
@@ -228,7 +229,7 @@ def test_results_do_not_depend_on_the_cpu_or_the_cache(tmp_path):
         here.append(f"{float(r.fitness[0]).hex()} {hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest()}")
     assert fresh.stdout.split("\n")[:len(here)] == here, (
         "kernels compiled afresh for generic x86-64 differ from this process's: a fastmath "
-        "licence back in a kernel, or a stale numba cache (touch the kernel's file)")
+        "licence back in a kernel, or a stale numba cache (flock_envs.numba_cache)")
     compiled_there = fresh.stdout.split("\n")[len(here)].split()[2:]
     assert not {"_run_kernel", "_sense_kernel", "_act_kernel", "_sense_step"} & set(compiled_there), compiled_there
 

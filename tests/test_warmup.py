@@ -68,3 +68,43 @@ def test_the_cache_check_sees_this_checkouts_kernels():
 
     flock_envs.evaluate(flock_envs.BREAM, n_agents=4, seeds=1, time_limit=1.0)  # compiled or loaded by now
     assert _cached(_run_kernel) is True
+
+
+def test_one_stamp_covers_every_kernel_source_and_only_those(tmp_path):
+    from flock_envs.numba_cache import package_stamp
+
+    (tmp_path / "envs").mkdir()
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "__pycache__").mkdir()
+    (tmp_path / "sensing.py").write_text("A = 1\n")
+    (tmp_path / "sub" / "grid.py").write_text("B = 2\n")
+    (tmp_path / "envs" / "face.py").write_text("C = 3\n")
+    before = package_stamp(str(tmp_path))
+    (tmp_path / "envs" / "face.py").write_text("C = 4\n")  # a face holds no kernel
+    (tmp_path / "__pycache__" / "x.py").write_text("junk\n")
+    (tmp_path / "notes.txt").write_text("not a source\n")
+    assert package_stamp(str(tmp_path)) == before
+    (tmp_path / "sub" / "grid.py").write_text("B = 3\n")  # a helper another file's kernel inlines
+    assert package_stamp(str(tmp_path)) != before
+
+
+def test_every_cached_kernel_of_the_package_carries_the_package_stamp():
+    import importlib
+    import pkgutil
+
+    import numba
+    from numba.core.caching import NullCache
+
+    from flock_envs import numba_cache
+
+    kernels = 0
+    for info in pkgutil.walk_packages(flock_envs.__path__, "flock_envs."):
+        if info.name.split(".")[1] in numba_cache.NO_KERNELS:
+            continue
+        module = importlib.import_module(info.name)
+        for obj in vars(module).values():
+            if isinstance(obj, numba.core.registry.CPUDispatcher) and obj.__module__ == info.name \
+                    and not isinstance(obj._cache, NullCache):
+                kernels += 1
+                assert obj._cache._cache_file._source_stamp == numba_cache._STAMP, obj.__qualname__
+    assert kernels > 40
