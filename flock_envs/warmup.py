@@ -19,8 +19,10 @@ than the same kernels loaded from its cache by a later process (this 2-core mach
 run loop at N=100, B=32 flew 1.64 M agent-steps/s in the process that compiled it, 2.52 M in
 the next one; the cause is not established). So when the cache lacks the kernels, the
 first :class:`~flock_envs.dynamics.Simulator` runs this module in a child process, waits
-for it and loads what it cached: a first session, a CI run or a tuning run started on a
-fresh install flies at full speed from its first episode, for about 2 s more of start-up.
+for it and loads what it cached (the child compiles in two processes, ``--parallel``, when
+the machine has at least 1.5 idle cores right then): a first session, a CI run or a
+tuning run started on a fresh install flies at full speed from its first episode, for about
+2 s more of start-up.
 ``FLOCK_ENVS_COMPILE=here`` compiles in the running process instead (numba's default).
 Processes that start together (pool workers, pytest-xdist) take turns through a lock file
 in numba's cache folder, so the kernels are compiled once.
@@ -93,6 +95,24 @@ def _turn(folder: str):
         os.close(fd)  # (releases the lock)
 
 
+def idle_cores() -> float:
+    """This machine's cores minus the runnable threads of other processes (the most of three
+    readings of ``/proc/loadavg``, 50 ms apart; elsewhere the 1-minute load average; 0 where
+    neither can be read)."""
+    from .threads import other_runnable_threads
+
+    readings = []
+    for k in range(3):
+        if k:
+            time.sleep(0.05)
+        readings.append(other_runnable_threads())
+    try:
+        busy = max(readings) if None not in readings else os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return 0.0
+    return (os.cpu_count() or 1) - busy
+
+
 #: The longest a child may compile before this process gives up on it and compiles itself.
 CHILD_TIMEOUT_S = 1800.0
 
@@ -132,7 +152,8 @@ def ensure_cached() -> None:
         # -P: not the working folder first, so the child imports this very checkout
         isolate = ["-P"] if sys.version_info >= (3, 11) else []
         try:
-            out = subprocess.run([sys.executable, *isolate, "-m", "flock_envs.warmup", "--quiet"], env=env,
+            split = ["--parallel"] if idle_cores() >= 1.5 else []  # (measured: 61 s against 84 s, 2 idle cores)
+            out = subprocess.run([sys.executable, *isolate, "-m", "flock_envs.warmup", "--quiet", *split], env=env,
                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                  timeout=CHILD_TIMEOUT_S)
             problem = f"failed (exit {out.returncode}): {out.stderr[-500:]}" if out.returncode else None

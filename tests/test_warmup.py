@@ -108,3 +108,28 @@ def test_every_cached_kernel_of_the_package_carries_the_package_stamp():
                 kernels += 1
                 assert obj._cache._cache_file._source_stamp == numba_cache._STAMP, obj.__qualname__
     assert kernels > 40
+
+
+@pytest.mark.parametrize("idle, split", [(2.0, True), (0.5, False)])
+def test_the_compile_child_splits_in_two_only_with_idle_cores(monkeypatch, idle, split):
+    import flock_envs.warmup as w
+
+    calls = []
+    filled = []
+
+    def child(argv, **kwargs):
+        calls.append((argv, kwargs["env"][w.COMPILE_ENV]))
+        filled.append(True)
+        return subprocess.CompletedProcess(argv, 0, "", "")
+
+    monkeypatch.setattr(w, "_ensured", False)
+    monkeypatch.delenv(w.COMPILE_ENV, raising=False)
+    monkeypatch.setattr(w, "_cached", lambda dispatcher: bool(filled))  # empty until the child ran
+    monkeypatch.setattr(w, "idle_cores", lambda: idle)
+    monkeypatch.setattr(w.subprocess, "run", child)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        w.ensure_cached()
+    (argv, where), = calls
+    assert argv[-3:-1] == ["flock_envs.warmup", "--quiet"] if split else argv[-2:] == ["flock_envs.warmup", "--quiet"]
+    assert ("--parallel" in argv) == split and where == "here"
