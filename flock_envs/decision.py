@@ -21,7 +21,7 @@ import numpy as np
 from .geometry import motion_offset, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig
 from .realism import link_kept
-from .sensing import Sensing
+from .sensing import ROBOTS_PER_TASK, Sensing
 
 
 def rule_weights(weights: np.ndarray, context: np.ndarray) -> np.ndarray:
@@ -114,6 +114,57 @@ def _excess(rvx, rvy, allowed):
 
 
 @nb.njit(cache=True, inline="always")
+def _friction_factors(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, links, work):
+    """Each window neighbour m's excess velocity against robot i, into ``work[0:2, m]`` (rows 2-3: its velocity).
+
+    A branch-free elementwise loop (so it vectorises without any floating-point licence): a
+    neighbour beyond R2, within the slack, whose message is lost (with ``links``) or not faster
+    than the braking curve allows gives +0.0.
+    """
+    slack = x[F_SLACK]
+    slack2 = slack * slack
+    for m in range(nn):  # the neighbours' velocities first: a gather would keep the loop below scalar
+        work[2, m] = vel[b, id_[m], 0]
+        work[3, m] = vel[b, id_[m], 1]
+    for m in range(nn):
+        j = id_[m]
+        dx = cx_[m] - px
+        dy = cy_[m] - py
+        rsq = dx * dx + dy * dy
+        rvx = vx - work[2, m]
+        rvy = vy - work[3, m]
+        keep = (j != i) & (rsq < r2sq) & (rvx * rvx + rvy * rvy > slack2)
+        if links:
+            keep = keep & link_kept(key, sample, i, j, rsq, R)
+        allowed = max(slack, braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
+        s = math.sqrt(rvx * rvx + rvy * rvy)  # as _excess: -(s - allowed) v / s where s > allowed
+        hit = keep & (s > allowed)
+        f = (s - allowed) / (s if hit else 1.0)
+        work[0, m] = -f * rvx if hit else 0.0
+        work[1, m] = -f * rvy if hit else 0.0
+
+
+@nb.njit(cache=True, inline="always")
+def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, work):
+    """robotsim's braking-curve alignment ("friction") of robot i with its ``nn`` window neighbours.
+
+    The neighbours' excess velocities first (:func:`_friction_factors`), then their sums in
+    neighbour order: the same result bit for bit as adding only the contributing neighbours (a
+    sum started at +0.0 is never -0.0, and adding +0.0 to anything else changes nothing).
+    """
+    if R.links:  # two copies: without links the factor loop is straight-line code
+        _friction_factors(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, True, work)
+    else:
+        _friction_factors(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, False, work)
+    fx = 0.0
+    fy = 0.0
+    for m in range(nn):
+        fx += work[0, m]
+        fy += work[1, m]
+    return fx, fy
+
+
+@nb.njit(cache=True, inline="always")
 def _closer(px, py, seg_a, seg_b, s_, best, bqx, bqy, bs):
     """The nearest point so far ``(best squared distance, x, y, edge)``, with edge ``s_`` considered
     (strictly closer only: the first of equals stays, as in the sensing kernel)."""
@@ -184,102 +235,89 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     B, N = context.shape
     r2sq = r2 * r2
     r3sq = r3 * r3
-    for flat in nb.prange(B * N):  # (inactive robots' entries are left as they are: nobody reads them)
-        b = flat // N
-        m = flat - b * N
-        if m >= count[b]:
-            continue
-        i = index[b, m]
-        x = extra[b]
-        vx = vel[b, i, 0]
-        vy = vel[b, i, 1]
-        if use_own:  # its own fix is newer than the messages: the window around it
-            px = own[b, i, 0]
-            py = own[b, i, 1]
-            lo = np.searchsorted(cx[b, :count[b]], px - r2, side="left")
-            hi = np.searchsorted(cx[b, :count[b]], px + r2, side="right")
-        else:
-            px = cx[b, m]
-            py = cy[b, m]
-            lo = order.lo[b, m]
-            hi = order.hi[b, m]
-        # braking-curve alignment ("friction") with every neighbour within R2
-        fx = 0.0
-        fy = 0.0
-        slack2 = x[F_SLACK] * x[F_SLACK]
-        for q in range(lo, hi):
-            j = index[b, q]
-            dx = cx[b, q] - px
-            dy = cy[b, q] - py
-            rsq = dx * dx + dy * dy
-            if j == i or rsq >= r2sq:
+    n_tasks = (B * N + ROBOTS_PER_TASK - 1) // ROBOTS_PER_TASK
+    for task in nb.prange(n_tasks):  # tasks of robots, each with its own scratch for the neighbour factors
+        work = np.empty((4, min(N, 64)))
+        # (inactive robots' entries are left as they are: nobody reads them)
+        for flat in range(task * ROBOTS_PER_TASK, min(B * N, (task + 1) * ROBOTS_PER_TASK)):
+            b = flat // N
+            m = flat - b * N
+            if m >= count[b]:
                 continue
-            rvx = vx - vel[b, j, 0]
-            rvy = vy - vel[b, j, 1]
-            if rvx * rvx + rvy * rvy <= slack2:  # within the slack, whatever the curve: nothing (most pairs
-                continue                           # of a flock: the curve and its square roots are skipped)
-            if R.links and not link_kept(S.key[b], sample, i, j, rsq, R):
-                continue
-            allowed = max(x[F_SLACK], braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
-            ex, ey = _excess(rvx, rvy, allowed)
-            fx += ex
-            fy += ey
-        # wall braking: a shill agent at the nearest point of every obstacle within R3
-        sx = 0.0
-        sy = 0.0
-        lay = L.member[b]
-        gx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
-        gy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
-        if gx >= 0.0 and gy >= 0.0 and gx < L.grid_nx[lay] and gy < L.grid_ny[lay]:
-            c = L.grid_first[lay] + int(gx) * L.grid_ny[lay] + int(gy)
-            q = L.grid_start[c]
-            q_end = L.grid_start[c + 1]
-            while q < q_end:  # one run of listed edges per polygon: its nearest point
-                poly = L.seg_poly[L.grid_edges[q]]
+            i = index[b, m]
+            x = extra[b]
+            vx = vel[b, i, 0]
+            vy = vel[b, i, 1]
+            if use_own:  # its own fix is newer than the messages: the window around it
+                px = own[b, i, 0]
+                py = own[b, i, 1]
+                lo = np.searchsorted(cx[b, :count[b]], px - r2, side="left")
+                hi = np.searchsorted(cx[b, :count[b]], px + r2, side="right")
+            else:
+                px = cx[b, m]
+                py = cy[b, m]
+                lo = order.lo[b, m]
+                hi = order.hi[b, m]
+            if hi - lo > work.shape[1]:
+                work = np.empty((4, hi - lo))
+            fx, fy = _friction(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py, vx, vy,  # friction
+                               r2sq, x, S.key[b], sample, R, work)
+            # wall braking: a shill agent at the nearest point of every obstacle within R3
+            sx = 0.0
+            sy = 0.0
+            lay = L.member[b]
+            gx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
+            gy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
+            if gx >= 0.0 and gy >= 0.0 and gx < L.grid_nx[lay] and gy < L.grid_ny[lay]:
+                c = L.grid_first[lay] + int(gx) * L.grid_ny[lay] + int(gy)
+                q = L.grid_start[c]
+                q_end = L.grid_start[c + 1]
+                while q < q_end:  # one run of listed edges per polygon: its nearest point
+                    poly = L.seg_poly[L.grid_edges[q]]
+                    best = np.inf
+                    bqx = 0.0
+                    bqy = 0.0
+                    bs = 0
+                    while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
+                        best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
+                        q += 1
+                    if best < r3sq:
+                        ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
+                        sx += ex
+                        sy += ey
+            for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, in their frames
+                ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
+                lx = px - ox
+                ly = py - oy
                 best = np.inf
                 bqx = 0.0
                 bqy = 0.0
                 bs = 0
-                while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
-                    best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
-                    q += 1
+                for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
+                    best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
                 if best < r3sq:
-                    ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
+                    ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
+                                    L.mv_normal[bs, 1], x)
                     sx += ex
                     sy += ey
-        for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, in their frames
-            ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
-            lx = px - ox
-            ly = py - oy
-            best = np.inf
-            bqx = 0.0
-            bqy = 0.0
-            bs = 0
-            for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
-                best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
-            if best < r3sq:
-                ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
-                                L.mv_normal[bs, 1], x)
-                sx += ex
-                sy += ey
-        if R.on:  # failed robots: point obstacles where they stopped
-            for q in range(S.fail_count[b]):
-                f = S.fail_index[b, q]
-                ex = px - S.pos[b, f, 0]
-                ey = py - S.pos[b, f, 1]
-                dsq = ex * ex + ey * ey
-                if dsq < r3sq:
-                    ex, ey = _shill(vx, vy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x)
-                    sx += ex
-                    sy += ey
-        # the context's speed cap
-        share = x[CAP_FIRST + context[b, i]]
-        cap = share * v_max
-        sp = math.sqrt(vx * vx + vy * vy)
-        kx = 0.0
-        ky = 0.0
-        if share < 1.0 and sp > cap:  # (a cap of 1 is off: v_max itself is the action layer's)
-            kx = -(sp - cap) / sp * vx
-            ky = -(sp - cap) / sp * vy
-        dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
-        dv[b, i, 1] = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
+            if R.on:  # failed robots: point obstacles where they stopped
+                for q in range(S.fail_count[b]):
+                    f = S.fail_index[b, q]
+                    ex = px - S.pos[b, f, 0]
+                    ey = py - S.pos[b, f, 1]
+                    dsq = ex * ex + ey * ey
+                    if dsq < r3sq:
+                        ex, ey = _shill(vx, vy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x)
+                        sx += ex
+                        sy += ey
+            # the context's speed cap
+            share = x[CAP_FIRST + context[b, i]]
+            cap = share * v_max
+            sp = math.sqrt(vx * vx + vy * vy)
+            kx = 0.0
+            ky = 0.0
+            if share < 1.0 and sp > cap:  # (a cap of 1 is off: v_max itself is the action layer's)
+                kx = -(sp - cap) / sp * vx
+                ky = -(sp - cap) / sp * vy
+            dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
+            dv[b, i, 1] = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky

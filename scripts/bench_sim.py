@@ -258,7 +258,9 @@ def rule_models_comparison(n: int, b: int, repeats: int, time_limit: float = 40.
     """Print the throughput of the paper's model (BRIAN(20)) and of ``gflock-brake`` (brian-robust), interleaved.
 
     Both fly ``b`` episodes of ``n`` robots on the paper's map through ``evaluate`` (the compiled
-    loop); throughput counts the robots still in the flock at each step, so the models' different
+    loop), on ``b`` different seeds: ``b`` copies of one episode (as until the seventh session)
+    repeat every branch pattern ``b`` times, which the CPU's branch predictor learns, and made
+    the branchy braking kernel of then look 1.59x where different seeds measured 2.0-2.2x; throughput counts the robots still in the flock at each step, so the models' different
     swarms are compared per agent-step actually flown.
     """
     robust = flock_envs.brian_robust()
@@ -269,8 +271,8 @@ def rule_models_comparison(n: int, b: int, repeats: int, time_limit: float = 40.
     for _ in range(repeats):
         for name, (v, model) in rows.items():
             start = time.perf_counter()
-            ev = evaluate(np.tile(v, (b, 1)), model=model, n_agents=n, seeds=1, time_limit=time_limit,
-                          return_series=True, **robust.config)
+            ev = evaluate(v, model=model, n_agents=n, seeds=b, time_limit=time_limit,  # b different layouts:
+                          return_series=True, **robust.config)  # b copies of one would train the branch predictor
             rates[name].append(float(ev.series.n_active.sum()) / (time.perf_counter() - start))
     paper, brake = (float(np.median(r)) for r in rates.values())
     print(f"rule models N={n} B={b} (run loop, {time_limit:g} s episodes): gflock {paper:,.0f} agent-steps/s, "
