@@ -257,3 +257,30 @@ def test_the_compiled_loop_flies_the_brake_terms_as_the_step_loop_does(platform)
         sim.step(dv=BRAKE.velocity_change(sim, sim.sensing(), *BRAKE.split(X)))
     np.testing.assert_array_equal(sim.state.pos, compiled.final_state.pos)
     np.testing.assert_array_equal(sim.state.alive, compiled.final_state.alive)
+
+
+# brian-robust's flights as shipped (fitness, and the first 16 hex digits of the SHA-256 of the
+# final positions and velocities), recorded before the braking kernel was vectorised in the
+# seventh session and unchanged by it: any change to gflock-brake's arithmetic shows here.
+_ROBUST_FLIGHTS = [
+    (dict(n_agents=20, seeds=[1, 2], time_limit=60.0), "0x1.519eb3fad58f3p+42", "18221b2db3988ec1"),
+    (dict(n_agents=100, seeds=[3], time_limit=40.0, platform="ground_robot"), "0x1.31fefe9f29248p+35",
+     "254213cb31157d8d"),
+    (dict(scenario="moving", n_agents=30, seeds=[4], time_limit=40.0, platform="robotsim_like"),
+     "0x1.d060556a89d57p+41", "c3756a993998eed9"),
+    (dict(scenario="random", n_agents=40, seeds=[5], time_limit=40.0, platform="outdoor_drone"),
+     "0x1.878f01bba634bp+44", "3b8a73b8d0c3cff0"),
+    (dict(n_agents=50, seeds=[6], time_limit=40.0, platform="indoor_quadrotor"), "0x1.7b6979566f7a9p+35",
+     "c25b2fb519c55ba3"),
+]
+
+
+@pytest.mark.parametrize("case, fitness, digest", _ROBUST_FLIGHTS)
+def test_brian_robust_flies_as_shipped(case, fitness, digest):
+    import hashlib
+
+    r = flock_envs.brian_robust()
+    ev = evaluate(r.vector, model=r.model, **case, **{k: v for k, v in r.config.items() if k not in case})
+    s = ev.final_state
+    assert [float(f).hex() for f in np.ravel(ev.fitness)] == [fitness]
+    assert hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest()[:16] == digest
