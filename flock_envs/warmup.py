@@ -113,6 +113,17 @@ def idle_cores() -> float:
     return (os.cpu_count() or 1) - busy
 
 
+def _compiler_child(*args: str) -> tuple[list[str], dict[str, str]]:
+    """The command line and environment of a child process that runs this module with ``args``
+    and compiles in itself (``FLOCK_ENVS_COMPILE=here``), importing this very checkout (its root
+    first on ``PYTHONPATH``; ``-P``: not the working folder first)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, COMPILE_ENV: "here",
+           "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+    isolate = ["-P"] if sys.version_info >= (3, 11) else []
+    return [sys.executable, *isolate, "-m", "flock_envs.warmup", *args], env
+
+
 #: The longest a child may compile before this process gives up on it and compiles itself.
 CHILD_TIMEOUT_S = 1800.0
 
@@ -146,15 +157,10 @@ def ensure_cached() -> None:
         if sys.stderr.isatty():
             print("flock_envs: compiling the simulator's kernels once, in a child process "
                   "(about a minute; numba caches them) ...", file=sys.stderr, flush=True)
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        env = {**os.environ, COMPILE_ENV: "here",
-               "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
-        # -P: not the working folder first, so the child imports this very checkout
-        isolate = ["-P"] if sys.version_info >= (3, 11) else []
         try:
             split = ["--parallel"] if idle_cores() >= 1.5 else []  # (measured: 61 s against 84 s, 2 idle cores)
-            out = subprocess.run([sys.executable, *isolate, "-m", "flock_envs.warmup", "--quiet", *split], env=env,
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+            argv, env = _compiler_child("--quiet", *split)
+            out = subprocess.run(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                                  timeout=CHILD_TIMEOUT_S)
             problem = f"failed (exit {out.returncode}): {out.stderr[-500:]}" if out.returncode else None
         except (OSError, subprocess.TimeoutExpired) as exc:
@@ -199,10 +205,8 @@ def warmup(parallel: bool | None = False) -> dict[str, float]:
     t0 = time.perf_counter()
     child = None
     if parallel:
-        env = {**os.environ, COMPILE_ENV: "here"}
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        child = subprocess.Popen([sys.executable, "-m", "flock_envs.warmup", "--part", "act"], env=env)
+        argv, env = _compiler_child("--part", "act")
+        child = subprocess.Popen(argv, env=env)
     times: dict[str, float] = {}
     sim = _tiny_simulator()
     sim.sensing()
