@@ -192,6 +192,74 @@ def _shill(vx, vy, ex, ey, d, nx, ny, x):
                    braking_curve(d - x[S_OFFSET], x[S_ACCEL], x[S_SLOPE]))
 
 
+@nb.njit(cache=True, inline="always")
+def _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R):
+    """robotsim's wall braking of the robot at ``(px, py)``: a shill agent at the nearest point of
+    every obstacle within R3 (static polygons through the edge grid, moving ones in their frames,
+    failed robots with ``R.on``), summed in that order."""
+    sx = 0.0
+    sy = 0.0
+    lay = L.member[b]
+    gx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
+    gy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
+    if gx >= 0.0 and gy >= 0.0 and gx < L.grid_nx[lay] and gy < L.grid_ny[lay]:
+        c = L.grid_first[lay] + int(gx) * L.grid_ny[lay] + int(gy)
+        q = L.grid_start[c]
+        q_end = L.grid_start[c + 1]
+        while q < q_end:  # one run of listed edges per polygon: its nearest point
+            poly = L.seg_poly[L.grid_edges[q]]
+            best = np.inf
+            bqx = 0.0
+            bqy = 0.0
+            bs = 0
+            while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
+                best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
+                q += 1
+            if best < r3sq:
+                ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
+                sx += ex
+                sy += ey
+    for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, in their frames
+        ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
+        lx = px - ox
+        ly = py - oy
+        best = np.inf
+        bqx = 0.0
+        bqy = 0.0
+        bs = 0
+        for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
+            best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
+        if best < r3sq:
+            ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
+                            L.mv_normal[bs, 1], x)
+            sx += ex
+            sy += ey
+    if R.on:  # failed robots: point obstacles where they stopped
+        for q in range(S.fail_count[b]):
+            f = S.fail_index[b, q]
+            ex = px - S.pos[b, f, 0]
+            ey = py - S.pos[b, f, 1]
+            dsq = ex * ex + ey * ey
+            if dsq < r3sq:
+                ex, ey = _shill(vx, vy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x)
+                sx += ex
+                sy += ey
+    return sx, sy
+
+
+@nb.njit(cache=True, inline="always")
+def _speed_cap(vx, vy, share, v_max):
+    """The velocity change that brings a robot faster than ``share * v_max`` (its context's cap) back to it."""
+    cap = share * v_max
+    sp = math.sqrt(vx * vx + vy * vy)
+    kx = 0.0
+    ky = 0.0
+    if share < 1.0 and sp > cap:  # (a cap of 1 is off: v_max itself is the action layer's)
+        kx = -(sp - cap) / sp * vx
+        ky = -(sp - cap) / sp * vy
+    return kx, ky
+
+
 class BrakeParams(NamedTuple):
     """The constants of :func:`_brake_kernel`, by name (a numba-compatible named tuple)."""
 
@@ -262,62 +330,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                 work = np.empty((4, hi - lo))
             fx, fy = _friction(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py, vx, vy,  # friction
                                r2sq, x, S.key[b], sample, R, work)
-            # wall braking: a shill agent at the nearest point of every obstacle within R3
-            sx = 0.0
-            sy = 0.0
-            lay = L.member[b]
-            gx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
-            gy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
-            if gx >= 0.0 and gy >= 0.0 and gx < L.grid_nx[lay] and gy < L.grid_ny[lay]:
-                c = L.grid_first[lay] + int(gx) * L.grid_ny[lay] + int(gy)
-                q = L.grid_start[c]
-                q_end = L.grid_start[c + 1]
-                while q < q_end:  # one run of listed edges per polygon: its nearest point
-                    poly = L.seg_poly[L.grid_edges[q]]
-                    best = np.inf
-                    bqx = 0.0
-                    bqy = 0.0
-                    bs = 0
-                    while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
-                        best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
-                        q += 1
-                    if best < r3sq:
-                        ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
-                        sx += ex
-                        sy += ey
-            for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, in their frames
-                ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
-                lx = px - ox
-                ly = py - oy
-                best = np.inf
-                bqx = 0.0
-                bqy = 0.0
-                bs = 0
-                for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
-                    best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
-                if best < r3sq:
-                    ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
-                                    L.mv_normal[bs, 1], x)
-                    sx += ex
-                    sy += ey
-            if R.on:  # failed robots: point obstacles where they stopped
-                for q in range(S.fail_count[b]):
-                    f = S.fail_index[b, q]
-                    ex = px - S.pos[b, f, 0]
-                    ey = py - S.pos[b, f, 1]
-                    dsq = ex * ex + ey * ey
-                    if dsq < r3sq:
-                        ex, ey = _shill(vx, vy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x)
-                        sx += ex
-                        sy += ey
-            # the context's speed cap
-            share = x[CAP_FIRST + context[b, i]]
-            cap = share * v_max
-            sp = math.sqrt(vx * vx + vy * vy)
-            kx = 0.0
-            ky = 0.0
-            if share < 1.0 and sp > cap:  # (a cap of 1 is off: v_max itself is the action layer's)
-                kx = -(sp - cap) / sp * vx
-                ky = -(sp - cap) / sp * vy
+            sx, sy = _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R)
+            kx, ky = _speed_cap(vx, vy, x[CAP_FIRST + context[b, i]], v_max)
             dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
             dv[b, i, 1] = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
