@@ -489,31 +489,35 @@ def _sense_step(k, dt, S, active, features, context, clearance, order, sense_par
     return s
 
 
+def _ensure_cached(model: str) -> None:
+    """:func:`flock_envs.warmup.ensure_cached` (imported lazily: ``python -m flock_envs.warmup``
+    must not find it imported)."""
+    from .warmup import ensure_cached
+
+    ensure_cached(model)
+
+
 class Braking(NamedTuple):
-    """The ``gflock-brake`` terms of a compiled run (kernel argument); no rows: eq. (1) alone."""
+    """The ``gflock-brake`` terms of a compiled run (kernel argument; None: eq. (1) alone)."""
 
-    extra: np.ndarray  # (B, E) float64: the model's own parameters, or (0, 0)
-    dv: np.ndarray  # (B, N, 2) float64 scratch: the velocity change of the step, or (0, 0, 2)
+    extra: np.ndarray  # (B, E) float64: the model's own parameters
+    dv: np.ndarray  # (B, N, 2) float64 scratch: the velocity change of the step
     par: BrakeParams
-    sample: np.ndarray  # (1,) int64: the step the last sensing read (updated)
-
-    @classmethod
-    def none(cls) -> "Braking":
-        return cls(np.zeros((0, 0)), np.zeros((0, 0, 2)), BrakeParams(0.0, 0.0, 0.0, 0.0, 0.0),
-                   np.zeros(1, dtype=np.int64))
 
 
 @nb.njit(cache=True, nogil=True)
 def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, order,
-                sense_params, act_params, real_params, Q, L, series, brake):
+                sense_params, act_params, real_params, Q, L, series, sampled, brake):
     """``Simulator.run`` without Python in the loop: the same two kernels, step after step.
 
     Steps from column ``k`` until no robot is left in any episode or ``max_steps``;
     returns the last column written. ``S`` is ``SwarmState.arrays()``, ``active`` (B, N)
     scratch, ``features, context, clearance`` the sensing arrays, ``order``
     ``SortedSwarm.rows()``, ``Q`` the :class:`~flock_envs.realism.Percept`, ``L`` the
-    ``LayoutArrays``, ``series`` ``Series.columns()``, ``brake`` the :class:`Braking` (with
-    rows, the braking kernel decides between sensing and acting).
+    ``LayoutArrays``, ``series`` ``Series.columns()``, ``sampled`` (1,) int64 the step the
+    last sensing read (updated), ``brake`` the :class:`Braking`: the braking kernel decides
+    between sensing and acting. With ``brake`` None numba prunes that branch, so eq. (1)'s
+    loop neither runs nor compiles the braking kernel.
     """
     alive = S.alive
     arrived = S.arrived
@@ -521,7 +525,7 @@ def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, 
     no_dv = np.zeros((0, 0, 2))
     no_weights = np.zeros((0, weights.shape[1]))
     n_active = series.n_active
-    sample = brake.sample[0]
+    sample = sampled[0]
     # the clearance may skip far robots' contact tests (the loop starts after a checked step). A
     # run-time bool, not the literal True: numba would compile _act_kernel a second time for it
     use_clearance = k >= 0
@@ -540,15 +544,15 @@ def _run_kernel(k, max_steps, weights, S, active, features, context, clearance, 
             sample = sensed
         k += 1
         sensed_pos = Q.own if real_params.perceive else S.pos
-        if brake.extra.shape[0] > 0:
+        if brake is None:
+            _act_kernel(k, S, no_dv, weights, context, features, clearance, sensed_pos, use_clearance, order, act_params,
+                        real_params, L, series)
+        else:
             _brake_kernel(weights, brake.extra, S, Q, order, L, brake.par, real_params, sample,
                           sample * act_params.dt, context, features, brake.dv)
             _act_kernel(k, S, brake.dv, no_weights, context, features, clearance, sensed_pos, use_clearance, order,
                         act_params, real_params, L, series)
-        else:
-            _act_kernel(k, S, no_dv, weights, context, features, clearance, sensed_pos, use_clearance, order, act_params,
-                        real_params, L, series)
-    brake.sample[0] = sample
+    sampled[0] = sample
     return k
 
 
@@ -635,9 +639,7 @@ class Simulator:
 
     def __init__(self, scenario: Scenario | Sequence[Scenario], config: SimConfig, state: SwarmState,
                  record_trajectory: bool = False):
-        from .warmup import ensure_cached  # (lazily: ``python -m flock_envs.warmup`` must not find it imported)
-
-        ensure_cached()  # a fresh cache: compiled in a child process, loaded here
+        _ensure_cached("gflock")  # a fresh cache: compiled in a child process, loaded here
         if isinstance(scenario, Scenario):
             layouts = (scenario,) * state.batch_size
         else:
@@ -759,10 +761,11 @@ class Simulator:
         """
         weights = self._rule_weights(weights)
         s, se = self.state, self.series
-        braking = Braking.none()
+        braking = None
         if extra is not None:
+            _ensure_cached("gflock-brake")
             braking = Braking(np.ascontiguousarray(extra, dtype=np.float64), np.empty((s.batch_size, s.n_agents, 2)),
-                              BrakeParams.of(self.config), np.zeros(1, dtype=np.int64))
+                              BrakeParams.of(self.config))
         with _threads_for(s.batch_size * s.n_agents):
             while not self.done and (self.trajectory is not None or not self._checked_outside):
                 if extra is None:
@@ -774,7 +777,6 @@ class Simulator:
                 self._advance(None, braking.dv)
             if self.done:
                 return
-            braking.sample[0] = self._sensed_step
             out = self._scratch_sensing()
             if self._held is not None:  # the compiled loop holds perception in its own arrays
                 _copy_sensing(self._held, out)
@@ -806,7 +808,6 @@ class Simulator:
                 # the step the perception was last read at (the packet-loss counter of the braking
                 # terms under sense_period): the next chunk starts from it, as one group would
                 self._sensed_step = max(sample for _, sample in flown)
-                braking.sample[0] = self._sensed_step
                 if not done or max(done) < limit or limit >= self.max_steps:  # every robot stopped, or the time limit
                     break
                 k0 = limit
@@ -864,6 +865,7 @@ class Simulator:
             self._brake(weights, extra, sensing, dv)
 
     def _brake(self, weights: np.ndarray, extra: np.ndarray, sensing: Sensing, dv: np.ndarray) -> None:
+        _ensure_cached("gflock-brake")
         _brake_kernel(weights, extra, self.state.arrays(), self._percept, self._order.rows(), self._layout_arrays,
                       BrakeParams.of(self.config), self._real_params, self._sensed_step,
                       self._sensed_step * self.config.dt, sensing.context, sensing.features, dv)
@@ -885,7 +887,7 @@ class Simulator:
         return self._real_params
 
     def _fly_rows(self, k0: int, limit: int, weights: np.ndarray, active: np.ndarray, out: Sensing,
-                  on_pool: bool, braking: "Braking", rows: tuple[int, int]) -> tuple[int, int]:
+                  on_pool: bool, braking: "Braking | None", rows: tuple[int, int]) -> tuple[int, int]:
         """The compiled loop over episodes ``lo:hi`` from column ``k0`` to ``limit``; returns its last
         column and the step its last sensing read.
 
@@ -898,15 +900,15 @@ class Simulator:
         if on_pool:
             nb.set_num_threads(1)  # numba's thread count is per thread: the caller's is untouched
         r = slice(lo, hi)
-        brake = braking._replace(sample=braking.sample.copy()) if braking.extra.shape[0] == 0 else braking._replace(
-            extra=braking.extra[r], dv=braking.dv[r], sample=braking.sample.copy())
+        brake = None if braking is None else braking._replace(extra=braking.extra[r], dv=braking.dv[r])
+        sampled = np.array([self._sensed_step], dtype=np.int64)
         k = _run_kernel(k0, limit, weights[r], StateArrays(*(a[r] for a in s.arrays())), active[r],
                         out.features[r], out.context[r], out.clearance[r],
                         SortRows(*(a[r] for a in self._order.rows())), self._sense_params, self._act_params,
                         self._real_params, self._percept.rows(lo, hi),
                         self._layout_arrays._replace(member=self._layout_arrays.member[r]),
-                        SeriesColumns(*(a[r] for a in self.series.columns())), brake)
-        return k, int(brake.sample[0])
+                        SeriesColumns(*(a[r] for a in self.series.columns())), sampled, brake)
+        return k, int(sampled[0])
 
     def _reserve(self, steps: int) -> None:
         """Grow the series (doubling, up to the time limit) so that step ``steps`` fits."""

@@ -8,6 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import alive_robots_are_in_free_space, make_test_scenario, rect
+import flock_envs
 from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator, decide, validate_dv
 from flock_envs.evaluate import spawn_batch
@@ -190,7 +191,14 @@ def test_random_weights_and_layouts_never_give_nan(weights, seed, coincide, on_e
 #: moving obstacles under a platform (noise, delay, inertia), wind and failures.
 _MACHINE_CASES = ("dict(n_agents=12, seeds=[3], time_limit=60.0)",
                   "dict(scenario='moving', n_agents=10, seeds=[4], time_limit=30.0, platform='ground_robot')",
-                  "dict(n_agents=10, seeds=[5], time_limit=30.0, platform='robotsim_like')")
+                  "dict(n_agents=10, seeds=[5], time_limit=30.0, platform='robotsim_like')",
+                  "dict(rules='brian-robust', n_agents=10, seeds=[6], time_limit=30.0, platform='outdoor_drone')")
+
+
+def _machine_case(kw):
+    """A case of ``_MACHINE_CASES``: its rule set (BREAM unless it names one) and evaluate's keywords."""
+    kw = dict(kw)
+    return (flock_envs.ruleset(kw.pop("rules")) if "rules" in kw else BREAM), kw
 
 
 def test_results_do_not_depend_on_the_cpu_or_the_cache(tmp_path):
@@ -213,7 +221,8 @@ def test_results_do_not_depend_on_the_cpu_or_the_cache(tmp_path):
             "    def on_end(self, ev): pass\n"
             "event.register('numba:compile', Seen())\n"
             f"for kw in ({', '.join(_MACHINE_CASES)},):\n"
-            "    r = flock_envs.evaluate(flock_envs.BREAM, **kw)\n"
+            "    rules = flock_envs.ruleset(kw.pop('rules')) if 'rules' in kw else flock_envs.BREAM\n"
+            "    r = flock_envs.evaluate(rules, **kw)\n"
             "    s = r.final_state\n"
             "    print(float(r.fitness[0]).hex(), hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest())\n"
             "print('compiled here:', ' '.join(sorted(compiled)))\n")
@@ -224,14 +233,16 @@ def test_results_do_not_depend_on_the_cpu_or_the_cache(tmp_path):
     fresh = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     here = []
     for kw in map(eval, _MACHINE_CASES):
-        r = evaluate(BREAM, **kw)
+        rules, kw = _machine_case(kw)
+        r = evaluate(rules, **kw)
         s = r.final_state
         here.append(f"{float(r.fitness[0]).hex()} {hashlib.sha256(s.pos.tobytes() + s.vel.tobytes()).hexdigest()}")
     assert fresh.stdout.split("\n")[:len(here)] == here, (
         "kernels compiled afresh for generic x86-64 differ from this process's: a fastmath "
         "licence back in a kernel, or a stale numba cache (flock_envs.numba_cache)")
     compiled_there = fresh.stdout.split("\n")[len(here)].split()[2:]
-    assert not {"_run_kernel", "_sense_kernel", "_act_kernel", "_sense_step"} & set(compiled_there), compiled_there
+    assert not {"_run_kernel", "_sense_kernel", "_act_kernel", "_sense_step", "_brake_kernel"} & set(compiled_there), \
+        compiled_there
 
 
 def test_path_contact_matches_dense_sampling():

@@ -28,8 +28,19 @@ def test_warmup_runs_and_reports_its_phases(flags):
 def test_an_unknown_warmup_part_is_named():
     from flock_envs.warmup import compile_part
 
-    with pytest.raises(ValueError, match="unknown warm-up part 'everything'; parts: \\['act'\\]"):
+    with pytest.raises(ValueError, match="unknown warm-up part 'everything'; parts: \\['act', 'gflock-brake'\\]"):
         compile_part("everything")
+
+
+def test_an_unknown_kernel_group_is_named(monkeypatch):
+    import flock_envs.warmup as w
+
+    monkeypatch.setattr(w, "_ensured", set())
+    monkeypatch.setattr(w, "_compiler", False)
+    with pytest.raises(ValueError, match=r"no kernel group for rule model 'gflock-fast'; groups: \['gflock', 'gflock-brake'\]"):
+        w.ensure_cached("gflock-fast")
+    with pytest.raises(ValueError, match=r"no kernel group for rule model\(s\) \['x'\]"):
+        w.warmup(models=("x",))
 
 
 def test_gflock_warmup_command():
@@ -41,7 +52,8 @@ def test_gflock_warmup_command():
 def test_a_bad_place_to_compile_is_named(monkeypatch):
     import flock_envs.warmup as w
 
-    monkeypatch.setattr(w, "_ensured", False)
+    monkeypatch.setattr(w, "_ensured", set())
+    monkeypatch.setattr(w, "_compiler", False)
     monkeypatch.setenv(w.COMPILE_ENV, "gpu")
     with pytest.raises(ValueError, match=r"FLOCK_ENVS_COMPILE='gpu': expected one of \['child', 'here'\]"):
         w.ensure_cached()
@@ -51,11 +63,12 @@ def test_a_bad_place_to_compile_is_named(monkeypatch):
 def test_a_failing_compile_child_is_reported_and_this_process_goes_on(monkeypatch):
     import flock_envs.warmup as w
 
-    monkeypatch.setattr(w, "_ensured", False)
+    monkeypatch.setattr(w, "_ensured", set())
+    monkeypatch.setattr(w, "_compiler", False)
     monkeypatch.delenv(w.COMPILE_ENV, raising=False)
-    monkeypatch.setattr(w, "_cached", lambda dispatcher: False)  # as if numba's cache were empty
+    monkeypatch.setattr(w, "_cached", lambda dispatcher, model=None: False)  # as if numba's cache were empty
     monkeypatch.setattr(w.sys, "executable", "/bin/false")
-    with pytest.warns(RuntimeWarning, match=r"compiling the kernels in a child process failed \(exit 1\)"):
+    with pytest.warns(RuntimeWarning, match=r"compiling the gflock kernels in a child process failed \(exit 1\)"):
         w.ensure_cached()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -67,7 +80,23 @@ def test_the_cache_check_sees_this_checkouts_kernels():
     from flock_envs.warmup import _cached
 
     flock_envs.evaluate(flock_envs.BREAM, n_agents=4, seeds=1, time_limit=1.0)  # compiled or loaded by now
-    assert _cached(_run_kernel) is True
+    assert _cached(_run_kernel) is True and _cached(_run_kernel, "gflock") is True
+    flock_envs.evaluate(flock_envs.brian_robust(), n_agents=4, seeds=1, time_limit=1.0)
+    assert _cached(_run_kernel, "gflock-brake") is True
+
+
+def test_numbas_copy_propagation_copies_its_tables_as_deepcopy_would():
+    import copy
+
+    from flock_envs.warmup import _copy_of_sets
+
+    table = {0: {("a", "b"), ("c", "a")}, 4: set(), 7: {"x"}}
+    copied = _copy_of_sets(table)
+    assert copied == copy.deepcopy(table) and copied is not table
+    assert all(copied[k] is not table[k] for k in table)  # new sets: the iteration mutates them
+    nested = {0: [1, [2]]}  # anything else: copy.deepcopy
+    other = _copy_of_sets(nested)
+    assert other == nested and other[0][1] is not nested[0][1]
 
 
 def test_one_stamp_covers_every_kernel_source_and_only_those(tmp_path):
@@ -122,14 +151,16 @@ def test_the_compile_child_splits_in_two_only_with_idle_cores(monkeypatch, idle,
         filled.append(True)
         return subprocess.CompletedProcess(argv, 0, "", "")
 
-    monkeypatch.setattr(w, "_ensured", False)
+    monkeypatch.setattr(w, "_ensured", set())
+    monkeypatch.setattr(w, "_compiler", False)
     monkeypatch.delenv(w.COMPILE_ENV, raising=False)
-    monkeypatch.setattr(w, "_cached", lambda dispatcher: bool(filled))  # empty until the child ran
+    monkeypatch.setattr(w, "_cached", lambda dispatcher, model=None: bool(filled))  # empty until the child ran
     monkeypatch.setattr(w, "idle_cores", lambda: idle)
     monkeypatch.setattr(w.subprocess, "run", child)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         w.ensure_cached()
     (argv, where), = calls
-    assert argv[-3:-1] == ["flock_envs.warmup", "--quiet"] if split else argv[-2:] == ["flock_envs.warmup", "--quiet"]
+    tail = ["flock_envs.warmup", "--quiet", "--model", "gflock"]
+    assert argv[-5:-1] == tail if split else argv[-4:] == tail
     assert ("--parallel" in argv) == split and where == "here"
