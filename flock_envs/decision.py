@@ -114,53 +114,43 @@ def _excess(rvx, rvy, allowed):
 
 
 @nb.njit(cache=True, inline="always")
-def _friction_factors(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, links, work):
-    """Each window neighbour m's excess velocity against robot i, into ``work[0:2, m]`` (rows 2-3: its velocity).
+def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, pick):
+    """robotsim's braking-curve alignment ("friction") of robot i with its ``nn`` window neighbours.
 
-    A branch-free elementwise loop (so it vectorises without any floating-point licence): a
-    neighbour beyond R2, within the slack, whose message is lost (with ``links``) or not faster
-    than the braking curve allows gives +0.0.
+    Two passes: the cheap tests of every neighbour (within R2, faster than the slack relative
+    to robot i), which list the candidates in ``pick``; then the braking curve and the excess
+    velocity of the candidates only (whose message got through, with ``R.links``), summed in
+    neighbour order. A neighbour left out would add +0.0, which changes no sum started at +0.0
+    (such a sum is never -0.0), so the result is the same bit for bit as summing every one.
+    ``pick`` (>= nn,) is scratch. (Measured: 1.81x -> 1.60x the paper model's time per
+    agent-step, against one branch-free pass over every neighbour; 5 of 58 window neighbours
+    were candidates on the paper's map.)
     """
     slack = x[F_SLACK]
     slack2 = slack * slack
-    for m in range(nn):  # the neighbours' velocities first: a gather would keep the loop below scalar
-        work[2, m] = vel[b, id_[m], 0]
-        work[3, m] = vel[b, id_[m], 1]
-    for m in range(nn):
+    n = 0
+    for m in range(nn):  # branch-free: every neighbour's slot is written, the count moves on a candidate
+        j = id_[m]
+        dx = cx_[m] - px
+        dy = cy_[m] - py
+        rvx = vx - vel[b, j, 0]
+        rvy = vy - vel[b, j, 1]
+        pick[n] = m
+        n += (j != i) & (dx * dx + dy * dy < r2sq) & (rvx * rvx + rvy * rvy > slack2)
+    fx = 0.0
+    fy = 0.0
+    for q in range(n):
+        m = pick[q]
         j = id_[m]
         dx = cx_[m] - px
         dy = cy_[m] - py
         rsq = dx * dx + dy * dy
-        rvx = vx - work[2, m]
-        rvy = vy - work[3, m]
-        keep = (j != i) & (rsq < r2sq) & (rvx * rvx + rvy * rvy > slack2)
-        if links:
-            keep = keep & link_kept(key, sample, i, j, rsq, R)
-        allowed = max(slack, braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
-        s = math.sqrt(rvx * rvx + rvy * rvy)  # as _excess: -(s - allowed) v / s where s > allowed
-        hit = keep & (s > allowed)
-        f = (s - allowed) / (s if hit else 1.0)
-        work[0, m] = -f * rvx if hit else 0.0
-        work[1, m] = -f * rvy if hit else 0.0
-
-
-@nb.njit(cache=True, inline="always")
-def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, work):
-    """robotsim's braking-curve alignment ("friction") of robot i with its ``nn`` window neighbours.
-
-    The neighbours' excess velocities first (:func:`_friction_factors`), then their sums in
-    neighbour order: the same result bit for bit as adding only the contributing neighbours (a
-    sum started at +0.0 is never -0.0, and adding +0.0 to anything else changes nothing).
-    """
-    if R.links:  # two copies: without links the factor loop is straight-line code
-        _friction_factors(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, True, work)
-    else:
-        _friction_factors(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, False, work)
-    fx = 0.0
-    fy = 0.0
-    for m in range(nn):
-        fx += work[0, m]
-        fy += work[1, m]
+        if R.links and not link_kept(key, sample, i, j, rsq, R):
+            continue
+        ex, ey = _excess(vx - vel[b, j, 0], vy - vel[b, j, 1],
+                         max(slack, braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE])))
+        fx += ex
+        fy += ey
     return fx, fy
 
 
@@ -305,7 +295,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     r3sq = r3 * r3
     n_tasks = (B * N + ROBOTS_PER_TASK - 1) // ROBOTS_PER_TASK
     for task in nb.prange(n_tasks):  # tasks of robots, each with its own scratch for the neighbour factors
-        work = np.empty((4, min(N, 64)))
+        pick = np.empty(min(N, 64), dtype=np.int64)
         # (inactive robots' entries are left as they are: nobody reads them)
         for flat in range(task * ROBOTS_PER_TASK, min(B * N, (task + 1) * ROBOTS_PER_TASK)):
             b = flat // N
@@ -326,10 +316,10 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                 py = cy[b, m]
                 lo = order.lo[b, m]
                 hi = order.hi[b, m]
-            if hi - lo > work.shape[1]:
-                work = np.empty((4, hi - lo))
+            if hi - lo > pick.shape[0]:
+                pick = np.empty(hi - lo, dtype=np.int64)
             fx, fy = _friction(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py, vx, vy,  # friction
-                               r2sq, x, S.key[b], sample, R, work)
+                               r2sq, x, S.key[b], sample, R, pick)
             sx, sy = _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R)
             kx, ky = _speed_cap(vx, vy, x[CAP_FIRST + context[b, i]], v_max)
             dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
