@@ -21,7 +21,7 @@ import numpy as np
 from .geometry import motion_offset, seg_nearest
 from .params import N_RULES, N_TERMS, SimConfig
 from .realism import link_kept
-from .sensing import ROBOTS_PER_TASK, Sensing
+from .sensing import ROBOTS_PER_TASK, SCRATCH_NEIGHBOURS, Sensing, _window_around
 
 
 def rule_weights(weights: np.ndarray, context: np.ndarray) -> np.ndarray:
@@ -295,7 +295,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     r3sq = r3 * r3
     n_tasks = (B * N + ROBOTS_PER_TASK - 1) // ROBOTS_PER_TASK
     for task in nb.prange(n_tasks):  # tasks of robots, each with its own scratch for the neighbour factors
-        pick = np.empty(min(N, 64), dtype=np.int64)
+        pick = np.empty(min(N, SCRATCH_NEIGHBOURS), dtype=np.int64)
         # (inactive robots' entries are left as they are: nobody reads them)
         for flat in range(task * ROBOTS_PER_TASK, min(B * N, (task + 1) * ROBOTS_PER_TASK)):
             b = flat // N
@@ -309,8 +309,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
             if use_own:  # its own fix is newer than the messages: the window around it
                 px = own[b, i, 0]
                 py = own[b, i, 1]
-                lo = np.searchsorted(cx[b, :count[b]], px - r2, side="left")
-                hi = np.searchsorted(cx[b, :count[b]], px + r2, side="right")
+                lo, hi = _window_around(cx[b, :count[b]], px, r2)
             else:
                 px = cx[b, m]
                 py = cy[b, m]

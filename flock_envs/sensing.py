@@ -168,6 +168,15 @@ class Sensing:
 N_PAIR_ROWS = 5
 #: Robots per task of the sensing kernel's second pass (each task allocates one scratch).
 ROBOTS_PER_TASK = 64
+#: Neighbours a task's scratch first holds (it grows for a larger window).
+SCRATCH_NEIGHBOURS = 64
+
+
+@nb.njit(cache=True, inline="always")
+def _window_around(xs, px, r2):
+    """The neighbour window ``lo:hi`` of a robot at x = ``px`` in the sorted x row ``xs``: the
+    entries with ``|x - px| <= r2`` (around its own fix, when that is newer than the messages)."""
+    return np.searchsorted(xs, px - r2, side="left"), np.searchsorted(xs, px + r2, side="right")
 
 
 @nb.njit(cache=True, inline="always")
@@ -584,7 +593,7 @@ def _sense_kernel(t_sense, sample, pos, vel, active, own, L, P, R, S, order, fea
     # each with its own scratch for the pair factors
     n_tasks = (B * N + ROBOTS_PER_TASK - 1) // ROBOTS_PER_TASK
     for task in nb.prange(n_tasks):
-        work = np.empty((N_PAIR_ROWS, min(N, 64)))
+        work = np.empty((N_PAIR_ROWS, min(N, SCRATCH_NEIGHBOURS)))
         for flat in range(task * ROBOTS_PER_TASK, min(B * N, (task + 1) * ROBOTS_PER_TASK)):
             b = flat // N
             m = flat - b * N
@@ -598,8 +607,7 @@ def _sense_kernel(t_sense, sample, pos, vel, active, own, L, P, R, S, order, fea
             if R.comm_lag > 0:  # its own fix is newer than the messages: the window around it
                 px = own[b, i, 0]
                 py = own[b, i, 1]
-                lo = np.searchsorted(cx[b, :count[b]], px - P.r2, side="left")
-                hi = np.searchsorted(cx[b, :count[b]], px + P.r2, side="right")
+                lo, hi = _window_around(cx[b, :count[b]], px, P.r2)
             if hi - lo > work.shape[1]:
                 work = np.empty((N_PAIR_ROWS, hi - lo))
             repx, repy, alx, aly, n_ali, atx, aty = _pair_terms(  # Eq. (1): f1, f2, f3
