@@ -114,44 +114,65 @@ def _excess(rvx, rvy, allowed):
 
 
 @nb.njit(cache=True, inline="always")
-def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, pick):
+def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, work, pick):
     """robotsim's braking-curve alignment ("friction") of robot i with its ``nn`` window neighbours.
 
-    Two passes: the cheap tests of every neighbour (within R2, faster than the slack relative
-    to robot i), which list the candidates in ``pick``; then the braking curve and the excess
-    velocity of the candidates only (whose message got through, with ``R.links``), summed in
-    neighbour order. A neighbour left out would add +0.0, which changes no sum started at +0.0
-    (such a sum is never -0.0), so the result is the same bit for bit as summing every one.
-    ``pick`` (>= nn,) is scratch. (Measured: 1.81x -> 1.60x the paper model's time per
-    agent-step, against one branch-free pass over every neighbour; 5 of 58 window neighbours
-    were candidates on the paper's map.)
+    The cheap tests of every neighbour first (within R2, faster than the slack relative to
+    robot i, and with ``R.links`` its message received), which list the candidates in order:
+    ``pick`` their window slots, ``work[0:3]`` their squared distance and relative velocity.
+    Then each candidate's excess velocity over its braking curve (:func:`_excess_row`), and the
+    sums in neighbour order. A neighbour left out would add +0.0, which changes no sum started
+    at +0.0 (such a sum is never -0.0), so the result is the same bit for bit as summing every
+    one. ``work`` (5, >= nn) and ``pick`` (>= nn,) are scratch. (On the paper's map 5 of a
+    robot's 58 window neighbours were candidates.)
     """
     slack = x[F_SLACK]
     slack2 = slack * slack
     n = 0
-    for m in range(nn):  # branch-free: every neighbour's slot is written, the count moves on a candidate
-        j = id_[m]
-        dx = cx_[m] - px
-        dy = cy_[m] - py
-        rvx = vx - vel[b, j, 0]
-        rvy = vy - vel[b, j, 1]
-        pick[n] = m
-        n += (j != i) & (dx * dx + dy * dy < r2sq) & (rvx * rvx + rvy * rvy > slack2)
-    fx = 0.0
-    fy = 0.0
-    for q in range(n):
-        m = pick[q]
+    for m in range(nn):  # branch-free: every slot is written, the count moves on a candidate
         j = id_[m]
         dx = cx_[m] - px
         dy = cy_[m] - py
         rsq = dx * dx + dy * dy
-        if R.links and not link_kept(key, sample, i, j, rsq, R):
-            continue
-        ex, ey = _excess(vx - vel[b, j, 0], vy - vel[b, j, 1],
-                         max(slack, braking_curve(math.sqrt(rsq) - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE])))
-        fx += ex
-        fy += ey
+        rvx = vx - vel[b, j, 0]
+        rvy = vy - vel[b, j, 1]
+        pick[n] = m
+        work[0, n] = rsq
+        work[1, n] = rvx
+        work[2, n] = rvy
+        n += (j != i) & (rsq < r2sq) & (rvx * rvx + rvy * rvy > slack2)
+    if R.links:  # the messages lost: out of the list
+        kept = 0
+        for q in range(n):
+            if link_kept(key, sample, i, id_[pick[q]], work[0, q], R):
+                work[0, kept] = work[0, q]
+                work[1, kept] = work[1, q]
+                work[2, kept] = work[2, q]
+                kept += 1
+        n = kept
+    _excess_row(work, n, slack, x[F_OFFSET], x[F_ACCEL], x[F_SLOPE])
+    fx = 0.0
+    fy = 0.0
+    for q in range(n):
+        fx += work[3, q]
+        fy += work[4, q]
     return fx, fy
+
+
+@nb.njit(cache=True, inline="always")
+def _excess_row(work, n, slack, offset, accel, slope):
+    """:func:`_excess` of candidates ``0:n`` against ``max(slack, braking_curve(d - offset))``,
+    ``work[0:3]`` (squared distance, relative velocity) -> ``work[3:5]``: a branch-free
+    elementwise loop (so it vectorises without any floating-point licence), the same values."""
+    for q in range(n):
+        rvx = work[1, q]
+        rvy = work[2, q]
+        allowed = max(slack, braking_curve(math.sqrt(work[0, q]) - offset, accel, slope))
+        s = math.sqrt(rvx * rvx + rvy * rvy)
+        hit = s > allowed
+        f = (s - allowed) / (s if hit else 1.0)
+        work[3, q] = -f * rvx if hit else 0.0
+        work[4, q] = -f * rvy if hit else 0.0
 
 
 @nb.njit(cache=True, inline="always")
@@ -295,6 +316,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     r3sq = r3 * r3
     n_tasks = (B * N + ROBOTS_PER_TASK - 1) // ROBOTS_PER_TASK
     for task in nb.prange(n_tasks):  # tasks of robots, each with its own scratch for the neighbour factors
+        work = np.empty((5, min(N, SCRATCH_NEIGHBOURS)))
         pick = np.empty(min(N, SCRATCH_NEIGHBOURS), dtype=np.int64)
         # (inactive robots' entries are left as they are: nobody reads them)
         for flat in range(task * ROBOTS_PER_TASK, min(B * N, (task + 1) * ROBOTS_PER_TASK)):
@@ -316,9 +338,10 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                 lo = order.lo[b, m]
                 hi = order.hi[b, m]
             if hi - lo > pick.shape[0]:
+                work = np.empty((5, hi - lo))
                 pick = np.empty(hi - lo, dtype=np.int64)
             fx, fy = _friction(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py, vx, vy,  # friction
-                               r2sq, x, S.key[b], sample, R, pick)
+                               r2sq, x, S.key[b], sample, R, work, pick)
             sx, sy = _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R)
             kx, ky = _speed_cap(vx, vy, x[CAP_FIRST + context[b, i]], v_max)
             dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
