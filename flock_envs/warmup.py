@@ -240,6 +240,8 @@ def _become_compiler() -> None:
 
 def compile_part(name: str) -> None:
     """Compile (or load) the kernels of part ``name`` of :data:`PARTS` in this process."""
+    if name not in PARTS:  # before this process is marked the compiler: a bad name changes nothing
+        raise ValueError(f"unknown warm-up part {name!r}; parts: {sorted(PARTS)}")
     _become_compiler()
     if name == "act":  # and what the sensing step calls, so that its compile loads them
         from .params import SimConfig
@@ -255,8 +257,6 @@ def compile_part(name: str) -> None:
         from . import brian_robust, evaluate
 
         evaluate(brian_robust(), n_agents=4, seeds=1, time_limit=2.0)
-    else:
-        raise ValueError(f"unknown warm-up part {name!r}; parts: {sorted(PARTS)}")
 
 
 def warmup(parallel: bool | None = False, models: tuple[str, ...] = MODELS) -> dict[str, float]:

@@ -25,11 +25,17 @@ def test_warmup_runs_and_reports_its_phases(flags):
     assert line.startswith("flock_envs kernels ready in ") and "sensing" in line and "run loop" in line
 
 
-def test_an_unknown_warmup_part_is_named():
-    from flock_envs.warmup import compile_part
+def test_an_unknown_warmup_part_is_named(monkeypatch):
+    from numba.core import ir_utils
 
+    import flock_envs.warmup as w
+
+    monkeypatch.setattr(w, "_compiler", False)
+    monkeypatch.setattr(ir_utils, "copy", ir_utils.copy)  # (restored after the test, whatever happens)
+    before = ir_utils.copy
     with pytest.raises(ValueError, match="unknown warm-up part 'everything'; parts: \\['act', 'gflock-brake'\\]"):
-        compile_part("everything")
+        w.compile_part("everything")
+    assert w._compiler is False and ir_utils.copy is before  # a bad name marks nothing, patches nothing
 
 
 def test_an_unknown_kernel_group_is_named(monkeypatch):
@@ -43,9 +49,15 @@ def test_an_unknown_kernel_group_is_named(monkeypatch):
         w.warmup(models=("x",))
 
 
-def test_gflock_warmup_command():
+def test_gflock_warmup_command(monkeypatch):
+    from numba.core import ir_utils
+
+    import flock_envs.warmup as w
     from optimizers.cli import main
 
+    # the command makes this process the compiler: undone after the test, for the tests after it
+    monkeypatch.setattr(w, "_compiler", w._compiler)
+    monkeypatch.setattr(ir_utils, "copy", ir_utils.copy)
     assert main(["warmup"]) == 0
 
 
@@ -83,6 +95,26 @@ def test_the_cache_check_sees_this_checkouts_kernels():
     assert _cached(_run_kernel) is True and _cached(_run_kernel, "gflock") is True
     flock_envs.evaluate(flock_envs.brian_robust(), n_agents=4, seeds=1, time_limit=1.0)
     assert _cached(_run_kernel, "gflock-brake") is True
+
+
+def test_the_cache_check_tells_the_two_kernel_groups_apart():
+    # numba's own index of the run loop, cut to one group's signatures: the other group reads as missing
+    from types import SimpleNamespace
+
+    from numba.core import types as nbtypes
+
+    from flock_envs.dynamics import _run_kernel
+    from flock_envs.warmup import _cached
+
+    flock_envs.evaluate(flock_envs.BREAM, n_agents=4, seeds=1, time_limit=1.0)  # both groups compiled or loaded
+    flock_envs.evaluate(flock_envs.brian_robust(), n_agents=4, seeds=1, time_limit=1.0)
+    index = _run_kernel._cache._cache_file._load_index()
+    for paper in (True, False):
+        part = {key: name for key, name in index.items() if isinstance(key[0][-1], nbtypes.NoneType) == paper}
+        assert part, index
+        only = SimpleNamespace(_cache=SimpleNamespace(_cache_file=SimpleNamespace(_load_index=lambda part=part: part)),
+                               targetctx=_run_kernel.targetctx)
+        assert (_cached(only, "gflock"), _cached(only, "gflock-brake"), _cached(only)) == (paper, not paper, True)
 
 
 def test_numbas_copy_propagation_copies_its_tables_as_deepcopy_would():
