@@ -55,7 +55,11 @@ COMPILE_ENV = "FLOCK_ENVS_COMPILE"
 COMPILE_WHERE = ("child", "here")
 #: The rule models whose kernels :func:`ensure_cached` has seen to in this process.
 _ensured: set[str] = set()
-#: This process compiles (``python -m flock_envs.warmup``, :func:`warmup`): it starts no child.
+#: This module compiles in this process (:func:`warmup`, :func:`compile_part`): it starts no child.
+#: (A ``python -m flock_envs.warmup`` child is kept from starting children of its own by
+#: ``FLOCK_ENVS_COMPILE=here``, which ``main`` sets: ``-m`` runs this file as ``__main__``, a
+#: second copy of the module.) :func:`warmup` is meant for a process of its own: a process that
+#: called it compiles any group it still lacks itself, with the slower in-process code.
 _compiler = False
 
 #: The kernel groups, by rule model: each is compiled when a process first flies that model.
@@ -201,9 +205,14 @@ def ensure_cached(model: str = "gflock") -> None:
                       f"compiling them in this process instead", RuntimeWarning, stacklevel=2)
 
 
+def _immutable_name(x) -> bool:
+    """A variable name, or a tuple of them (what numba's copy and alias tables hold)."""
+    return type(x) is str or (type(x) is tuple and all(type(e) is str for e in x))
+
+
 def _copy_of_sets(value):
     """``copy.deepcopy`` for numba's data-flow tables (see :func:`faster_copy_propagation`)."""
-    if type(value) is dict and all(type(v) is set and all(type(x) in (str, tuple) for x in list(v)[:1])
+    if type(value) is dict and all(type(v) is set and _immutable_name(next(iter(v), ""))
                                    for v in value.values()):
         return {k: set(v) for k, v in value.items()}
     return copy.deepcopy(value)
@@ -225,8 +234,11 @@ def faster_copy_propagation() -> bool:
     except ImportError:
         return False
     if getattr(ir_utils, "copy", None) is not copy:
-        return isinstance(getattr(ir_utils, "copy", None), types.SimpleNamespace)  # (already made)
-    ir_utils.copy = types.SimpleNamespace(deepcopy=_copy_of_sets, copy=copy.copy)
+        return getattr(getattr(ir_utils, "copy", None), "deepcopy", None) is _copy_of_sets  # (already made)
+    shim = types.ModuleType("copy")  # the copy module as it is, but for deepcopy
+    shim.__dict__.update(vars(copy))
+    shim.deepcopy = _copy_of_sets
+    ir_utils.copy = shim
     return True
 
 

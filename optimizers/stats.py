@@ -55,6 +55,16 @@ class Comparison:
         return self.brian_mean < self.bream_mean
 
 
+def mean_ci(values: Sequence[float], rng: np.random.Generator, n_boot: int = 2000) -> tuple[float, float, float]:
+    """Mean and percentile-bootstrap 95 % interval of the mean over the layouts (one layout: the value itself)."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size == 1:
+        return float(values[0]), float(values[0]), float(values[0])
+    means = values[rng.integers(0, values.size, size=(n_boot, values.size))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(values.mean()), float(low), float(high)
+
+
 def sample_sd(x: np.ndarray) -> float:
     """Sample standard deviation (ddof = 1); 0 for a single seed."""
     return float(np.std(x, ddof=1)) if x.size > 1 else 0.0

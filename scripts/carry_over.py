@@ -36,20 +36,13 @@ import numpy as np
 from flock_envs import BREAM, METRIC_NAMES, ruleset
 from flock_envs.evaluate import evaluate_rule_sets
 from flock_envs.fileio import atomic_savefig, atomic_write_text
-from optimizers.stats import paired_comparison
+from optimizers.stats import mean_ci, paired_comparison
 
 TEST_SEEDS = tuple(range(3000, 3030))
 PLATFORM_NAMES = (None, "indoor_quadrotor", "ground_robot", "outdoor_drone", "robotsim_like")
 #: The targets of issue 16, as (death rate at most, arrival rate at least) per platform.
 TARGETS = {None: (0.01, 0.95), "indoor_quadrotor": (0.01, 0.95), "ground_robot": (0.01, 0.95),
            "outdoor_drone": (0.01, 0.95), "robotsim_like": (0.10, 0.0)}
-
-
-def mean_ci(x: np.ndarray, rng: np.random.Generator, n_boot: int = 2000) -> tuple[float, float, float]:
-    """Mean of ``x`` and a bootstrap 95 % interval of it (over the layouts)."""
-    idx = rng.integers(0, len(x), (n_boot, len(x)))
-    boot = x[idx].mean(axis=1)
-    return float(x.mean()), float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -73,7 +73,7 @@ from flock_envs.rulesets import resolve_rules
 from optimizers.commands.common import add_config_arguments, check_output_folder, sim_config
 from optimizers.reproduce import held_out_seeds
 from optimizers.results import atomic_write_text
-from optimizers.stats import Comparison, paired_comparison, sample_sd
+from optimizers.stats import Comparison, mean_ci, paired_comparison, sample_sd
 from tqdm import tqdm
 
 #: Options that only shape another one and are never swept alone.
@@ -176,16 +176,6 @@ def level_label(c: Condition) -> str:
     if c.level == 0:
         return "off"
     return f"{c.level:g}"
-
-
-def mean_ci(values: np.ndarray, rng: np.random.Generator, n_boot: int = 2000) -> tuple[float, float, float]:
-    """Mean and percentile-bootstrap 95 % interval of the mean over the layouts."""
-    values = np.asarray(values, dtype=np.float64)
-    if values.size == 1:
-        return float(values[0]), float(values[0]), float(values[0])
-    means = values[rng.integers(0, values.size, size=(n_boot, values.size))].mean(axis=1)
-    low, high = np.percentile(means, [2.5, 97.5])
-    return float(values.mean()), float(low), float(high)
 
 
 # --------------------------------------------------------------------------- models

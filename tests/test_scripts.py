@@ -167,3 +167,31 @@ def test_remake_command_of_the_shipped_recipes():
                                         Path("/w"))
     assert argv[1].endswith("scripts/tune_robust.py") and argv[2:] == ["--generations", "30", "--out", "/w"]
     assert where == Path("/w/best_rules.json")
+
+
+def test_arrival_limits_script_tiny_run(tmp_path):
+    al = script("arrival_limits")
+    out = tmp_path / "al"
+    assert al.main(["--first", "2006", "--seeds", "2", "--n-agents", "6", "--stretch", "1.5", "--out", str(out)]) == 0
+    import json
+    doc = json.loads((out / "arrival_limits.json").read_text())
+    assert doc["seeds"] == [2006, 2007] and doc["time_limits"] == [200.0, 300.0]
+    for name in ("BREAM", "brian-robust"):
+        for limit in ("200", "300"):
+            assert len(doc["per_layout"][name][limit]["arrival_rate"]) == 2
+    # a trap is a layout where under half of every swarm arrived with the longer time
+    longest = {n: doc["per_layout"][n]["300"]["arrival_rate"] for n in ("BREAM", "brian-robust")}
+    assert doc["traps"] == [s for k, s in enumerate(doc["seeds"]) if all(v[k] < 0.5 for v in longest.values())]
+    text = (out / "arrival_limits.md").read_text()
+    assert "Command: `python scripts/arrival_limits.py --first 2006" in text and text.count("| BREAM |") == 2
+    from PIL import Image
+    with Image.open(out / "arrival_limits.png") as img:
+        assert img.format == "PNG"
+
+
+def test_arrival_limits_script_names_a_bad_argument(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        script("arrival_limits").main(["--stretch", "1", "--out", "/tmp/x"])
+    assert "--stretch > 1 (got 100, 20, 1.0)" in capsys.readouterr().err

@@ -130,6 +130,27 @@ def test_numbas_copy_propagation_copies_its_tables_as_deepcopy_would():
     other = _copy_of_sets(nested)
     assert other == nested and other[0][1] is not nested[0][1]
 
+    class Box:  # hashable but mutable: deep-copied, as deepcopy would
+        __hash__ = object.__hash__
+
+    box = Box()
+    assert next(iter(_copy_of_sets({0: {box}})[0])) is not box
+    assert next(iter(_copy_of_sets({0: {("a", box)}})[0]))[1] is not box  # a tuple of more than names too
+
+
+def test_the_copy_shim_is_the_copy_module_but_for_deepcopy(monkeypatch):
+    import copy
+
+    from numba.core import ir_utils
+
+    import flock_envs.warmup as w
+
+    monkeypatch.setattr(ir_utils, "copy", copy)
+    assert w.faster_copy_propagation() is True and w.faster_copy_propagation() is True  # (once is enough)
+    shim = ir_utils.copy
+    assert shim is not copy and shim.deepcopy is w._copy_of_sets
+    assert shim.copy is copy.copy and shim.Error is copy.Error
+
 
 def test_one_stamp_covers_every_kernel_source_and_only_those(tmp_path):
     from flock_envs.numba_cache import package_stamp
