@@ -190,7 +190,7 @@ def ensure_cached(model: str = "gflock") -> None:
             print(f"flock_envs: compiling the {model} kernels once, in a child process "
                   "(under a minute; numba caches them) ...", file=sys.stderr, flush=True)
         try:
-            # eq. (1)'s group splits in two processes on idle cores (measured: 61 s against 84 s, 2 idle cores)
+            # eq. (1)'s group splits in two processes on idle cores (measured: 37-41 s against 61 s serial)
             split = ["--parallel"] if model == "gflock" and idle_cores() >= 1.5 else []
             argv, env = _compiler_child("--quiet", "--model", model, *split)
             out = subprocess.run(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
