@@ -41,20 +41,29 @@ from optimizers.stats import mean_ci
 TRAP_ARRIVAL = 0.5
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_diagnostic_arguments(p: argparse.ArgumentParser) -> None:
+    """The diagnosis's rules, layouts, size, time limits and output folder (``route_probe.py`` too)."""
     p.add_argument("--robust", default="brian-robust", help="the robust rules (default: %(default)s)")
     p.add_argument("--first", type=int, default=5000, help="first diagnostic layout (default %(default)s)")
     p.add_argument("--seeds", type=int, default=100, help="diagnostic layouts (default %(default)s)")
     p.add_argument("--n-agents", type=int, default=20, help="robots (default %(default)s)")
     p.add_argument("--stretch", type=float, default=4.0, help="the longer time limit, in default ones (default %(default)s)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    args = p.parse_args(argv)
+
+
+def diagnostic_layouts(p: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[list[int], tuple[float, float]]:
+    """The layout seeds and the two time limits (the default and ``--stretch`` times it); a bad value is named."""
     if args.seeds < 1 or args.n_agents < 1 or not args.stretch > 1.0:
         p.error(f"--seeds and --n-agents must be >= 1 and --stretch > 1 (got {args.seeds}, {args.n_agents}, "
                 f"{args.stretch})")
-    seeds = list(range(args.first, args.first + args.seeds))
-    limits = (SimConfig().time_limit, SimConfig().time_limit * args.stretch)
+    return list(range(args.first, args.first + args.seeds)), (SimConfig().time_limit, SimConfig().time_limit * args.stretch)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_diagnostic_arguments(p)
+    args = p.parse_args(argv)
+    seeds, limits = diagnostic_layouts(p, args)
     rule_sets = {"BREAM": BREAM, "brian-robust": ruleset(args.robust)}
     per_layout: dict[str, dict[str, dict[str, list[float]]]] = {}
     for name, rules in rule_sets.items():
