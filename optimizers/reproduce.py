@@ -460,6 +460,25 @@ def draw_traces(ax, scenario, trajectory, b: int, title: str) -> None:
     ax.tick_params(labelsize=6)
 
 
+def plot_trace_panels(ev, titles: Sequence[str], suptitle: str, path: Path, shape: tuple[int, int],
+                      figsize: tuple[float, float], dpi: int = 110) -> None:
+    """One :func:`draw_traces` panel per episode of a recorded evaluation ``ev`` (row by row,
+    ``titles[b]`` over episode b), on a ``shape`` grid, saved to ``path`` (atomically)."""
+    import matplotlib.pyplot as plt
+
+    from flock_envs.fileio import atomic_savefig
+
+    fig, axes = plt.subplots(*shape, figsize=figsize, squeeze=False)
+    for b, (ax, title) in enumerate(zip(axes.flat, titles)):
+        draw_traces(ax, ev.layout(b), ev.trajectory, b=b, title=title)
+    fig.suptitle(suptitle, fontsize=11)
+    fig.tight_layout()
+    try:
+        atomic_savefig(fig, path, dpi=dpi)
+    finally:
+        plt.close(fig)
+
+
 def plot_traces(results: Sequence[SizeResult], path: Path) -> None:
     """Fig. 3: rows BREAM / BRIAN, one column per size, traces of the first held-out seed."""
     import matplotlib.pyplot as plt

@@ -33,8 +33,8 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import numpy as np
 
 from flock_envs import BREAM, SimConfig, evaluate, ruleset
-from flock_envs.fileio import atomic_savefig, atomic_write_text
-from optimizers.reproduce import draw_traces
+from flock_envs.fileio import atomic_write_text
+from optimizers.reproduce import plot_trace_panels
 from optimizers.stats import mean_ci
 
 #: A layout where fewer than this share of the swarm arrive, for every rule set, is a trap.
@@ -107,19 +107,11 @@ def main(argv: list[str] | None = None) -> int:
 
 def plot_traps(rules, seeds: list[int], n_agents: int, limit: float, path: Path) -> None:
     """The swarm's traces on ``seeds`` (up to four panels)."""
-    import matplotlib.pyplot as plt
-
     ev = evaluate(rules, scenario="random", n_agents=n_agents, seeds=seeds, time_limit=limit, record_trajectory=True)
-    fig, axes = plt.subplots(1, len(seeds), figsize=(4.2 * len(seeds), 3.6), squeeze=False)
-    for b, ax in enumerate(axes.flat):
-        draw_traces(ax, ev.layout(b), ev.trajectory, b=b,
-                    title=f"random map {seeds[b]}: {ev.per_seed['arrival_rate'][0, b]:.0%} arrived in {limit:g} s")
-    fig.suptitle(f"brian-robust, {n_agents} robots, where it does not arrive", fontsize=11)
-    fig.tight_layout()
-    try:
-        atomic_savefig(fig, path, dpi=110)
-    finally:
-        plt.close(fig)
+    plot_trace_panels(ev, [f"random map {s}: {ev.per_seed['arrival_rate'][0, b]:.0%} arrived in {limit:g} s"
+                           for b, s in enumerate(seeds)],
+                      f"brian-robust, {n_agents} robots, where it does not arrive", path, (1, len(seeds)),
+                      (4.2 * len(seeds), 3.6))
 
 
 if __name__ == "__main__":

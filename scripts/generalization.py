@@ -26,10 +26,9 @@ import numpy as np
 
 from flock_envs import BREAM, METRIC_NAMES, brian, evaluate, ruleset
 from flock_envs.evaluate import evaluate_rule_sets
-from flock_envs.fileio import atomic_savefig
 from optimizers.cma_es import CMAConfig, resume_cma, run_cma
 from optimizers.commands.common import add_config_arguments, sim_config
-from optimizers.reproduce import draw_traces
+from optimizers.reproduce import plot_trace_panels
 from optimizers.results import atomic_write_text
 from optimizers.stats import paired_comparison
 
@@ -116,20 +115,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def plot_random_traces(weights: np.ndarray, args: argparse.Namespace, config: dict, path: Path) -> None:
     """Six held-out random maps with the swarm's traces (2 x 3 panels)."""
-    import matplotlib.pyplot as plt
-
     seeds = list(range(1000, 1006))
     ev = evaluate(weights, scenario="random", n_agents=args.n_agents, seeds=seeds, record_trajectory=True, **config)
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.2))
-    for b, ax in enumerate(axes.flat):
-        draw_traces(ax, ev.layout(b), ev.trajectory, b=b,
-                    title=f"random map {seeds[b]}: F = {ev.per_seed['fitness'][0, b]:.3g}")
-    fig.suptitle(f"BRIAN(random), {args.n_agents} robots, on six held-out random maps", fontsize=11)
-    fig.tight_layout()
-    try:
-        atomic_savefig(fig, path, dpi=110)
-    finally:
-        plt.close(fig)
+    plot_trace_panels(ev, [f"random map {s}: F = {ev.per_seed['fitness'][0, b]:.3g}" for b, s in enumerate(seeds)],
+                      f"BRIAN(random), {args.n_agents} robots, on six held-out random maps", path, (2, 3), (13, 6.2))
 
 
 if __name__ == "__main__":
