@@ -119,7 +119,7 @@ def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample
 
     The cheap tests of every neighbour first (within R2, faster than the slack relative to
     robot i, and with ``R.links`` its message received), which list the candidates in order:
-    ``pick`` their window slots, ``work[0:3]`` their squared distance and relative velocity.
+    ``pick`` their robot indices, ``work[0:3]`` their squared distance and relative velocity.
     Then each candidate's excess velocity over its braking curve (:func:`_excess_row`), and the
     sums in neighbour order. A neighbour left out would add +0.0, which changes no sum started
     at +0.0 (such a sum is never -0.0), so the result is the same bit for bit as summing every
@@ -136,7 +136,7 @@ def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample
         rsq = dx * dx + dy * dy
         rvx = vx - vel[b, j, 0]
         rvy = vy - vel[b, j, 1]
-        pick[n] = m
+        pick[n] = j
         work[0, n] = rsq
         work[1, n] = rvx
         work[2, n] = rvy
@@ -144,7 +144,7 @@ def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample
     if R.links:  # the messages lost: out of the list
         kept = 0
         for q in range(n):
-            if link_kept(key, sample, i, id_[pick[q]], work[0, q], R):
+            if link_kept(key, sample, i, pick[q], work[0, q], R):
                 work[0, kept] = work[0, q]
                 work[1, kept] = work[1, q]
                 work[2, kept] = work[2, q]

@@ -861,11 +861,11 @@ class Simulator:
 
     def brake(self, weights: np.ndarray, extra: np.ndarray, sensing: Sensing, dv: np.ndarray) -> None:
         """``gflock-brake``'s velocity change of this step into ``dv`` ``(B, N, 2)`` (from ``sensing``, this step's)."""
+        _ensure_cached("gflock-brake")
         with _threads_for(self.state.batch_size * self.state.n_agents):
             self._brake(weights, extra, sensing, dv)
 
     def _brake(self, weights: np.ndarray, extra: np.ndarray, sensing: Sensing, dv: np.ndarray) -> None:
-        _ensure_cached("gflock-brake")
         _brake_kernel(weights, extra, self.state.arrays(), self._percept, self._order.rows(), self._layout_arrays,
                       BrakeParams.of(self.config), self._real_params, self._sensed_step,
                       self._sensed_step * self.config.dt, sensing.context, sensing.features, dv)

@@ -8,7 +8,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .dynamics import SERIES_CHUNK, Simulator, memory_estimate
+from .dynamics import SERIES_CHUNK, Simulator, _ensure_cached, memory_estimate
 from .metrics import METRIC_NAMES, Fitness, episode_metrics
 from .models import RuleModel, get_rule_model
 from .params import SimConfig, check_memory
@@ -208,9 +208,7 @@ def evaluate(weights: Any, *, model: str | RuleModel | None = None, scenario: Sc
                        shape=f"{w.shape[0]} weight vector(s) x {n_seeds} seed(s) x {n_agents} robot(s)")
     if seed_list is None:
         seed_list = resolve_seeds(seeds)
-    from .warmup import ensure_cached  # (lazily: ``python -m flock_envs.warmup`` must not find it imported)
-
-    ensure_cached()  # before the maps' kernels run: all compiled in one child process
+    _ensure_cached("gflock")  # before the maps' kernels run: all compiled in one child process
     layouts = resolve_layouts(scenario, n_agents, cfg, seed_list)
     P, S = w.shape[0], len(seed_list)
     state = spawn_batch(layouts, n_agents, cfg, seed_list, repeat=P)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from flock_envs.warmup import MODELS
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -13,13 +15,13 @@ def register(subparsers) -> None:
                     "takes about a second.")
     p.add_argument("--parallel", action="store_true",
                    help="compile the action step in a second process meanwhile (pays with two idle cores)")
-    p.add_argument("--model", choices=("gflock", "gflock-brake"), action="append",
+    p.add_argument("--model", choices=MODELS, action="append",
                    help="only the kernels of this rule model (repeatable; default: every model)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from flock_envs.warmup import MODELS, report, warmup
+    from flock_envs.warmup import report, warmup
 
     print(report(warmup(parallel=args.parallel, models=tuple(args.model or MODELS))))
     return 0
