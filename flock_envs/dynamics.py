@@ -207,23 +207,40 @@ def _speed_limited(vx, vy, v_max):
 
 @nb.njit(cache=True, inline="always")
 def _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R):
-    """Robot ``i``'s new velocity under the realism options, from its limited velocity change.
+    """Robot ``i``'s new velocity under the realism options, from its limited velocity change,
+    and its mean velocity over the step (what moves it).
 
     The change goes to the *commanded* velocity (speed-limited); the velocity follows the
-    command with the relaxation share ``R.relax`` (1 = at once), gets the random kick of
-    ``accel_noise`` and is speed-limited again (the motors saturate).
+    command as a first-order response, exactly: it covers the share ``R.relax`` of the gap by
+    the step's end, and ``R.relax_mean`` of it on average over the step (1 = at once). Then the
+    random kick of ``accel_noise`` and the speed limit again (the motors saturate), flown over
+    the whole step.
     """
     cx = cmd[b, i, 0] + ddx if R.relax < 1.0 else vel[b, i, 0] + ddx
     cy = cmd[b, i, 1] + ddy if R.relax < 1.0 else vel[b, i, 1] + ddy
     cx, cy = _speed_limited(cx, cy, P.v_max)
     cmd[b, i, 0] = cx
     cmd[b, i, 1] = cy
-    vx = vel[b, i, 0] + R.relax * (cx - vel[b, i, 0]) if R.relax < 1.0 else cx
-    vy = vel[b, i, 1] + R.relax * (cy - vel[b, i, 1]) if R.relax < 1.0 else cy
+    if R.relax < 1.0:
+        vx = vel[b, i, 0] + R.relax * (cx - vel[b, i, 0])
+        vy = vel[b, i, 1] + R.relax * (cy - vel[b, i, 1])
+        mx = vel[b, i, 0] + R.relax_mean * (cx - vel[b, i, 0])
+        my = vel[b, i, 1] + R.relax_mean * (cy - vel[b, i, 1])
+    else:
+        vx = mx = cx
+        vy = my = cy
     if R.vel_kick_sd > 0.0:
         zx, zy = normal2(keys[b], STREAM_ACCEL, k, i)
-        vx, vy = _speed_limited(vx + R.vel_kick_sd * zx, vy + R.vel_kick_sd * zy, P.v_max)
-    return vx, vy
+        kx, ky = _speed_limited(vx + R.vel_kick_sd * zx, vy + R.vel_kick_sd * zy, P.v_max)
+        if R.relax < 1.0:
+            mx += kx - vx
+            my += ky - vy
+        else:
+            mx = kx
+            my = ky
+        vx = kx
+        vy = ky
+    return vx, vy, mx, my
 
 
 @nb.njit(cache=True, inline="always")
@@ -255,12 +272,12 @@ def _move(b, i, k, lay, dv, weights, context, features, pos, vel, cmd, gust, key
         ddy = dv[b, i, 1]
     ddx, ddy = _dv_limited(ddx, ddy, P.a_max * P.dt)
     if R.on:
-        vx, vy = _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R)
+        vx, vy, mx, my = _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R)
         wx, wy = flow_at(pos[b, i, 0], pos[b, i, 1], b, lay, gust, R, L)
         vel[b, i, 0] = vx
         vel[b, i, 1] = vy
-        pos[b, i, 0] += (vx + wx) * P.dt
-        pos[b, i, 1] += (vy + wy) * P.dt
+        pos[b, i, 0] += (mx + wx) * P.dt
+        pos[b, i, 1] += (my + wy) * P.dt
         return
     vx, vy = _speed_limited(vel[b, i, 0] + ddx, vel[b, i, 1] + ddy, P.v_max)
     vel[b, i, 0] = vx
@@ -651,7 +668,8 @@ class Simulator:
                     raise TypeError(f"Simulator: layout {b} is a {type(sc).__name__}, not a Scenario")
         self.layouts = layouts
         self.scenario = layouts[0]
-        self.layout_batch = LayoutBatch.of(layouts, reach=config.r_obstacle)
+        self.layout_batch = LayoutBatch.of(layouts, reach=config.r_obstacle, route=config.route_lookahead,
+                                           clearance=config.clearance)
         self.config = config
         self.state = state
         self.max_steps = config.max_steps

@@ -295,6 +295,11 @@ class SimConfig:
                                   "context model: > 0 = obstacle_side (R2) when an obstacle edge crosses the "
                                   "straight line to the target within this distance (line of sight, the "
                                   "default); 0 = when an obstacle is within R3 (the first model)")
+    route_lookahead: float = _p(0.0, "m", 0.0, 100.0,
+                                "target term: > 0 = f5 points at the point this far ahead on the shortest way "
+                                "around the static obstacles (a 1 m grid of the cells that keep robot_radius + "
+                                "collision_distance from every edge), and the line of sight of blocked_lookahead "
+                                "follows it; 0 = straight at the target (the paper)")
     # Realism options (robotsim-like imperfections). Every one is off at its default, and with
     # all of them off an episode is bit for bit the ideal one. See the README, "Realism options".
     position_noise: float = _p(0.0, "m", 0.0, 100.0,
@@ -332,7 +337,8 @@ class SimConfig:
                           "the same for every robot of an episode")
     wind_gust_time: float = _p(5.0, "s", 1e-3, 1e4, "correlation time of the gust process")
     relaxation_time: float = _p(0.0, "s", 0.0, 100.0,
-                                "velocity follows the commanded velocity with this time constant (inertia); "
+                                "velocity follows the commanded velocity with this time constant (inertia), an "
+                                "exact first-order response: the robot moves by its integral over each step; "
                                 "0 = at once")
     failure_rate: float = _p(0.0, "1/s", 0.0, 10.0,
                              "hardware failures per robot and second: a failed robot stops where it is, counts as "
@@ -426,6 +432,12 @@ class SimConfig:
         """Whether every realism option is off (the episode is the ideal one, bit for bit)."""
         return (self.perception_ideal and self.accel_noise == 0 and self.wind_speed == 0
                 and self.wind_gust == 0 and self.relaxation_time == 0 and self.failure_rate == 0)
+
+    @property
+    def clearance(self) -> float:
+        """``robot_radius + collision_distance`` (m): the distance from every edge a way must keep
+        (the ``random`` family's solvability check and the route of ``route_lookahead``)."""
+        return self.robot_radius + self.collision_distance
 
     @property
     def confined_cos_half(self) -> float:

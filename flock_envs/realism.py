@@ -70,6 +70,7 @@ class RealParams(NamedTuple):
     gust_sd: float  # stationary sd of the gust, per axis (m/s)
     gust_decay: float  # exp(-dt / wind_gust_time): the gust's memory over one step
     relax: float  # 1 - exp(-dt / relaxation_time): the share of the command reached per step; 1 = at once
+    relax_mean: float  # 1 - relaxation_time / dt * relax: that share's mean over the step (the move); 1 = at once
     fail_p: float  # 1 - exp(-failure_rate * dt): the chance a robot fails during one step
     fail_block: float  # collision_distance: a failed robot blocks a line of sight, or kills, this close (m)
 
@@ -88,6 +89,8 @@ class RealParams(NamedTuple):
             wind_x=float(c.wind_speed * math.cos(c.wind_angle)), wind_y=float(c.wind_speed * math.sin(c.wind_angle)),
             gust_sd=float(c.wind_gust), gust_decay=float(math.exp(-c.dt / c.wind_gust_time)),
             relax=float(-math.expm1(-c.dt / c.relaxation_time)) if c.relaxation_time > 0 else 1.0,
+            relax_mean=float(1.0 + c.relaxation_time / c.dt * math.expm1(-c.dt / c.relaxation_time))
+            if c.relaxation_time > 0 else 1.0,
             fail_p=float(-math.expm1(-c.failure_rate * c.dt)), fail_block=float(c.collision_distance))
 
 

@@ -320,6 +320,8 @@ class RobotController:
         self._cells: dict[int, Any] = {}
         self._target = np.asarray(self.scenario.target, dtype=np.float64)
         c = self.config
+        # the way around the obstacles, for f5 along it (route_lookahead > 0)
+        self._route = self.scenario.route_field(c.clearance, c.route_lookahead) if c.route_lookahead > 0 else None
         self._dv_max = c.a_max * c.dt
         self.max_age = (c.comm_delay_steps * c.dt + 0.5 * c.dt) if max_age is None else _time(max_age, "max_age")
         self.reset()
@@ -419,7 +421,14 @@ class RobotController:
         tx = float(self._target[0]) - px
         ty = float(self._target[1]) - py
         rt = math.sqrt(tx * tx + ty * ty)
-        if rt > 0.0:
+        wx, wy = self._route.waypoint(px, py) if self._route is not None else (math.nan, math.nan)
+        dwx = wx - px
+        dwy = wy - py
+        dw = math.sqrt(dwx * dwx + dwy * dwy)
+        if dw > 0.0:  # along the way around (False for NaN: no waypoint)
+            tx = dwx / dw
+            ty = dwy / dw
+        elif rt > 0.0:
             tx /= rt
             ty /= rt
         else:

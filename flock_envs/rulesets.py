@@ -54,7 +54,8 @@ BREAM.setflags(write=False)
 #: file records them and they are applied when it is flown (the caller's values win).
 CONTROLLER_FIELDS: tuple[str, ...] = (
     "dt", "gain", "v_max", "a_max", "r_repulsion", "r_alignment", "r_attraction", "r_obstacle",
-    "r_near_target", "confined_angle", "heading_min_speed", "blocked_lookahead", "delay_compensation")
+    "r_near_target", "confined_angle", "heading_min_speed", "blocked_lookahead", "route_lookahead",
+    "delay_compensation")
 
 
 class RulesFileError(ValueError):

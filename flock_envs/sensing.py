@@ -28,6 +28,12 @@ the straight segment from the robot towards the target, up to L metres long (or 
 target if nearer). A robot then learns to steer around an obstacle before it is within
 R3 of it, and one flying beside a wall with a clear line to the target uses
 ``free_flight``. The precedence is the same (near_target, confined, obstacle_side).
+
+With ``route_lookahead`` = D > 0 (off by default: the paper's f5) the target term points
+instead at the robot's waypoint D metres ahead on the shortest way around the static
+obstacles (:mod:`flock_envs.scenarios.route`), where its cell has one, and the line of sight
+of the context model follows that direction; ``near_target`` still tests the distance to the
+target centre.
 """
 
 from __future__ import annotations
@@ -66,6 +72,7 @@ class SenseParams(NamedTuple):
     cos_half_confined: float  # cos(confined_angle / 2)
     min_speed: float  # a robot slower than this has no heading (m/s)
     lookahead: float  # L of the line-of-sight context model; 0 = off (m)
+    route: float  # route_lookahead: > 0 = f5 along the layouts' route fields (m)
 
     @classmethod
     def of(cls, config: SimConfig) -> "SenseParams":
@@ -73,7 +80,7 @@ class SenseParams(NamedTuple):
         c = config
         return cls(float(c.r_repulsion), float(c.r_alignment), float(c.r_attraction), float(c.r_obstacle),
                    float(c.r_near_target), float(c.confined_cos_half), float(c.heading_min_speed),
-                   float(c.blocked_lookahead))
+                   float(c.blocked_lookahead), float(c.route_lookahead))
 
 
 class SortRows(NamedTuple):
@@ -486,11 +493,34 @@ def _obstacle_terms(b, px, py, lay, t_sense, L, R, S, r3):
 
 
 @nb.njit(cache=True, inline="always")
-def _target_term(px, py, lay, L):
-    """Eq. (1)'s f5: the unit vector to the target centre (zero on it), and the distance."""
+def _route_waypoint(px, py, lay, L):
+    """The waypoint of the robot's cell in its layout's route field (NaN: none), as
+    :meth:`~flock_envs.scenarios.RouteField.waypoint`."""
+    fx = (px - L.route_origin[lay, 0]) / L.route_cell[lay]
+    fy = (py - L.route_origin[lay, 1]) / L.route_cell[lay]
+    if fx >= 0.0 and fy >= 0.0 and fx < L.route_nx[lay] and fy < L.route_ny[lay]:
+        row = L.route_first[lay] + int(fx) * L.route_ny[lay] + int(fy)
+        return L.route_way[row, 0], L.route_way[row, 1]
+    return math.nan, math.nan
+
+
+@nb.njit(cache=True, inline="always")
+def _target_term(px, py, lay, L, route):
+    """Eq. (1)'s f5: the unit vector to the target centre (zero on it), and the distance to it.
+
+    With ``route`` > 0 (``route_lookahead``) the unit vector points instead at the robot's
+    waypoint on the way around the obstacles, where its cell has one."""
     tx = L.target[lay, 0] - px
     ty = L.target[lay, 1] - py
     rt = math.sqrt(tx * tx + ty * ty)
+    if route > 0.0:
+        wx, wy = _route_waypoint(px, py, lay, L)
+        if wx == wx:  # not NaN
+            dx = wx - px
+            dy = wy - py
+            dw = math.sqrt(dx * dx + dy * dy)
+            if dw > 0.0:
+                return dx / dw, dy / dw, rt
     if rt > 0.0:
         return tx / rt, ty / rt, rt
     return 0.0, 0.0, rt
@@ -619,7 +649,7 @@ def _sense_kernel(t_sense, sample, pos, vel, active, own, L, P, R, S, order, fea
             lay = L.member[b]
             obx, oby, near_any, n_near, clear, sumx, sumy = _obstacle_terms(b, px, py, lay, t_sense,  # f4
                                                                             L, R, S, P.r3)
-            tx, ty, rt = _target_term(px, py, lay, L)  # Eq. (1): f5
+            tx, ty, rt = _target_term(px, py, lay, L, P.route)  # Eq. (1): f5
             features[b, i, REPULSION, 0] = repx
             features[b, i, REPULSION, 1] = repy
             features[b, i, ALIGNMENT, 0] = alx
@@ -672,10 +702,15 @@ def layout_batch(scenario: Scenario | Sequence[Scenario] | LayoutBatch, batch_si
         if len(scenario.member) != batch_size or scenario.reach != config.r_obstacle:
             raise ValueError(f"layout batch of {len(scenario.member)} members (reach {scenario.reach}) "
                              f"for a batch of {batch_size} (r_obstacle {config.r_obstacle})")
+        route = (config.route_lookahead, config.clearance if config.route_lookahead > 0 else 0.0)
+        if (scenario.route, scenario.route_clearance) != route:
+            raise ValueError(f"layout batch with route fields of lookahead {scenario.route} m, clearance "
+                             f"{scenario.route_clearance} m for route_lookahead {config.route_lookahead} m, "
+                             f"clearance {route[1]} m")
         return scenario
     if not isinstance(scenario, Scenario) and len(scenario) != batch_size:
         raise ValueError(f"{len(scenario)} layouts for a batch of {batch_size}")
-    return LayoutBatch.of(scenario, batch_size, config.r_obstacle)
+    return LayoutBatch.of(scenario, batch_size, config.r_obstacle, config.route_lookahead, config.clearance)
 
 
 def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
@@ -740,10 +775,16 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
             obs += hit[:, None] * (R3 - d)[:, None] * dirs[rows, best]
         feats[b, idx, OBSTACLE_AVOIDANCE] = obs
         to_t = target - p
-        rt = np.linalg.norm(to_t, axis=-1)
-        feats[b, idx, TARGET] = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
+        rt = np.sqrt(to_t[:, 0] * to_t[:, 0] + to_t[:, 1] * to_t[:, 1])
+        unit = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
+        if config.route_lookahead > 0:  # f5 at the waypoint on the way around, where there is one
+            way = layouts[b].route_field(config.clearance, config.route_lookahead).waypoints(p) - p
+            dw = np.sqrt(way[:, 0] * way[:, 0] + way[:, 1] * way[:, 1])
+            use = dw > 0  # (False for NaN)
+            unit[use] = way[use] / dw[use, None]
+        feats[b, idx, TARGET] = unit
         if config.blocked_lookahead > 0:
-            c = np.where(line_blocked_reference(p, to_t, rt, config.blocked_lookahead, seg.a, seg.b),
+            c = np.where(line_blocked_reference(p, to_t, rt, config.blocked_lookahead, seg.a, seg.b, unit=unit),
                          OBSTACLE_SIDE, FREE_FLIGHT)
         else:
             c = np.where(near_any, OBSTACLE_SIDE, FREE_FLIGHT)
@@ -756,14 +797,17 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
 
 
 def line_blocked_reference(p: np.ndarray, to_target: np.ndarray, dist: np.ndarray, lookahead: float,
-                           seg_a: np.ndarray, seg_b: np.ndarray) -> np.ndarray:
+                           seg_a: np.ndarray, seg_b: np.ndarray, unit: np.ndarray | None = None) -> np.ndarray:
     """``(M,)``: whether an edge crosses the line of sight of each robot (numpy twin of ``_line_blocked``).
 
     Args:
         p: ``(M, 2)`` positions; to_target: ``(M, 2)`` target minus position; dist: ``(M,)``
             its length; lookahead: L; seg_a, seg_b: ``(S, 2)`` edge end points.
+        unit: ``(M, 2)`` the line's direction (default ``to_target / dist``; along the way
+            with ``route_lookahead``); it is ``min(L, dist)`` long.
     """
-    unit = np.where(dist[:, None] > 0, to_target / np.where(dist > 0, dist, 1.0)[:, None], 0.0)
+    if unit is None:
+        unit = np.where(dist[:, None] > 0, to_target / np.where(dist > 0, dist, 1.0)[:, None], 0.0)
     d = np.minimum(lookahead, dist)[:, None] * unit  # (M, 2) the line of sight
     f = seg_b - seg_a  # (S, 2)
     den = d[:, None, 0] * f[None, :, 1] - d[:, None, 1] * f[None, :, 0]  # (M, S)

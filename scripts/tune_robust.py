@@ -89,6 +89,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help=f"validation layouts from {VALIDATION_SEEDS[0]} (default: {len(VALIDATION_SEEDS)})")
     p.add_argument("--finalists", type=int, default=5, help="best candidates re-flown on validation (default: 5)")
     p.add_argument("--time-limit", type=float, default=None, help="episode time limit (default: SimConfig's)")
+    p.add_argument("--route-lookahead", type=float, default=0.0,
+                   help="route_lookahead of every candidate (m): f5 along the way around the obstacles; recorded "
+                        "in the rules file's controller settings (default 0: straight at the target, the paper)")
     p.add_argument("--seed", type=int, default=1, help="CMA-ES seed (>= 1; default: 1)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="one run per CMA-ES seed (into OUT/seed<SEED>, each resumable); the run with the best "
@@ -99,6 +102,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                       ("finalists", 1), ("seed", 1)):
         if getattr(args, name) < low:
             p.error(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    if not 0 <= args.route_lookahead <= 100:
+        p.error(f"--route-lookahead must be in [0, 100] m, got {args.route_lookahead}")
     if not 0 < args.sigma <= 1:
         p.error(f"--sigma must be in (0, 1], got {args.sigma}")
     if args.seeds is not None and (min(args.seeds) < 1 or len(set(args.seeds)) != len(args.seeds)):
@@ -156,10 +161,16 @@ BASES = {"brian20": lambda: flock_envs.brian(20), "brian-generalist": lambda: fl
          "bream": lambda: flock_envs.BREAM}
 
 
+def controller(args: argparse.Namespace) -> dict[str, float]:
+    """The controller settings every candidate flies with: :data:`CONTROLLER`, and ``--route-lookahead``
+    when given (runs without it record none)."""
+    return {**CONTROLLER, "route_lookahead": args.route_lookahead} if args.route_lookahead else dict(CONTROLLER)
+
+
 def run_record(args: argparse.Namespace, conditions: Conditions, start: np.ndarray | None) -> dict:
     base = {} if args.base == "brian20" else {"base": args.base}  # runs before --base record none
     return {"script": "scripts/tune_robust.py", **{k: getattr(args, k) for k in SETTINGS}, **base,
-            "start": None if start is None else start.tolist(), "controller": CONTROLLER,
+            "start": None if start is None else start.tolist(), "controller": controller(args),
             "conditions": conditions.to_dict()}
 
 
@@ -213,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     train = tuple(range(args.train_seeds))
 
     def score(vectors: np.ndarray, seeds) -> np.ndarray:
-        res = evaluate_conditions(vectors, conditions, seeds=seeds, model=model, **CONTROLLER, **extra_cfg)
+        res = evaluate_conditions(vectors, conditions, seeds=seeds, model=model, **controller(args), **extra_cfg)
         return carry_over_score(res)
 
     lines = hist_file.read_text().splitlines() if hist_file.exists() else []
@@ -297,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
             "validation_seeds": list(val_seeds), "train_seeds": list(train), "sealed_test_seeds": list(TEST_SEEDS),
             "flock_envs_version": flock_envs.__version__, "numpy": np.__version__, "cma": cma.__version__,
             "python": _platform.python_version()}
-    cfg = flock_envs.SimConfig.from_kwargs(**CONTROLLER, **extra_cfg)
+    cfg = flock_envs.SimConfig.from_kwargs(**controller(args), **extra_cfg)
     save_rules(out / "best_rules.json", vector, name=f"robust_{args.preset}_{model.name}", meta=meta,
                model=model, config=cfg)
     lines = [f"# tune_robust {args.preset}", "", f"- model: `{model.name}`, {model.dim} parameters",

@@ -260,9 +260,14 @@ def test_relaxation_time_reaches_a_share_of_the_command_per_step():
     sensed = sim.sensing().features[0, 0, 4]
     command = cfg.dt * cfg.gain * sensed  # |dv| = dt * gain = 1 m/s, limited to a_max * dt = 0.8 m/s
     command *= min(1.0, cfg.a_max * cfg.dt / np.linalg.norm(command))
+    start = sim.state.pos[0, 0].copy()
     sim.step(weights=w[None])
     np.testing.assert_allclose(sim.state.vel[0, 0], share * command, rtol=1e-12)
     np.testing.assert_allclose(sim.state.cmd[0, 0], command, rtol=1e-12)
+    # the move is the exact integral of v(t) = command (1 - exp(-t / tau)) over the step, from rest:
+    # command (dt - tau (1 - exp(-dt / tau))), here 0.0187 of command * 1 s, not share * dt = 0.0363
+    moved = sim.state.pos[0, 0] - start
+    np.testing.assert_allclose(moved, command * (cfg.dt - tau * share), rtol=1e-12)
     ideal = lone_robot(SimConfig())
     ideal.step(weights=w[None])
     np.testing.assert_allclose(ideal.state.vel[0, 0], command, rtol=1e-12)

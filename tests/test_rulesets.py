@@ -115,7 +115,9 @@ def test_shipped_brian_files_record_the_controller_settings_they_were_tuned_with
     from flock_envs.rulesets import CONTROLLER_FIELDS, ruleset
 
     _, meta = brian_rules(n)
-    assert set(meta["controller"]) == set(CONTROLLER_FIELDS) and meta["controller"]["blocked_lookahead"] == 10.0
+    # (files made before route_lookahead existed lack it: its default, straight f5, is what they flew)
+    assert set(meta["controller"]) | {"route_lookahead"} == set(CONTROLLER_FIELDS)
+    assert meta["controller"]["blocked_lookahead"] == 10.0
     assert meta["model"] == "gflock"
     rs = ruleset("brian" if n else "brian-generalist", n or 20)
     assert rs.config["blocked_lookahead"] == 10.0

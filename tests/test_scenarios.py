@@ -252,7 +252,7 @@ def test_the_scenarios_package_imports_without_a_loop_and_keeps_its_names():
     import flock_envs.scenarios as pkg
     from flock_envs.scenarios import procedural
 
-    order = ["grid", "model", "builtin", "procedural", "registry", "packing"]  # as the package docstring says
+    order = ["grid", "route", "model", "builtin", "procedural", "registry", "packing"]  # as the package docstring says
     root = Path(pkg.__file__).parent
     assert sorted(p.stem for p in root.glob("*.py") if p.stem != "__init__") == sorted(order)
     for k, name in enumerate(order):

@@ -364,7 +364,10 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     cause = np.zeros(N, dtype=np.int64)  # DEATH_CAUSES index
     cmd = state.vel[0].copy()  # the commanded velocities
     tau = c.relaxation_time if c.relaxation_time > 0 else params.track_time
-    relax = -math.expm1(-dt / c.relaxation_time) if c.relaxation_time > 0 else 1.0  # kinematic mode
+    relax = -math.expm1(-dt / c.relaxation_time) if c.relaxation_time > 0 else 1.0  # kinematic mode: at the end,
+    relax_mean = 1.0 + c.relaxation_time / dt * math.expm1(-dt / c.relaxation_time) \
+        if c.relaxation_time > 0 else 1.0  # ... and on average over the period (our exact first-order step)
+    kin_end = np.zeros((N, 2))  # kinematic mode: the velocity at the period's end
     robot_every_step = params.robot_contact == "physics"
     f_max = params.mass * c.a_max * params.thrust
     rr2, cd2, tr2 = c.robot_radius ** 2, c.collision_distance ** 2, scenario.target_radius ** 2
@@ -448,13 +451,20 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
         near_wall = np.zeros(N, dtype=bool)
         near_wall[act] = _edge_distance_sq(pos[act], s_a, s_ab, s_den) < (
             c.robot_radius + 2.0 * c.v_max * dt + 1.0) ** 2
-        if params.kinematic:  # our action layer's velocity, set
+        if params.kinematic:  # our action layer's velocities: its mean over the period set, its end kept
             qv = data.qvel.reshape(N, 2)
-            new = qv[act] + relax * (cmd[act] - qv[act]) if c.relaxation_time > 0 else cmd[act].copy()
+            if c.relaxation_time > 0:
+                end = qv[act] + relax * (cmd[act] - qv[act])
+                mean = qv[act] + relax_mean * (cmd[act] - qv[act])
+            else:
+                end, mean = cmd[act].copy(), cmd[act].copy()
             if c.accel_noise > 0:
-                new += c.accel_noise * dt * rng.standard_normal((len(act), 2))
-                new = np.array([speed_limited(v, c.v_max) for v in new]).reshape(-1, 2)
-            qv[act] = new
+                kicked = end + c.accel_noise * dt * rng.standard_normal((len(act), 2))
+                kicked = np.array([speed_limited(v, c.v_max) for v in kicked]).reshape(-1, 2)
+                mean = mean + (kicked - end) if c.relaxation_time > 0 else kicked.copy()
+                end = kicked
+            qv[act] = mean
+            kin_end[act] = end
         elif c.accel_noise > 0:  # a random acceleration held over the control period (ours: a kick per step)
             kick = params.mass * c.accel_noise * rng.standard_normal((N, 2))
         # --- the physics steps
@@ -516,6 +526,9 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
             arrival_time[home] = ts
             qv[dead] = 0.0
             qv[home] = 0.0
+        if params.kinematic:
+            still = alive & ~arrived
+            data.qvel.reshape(N, 2)[still] = kin_end[still]
         k += 1
         pos, vel = positions()
         _record(k, pos, vel, alive, arrived, c.heading_min_speed, series)

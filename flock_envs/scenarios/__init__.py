@@ -21,6 +21,7 @@ module-level functions or classes.
 
 The package, in import order (each module imports only those before it):
 :mod:`~flock_envs.scenarios.grid` (the compiled free-cell grid and 4-connected flood fill),
+:mod:`~flock_envs.scenarios.route` (the way around the obstacles, for ``route_lookahead``),
 :mod:`~flock_envs.scenarios.model` (the data model and its checks),
 :mod:`~flock_envs.scenarios.builtin` (the built-in maps), :mod:`~flock_envs.scenarios.procedural`
 (the ``random`` family), :mod:`~flock_envs.scenarios.registry` (names, Gymnasium ids, resolving
@@ -38,9 +39,11 @@ from .registry import (ENV_IDS, SCENARIOS, ScenarioBuilder, ScenarioSpec, canoni
                        make_scenario, random_family, register_env, register_scenario, resolve_layouts,
                        resolve_scenario, scenario_label, _builder_of, _check_n_agents, _takes_rng)
 from .packing import LayoutArrays, LayoutBatch  # noqa: F401
+from .route import RouteField  # noqa: F401
 
 __all__ = [
-    "ENV_IDS", "LAYOUT_CELL", "LAYOUT_CELLS", "SCENARIOS", "FlowChannel", "LayoutArrays", "LayoutBatch", "Scenario",
+    "ENV_IDS", "LAYOUT_CELL", "LAYOUT_CELLS", "SCENARIOS", "FlowChannel", "LayoutArrays", "LayoutBatch", "RouteField",
+    "Scenario",
     "ScenarioBuilder", "ScenarioSpec", "canonical", "channel", "check_polygon", "env_id", "layout_problem",
     "layout_rng", "make_scenario", "moving", "open_field", "random_family", "register_env", "register_scenario",
     "resolve_layouts", "resolve_scenario", "scenario_label", "start_region", "tunnel",

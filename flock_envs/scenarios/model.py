@@ -16,6 +16,7 @@ import numpy as np
 from ..geometry import EdgeGrid, MovingObstacle, Segments, as_polygon, inside_polygon, segments_of
 from ..params import SimConfig, check_int
 from .grid import flood_fill, free_grid
+from .route import RouteField, build_route_field
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ class Scenario:
     flows: tuple[FlowChannel, ...] = ()
     #: provenance of a generated layout (e.g. ``layout_seed``, ``rejected_draws``); not compared
     info: Mapping[str, Any] = field(default_factory=dict, compare=False)
-    _grids: dict = field(default_factory=dict, compare=False, repr=False)  # reach -> EdgeGrid
+    _grids: dict = field(default_factory=dict, compare=False, repr=False)  # reach -> EdgeGrid; route fields
 
     @classmethod
     def from_polygons(cls, name: str, obstacles: Sequence[Any], start_low: Any, start_high: Any,
@@ -176,6 +177,14 @@ class Scenario:
         if reach not in self._grids:
             self._grids[reach] = EdgeGrid.build(self.segments, reach)
         return self._grids[reach]
+
+    def route_field(self, clearance: float, lookahead: float) -> "RouteField":
+        """The way around the static obstacles to the target (:mod:`~flock_envs.scenarios.route`),
+        keeping ``clearance`` (m), each cell's waypoint ``lookahead`` m ahead on it (built once)."""
+        key = ("route", float(clearance), float(lookahead))
+        if key not in self._grids:
+            self._grids[key] = build_route_field(self, clearance, lookahead)
+        return self._grids[key]
 
     def fingerprint(self) -> str:
         """A digest of the geometry (obstacles, start region, target, bounds): equal layouts share it."""

@@ -51,11 +51,24 @@ class LayoutBatch:
     layout_mv: np.ndarray  # (L + 1,) int64: moving obstacles of layout l are layout_mv[l]:layout_mv[l + 1]
     flow_par: np.ndarray  # (F, 6) float64: every layout's flow channels (FlowChannel.params)
     layout_flow: np.ndarray  # (L + 1,) int64: flow channels of layout l are layout_flow[l]:layout_flow[l + 1]
+    # each layout's RouteField (none, all empty, when route == 0): cell (i, j) of layout l is
+    # row route_first[l] + i * route_ny[l] + j of route_way
+    route_origin: np.ndarray  # (L, 2) float64
+    route_cell: np.ndarray  # (L,) float64
+    route_nx: np.ndarray  # (L,) int64
+    route_ny: np.ndarray  # (L,) int64
+    route_first: np.ndarray  # (L,) int64
+    route_way: np.ndarray  # (W, 2) float64: waypoints (NaN: none)
+    route: float = 0.0  # route_lookahead of the fields (m); 0: no fields
+    route_clearance: float = 0.0  # their clearance (m)
 
     @classmethod
     def of(cls, layouts: "Scenario | Sequence[Scenario]", batch_size: int | None = None,
-           reach: float = 4.0) -> "LayoutBatch":
-        """From one scenario for every member (``batch_size`` of them) or one per member."""
+           reach: float = 4.0, route: float = 0.0, clearance: float = 0.0) -> "LayoutBatch":
+        """From one scenario for every member (``batch_size`` of them) or one per member.
+
+        ``route`` > 0 packs each layout's :meth:`Scenario.route_field` of ``clearance`` and
+        lookahead ``route`` (m) for the target term along the way (``SimConfig.route_lookahead``)."""
         if isinstance(layouts, Scenario):
             per_member = (layouts,) * (1 if batch_size is None else batch_size)
         else:
@@ -94,7 +107,15 @@ class LayoutBatch:
         movers = [m for sc in distinct for m in sc.moving]
         mseg = segments_of([m.shape for m in movers])
         layout_mv = np.cumsum([0] + [len(sc.moving) for sc in distinct]).astype(np.int64)
+        fields = [sc.route_field(clearance, route) for sc in distinct] if route > 0 else []
+        rows = np.cumsum([0] + [f.nx * f.ny for f in fields]).astype(np.int64)
         return cls(layouts=tuple(distinct), member=member,
+                   route_origin=np.array([f.origin for f in fields], dtype=np.float64).reshape(-1, 2),
+                   route_cell=np.array([f.cell for f in fields], dtype=np.float64),
+                   route_nx=np.array([f.nx for f in fields], dtype=np.int64),
+                   route_ny=np.array([f.ny for f in fields], dtype=np.int64), route_first=rows[:-1],
+                   route_way=np.ascontiguousarray(cat([f.way for f in fields]) if fields else np.empty((0, 2))),
+                   route=float(route) if fields else 0.0, route_clearance=float(clearance) if fields else 0.0,
                    mv_a=np.ascontiguousarray(mseg.a.reshape(-1, 2)), mv_b=np.ascontiguousarray(mseg.b.reshape(-1, 2)),
                    mv_normal=np.ascontiguousarray(mseg.normal.reshape(-1, 2)), mv_start=mseg.start.astype(np.int64),
                    mv_bbox=np.ascontiguousarray(mseg.bbox.reshape(-1, 4)),
@@ -153,6 +174,12 @@ class LayoutArrays(NamedTuple):
     layout_mv: np.ndarray  # (L + 1,) int64: moving obstacles of each layout
     flow_par: np.ndarray  # (F, 6) float64: flow channels (FlowChannel.params)
     layout_flow: np.ndarray  # (L + 1,) int64: flow channels of each layout
+    route_origin: np.ndarray  # (L, 2) float64: each layout's route field (empty without one) ...
+    route_cell: np.ndarray  # (L,) float64
+    route_nx: np.ndarray  # (L,) int64
+    route_ny: np.ndarray  # (L,) int64
+    route_first: np.ndarray  # (L,) int64
+    route_way: np.ndarray  # (W, 2) float64
 
     @classmethod
     def of(cls, layouts: LayoutBatch) -> "LayoutArrays":

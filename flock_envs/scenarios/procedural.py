@@ -243,7 +243,7 @@ def random_layout(n_agents: int, config: SimConfig, rng: np.random.Generator | N
     """
     if rng is None:
         rng = layout_rng(0)
-    clearance = config.robot_radius + config.collision_distance
+    clearance = config.clearance
     rejections: list[str] = []
     for _ in range(MAX_DRAWS):
         sc, info, why = _valid(n_agents, config, rng, clearance)
