@@ -1,4 +1,4 @@
-"""Why ``brian-robust`` misses 95 % arrival on ``random`` maps: too little time, or traps?
+"""Why swarms miss 95 % arrival on ``random`` maps: too little time, or traps?
 
 Usage::
 
@@ -11,13 +11,15 @@ Flies BREAM and ``brian-robust`` on diagnostic layouts of the ``random`` family,
 default time limit and then with ``--stretch`` (4) times it, paired: the same layouts and
 start positions. Per rule set and time limit: the mean arrival and death rates with bootstrap
 intervals, and the layouts where under 50 % and under 95 % of the swarm arrive. A layout where
-under half of both swarms arrive even with the longer time is a **trap**: eq. (1)'s target
+under half of a swarm arrives even with the longer time is a **trap** for it: eq. (1)'s target
 term pulls along the straight line to the target, and a swarm that meets a wall across that
-line, whose gap lies well off it, spreads along the wall and stays there (the picture).
+line, whose gap lies well off it, spreads along the wall and stays there. ``brian-robust``
+flies its own controller settings, f5 along the way around (``route_lookahead``) included;
+BREAM the paper's straight f5.
 
 Outputs in ``--out``: ``arrival_limits.md`` (the table, the traps and the command),
 ``arrival_limits.json`` (every per-layout value) and ``arrival_limits.png`` (the traces of
-``brian-robust`` on up to four traps, with the longer time).
+``brian-robust`` on up to four of BREAM's traps, or its own worst layouts, with the longer time).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from flock_envs.fileio import atomic_write_text
 from optimizers.reproduce import plot_trace_panels
 from optimizers.stats import mean_ci
 
-#: A layout where fewer than this share of the swarm arrive, for every rule set, is a trap.
+#: A layout where fewer than this share of a swarm arrive with the longer time is a trap for it.
 TRAP_ARRIVAL = 0.5
 
 
@@ -73,8 +75,8 @@ def main(argv: list[str] | None = None) -> int:
                 m: ev.per_seed[m][0].tolist() for m in ("arrival_rate", "death_rate")}
             print(f"{name}, {limit:g} s: arrival {np.mean(ev.per_seed['arrival_rate'][0]):.3f}", flush=True)
     longest = f"{limits[1]:g}"
-    trapped = np.all([np.array(per_layout[n][longest]["arrival_rate"]) < TRAP_ARRIVAL for n in rule_sets], axis=0)
-    traps = [s for s, t in zip(seeds, trapped) if t]
+    traps = {n: [s for s, a in zip(seeds, per_layout[n][longest]["arrival_rate"]) if a < TRAP_ARRIVAL]
+             for n in rule_sets}
 
     rng = np.random.default_rng(0)
     rows = []
@@ -93,24 +95,28 @@ def main(argv: list[str] | None = None) -> int:
         f"Command: `{command}`", "",
         "| rules | time limit (s) | arrival [95 % CI] | deaths [95 % CI] | layouts < 50 % arrived | layouts < 95 % arrived |",
         "|---|---|---|---|---|---|", *rows, "",
-        f"Traps (under {TRAP_ARRIVAL:.0%} of every swarm arrived in {longest} s): {len(traps)} of {len(seeds)} layouts"
-        + (f": {', '.join(map(str, traps))}." if traps else "."), ""])
+        f"Traps (under {TRAP_ARRIVAL:.0%} of the swarm arrived in {longest} s), of {len(seeds)} layouts: "
+        + "; ".join(f"{n} {len(t)}" + (f" ({', '.join(map(str, t))})" if t else "") for n, t in traps.items())
+        + ".", ""])
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "arrival_limits.md", text)
     atomic_write_text(args.out / "arrival_limits.json", json.dumps(
         {"command": command, "seeds": seeds, "n_agents": args.n_agents, "time_limits": list(limits),
          "traps": traps, "per_layout": per_layout}, indent=1) + "\n")
-    plot_traps(rule_sets["brian-robust"], (traps or seeds)[:4], args.n_agents, limits[1], args.out / "arrival_limits.png")
+    robust = np.array(per_layout["brian-robust"][longest]["arrival_rate"])
+    shown = traps["BREAM"][:4] or [seeds[k] for k in np.argsort(robust, kind="stable")[:4]]
+    plot_traps(rule_sets["brian-robust"], shown, args.n_agents, limits[1], args.out / "arrival_limits.png",
+               "on BREAM's traps" if traps["BREAM"] else "its worst layouts")
     print(text)
     return 0
 
 
-def plot_traps(rules, seeds: list[int], n_agents: int, limit: float, path: Path) -> None:
-    """The swarm's traces on ``seeds`` (up to four panels)."""
+def plot_traps(rules, seeds: list[int], n_agents: int, limit: float, path: Path, where: str) -> None:
+    """The swarm's traces on ``seeds`` (up to four panels); ``where`` names them in the title."""
     ev = evaluate(rules, scenario="random", n_agents=n_agents, seeds=seeds, time_limit=limit, record_trajectory=True)
     plot_trace_panels(ev, [f"random map {s}: {ev.per_seed['arrival_rate'][0, b]:.0%} arrived in {limit:g} s"
                            for b, s in enumerate(seeds)],
-                      f"brian-robust, {n_agents} robots, where it does not arrive", path, (1, len(seeds)),
+                      f"brian-robust, {n_agents} robots, {where}", path, (1, len(seeds)),
                       (4.2 * len(seeds), 3.6))
 
 

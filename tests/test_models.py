@@ -260,18 +260,19 @@ def test_the_compiled_loop_flies_the_brake_terms_as_the_step_loop_does(platform)
 
 
 # brian-robust's flights as shipped (fitness, and the first 16 hex digits of the SHA-256 of the
-# final positions and velocities), recorded before the braking kernel was vectorised in the
-# seventh session and unchanged by it: any change to gflock-brake's arithmetic shows here.
+# final positions and velocities), with its controller settings (f5 along the way included):
+# recorded for the brian-robust shipped in the ninth session, tuned with route_lookahead and the
+# exact first-order inertia; any change to gflock-brake's arithmetic, the route or the inertia shows here.
 _ROBUST_FLIGHTS = [
-    (dict(n_agents=20, seeds=[1, 2], time_limit=60.0), "0x1.519eb3fad58f3p+42", "18221b2db3988ec1"),
-    (dict(n_agents=100, seeds=[3], time_limit=40.0, platform="ground_robot"), "0x1.31fefe9f29248p+35",
-     "254213cb31157d8d"),
+    (dict(n_agents=20, seeds=[1, 2], time_limit=60.0), "0x1.23b53738c2677p+16", "e8d488676dae06ff"),
+    (dict(n_agents=100, seeds=[3], time_limit=40.0, platform="ground_robot"), "0x1.9ddc29e4c9762p+33",
+     "7f44644fc4463c93"),
     (dict(scenario="moving", n_agents=30, seeds=[4], time_limit=40.0, platform="robotsim_like"),
-     "0x1.d060556a89d57p+41", "c3756a993998eed9"),
+     "0x1.65d027d6f8e91p+32", "d7ded19f79d9f282"),
     (dict(scenario="random", n_agents=40, seeds=[5], time_limit=40.0, platform="outdoor_drone"),
-     "0x1.878f01bba634bp+44", "3b8a73b8d0c3cff0"),
-    (dict(n_agents=50, seeds=[6], time_limit=40.0, platform="indoor_quadrotor"), "0x1.7b6979566f7a9p+35",
-     "c25b2fb519c55ba3"),
+     "0x1.7246836ef7a9bp+34", "91f2053a70179478"),
+    (dict(n_agents=50, seeds=[6], time_limit=40.0, platform="indoor_quadrotor"), "0x1.519165b6ad4b5p+31",
+     "c508dfa6a7a26851"),
 ]
 
 

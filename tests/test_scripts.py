@@ -179,9 +179,9 @@ def test_arrival_limits_script_tiny_run(tmp_path):
     for name in ("BREAM", "brian-robust"):
         for limit in ("200", "300"):
             assert len(doc["per_layout"][name][limit]["arrival_rate"]) == 2
-    # a trap is a layout where under half of every swarm arrived with the longer time
+    # a trap of a swarm is a layout where under half of it arrived with the longer time
     longest = {n: doc["per_layout"][n]["300"]["arrival_rate"] for n in ("BREAM", "brian-robust")}
-    assert doc["traps"] == [s for k, s in enumerate(doc["seeds"]) if all(v[k] < 0.5 for v in longest.values())]
+    assert doc["traps"] == {n: [s for k, s in enumerate(doc["seeds"]) if v[k] < 0.5] for n, v in longest.items()}
     text = (out / "arrival_limits.md").read_text()
     assert "Command: `python scripts/arrival_limits.py --first 2006" in text and text.count("| BREAM |") == 2
     from PIL import Image
@@ -197,40 +197,18 @@ def test_arrival_limits_script_names_a_bad_argument(capsys):
     assert "--stretch > 1 (got 100, 20, 1.0)" in capsys.readouterr().err
 
 
-def test_route_field_leads_through_the_gap_of_a_wall():
-    from conftest import make_test_scenario, rect
-
-    rp = script("route_probe")
-    # a wall across the straight line at x = 20..22, its gap at y = 12..20 (the arena's top)
-    sc = make_test_scenario([rect(20.0, -20.0, 22.0, 12.0)], target=(40.0, 0.0), target_radius=3.0)
-    xs, ys, nxt = rp.route_field(sc, clearance=0.5)
-    ny = len(ys)
-    k = int(np.argmin(np.abs(xs - 10.5))) * ny + int(np.argmin(np.abs(ys - 0.5)))  # in front of the wall
-    path = [k]
-    while nxt[path[-1]] >= 0:
-        path.append(int(nxt[path[-1]]))
-        assert len(path) < len(xs) * ny
-    cells = np.array([[xs[q // ny], ys[q % ny]] for q in path])
-    crossing = cells[(cells[:, 0] > 19.0) & (cells[:, 0] < 23.0)]
-    assert len(crossing) and (crossing[:, 1] > 12.0).all()  # it crosses the wall's line only through the gap
-    assert np.hypot(*(cells[-1] - sc.target)) <= sc.target_radius  # and ends in the target
-    steps = np.hypot(*np.diff(cells, axis=0).T)  # one cell at a time, side or diagonal
-    assert set(np.round(steps, 9)) <= {1.0, round(2 ** 0.5, 9)}
-    # f5 there points up the wall towards the gap, not straight at the target
-    way = rp.route_directions(np.array([[10.5, 0.5]]), (xs, ys, nxt), 4)[0]
-    assert way[1] > 0.3 and abs(np.hypot(*way) - 1.0) < 1e-12
-
-
 def test_route_probe_script_tiny_run(tmp_path):
     rp = script("route_probe")
     out = tmp_path / "rp"
-    # (the script itself checks its straight-f5 step loop against evaluate, value for value)
     assert rp.main(["--first", "5025", "--seeds", "2", "--n-agents", "6", "--stretch", "1.5", "--out", str(out)]) == 0
     import json
     doc = json.loads((out / "route_probe.json").read_text())
-    assert doc["seeds"] == [5025, 5026] and doc["lookahead"] == 4
-    assert sorted(doc["per_layout"]["BREAM"]) == ["200 s, straight", "200 s, way, 4 cells ahead",
-                                                  "300 s, straight", "300 s, way, 4 cells ahead"]
+    assert doc["seeds"] == [5025, 5026] and doc["lookahead"] == 4.0
+    assert sorted(doc["per_layout"]["BREAM"]) == ["200 s, straight", "200 s, way, 4 m ahead",
+                                                  "300 s, straight", "300 s, way, 4 m ahead"]
+    from flock_envs import BREAM, evaluate
+    way = evaluate(BREAM, scenario="random", n_agents=6, seeds=[5025, 5026], time_limit=300.0, route_lookahead=4.0)
+    assert doc["per_layout"]["BREAM"]["300 s, way, 4 m ahead"]["arrival_rate"] == way.per_seed["arrival_rate"][0].tolist()
     assert "Command: `python scripts/route_probe.py --first 5025" in (out / "route_probe.md").read_text()
 
 
@@ -239,4 +217,4 @@ def test_route_probe_names_a_bad_lookahead(capsys):
 
     with pytest.raises(SystemExit):
         script("route_probe").main(["--lookahead", "0", "--out", "/tmp/x"])
-    assert "--lookahead must be >= 1 (got 0)" in capsys.readouterr().err
+    assert "--lookahead must be in (0, 100] m (got 0.0)" in capsys.readouterr().err
