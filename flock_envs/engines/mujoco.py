@@ -444,7 +444,7 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
             pending.append(dv_now)
             dv_now = pending.pop(0) if len(pending) > latency else np.zeros((N, 2))
         for i in act:
-            base = cmd[i] if c.relaxation_time > 0 else vel[i]
+            base = cmd[i] if relax < 1.0 else vel[i]
             cmd[i] = speed_limited(base + dv_now[i], c.v_max)
         # robots that may come within robot_radius of a static edge during this period (a
         # robot moves at most about v_max * dt; twice that and a metre of margin for kicks)
@@ -453,7 +453,7 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
             c.robot_radius + 2.0 * c.v_max * dt + 1.0) ** 2
         if params.kinematic:  # our action layer's velocities: its mean over the period set, its end kept
             qv = data.qvel.reshape(N, 2)
-            if c.relaxation_time > 0:
+            if relax < 1.0:  # as ours: a response faster than dt / 37 reaches its command in one step
                 end = qv[act] + relax * (cmd[act] - qv[act])
                 mean = qv[act] + relax_mean * (cmd[act] - qv[act])
             else:
@@ -461,7 +461,7 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
             if c.accel_noise > 0:
                 kicked = end + c.accel_noise * dt * rng.standard_normal((len(act), 2))
                 kicked = np.array([speed_limited(v, c.v_max) for v in kicked]).reshape(-1, 2)
-                mean = mean + (kicked - end) if c.relaxation_time > 0 else kicked.copy()
+                mean = mean + (kicked - end) if relax < 1.0 else kicked.copy()
                 end = kicked
             qv[act] = mean
             kin_end[act] = end

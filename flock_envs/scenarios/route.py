@@ -39,7 +39,7 @@ if TYPE_CHECKING:
 REACH = 3
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RouteField:
     """Per cell of a map's grid, the point a robot in it steers at (the module docstring).
 
