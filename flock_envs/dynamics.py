@@ -37,8 +37,8 @@ from .params import N_RULES, N_TERMS, N_WEIGHTS, SimConfig, as_real_array, check
 from .realism import (STREAM_ACCEL, STREAM_FAILURE, Percept, RealParams, flow_at, gust_step, initial_gust, normal2,
                       perceive, uniform)
 from .decision import BrakeParams, _brake_kernel, _rule_dv, combine, decide, rule_weights  # noqa: F401 (re-exported)
-from .scenarios import LayoutArrays, LayoutBatch, Scenario
-from .sensing import SenseParams, Sensing, SortRows, SortedSwarm, _sense_kernel, _sort_by_x
+from .scenarios import LayoutArrays, Scenario
+from .sensing import SenseParams, Sensing, SortRows, SortedSwarm, _sense_kernel, _sort_by_x, layout_batch
 from .state import Series, SeriesColumns, StateArrays, SwarmState
 # the thread and load policy lives in threads.py; its names stay importable from here
 from .threads import (LOAD_READING_TTL, OVERSUBSCRIPTION, PARALLEL_ENV, REBALANCE_STEPS,  # noqa: F401
@@ -668,8 +668,7 @@ class Simulator:
                     raise TypeError(f"Simulator: layout {b} is a {type(sc).__name__}, not a Scenario")
         self.layouts = layouts
         self.scenario = layouts[0]
-        self.layout_batch = LayoutBatch.of(layouts, reach=config.r_obstacle, route=config.route_lookahead,
-                                           clearance=config.clearance)
+        self.layout_batch = layout_batch(layouts, state.batch_size, config)
         self.config = config
         self.state = state
         self.max_steps = config.max_steps

@@ -68,6 +68,7 @@ import numpy as np
 from ..evaluate import Evaluation, resolve_seeds, spawn_batch
 from ..metrics import Fitness, episode_metrics
 from ..params import SimConfig, check_int, check_number
+from ..realism import RealParams
 from ..robot import RobotController, _motion_offset, speed_limited
 from ..rulesets import ruleset
 from ..scenarios import Scenario, ScenarioSpec, resolve_layouts
@@ -364,9 +365,8 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
     cause = np.zeros(N, dtype=np.int64)  # DEATH_CAUSES index
     cmd = state.vel[0].copy()  # the commanded velocities
     tau = c.relaxation_time if c.relaxation_time > 0 else params.track_time
-    relax = -math.expm1(-dt / c.relaxation_time) if c.relaxation_time > 0 else 1.0  # kinematic mode: at the end,
-    relax_mean = 1.0 + c.relaxation_time / dt * math.expm1(-dt / c.relaxation_time) \
-        if c.relaxation_time > 0 else 1.0  # ... and on average over the period (our exact first-order step)
+    real = RealParams.of(c)  # kinematic mode: our first-order step's share of the command at a period's end,
+    relax, relax_mean = real.relax, real.relax_mean  # and on average over it
     kin_end = np.zeros((N, 2))  # kinematic mode: the velocity at the period's end
     robot_every_step = params.robot_contact == "physics"
     f_max = params.mass * c.a_max * params.thrust

@@ -48,7 +48,6 @@ class RouteField:
         cell: the side of a cell (m).
         nx, ny: cells along x and y; cell ``(i, j)`` is row ``i * ny + j`` of ``way``.
         way: ``(nx * ny, 2)`` float64, the waypoint of each cell; NaN: none (steer straight).
-        dist: ``(nx * ny,)`` the length of each cell's way to the target (m; inf: none).
     """
 
     origin: np.ndarray
@@ -56,21 +55,16 @@ class RouteField:
     nx: int
     ny: int
     way: np.ndarray
-    dist: np.ndarray
 
     def waypoint(self, px: float, py: float) -> tuple[float, float]:
-        """The waypoint of the cell of ``(px, py)``: NaN outside the grid or without one.
-
-        The same arithmetic as the sensing kernel's lookup, so the same cell bit for bit."""
-        fx = (px - float(self.origin[0])) / self.cell
-        fy = (py - float(self.origin[1])) / self.cell
-        if fx >= 0.0 and fy >= 0.0 and fx < self.nx and fy < self.ny:
-            row = int(fx) * self.ny + int(fy)
-            return float(self.way[row, 0]), float(self.way[row, 1])
-        return math.nan, math.nan
+        """The waypoint of the cell of ``(px, py)`` (:meth:`waypoints` of one position)."""
+        wx, wy = self.waypoints(np.array([[px, py]], dtype=np.float64))[0]
+        return float(wx), float(wy)
 
     def waypoints(self, p: np.ndarray) -> np.ndarray:
-        """``(M, 2)``: :meth:`waypoint` of each row of ``p`` ``(M, 2)`` (numpy, the same cells)."""
+        """``(M, 2)``: the waypoint of the cell of each row of ``p`` ``(M, 2)``; NaN outside the
+        grid or without one. The same arithmetic as the sensing kernel's lookup, so the same cell
+        bit for bit."""
         fx = (p[:, 0] - self.origin[0]) / self.cell
         fy = (p[:, 1] - self.origin[1]) / self.cell
         inside = (fx >= 0.0) & (fy >= 0.0) & (fx < self.nx) & (fy < self.ny)
@@ -215,4 +209,4 @@ def build_route_field(scenario: Scenario, clearance: float, lookahead: float, ce
     way[moved, 0] = xs[ci[here[moved]]]
     way[moved, 1] = ys[cj[here[moved]]]
     return RouteField(origin=np.array(scenario.bounds[:2], dtype=np.float64), cell=float(cell), nx=nx, ny=ny,
-                      way=way, dist=dist * cell)
+                      way=way)
