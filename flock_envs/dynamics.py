@@ -812,6 +812,8 @@ class Simulator:
                 limit = min(self.max_steps, se.capacity - 1, k0 + chunk)
                 if workers > 1:
                     flying = np.flatnonzero(se.n_active[:, k0] > 0)
+                    if not len(flying):  # the last episodes stopped at the previous chunk's last step
+                        break
                     groups = [(int(g[0]), int(g[-1]) + 1) for g in np.array_split(flying, min(workers, len(flying)))]
                 else:
                     groups = [(0, s.batch_size)]

@@ -300,6 +300,13 @@ class SimConfig:
                                 "around the static obstacles (a 1 m grid of the cells that keep robot_radius + "
                                 "collision_distance from every edge), and the line of sight of blocked_lookahead "
                                 "follows it; 0 = straight at the target (the paper)")
+    route_margin: float = _p(0.0, "m", 0.0, 50.0,
+                             "route: > 0 = the way keeps to the middle of passages: a step into a cell d m from "
+                             "the nearest blocked cell (d < route_margin) costs 1 + route_margin_cost * "
+                             "(1 - d / route_margin) times its length; 0 = the shortest way")
+    route_margin_cost: float = _p(6.0, "1", 0.0, 1000.0,
+                                  "route: the extra cost of a step into a cell next to a blocked one, as a "
+                                  "multiple of its length (with route_margin > 0)")
     # Realism options (robotsim-like imperfections). Every one is off at its default, and with
     # all of them off an episode is bit for bit the ideal one. See the README, "Realism options".
     position_noise: float = _p(0.0, "m", 0.0, 100.0,
@@ -438,6 +445,16 @@ class SimConfig:
         """``robot_radius + collision_distance`` (m): the distance from every edge a way must keep
         (the ``random`` family's solvability check and the route of ``route_lookahead``)."""
         return self.robot_radius + self.collision_distance
+
+    @property
+    def route_key(self) -> tuple[float, float, float, float]:
+        """What the route field of ``route_lookahead`` depends on: ``(lookahead, clearance, margin,
+        margin_cost)`` (m, m, m, 1); all 0 when the target term points straight at the target, the
+        margin's two 0 without a margin."""
+        if self.route_lookahead <= 0:
+            return (0.0, 0.0, 0.0, 0.0)
+        margin = (float(self.route_margin), float(self.route_margin_cost)) if self.route_margin > 0 else (0.0, 0.0)
+        return (float(self.route_lookahead), float(self.clearance)) + margin
 
     @property
     def confined_cos_half(self) -> float:

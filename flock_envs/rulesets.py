@@ -55,7 +55,7 @@ BREAM.setflags(write=False)
 CONTROLLER_FIELDS: tuple[str, ...] = (
     "dt", "gain", "v_max", "a_max", "r_repulsion", "r_alignment", "r_attraction", "r_obstacle",
     "r_near_target", "confined_angle", "heading_min_speed", "blocked_lookahead", "route_lookahead",
-    "delay_compensation")
+    "route_margin", "route_margin_cost", "delay_compensation")
 
 
 class RulesFileError(ValueError):

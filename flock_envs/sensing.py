@@ -702,15 +702,15 @@ def layout_batch(scenario: Scenario | Sequence[Scenario] | LayoutBatch, batch_si
         if len(scenario.member) != batch_size or scenario.reach != config.r_obstacle:
             raise ValueError(f"layout batch of {len(scenario.member)} members (reach {scenario.reach}) "
                              f"for a batch of {batch_size} (r_obstacle {config.r_obstacle})")
-        route = (config.route_lookahead, config.clearance if config.route_lookahead > 0 else 0.0)
-        if (scenario.route, scenario.route_clearance) != route:
-            raise ValueError(f"layout batch with route fields of lookahead {scenario.route} m, clearance "
-                             f"{scenario.route_clearance} m for route_lookahead {config.route_lookahead} m, "
-                             f"clearance {route[1]} m")
+        if scenario.route != config.route_key:
+            have, want = ("lookahead {} m, clearance {} m, margin {} m, margin cost {}".format(*k)
+                          for k in (scenario.route, config.route_key))
+            raise ValueError(f"layout batch with route fields of {have} for a config whose route is {want} "
+                             f"(route_lookahead {config.route_lookahead} m)")
         return scenario
     if not isinstance(scenario, Scenario) and len(scenario) != batch_size:
         raise ValueError(f"{len(scenario)} layouts for a batch of {batch_size}")
-    return LayoutBatch.of(scenario, batch_size, config.r_obstacle, config.route_lookahead, config.clearance)
+    return LayoutBatch.of(scenario, batch_size, config.r_obstacle, config.route_key)
 
 
 def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
@@ -778,7 +778,8 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
         rt = np.sqrt(to_t[:, 0] * to_t[:, 0] + to_t[:, 1] * to_t[:, 1])
         unit = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
         if config.route_lookahead > 0:  # f5 at the waypoint on the way around, where there is one
-            way = layouts[b].route_field(config.clearance, config.route_lookahead).waypoints(p) - p
+            lookahead, clearance, margin, margin_cost = config.route_key
+            way = layouts[b].route_field(clearance, lookahead, margin, margin_cost).waypoints(p) - p
             dw = np.sqrt(way[:, 0] * way[:, 0] + way[:, 1] * way[:, 1])
             use = dw > 0  # (False for NaN)
             unit[use] = way[use] / dw[use, None]

@@ -92,6 +92,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--route-lookahead", type=float, default=0.0,
                    help="route_lookahead of every candidate (m): f5 along the way around the obstacles; recorded "
                         "in the rules file's controller settings (default 0: straight at the target, the paper)")
+    p.add_argument("--route-margin", type=float, default=0.0,
+                   help="route_margin of every candidate (m, with --route-lookahead): the way keeps to the middle "
+                        "of passages; recorded in the rules file (default 0: the shortest way)")
+    p.add_argument("--route-margin-cost", type=float, default=None,
+                   help="route_margin_cost with --route-margin (default: SimConfig's)")
     p.add_argument("--seed", type=int, default=1, help="CMA-ES seed (>= 1; default: 1)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="one run per CMA-ES seed (into OUT/seed<SEED>, each resumable); the run with the best "
@@ -104,6 +109,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
     if not 0 <= args.route_lookahead <= 100:
         p.error(f"--route-lookahead must be in [0, 100] m, got {args.route_lookahead}")
+    if args.route_margin and not args.route_lookahead:
+        p.error("--route-margin needs --route-lookahead (the margin is a property of the way)")
+    if args.route_margin_cost is not None and not args.route_margin:
+        p.error("--route-margin-cost needs --route-margin")
+    if not 0 <= args.route_margin <= 50:
+        p.error(f"--route-margin must be in [0, 50] m, got {args.route_margin}")
+    if args.route_margin_cost is not None and not 0 <= args.route_margin_cost <= 1000:
+        p.error(f"--route-margin-cost must be in [0, 1000], got {args.route_margin_cost}")
     if not 0 < args.sigma <= 1:
         p.error(f"--sigma must be in (0, 1], got {args.sigma}")
     if args.seeds is not None and (min(args.seeds) < 1 or len(set(args.seeds)) != len(args.seeds)):
@@ -162,9 +175,14 @@ BASES = {"brian20": lambda: flock_envs.brian(20), "brian-generalist": lambda: fl
 
 
 def controller(args: argparse.Namespace) -> dict[str, float]:
-    """The controller settings every candidate flies with: :data:`CONTROLLER`, and ``--route-lookahead``
-    when given (runs without it record none)."""
-    return {**CONTROLLER, "route_lookahead": args.route_lookahead} if args.route_lookahead else dict(CONTROLLER)
+    """The controller settings every candidate flies with: :data:`CONTROLLER`, and ``--route-lookahead``,
+    ``--route-margin`` and ``--route-margin-cost`` when given (runs without them record none)."""
+    out = dict(CONTROLLER)
+    for name in ("route_lookahead", "route_margin", "route_margin_cost"):
+        value = getattr(args, name)
+        if value:
+            out[name] = value
+    return out
 
 
 def run_record(args: argparse.Namespace, conditions: Conditions, start: np.ndarray | None) -> dict:

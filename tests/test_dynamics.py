@@ -309,6 +309,33 @@ def test_no_live_robot_is_ever_outside_the_arena_or_inside_an_obstacle(
         alive_robots_are_in_free_space(sim)
 
 
+def test_episode_groups_whose_last_episode_stops_at_a_chunk_end(monkeypatch):
+    # every episode stops at the last step of a chunk: the next chunk has no episode to group
+    # (numpy's array_split of nothing raised "number sections must be larger than 0")
+    import flock_envs
+    from flock_envs import dynamics
+
+    cfg = SimConfig()
+    sc = make_scenario("tunnel", 6, cfg)
+    w = np.tile(flock_envs.brian(20), (2, 1))
+
+    def flown(workers, chunk):
+        monkeypatch.setattr(dynamics, "episode_workers", lambda batch, robots: workers)
+        monkeypatch.setattr(dynamics, "REBALANCE_STEPS", chunk)
+        sim = Simulator(sc, cfg, spawn_batch(sc, 6, cfg, [0, 0]))  # two copies of one episode
+        sim.run(w)
+        return sim
+
+    one = flown(1, dynamics.REBALANCE_STEPS)
+    end = one.state.steps
+    assert 0 < end < one.max_steps and one.done
+    for chunk in (end - 1, end):  # (the compiled loop starts after the first step, taken in Python)
+        two = flown(2, chunk)
+        assert two.state.steps == end and two.done
+        np.testing.assert_array_equal(two.state.pos, one.state.pos)
+        np.testing.assert_array_equal(two.series.n_arrived, one.series.n_arrived)
+
+
 @pytest.mark.parametrize("model", ["gflock", "gflock-brake"])
 def test_episode_groups_and_their_chunks_change_no_result(model, monkeypatch):
     # Simulator.run flies groups of episodes on a pool, REBALANCE_STEPS steps at a time. The

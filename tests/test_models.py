@@ -261,18 +261,19 @@ def test_the_compiled_loop_flies_the_brake_terms_as_the_step_loop_does(platform)
 
 # brian-robust's flights as shipped (fitness, and the first 16 hex digits of the SHA-256 of the
 # final positions and velocities), with its controller settings (f5 along the way included):
-# recorded for the brian-robust shipped in the ninth session, tuned with route_lookahead and the
-# exact first-order inertia; any change to gflock-brake's arithmetic, the route or the inertia shows here.
+# recorded for the brian-robust shipped in the tenth session, tuned with route_lookahead, route_margin
+# and the exact first-order inertia; any change to gflock-brake's arithmetic, the route or the inertia
+# shows here.
 _ROBUST_FLIGHTS = [
-    (dict(n_agents=20, seeds=[1, 2], time_limit=60.0), "0x1.23b53738c2677p+16", "e8d488676dae06ff"),
-    (dict(n_agents=100, seeds=[3], time_limit=40.0, platform="ground_robot"), "0x1.9ddc29e4c9762p+33",
-     "7f44644fc4463c93"),
+    (dict(n_agents=20, seeds=[1, 2], time_limit=60.0), "0x1.a69f179d8e5bcp+24", "f8c39db4c1c2d692"),
+    (dict(n_agents=100, seeds=[3], time_limit=40.0, platform="ground_robot"), "0x1.56e14a8f7158dp+33",
+     "06a4f21a52b224b6"),
     (dict(scenario="moving", n_agents=30, seeds=[4], time_limit=40.0, platform="robotsim_like"),
-     "0x1.65d027d6f8e91p+32", "d7ded19f79d9f282"),
+     "0x1.9bdeddee0b0d9p+31", "8473a7f9e1a095cc"),
     (dict(scenario="random", n_agents=40, seeds=[5], time_limit=40.0, platform="outdoor_drone"),
-     "0x1.7246836ef7a9bp+34", "91f2053a70179478"),
-    (dict(n_agents=50, seeds=[6], time_limit=40.0, platform="indoor_quadrotor"), "0x1.519165b6ad4b5p+31",
-     "c508dfa6a7a26851"),
+     "0x1.372756751f02cp+31", "2a686ed465b70bed"),
+    (dict(n_agents=50, seeds=[6], time_limit=40.0, platform="indoor_quadrotor"), "0x1.33e3cbdd5b279p+31",
+     "3b38437fb6fd47b1"),
 ]
 
 

@@ -12,7 +12,7 @@ import pytest
 import flock_envs
 from flock_envs import SimConfig, evaluate
 from flock_envs.scenarios import LayoutBatch, resolve_layouts
-from flock_envs.scenarios.route import _shortest_ways
+from flock_envs.scenarios.route import _shortest_ways, margin_costs
 from flock_envs.sensing import sense, sense_reference
 
 from conftest import make_test_scenario, rect
@@ -23,7 +23,7 @@ def test_shortest_ways_on_an_open_grid_are_octile_distances():
     free = np.ones((6, 4), dtype=bool)
     goal = np.zeros_like(free)
     goal[0, 0] = True
-    dist, nxt = _shortest_ways(free, goal)
+    dist, nxt = _shortest_ways(free, goal, np.ones(free.size))
     for i in range(6):
         for j in range(4):
             big, small = max(i, j), min(i, j)
@@ -37,7 +37,7 @@ def test_shortest_ways_equal_a_plain_heapq_dijkstra_and_never_cut_a_corner():
     free = rng.random((15, 11)) < 0.7
     goal = np.zeros_like(free)
     goal[7, 5] = free[7, 5] = True
-    dist, nxt = _shortest_ways(free, goal)
+    dist, nxt = _shortest_ways(free, goal, np.ones(free.size))
     nx, ny = free.shape
     ref = np.full(nx * ny, np.inf)
     ref[7 * ny + 5] = 0.0
@@ -63,6 +63,53 @@ def test_shortest_ways_equal_a_plain_heapq_dijkstra_and_never_cut_a_corner():
         if a != i and b != j:
             assert free[a, j] and free[i, b]
         assert dist[k] == dist[nxt[k]] + (math.sqrt(2.0) if a != i and b != j else 1.0)
+
+
+def test_margin_cost_by_hand():
+    free = np.ones((5, 5), dtype=bool)
+    free[0, 0] = False  # one blocked cell in the corner
+    cost = margin_costs(free, 1.0, 2.0, 6.0).reshape(5, 5)
+    assert cost[0, 0] == 1.0 + 6.0  # a blocked cell is 0 m from itself (never entered: not free)
+    assert cost[0, 1] == cost[1, 0] == 1.0 + 6.0 * 0.5  # 1 m away: half the margin left
+    assert cost[1, 1] == pytest.approx(1.0 + 6.0 * (1.0 - math.sqrt(2.0) / 2.0), abs=1e-12)
+    assert cost[0, 2] == 1.0 and (cost[2:, 2:] == 1.0).all()  # 2 m or farther: a plain step
+    np.testing.assert_array_equal(margin_costs(free, 1.0, 0.0, 6.0), np.ones(25))  # no margin
+    np.testing.assert_array_equal(margin_costs(np.ones((3, 3), dtype=bool), 1.0, 2.0, 6.0), np.ones(9))  # no wall
+
+
+def _way_from(field, p):
+    path = [np.asarray(p, dtype=np.float64)]
+    while len(path) < 100:
+        wx, wy = field.waypoint(*path[-1])
+        if math.isnan(wx):
+            break
+        path.append(np.array([wx, wy]))
+    return np.array(path)
+
+
+def test_a_margin_keeps_the_way_off_the_wall_end():
+    # the wall of the test below: the shortest way grazes its end (y = 12); with a margin of
+    # 4 m it crosses the wall's line nearer the middle of the 8 m gap, and still ends in the target
+    sc = make_test_scenario([rect(20.0, -20.0, 22.0, 12.0)], target=(40.0, 0.0), target_radius=3.0)
+    lowest = {}
+    for margin in (0.0, 4.0):
+        path = _way_from(sc.route_field(0.5, 2.0, margin, 6.0), [10.3, 0.4])
+        crossing = path[(path[:, 0] > 19.0) & (path[:, 0] < 23.0)]
+        assert len(crossing) and (crossing[:, 1] > 12.0).all()
+        assert np.hypot(*(path[-1] - sc.target)) <= sc.target_radius
+        lowest[margin] = crossing[:, 1].min()
+    assert lowest[0.0] < 14.0 and lowest[4.0] >= 14.5
+    assert sc.route_field(0.5, 2.0, 0.0, 6.0) is sc.route_field(0.5, 2.0)  # no margin: its cost does not count
+
+
+def test_the_route_key_names_what_the_field_depends_on():
+    assert SimConfig().route_key == (0.0, 0.0, 0.0, 0.0)
+    assert SimConfig(route_margin=3.0).route_key == (0.0, 0.0, 0.0, 0.0)  # straight f5: no field at all
+    cfg = SimConfig(route_lookahead=4.0, robot_radius=0.2, collision_distance=0.3)
+    assert cfg.route_key == (4.0, 0.5, 0.0, 0.0)
+    assert cfg.replace(route_margin=3.0).route_key == (4.0, 0.5, 3.0, 6.0)
+    with pytest.raises(ValueError, match="route_margin = -1.0 m is outside"):
+        SimConfig(route_margin=-1.0)
 
 
 def test_the_way_leads_through_the_gap_of_a_wall_and_ends_in_the_target():
@@ -96,9 +143,9 @@ def test_the_way_leads_through_the_gap_of_a_wall_and_ends_in_the_target():
     np.testing.assert_allclose(straight.target[0, 0], [1.0, 0.0], atol=0.02)
 
 
-@pytest.mark.parametrize("scenario,seed", [("random", 5008), ("tunnel", 0)])
-def test_kernel_with_the_route_matches_numpy_reference(scenario, seed):
-    cfg = SimConfig(route_lookahead=4.0)
+@pytest.mark.parametrize("scenario,seed,margin", [("random", 5008, 0.0), ("tunnel", 0, 0.0), ("random", 5010, 4.0)])
+def test_kernel_with_the_route_matches_numpy_reference(scenario, seed, margin):
+    cfg = SimConfig(route_lookahead=4.0, route_margin=margin)
     n, B = 40, 2
     layouts = resolve_layouts(scenario, n, cfg, [seed, seed + 1])
     rng = np.random.default_rng(seed)
@@ -132,8 +179,14 @@ def test_the_route_changes_the_flight_and_a_layout_batch_must_match_it():
     sc = resolve_layouts("random", 8, cfg, [5008])[0]
     plain = LayoutBatch.of(sc, 1, reach=cfg.r_obstacle)
     pos = np.zeros((1, 1, 2))
-    with pytest.raises(ValueError, match="route fields of lookahead 0.0 m.*route_lookahead 4.0 m"):
+    with pytest.raises(ValueError, match="route fields of lookahead 0.0 m.*route is lookahead 4.0 m"):
         sense(pos, pos, np.ones((1, 1), dtype=bool), plain, cfg)
+    shortest = LayoutBatch.of(sc, 1, reach=cfg.r_obstacle, route=cfg.route_key)
+    with pytest.raises(ValueError, match="margin 0.0 m, margin cost 0.0 for a config whose route is .*margin 3.0 m"):
+        sense(pos, pos, np.ones((1, 1), dtype=bool), shortest, cfg.replace(route_margin=3.0))
+    margined = evaluate(flock_envs.BREAM, scenario="random", n_agents=8, seeds=[5008], time_limit=40.0,
+                        route_lookahead=4.0, route_margin=4.0)
+    assert any(margined.per_seed[m][0] != way.per_seed[m][0] for m in ("average_time", "aggregation", "uniformity"))
     with pytest.raises(ValueError, match="route_lookahead = -1.0 m is outside"):
         SimConfig(route_lookahead=-1.0)
 
@@ -142,7 +195,9 @@ def test_a_rules_file_records_the_route_setting(tmp_path):
     from flock_envs.rulesets import load_ruleset, save_rules
 
     path = tmp_path / "r.json"
-    save_rules(path, flock_envs.BREAM, name="bream-way", config={"route_lookahead": 4.0})
+    save_rules(path, flock_envs.BREAM, name="bream-way", config={"route_lookahead": 4.0, "route_margin": 3.0,
+                                                                 "route_margin_cost": 2.0})
     rules = load_ruleset(path)
-    assert rules.config["route_lookahead"] == 4.0
-    assert SimConfig.from_kwargs(**rules.fields()).route_lookahead == 4.0
+    assert rules.config["route_lookahead"] == 4.0 and rules.config["route_margin"] == 3.0
+    cfg = SimConfig.from_kwargs(**rules.fields())
+    assert (cfg.route_lookahead, cfg.route_margin, cfg.route_margin_cost) == (4.0, 3.0, 2.0)

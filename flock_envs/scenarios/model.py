@@ -178,12 +178,14 @@ class Scenario:
             self._grids[reach] = EdgeGrid.build(self.segments, reach)
         return self._grids[reach]
 
-    def route_field(self, clearance: float, lookahead: float) -> "RouteField":
+    def route_field(self, clearance: float, lookahead: float, margin: float = 0.0,
+                    margin_cost: float = 0.0) -> "RouteField":
         """The way around the static obstacles to the target (:mod:`~flock_envs.scenarios.route`),
-        keeping ``clearance`` (m), each cell's waypoint ``lookahead`` m ahead on it (built once)."""
-        key = ("route", float(clearance), float(lookahead))
+        keeping ``clearance`` (m), each cell's waypoint ``lookahead`` m ahead on it, preferring to
+        stay ``margin`` m from the blocked cells at an extra cost ``margin_cost`` (built once)."""
+        key = ("route", float(clearance), float(lookahead), float(margin), float(margin_cost) if margin > 0 else 0.0)
         if key not in self._grids:
-            self._grids[key] = build_route_field(self, clearance, lookahead)
+            self._grids[key] = build_route_field(self, clearance, lookahead, margin, margin_cost)
         return self._grids[key]
 
     def fingerprint(self) -> str:

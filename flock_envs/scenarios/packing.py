@@ -59,16 +59,18 @@ class LayoutBatch:
     route_ny: np.ndarray  # (L,) int64
     route_first: np.ndarray  # (L,) int64
     route_way: np.ndarray  # (W, 2) float64: waypoints (NaN: none)
-    route: float = 0.0  # route_lookahead of the fields (m); 0: no fields
-    route_clearance: float = 0.0  # their clearance (m)
+    # what the fields were built for (SimConfig.route_key): lookahead (m; 0: no fields),
+    # clearance (m), margin (m) and margin cost
+    route: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
     @classmethod
     def of(cls, layouts: "Scenario | Sequence[Scenario]", batch_size: int | None = None,
-           reach: float = 4.0, route: float = 0.0, clearance: float = 0.0) -> "LayoutBatch":
+           reach: float = 4.0, route: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)) -> "LayoutBatch":
         """From one scenario for every member (``batch_size`` of them) or one per member.
 
-        ``route`` > 0 packs each layout's :meth:`Scenario.route_field` of ``clearance`` and
-        lookahead ``route`` (m) for the target term along the way (``SimConfig.route_lookahead``)."""
+        ``route`` (``SimConfig.route_key``: lookahead, clearance, margin, margin cost) with a
+        lookahead > 0 packs each layout's :meth:`Scenario.route_field` of those settings for the
+        target term along the way (``SimConfig.route_lookahead``)."""
         if isinstance(layouts, Scenario):
             per_member = (layouts,) * (1 if batch_size is None else batch_size)
         else:
@@ -107,7 +109,8 @@ class LayoutBatch:
         movers = [m for sc in distinct for m in sc.moving]
         mseg = segments_of([m.shape for m in movers])
         layout_mv = np.cumsum([0] + [len(sc.moving) for sc in distinct]).astype(np.int64)
-        fields = [sc.route_field(clearance, route) for sc in distinct] if route > 0 else []
+        lookahead, clearance, margin, margin_cost = route
+        fields = [sc.route_field(clearance, lookahead, margin, margin_cost) for sc in distinct] if lookahead > 0 else []
         rows = np.cumsum([0] + [f.nx * f.ny for f in fields]).astype(np.int64)
         return cls(layouts=tuple(distinct), member=member,
                    route_origin=np.array([f.origin for f in fields], dtype=np.float64).reshape(-1, 2),
@@ -115,7 +118,7 @@ class LayoutBatch:
                    route_nx=np.array([f.nx for f in fields], dtype=np.int64),
                    route_ny=np.array([f.ny for f in fields], dtype=np.int64), route_first=rows[:-1],
                    route_way=np.ascontiguousarray(cat([f.way for f in fields]) if fields else np.empty((0, 2))),
-                   route=float(route) if fields else 0.0, route_clearance=float(clearance) if fields else 0.0,
+                   route=tuple(float(v) for v in route) if fields else (0.0, 0.0, 0.0, 0.0),
                    mv_a=np.ascontiguousarray(mseg.a.reshape(-1, 2)), mv_b=np.ascontiguousarray(mseg.b.reshape(-1, 2)),
                    mv_normal=np.ascontiguousarray(mseg.normal.reshape(-1, 2)), mv_start=mseg.start.astype(np.int64),
                    mv_bbox=np.ascontiguousarray(mseg.bbox.reshape(-1, 4)),

@@ -9,6 +9,14 @@ shortest way to the target that keeps the robots' clearance from every static ed
   solvability grid, 1 m cells, centres farther than ``clearance + cell / 2`` from every edge);
 * the way is Dijkstra's from the free cells inside the target circle, 8-connected, a diagonal
   step ``sqrt(2)`` cells long and only between two free side cells, ties broken by cell index;
+* with a margin M > 0 (``SimConfig.route_margin``) the way keeps to the middle of passages: a
+  step into a cell whose centre lies d < M metres from the nearest blocked cell's (octile
+  distance over the grid) costs ``1 + C (1 - d / M)`` times its length (C:
+  ``route_margin_cost``), so the way gives up at most a ``1 + C`` longer detour to stay M from
+  the walls; without a margin every step costs its length (the shortest way). Why: a swarm of
+  100 robots is about 20 m wide, and on the shortest way, which grazes every corner, its outer
+  robots are pushed into the walls (measured on the validation layouts, ``random`` maps: with
+  the robot-robot collisions switched off the deaths stay, so they are wall contacts);
 * a cell without a way (a robot next to a wall stands in a blocked cell) leads to the nearest
   cell with a way within :data:`REACH` cells (nearer offsets first), so a swarm pressed
   against a wall still knows the way;
@@ -80,9 +88,10 @@ def _heap_less(hd, hk, a, b):
 
 
 @nb.njit(cache=True, nogil=True)
-def _shortest_ways(free, goal):
-    """``(dist, nxt)`` over the flat cells ``i * ny + j``: the length (cells) of the shortest
-    8-connected way to a ``goal`` cell through ``free`` cells, and the next cell on it (-1: none,
+def _shortest_ways(free, goal, cost):
+    """``(dist, nxt)`` over the flat cells ``i * ny + j``: the cost of the cheapest 8-connected
+    way to a ``goal`` cell through ``free`` cells (a step's length in cells times ``cost`` of the
+    cell it enters, ``(nx * ny,)``; all ones: the length), and the next cell on it (-1: none,
     or a goal cell). Dijkstra with a binary heap keyed by ``(distance, cell)``: the pops come in
     the order of those keys, whatever the heap's layout, so the ways are unique."""
     nx, ny = free.shape
@@ -133,8 +142,8 @@ def _shortest_ways(free, goal):
                     continue
                 if di != 0 and dj != 0 and not (free[i + di, j] and free[i, j + dj]):
                     continue  # no corner cutting past a blocked side cell
-                step = diag if (di != 0 and dj != 0) else 1.0
                 q = a * ny + b
+                step = (diag if (di != 0 and dj != 0) else 1.0) * cost[q]
                 if d + step < dist[q]:
                     dist[q] = d + step
                     nxt[q] = k
@@ -177,22 +186,40 @@ def _lead_wayless(dist: np.ndarray, nxt: np.ndarray, nx: int, ny: int) -> np.nda
     return out
 
 
-def build_route_field(scenario: Scenario, clearance: float, lookahead: float, cell: float = GRID_CELL) -> RouteField:
+def margin_costs(free: np.ndarray, cell: float, margin: float, margin_cost: float) -> np.ndarray:
+    """``(nx * ny,)`` the cost factor of a step into each cell (the module docstring): ``1 + C (1 - d / M)``
+    within ``margin`` M of the nearest blocked cell (d: the octile distance between cell centres,
+    m), 1 beyond it, or everywhere when ``margin`` is 0 or no cell is blocked."""
+    nx, ny = free.shape
+    if margin <= 0.0 or free.all():
+        return np.ones(nx * ny)
+    d, _ = _shortest_ways(np.ones_like(free), np.ascontiguousarray(~free), np.ones(nx * ny))
+    return 1.0 + margin_cost * np.clip(1.0 - d * cell / margin, 0.0, 1.0)
+
+
+def build_route_field(scenario: Scenario, clearance: float, lookahead: float, margin: float = 0.0,
+                      margin_cost: float = 0.0, cell: float = GRID_CELL) -> RouteField:
     """The :class:`RouteField` of ``scenario`` (the module docstring); use :meth:`Scenario.route_field`,
     which caches it.
 
     Args:
         clearance: the distance (m) the way keeps from every static edge, beyond half a cell.
         lookahead: D, how far ahead on the way the waypoint lies (m, > 0).
+        margin: M, how far from the blocked cells (m) the way prefers to stay (0: the shortest way).
+        margin_cost: C, the extra cost of a step next to a blocked cell, per unit of length.
         cell: the grid's cell side (m).
     """
     if not (math.isfinite(lookahead) and lookahead > 0.0):
         raise ValueError(f"route lookahead must be a finite distance > 0 m, got {lookahead!r}")
+    for name, value in (("margin", margin), ("margin cost", margin_cost)):
+        if not (math.isfinite(value) and value >= 0.0):
+            raise ValueError(f"route {name} must be finite and >= 0, got {value!r}")
     xs, ys, free = free_grid(scenario, clearance, cell)
     nx, ny = len(xs), len(ys)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     goal = (gx - scenario.target[0]) ** 2 + (gy - scenario.target[1]) ** 2 <= scenario.target_radius ** 2
-    dist, nxt = _shortest_ways(np.ascontiguousarray(free), np.ascontiguousarray(goal))
+    free = np.ascontiguousarray(free)
+    dist, nxt = _shortest_ways(free, np.ascontiguousarray(goal), margin_costs(free, cell, margin, margin_cost))
     nxt = _lead_wayless(dist, nxt, nx, ny)
     # walk every cell's way until `lookahead` metres were walked or the way ends (a goal cell)
     ci, cj = np.divmod(np.arange(nx * ny), ny)
