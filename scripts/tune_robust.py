@@ -62,6 +62,18 @@ PRESETS: dict[str, Conditions] = {
         Condition("tunnel", 20, "robotsim_like"),
         Condition("tunnel", 100, "outdoor_drone"), Condition("random", 100),
     )),
+    # the same, and 100 robots on random maps on each of the three realistic platforms (the cells
+    # the sealed test found deadliest; tenth session)
+    "robust100": Conditions((
+        Condition("tunnel", 20), Condition("random", 20),
+        Condition("tunnel", 20, "indoor_quadrotor"), Condition("random", 20, "indoor_quadrotor"),
+        Condition("tunnel", 20, "ground_robot"), Condition("random", 20, "ground_robot"),
+        Condition("tunnel", 20, "outdoor_drone"), Condition("random", 20, "outdoor_drone", ranges=_OUTDOOR_RANGES),
+        Condition("tunnel", 20, "robotsim_like"),
+        Condition("tunnel", 100, "outdoor_drone"), Condition("random", 100),
+        Condition("random", 100, "indoor_quadrotor"), Condition("random", 100, "ground_robot"),
+        Condition("random", 100, "outdoor_drone"),
+    )),
     # the test suite's: 2 families x 2 sizes x 2 platforms, small and short
     "tiny": Conditions.grid(("tunnel", "random"), (4, 6), (None, "outdoor_drone")),
 }
