@@ -52,28 +52,22 @@ CONTROLLER = {"delay_compensation": 1.0}
 
 _OUTDOOR_RANGES = {"comm_delay": (0.0, 0.4), "relaxation_time": (0.0, 0.3), "position_noise": (0.0, 0.1)}
 
+#: What brian-robust is tuned on: both families the targets name, both sizes, every platform.
+_ROBUST = Conditions((
+    Condition("tunnel", 20), Condition("random", 20),
+    Condition("tunnel", 20, "indoor_quadrotor"), Condition("random", 20, "indoor_quadrotor"),
+    Condition("tunnel", 20, "ground_robot"), Condition("random", 20, "ground_robot"),
+    Condition("tunnel", 20, "outdoor_drone"), Condition("random", 20, "outdoor_drone", ranges=_OUTDOOR_RANGES),
+    Condition("tunnel", 20, "robotsim_like"),
+    Condition("tunnel", 100, "outdoor_drone"), Condition("random", 100),
+))
+
 PRESETS: dict[str, Conditions] = {
-    # what brian-robust was tuned on: both families the targets name, both sizes, every platform
-    "robust": Conditions((
-        Condition("tunnel", 20), Condition("random", 20),
-        Condition("tunnel", 20, "indoor_quadrotor"), Condition("random", 20, "indoor_quadrotor"),
-        Condition("tunnel", 20, "ground_robot"), Condition("random", 20, "ground_robot"),
-        Condition("tunnel", 20, "outdoor_drone"), Condition("random", 20, "outdoor_drone", ranges=_OUTDOOR_RANGES),
-        Condition("tunnel", 20, "robotsim_like"),
-        Condition("tunnel", 100, "outdoor_drone"), Condition("random", 100),
-    )),
+    "robust": _ROBUST,
     # the same, and 100 robots on random maps on each of the three realistic platforms (the cells
-    # the sealed test found deadliest; tenth session)
-    "robust100": Conditions((
-        Condition("tunnel", 20), Condition("random", 20),
-        Condition("tunnel", 20, "indoor_quadrotor"), Condition("random", 20, "indoor_quadrotor"),
-        Condition("tunnel", 20, "ground_robot"), Condition("random", 20, "ground_robot"),
-        Condition("tunnel", 20, "outdoor_drone"), Condition("random", 20, "outdoor_drone", ranges=_OUTDOOR_RANGES),
-        Condition("tunnel", 20, "robotsim_like"),
-        Condition("tunnel", 100, "outdoor_drone"), Condition("random", 100),
-        Condition("random", 100, "indoor_quadrotor"), Condition("random", 100, "ground_robot"),
-        Condition("random", 100, "outdoor_drone"),
-    )),
+    # the sealed test found deadliest; tried in the tenth session, not shipped: docs/rule-models.md)
+    "robust100": Conditions(_ROBUST.cells + tuple(Condition("random", 100, p)
+                                                  for p in ("indoor_quadrotor", "ground_robot", "outdoor_drone"))),
     # the test suite's: 2 families x 2 sizes x 2 platforms, small and short
     "tiny": Conditions.grid(("tunnel", "random"), (4, 6), (None, "outdoor_drone")),
 }
