@@ -184,10 +184,11 @@ def controller(args: argparse.Namespace) -> dict[str, float]:
     """The controller settings every candidate flies with: :data:`CONTROLLER`, and ``--route-lookahead``,
     ``--route-margin`` and ``--route-margin-cost`` when given (runs without them record none)."""
     out = dict(CONTROLLER)
-    for name in ("route_lookahead", "route_margin", "route_margin_cost"):
-        value = getattr(args, name)
-        if value:
-            out[name] = value
+    for name in ("route_lookahead", "route_margin"):  # (0: off, recorded as absent)
+        if getattr(args, name):
+            out[name] = getattr(args, name)
+    if args.route_margin_cost is not None:  # (0 is a cost: recorded)
+        out["route_margin_cost"] = args.route_margin_cost
     return out
 
 

@@ -319,9 +319,14 @@ def test_episode_groups_whose_last_episode_stops_at_a_chunk_end(monkeypatch):
     sc = make_scenario("tunnel", 6, cfg)
     w = np.tile(flock_envs.brian(20), (2, 1))
 
+    starts = []  # the first column of every chunk the compiled loop flies
+    fly_rows = Simulator._fly_rows
+    monkeypatch.setattr(Simulator, "_fly_rows", lambda self, k0, *a: starts.append(k0) or fly_rows(self, k0, *a))
+
     def flown(workers, chunk):
         monkeypatch.setattr(dynamics, "episode_workers", lambda batch, robots: workers)
         monkeypatch.setattr(dynamics, "REBALANCE_STEPS", chunk)
+        starts.clear()
         sim = Simulator(sc, cfg, spawn_batch(sc, 6, cfg, [0, 0]))  # two copies of one episode
         sim.run(w)
         return sim
@@ -329,8 +334,11 @@ def test_episode_groups_whose_last_episode_stops_at_a_chunk_end(monkeypatch):
     one = flown(1, dynamics.REBALANCE_STEPS)
     end = one.state.steps
     assert 0 < end < one.max_steps and one.done
-    for chunk in (end - 1, end):  # (the compiled loop starts after the first step, taken in Python)
+    first = starts[0]  # (the compiled loop starts after the steps taken in Python)
+    for chunk in (end - first, end):
         two = flown(2, chunk)
+        if chunk == end - first:  # the first chunk ends where both episodes stop
+            assert starts == [first, first]
         assert two.state.steps == end and two.done
         np.testing.assert_array_equal(two.state.pos, one.state.pos)
         np.testing.assert_array_equal(two.series.n_arrived, one.series.n_arrived)

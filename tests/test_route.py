@@ -182,6 +182,9 @@ def test_the_route_changes_the_flight_and_a_layout_batch_must_match_it():
     with pytest.raises(ValueError, match="route fields of lookahead 0.0 m.*route is lookahead 4.0 m"):
         sense(pos, pos, np.ones((1, 1), dtype=bool), plain, cfg)
     shortest = LayoutBatch.of(sc, 1, reach=cfg.r_obstacle, route=cfg.route_key)
+    assert LayoutBatch.of(sc, 1, reach=cfg.r_obstacle, route=(4.0, cfg.clearance, 0.0, 6.0)).route == cfg.route_key
+    with pytest.raises(TypeError, match="route must be SimConfig.route_key"):
+        LayoutBatch.of(sc, 1, reach=cfg.r_obstacle, route=4.0)
     with pytest.raises(ValueError, match="margin 0.0 m, margin cost 0.0 for a config whose route is .*margin 3.0 m"):
         sense(pos, pos, np.ones((1, 1), dtype=bool), shortest, cfg.replace(route_margin=3.0))
     margined = evaluate(flock_envs.BREAM, scenario="random", n_agents=8, seeds=[5008], time_limit=40.0,

@@ -109,7 +109,15 @@ class LayoutBatch:
         movers = [m for sc in distinct for m in sc.moving]
         mseg = segments_of([m.shape for m in movers])
         layout_mv = np.cumsum([0] + [len(sc.moving) for sc in distinct]).astype(np.int64)
-        lookahead, clearance, margin, margin_cost = route
+        if not (isinstance(route, tuple) and len(route) == 4):
+            raise TypeError(f"LayoutBatch.of: route must be SimConfig.route_key, a tuple (lookahead, clearance, "
+                            f"margin, margin_cost), got {route!r}")
+        lookahead, clearance, margin, margin_cost = (float(v) for v in route)
+        if lookahead <= 0:  # (as SimConfig.route_key: no field, nothing else counts)
+            clearance = margin = margin_cost = 0.0
+        elif margin <= 0:
+            margin = margin_cost = 0.0
+        route = (lookahead, clearance, margin, margin_cost)
         fields = [sc.route_field(clearance, lookahead, margin, margin_cost) for sc in distinct] if lookahead > 0 else []
         rows = np.cumsum([0] + [f.nx * f.ny for f in fields]).astype(np.int64)
         return cls(layouts=tuple(distinct), member=member,
@@ -118,7 +126,7 @@ class LayoutBatch:
                    route_nx=np.array([f.nx for f in fields], dtype=np.int64),
                    route_ny=np.array([f.ny for f in fields], dtype=np.int64), route_first=rows[:-1],
                    route_way=np.ascontiguousarray(cat([f.way for f in fields]) if fields else np.empty((0, 2))),
-                   route=tuple(float(v) for v in route) if fields else (0.0, 0.0, 0.0, 0.0),
+                   route=route,
                    mv_a=np.ascontiguousarray(mseg.a.reshape(-1, 2)), mv_b=np.ascontiguousarray(mseg.b.reshape(-1, 2)),
                    mv_normal=np.ascontiguousarray(mseg.normal.reshape(-1, 2)), mv_start=mseg.start.astype(np.int64),
                    mv_bbox=np.ascontiguousarray(mseg.bbox.reshape(-1, 4)),
