@@ -257,6 +257,18 @@ def _p(default: float, unit: str, low: float, high: float, doc: str, *, integer:
                                             "integer": integer})
 
 
+def route_key(lookahead: float, clearance: float, margin: float, margin_cost: float) -> tuple[float, float, float, float]:
+    """The settings a route field depends on, ``(lookahead, clearance, margin, margin_cost)`` as floats
+    (m, m, m, 1): all 0 without a lookahead (no field), the margin's two 0 without a margin (the
+    shortest way, whatever its cost). :attr:`SimConfig.route_key`, the layout batch and the
+    scenario's field cache all key on it."""
+    if lookahead <= 0:
+        return (0.0, 0.0, 0.0, 0.0)
+    if margin <= 0:
+        return (float(lookahead), float(clearance), 0.0, 0.0)
+    return (float(lookahead), float(clearance), float(margin), float(margin_cost))
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Physical and simulation constants (the one declaration of each).
@@ -451,10 +463,7 @@ class SimConfig:
         """What the route field of ``route_lookahead`` depends on: ``(lookahead, clearance, margin,
         margin_cost)`` (m, m, m, 1); all 0 when the target term points straight at the target, the
         margin's two 0 without a margin."""
-        if self.route_lookahead <= 0:
-            return (0.0, 0.0, 0.0, 0.0)
-        margin = (float(self.route_margin), float(self.route_margin_cost)) if self.route_margin > 0 else (0.0, 0.0)
-        return (float(self.route_lookahead), float(self.clearance)) + margin
+        return route_key(self.route_lookahead, self.clearance, self.route_margin, self.route_margin_cost)
 
     @property
     def confined_cos_half(self) -> float:

@@ -321,8 +321,7 @@ class RobotController:
         self._target = np.asarray(self.scenario.target, dtype=np.float64)
         c = self.config
         # the way around the obstacles, for f5 along it (route_lookahead > 0)
-        lookahead, clearance, margin, margin_cost = c.route_key
-        self._route = self.scenario.route_field(clearance, lookahead, margin, margin_cost) if lookahead > 0 else None
+        self._route = self.scenario.route_of(c.route_key)
         self._dv_max = c.a_max * c.dt
         self.max_age = (c.comm_delay_steps * c.dt + 0.5 * c.dt) if max_age is None else _time(max_age, "max_age")
         self.reset()

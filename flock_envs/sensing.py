@@ -778,8 +778,7 @@ def sense_reference(pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
         rt = np.sqrt(to_t[:, 0] * to_t[:, 0] + to_t[:, 1] * to_t[:, 1])
         unit = np.where(rt[:, None] > 0, to_t / np.where(rt > 0, rt, 1.0)[:, None], 0.0)
         if config.route_lookahead > 0:  # f5 at the waypoint on the way around, where there is one
-            lookahead, clearance, margin, margin_cost = config.route_key
-            way = layouts[b].route_field(clearance, lookahead, margin, margin_cost).waypoints(p) - p
+            way = layouts[b].route_of(config.route_key).waypoints(p) - p
             dw = np.sqrt(way[:, 0] * way[:, 0] + way[:, 1] * way[:, 1])
             use = dw > 0  # (False for NaN)
             unit[use] = way[use] / dw[use, None]

@@ -14,7 +14,7 @@ import numba as nb
 import numpy as np
 
 from ..geometry import EdgeGrid, MovingObstacle, Segments, as_polygon, inside_polygon, segments_of
-from ..params import SimConfig, check_int
+from ..params import SimConfig, check_int, route_key
 from .grid import flood_fill, free_grid
 from .route import RouteField, build_route_field
 
@@ -183,10 +183,16 @@ class Scenario:
         """The way around the static obstacles to the target (:mod:`~flock_envs.scenarios.route`),
         keeping ``clearance`` (m), each cell's waypoint ``lookahead`` m ahead on it, preferring to
         stay ``margin`` m from the blocked cells at an extra cost ``margin_cost`` (built once)."""
-        key = ("route", float(clearance), float(lookahead), float(margin), float(margin_cost) if margin > 0 else 0.0)
+        key = ("route",) + route_key(lookahead, clearance, margin, margin_cost)
         if key not in self._grids:
             self._grids[key] = build_route_field(self, clearance, lookahead, margin, margin_cost)
         return self._grids[key]
+
+    def route_of(self, key: tuple[float, float, float, float]) -> "RouteField | None":
+        """The route field of a :attr:`SimConfig.route_key` ``(lookahead, clearance, margin, margin_cost)``;
+        None when it has no lookahead (f5 straight at the target)."""
+        lookahead, clearance, margin, margin_cost = key
+        return self.route_field(clearance, lookahead, margin, margin_cost) if lookahead > 0 else None
 
     def fingerprint(self) -> str:
         """A digest of the geometry (obstacles, start region, target, bounds): equal layouts share it."""

@@ -8,6 +8,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from ..geometry import segments_of
+from ..params import route_key
 from .model import Scenario
 
 
@@ -112,13 +113,8 @@ class LayoutBatch:
         if not (isinstance(route, tuple) and len(route) == 4):
             raise TypeError(f"LayoutBatch.of: route must be SimConfig.route_key, a tuple (lookahead, clearance, "
                             f"margin, margin_cost), got {route!r}")
-        lookahead, clearance, margin, margin_cost = (float(v) for v in route)
-        if lookahead <= 0:  # (as SimConfig.route_key: no field, nothing else counts)
-            clearance = margin = margin_cost = 0.0
-        elif margin <= 0:
-            margin = margin_cost = 0.0
-        route = (lookahead, clearance, margin, margin_cost)
-        fields = [sc.route_field(clearance, lookahead, margin, margin_cost) for sc in distinct] if lookahead > 0 else []
+        route = route_key(*route)
+        fields = [sc.route_of(route) for sc in distinct] if route[0] > 0 else []
         rows = np.cumsum([0] + [f.nx * f.ny for f in fields]).astype(np.int64)
         return cls(layouts=tuple(distinct), member=member,
                    route_origin=np.array([f.origin for f in fields], dtype=np.float64).reshape(-1, 2),
