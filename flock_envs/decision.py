@@ -87,6 +87,10 @@ def decide(weights: np.ndarray, sensing: Sensing, config: SimConfig) -> np.ndarr
 #: Index of each own parameter of ``gflock-brake`` in its ``extra`` block.
 (F_GAIN, F_OFFSET, F_ACCEL, F_SLOPE, F_SLACK, S_GAIN, S_OFFSET, S_ACCEL, S_SLOPE, S_SPEED) = range(10)
 CAP_FIRST = 10
+#: Index of each own parameter of ``gflock-guard`` (``gflock-brake``'s, then these): the hard guard.
+(G_WALL_OFFSET, G_WALL_ACCEL, G_NB_OFFSET, G_NB_ACCEL, G_NB_RANGE, G_SLOPE) = range(CAP_FIRST + N_RULES,
+                                                                                CAP_FIRST + N_RULES + 6)
+GUARD_FIRST = G_WALL_OFFSET
 
 
 @nb.njit(cache=True, inline="always")
@@ -259,6 +263,139 @@ def _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R):
 
 
 @nb.njit(cache=True, inline="always")
+def dv_limited(ddx, ddy, dv_max):
+    """``(ddx, ddy)`` scaled down to length ``dv_max = a_max * dt`` if longer (the acceleration limit)."""
+    m = math.sqrt(ddx * ddx + ddy * ddy)
+    if m > dv_max:
+        if m == math.inf:  # the squares overflowed: scale down first (exact, a power of 2)
+            ddx *= 2.0 ** -600
+            ddy *= 2.0 ** -600
+            m = math.sqrt(ddx * ddx + ddy * ddy)
+        ddx *= dv_max / m
+        ddy *= dv_max / m
+    return ddx, ddy
+
+
+@nb.njit(cache=True, inline="always")
+def _cut(gx, gy, ux, uy, d, offset, accel, slope):
+    """How much faster than ``braking_curve(d - offset)`` the velocity ``(gx, gy)`` approaches along
+    ``-(ux, uy)`` (0 when it does not): the guard's correction along ``(ux, uy)``."""
+    return max(0.0, -(gx * ux + gy * uy) - braking_curve(d - offset, accel, slope))
+
+
+@nb.njit(cache=True, inline="always")
+def _neighbour_guard(cx_, cy_, id_, nn, vel, b, i, px, py, gx, gy, x, r2, key, sample, R):
+    """``gflock-guard``'s neighbour guard of the new velocity ``(gx, gy)``: for every window neighbour
+    within the guard's range (at most R2; with ``R.links``, whose message arrived), the cut that brings its
+    approach speed relative to the neighbour's velocity down to the braking curve, along the
+    neighbour-to-robot direction. Every cut is taken against the same ``(gx, gy)``; returns their
+    sum (so no order of the neighbours matters but the sum's rounding)."""
+    rng = min(x[G_NB_RANGE], r2)
+    rng2 = rng * rng
+    sx = 0.0
+    sy = 0.0
+    for m in range(nn):
+        j = id_[m]
+        ex = px - cx_[m]
+        ey = py - cy_[m]
+        dsq = ex * ex + ey * ey
+        if j == i or dsq >= rng2 or dsq == 0.0:
+            continue
+        if R.links and not link_kept(key, sample, i, j, dsq, R):
+            continue
+        d = math.sqrt(dsq)
+        c = _cut(gx - vel[b, j, 0], gy - vel[b, j, 1], ex / d, ey / d, d, x[G_NB_OFFSET], x[G_NB_ACCEL], x[G_SLOPE])
+        sx += c * ex / d
+        sy += c * ey / d
+    return sx, sy
+
+
+@nb.njit(cache=True, inline="always")
+def _wall_cut(gx, gy, ex, ey, d, nx, ny, x, sx, sy, worst, wx, wy):
+    """One obstacle's wall-guard cut folded into the sums ``(sx, sy)`` and the largest cut so far
+    ``(worst, wx, wy)`` (its direction: from the obstacle's nearest point to the robot)."""
+    ux = ex / d if d > 0.0 else nx
+    uy = ey / d if d > 0.0 else ny
+    c = _cut(gx, gy, ux, uy, d, x[G_WALL_OFFSET], x[G_WALL_ACCEL], x[G_SLOPE])
+    if c > worst:
+        return sx + c * ux, sy + c * uy, c, ux, uy
+    return sx + c * ux, sy + c * uy, worst, wx, wy
+
+
+@nb.njit(cache=True, inline="always")
+def _wall_guard(b, px, py, gx, gy, x, t_sense, r3sq, L, S, R):
+    """``gflock-guard``'s wall guard of the new velocity ``(gx, gy)``: the cut of its approach speed to
+    every obstacle within R3 (found as :func:`_wall_braking` finds them) down to the braking
+    curve. Returns the cuts' sum and the largest one's direction ``(wx, wy)`` (0 without a cut)."""
+    sx = 0.0
+    sy = 0.0
+    worst = 0.0
+    wx = 0.0
+    wy = 0.0
+    lay = L.member[b]
+    fx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
+    fy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
+    if fx >= 0.0 and fy >= 0.0 and fx < L.grid_nx[lay] and fy < L.grid_ny[lay]:
+        c = L.grid_first[lay] + int(fx) * L.grid_ny[lay] + int(fy)
+        q = L.grid_start[c]
+        q_end = L.grid_start[c + 1]
+        while q < q_end:  # one run of listed edges per polygon: its nearest point
+            poly = L.seg_poly[L.grid_edges[q]]
+            best = np.inf
+            bqx = 0.0
+            bqy = 0.0
+            bs = 0
+            while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
+                best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
+                q += 1
+            if best < r3sq:
+                sx, sy, worst, wx, wy = _wall_cut(gx, gy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0],
+                                                  L.normal[bs, 1], x, sx, sy, worst, wx, wy)
+    for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, where they are now
+        ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
+        lx = px - ox
+        ly = py - oy
+        best = np.inf
+        bqx = 0.0
+        bqy = 0.0
+        bs = 0
+        for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
+            best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
+        if best < r3sq:
+            sx, sy, worst, wx, wy = _wall_cut(gx, gy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
+                                              L.mv_normal[bs, 1], x, sx, sy, worst, wx, wy)
+    if R.on:  # failed robots: point obstacles where they stopped
+        for q in range(S.fail_count[b]):
+            f = S.fail_index[b, q]
+            ex = px - S.pos[b, f, 0]
+            ey = py - S.pos[b, f, 1]
+            dsq = ex * ex + ey * ey
+            if dsq < r3sq:
+                sx, sy, worst, wx, wy = _wall_cut(gx, gy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x, sx, sy, worst, wx, wy)
+    return sx, sy, wx, wy
+
+
+@nb.njit(cache=True, inline="always")
+def _guarded(ddx, ddy, wx, wy, dv_max):
+    """A guarded velocity change within the acceleration limit ``dv_max``, the wall first: its
+    component along the largest wall cut's direction ``(wx, wy)`` (a unit vector, or 0) is kept
+    (up to ``dv_max``) and the rest shortened to fit."""
+    m = math.sqrt(ddx * ddx + ddy * ddy)
+    if m <= dv_max:
+        return ddx, ddy
+    dn = ddx * wx + ddy * wy
+    if dn >= dv_max:
+        return dv_max * wx, dv_max * wy
+    dn = max(dn, 0.0)
+    tx = ddx - dn * wx
+    ty = ddy - dn * wy
+    tm = math.sqrt(tx * tx + ty * ty)
+    room = math.sqrt(dv_max * dv_max - dn * dn)
+    k = room / tm if tm > room else 1.0
+    return dn * wx + k * tx, dn * wy + k * ty
+
+
+@nb.njit(cache=True, inline="always")
 def _speed_cap(vx, vy, share, v_max):
     """The velocity change that brings a robot faster than ``share * v_max`` (its context's cap) back to it."""
     cap = share * v_max
@@ -279,11 +416,13 @@ class BrakeParams(NamedTuple):
     v_max: float  # speed limit (m/s): the caps are shares of it
     r2: float  # R2: neighbours within it brake against each other (m)
     r3: float  # R3: obstacles within it brake the robot (m)
+    a_max: float  # acceleration limit (m/s^2): the guard's change stays within a_max * dt
 
     @classmethod
     def of(cls, config: SimConfig) -> "BrakeParams":
         c = config
-        return cls(float(c.dt * c.gain), float(c.dt), float(c.v_max), float(c.r_attraction), float(c.r_obstacle))
+        return cls(float(c.dt * c.gain), float(c.dt), float(c.v_max), float(c.r_attraction), float(c.r_obstacle),
+                   float(c.a_max))
 
 
 @nb.njit(parallel=True, cache=True)
@@ -314,6 +453,9 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     B, N = context.shape
     r2sq = r2 * r2
     r3sq = r3 * r3
+    guard = extra.shape[1] > GUARD_FIRST  # gflock-guard's rows are longer than gflock-brake's
+    relaxed = R.on and R.relax < 1.0  # with inertia the change goes to the command
+    dv_max = P.a_max * dt
     n_tasks = (B * N + ROBOTS_PER_TASK - 1) // ROBOTS_PER_TASK
     for task in nb.prange(n_tasks):  # tasks of robots, each with its own scratch for the neighbour factors
         work = np.empty((5, min(N, SCRATCH_NEIGHBOURS)))
@@ -344,5 +486,15 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                                r2sq, x, S.key[b], sample, R, work, pick)
             sx, sy = _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R)
             kx, ky = _speed_cap(vx, vy, x[CAP_FIRST + context[b, i]], v_max)
-            dv[b, i, 0] = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
-            dv[b, i, 1] = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
+            ddx = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
+            ddy = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
+            if guard:  # gflock-guard: the hard guard on the new velocity (the command, with inertia)
+                ddx, ddy = dv_limited(ddx, ddy, dv_max)
+                gx = (S.cmd[b, i, 0] if relaxed else vx) + ddx
+                gy = (S.cmd[b, i, 1] if relaxed else vy) + ddy
+                nx, ny = _neighbour_guard(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py,
+                                          gx, gy, x, r2, S.key[b], sample, R)
+                wsx, wsy, wx, wy = _wall_guard(b, px, py, gx + nx, gy + ny, x, t_sense, r3sq, L, S, R)
+                ddx, ddy = _guarded(ddx + (nx + wsx), ddy + (ny + wsy), wx, wy, dv_max)
+            dv[b, i, 0] = ddx
+            dv[b, i, 1] = ddy

@@ -36,7 +36,7 @@ from .geometry import motion_offset, path_contact, ray_crosses, seg_nearest
 from .params import N_RULES, N_TERMS, N_WEIGHTS, SimConfig, as_real_array, check_memory
 from .realism import (STREAM_ACCEL, STREAM_FAILURE, Percept, RealParams, flow_at, gust_step, initial_gust, normal2,
                       perceive, uniform)
-from .decision import BrakeParams, _brake_kernel, _rule_dv, combine, decide, rule_weights  # noqa: F401 (re-exported)
+from .decision import BrakeParams, _brake_kernel, _rule_dv, combine, decide, dv_limited, rule_weights  # noqa: F401 (re-exported)
 from .scenarios import LayoutArrays, Scenario
 from .sensing import SenseParams, Sensing, SortRows, SortedSwarm, _sense_kernel, _sort_by_x, layout_batch
 from .state import Series, SeriesColumns, StateArrays, SwarmState
@@ -182,20 +182,6 @@ def _polygon_contact(sx, sy, ex, ey, seg_a, seg_b, lo, hi, radius, end_radius2):
 
 
 @nb.njit(cache=True, inline="always")
-def _dv_limited(ddx, ddy, dv_max):
-    """``(ddx, ddy)`` scaled down to length ``dv_max = a_max * dt`` if longer (the acceleration limit)."""
-    m = math.sqrt(ddx * ddx + ddy * ddy)
-    if m > dv_max:
-        if m == math.inf:  # the squares overflowed: scale down first (exact, a power of 2)
-            ddx *= 2.0 ** -600
-            ddy *= 2.0 ** -600
-            m = math.sqrt(ddx * ddx + ddy * ddy)
-        ddx *= dv_max / m
-        ddy *= dv_max / m
-    return ddx, ddy
-
-
-@nb.njit(cache=True, inline="always")
 def _speed_limited(vx, vy, v_max):
     """``(vx, vy)`` scaled down to speed ``v_max`` if faster."""
     sp = math.sqrt(vx * vx + vy * vy)
@@ -270,7 +256,7 @@ def _move(b, i, k, lay, dv, weights, context, features, pos, vel, cmd, gust, key
     else:
         ddx = dv[b, i, 0]
         ddy = dv[b, i, 1]
-    ddx, ddy = _dv_limited(ddx, ddy, P.a_max * P.dt)
+    ddx, ddy = dv_limited(ddx, ddy, P.a_max * P.dt)
     if R.on:
         vx, vy, mx, my = _real_velocity(b, i, k, ddx, ddy, vel, cmd, keys, P, R)
         wx, wy = flow_at(pos[b, i, 0], pos[b, i, 1], b, lay, gust, R, L)

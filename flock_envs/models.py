@@ -1,7 +1,7 @@
 """Rule models: what a parameter vector means, as objects, with one registry.
 
 A rule model names, once, every parameter a tuner searches over (name, unit, bounds,
-default) and says how a robot turns its perception into a velocity change. Two ship:
+default) and says how a robot turns its perception into a velocity change. Three ship:
 
 * ``"gflock"`` (the default): the paper's eq. (1), the 20 context weights and nothing else.
   Its vectors are the 20-vectors every face has always taken, flown bit for bit as before.
@@ -24,6 +24,15 @@ default) and says how a robot turns its perception into a velocity change. Two s
   ``D(r, a, p)`` is robotsim's braking curve: 0 for r <= 0, ``r p`` while ``r p < a / p``,
   else ``sqrt(2 a r - a^2 / p^2)``. With every gain 0 and every cap 1 the model is the paper's,
   bit for bit (tested).
+* ``"gflock-guard"``: ``gflock-brake`` plus a hard guard of the new velocity (the command, with
+  inertia) after the acceleration limit. Against every neighbour within ``guard.neighbour_range``
+  the approach speed relative to its velocity is cut to ``D(r - guard.neighbour_offset, a_n, p)``;
+  then against every obstacle within R3 (static, moving, failed robots) the approach speed to
+  its nearest point is cut to ``D(d - guard.wall_offset, a_w, p)``. The cuts are summed, and the
+  change kept within ``a_max * dt`` with the largest wall cut's component first. The soft
+  braking terms can be outweighed by the rest of eq. (1) (attraction, the target, a crowd's
+  repulsion pushing a robot at a wall); the guard cannot: with exact perception a robot never
+  closes on a wall faster than it can brake.
 
 A model's vector is its 20 weights (``params.WEIGHTS`` order) followed by its own
 parameters (:attr:`RuleModel.extra`). Every face takes ``model=`` (a name or object); a rules
@@ -39,8 +48,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .decision import (CAP_FIRST, F_ACCEL, F_GAIN, F_OFFSET, F_SLACK, F_SLOPE, S_ACCEL, S_GAIN,  # noqa: F401
-                       S_OFFSET, S_SLOPE, S_SPEED, _excess, _shill, braking_curve)
+from .decision import (CAP_FIRST, F_ACCEL, F_GAIN, F_OFFSET, F_SLACK, F_SLOPE, G_NB_ACCEL, G_NB_OFFSET,  # noqa: F401
+                       G_NB_RANGE, G_SLOPE, G_WALL_ACCEL, G_WALL_OFFSET, GUARD_FIRST, S_ACCEL, S_GAIN, S_OFFSET,
+                       S_SLOPE, S_SPEED, _excess, _shill, braking_curve)
 from .geometry import seg_nearest
 from .params import (N_RULES, N_TERMS, N_WEIGHTS, RULES, WEIGHT_HIGH, WEIGHT_LOW, WEIGHT_NAMES, _short, as_real_array,
                      validate_weights)
@@ -231,8 +241,11 @@ class BrakeRobotModel:
     within R3, the robot minus its nearest point and that edge's outward normal.
     """
 
+    #: The rule model whose vectors it takes (a subclass names its own).
+    model_name = "gflock-brake"
+
     def __init__(self, vector: Any):
-        w, x = BRAKE.split(vector)
+        w, x = get_rule_model(self.model_name).split(vector)
         self.weights = w[0].reshape(N_RULES, N_TERMS)
         self.x = x[0]
 
@@ -258,15 +271,111 @@ class BrakeRobotModel:
         return (config.dt * config.gain) * base + config.dt * (x[F_GAIN] * fric + x[S_GAIN] * shill) + keep
 
 
+
+# --- the guarded braking model ---------------------------------------------------------------
+
+class GuardModel(BrakeModel):
+    """``gflock-brake`` plus a hard guard: no approach faster than a braking curve, to walls or neighbours."""
+
+    name = "gflock-guard"
+    doc = "gflock-brake + a hard braking-curve guard of the new velocity against neighbours and walls"
+    extra = BrakeModel.extra + (
+        ModelParam("guard.wall_offset", "m", 0.0, 2.0, 0.5,
+                   "distance from an obstacle at which no approach speed is allowed any more"),
+        ModelParam("guard.wall_accel", "m/s^2", 0.05, 8.0, 2.0, "deceleration of the wall guard's braking curve"),
+        ModelParam("guard.neighbour_offset", "m", 0.0, 2.0, 0.4,
+                   "distance from a neighbour at which no approach speed is allowed any more"),
+        ModelParam("guard.neighbour_accel", "m/s^2", 0.05, 8.0, 2.0,
+                   "deceleration of the neighbour guard's braking curve"),
+        ModelParam("guard.neighbour_range", "m", 0.0, 8.0, 2.0,
+                   "neighbours closer than this are guarded (at most R2; 0: no neighbour guard)"),
+        ModelParam("guard.slope", "1/s", 0.05, 10.0, 2.0, "slope of both guard curves' linear part"),
+    )
+
+    def robot_model(self, vector: Any) -> "GuardRobotModel":
+        return GuardRobotModel(vector)
+
+
+class GuardRobotModel(BrakeRobotModel):
+    """``gflock-guard`` for ONE robot: :class:`BrakeRobotModel`'s change, then :func:`guard_reference`
+    (reads the percept's ``commanded`` velocity, with inertia, as the kernel reads the command)."""
+
+    model_name = "gflock-guard"
+
+    def velocity_change(self, percept: Any, config: Any) -> np.ndarray:
+        dv = super().velocity_change(percept, config)
+        v = np.asarray(percept.velocity, dtype=np.float64)
+        base = v if getattr(percept, "commanded", None) is None else np.asarray(percept.commanded, dtype=np.float64)
+        nb = np.asarray(percept.neighbours, dtype=np.float64).reshape(-1, 4)
+        rel = np.column_stack([percept.position[0] - nb[:, 0], percept.position[1] - nb[:, 1], nb[:, 2:]])
+        walls = np.asarray(getattr(percept, "walls", np.zeros((0, 4))), dtype=np.float64).reshape(-1, 4)
+        return guard_reference(dv, base, rel, walls, self.x, config)
+
+
+def guard_reference(dv: np.ndarray, base: np.ndarray, neighbours: np.ndarray, walls: np.ndarray, x: np.ndarray,
+                    config: Any) -> np.ndarray:
+    """``gflock-guard``'s guard of one robot's velocity change, in numpy (the kernel's twin).
+
+    Args:
+        dv: ``(2,)`` ``gflock-brake``'s change; base: ``(2,)`` the velocity it goes to (the
+            command, with inertia).
+        neighbours: ``(k, 4)`` per neighbour within R2: the robot minus its position, its velocity.
+        walls: ``(m, 4)`` per obstacle within R3: the robot minus its nearest point, the edge's normal.
+        x: the model's own parameters (``GuardModel.extra`` order); config: the ``SimConfig``.
+
+    Returns:
+        ``(2,)`` the guarded change, within ``a_max * dt``.
+    """
+    def curve(r, a, p):
+        if r <= 0.0:
+            return 0.0
+        return r * p if r * p < a / p else math.sqrt(2.0 * a * r - a * a / (p * p))
+
+    def cut(g, u, d, offset, accel):  # the excess approach speed along -u
+        return max(0.0, -float(g @ u) - curve(d - offset, accel, x[G_SLOPE]))
+
+    dv_max = config.a_max * config.dt
+    m = math.hypot(dv[0], dv[1])
+    dd = dv * (dv_max / m) if m > dv_max else np.array(dv, dtype=np.float64)
+    g = base + dd
+    reach = min(x[G_NB_RANGE], config.r_attraction)
+    total = np.zeros(2)
+    for ex, ey, nvx, nvy in neighbours:
+        d = math.hypot(ex, ey)
+        if 0.0 < d < reach:
+            u = np.array([ex, ey]) / d
+            total = total + cut(g - np.array([nvx, nvy]), u, d, x[G_NB_OFFSET], x[G_NB_ACCEL]) * u
+    g_n = g + total
+    worst, w = 0.0, np.zeros(2)
+    for ex, ey, nx_, ny_ in walls:
+        d = math.hypot(ex, ey)
+        u = np.array([ex, ey]) / d if d > 0.0 else np.array([nx_, ny_])
+        c = cut(g_n, u, d, x[G_WALL_OFFSET], x[G_WALL_ACCEL])
+        total = total + c * u
+        if c > worst:
+            worst, w = c, u
+    dd = dd + total
+    if math.hypot(dd[0], dd[1]) <= dv_max:
+        return dd
+    dn = float(dd @ w)
+    if dn >= dv_max:
+        return dv_max * w
+    dn = max(dn, 0.0)
+    t = dd - dn * w
+    room = math.sqrt(dv_max * dv_max - dn * dn)
+    tm = math.hypot(t[0], t[1])
+    return dn * w + (room / tm if tm > room else 1.0) * t
+
+
 def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel: np.ndarray,
                     active: np.ndarray, context: np.ndarray, features: np.ndarray, seg_a: np.ndarray,
                     seg_b: np.ndarray, normals: np.ndarray, seg_poly: np.ndarray, config: Any) -> np.ndarray:
-    """The numpy twin of ``gflock-brake``'s velocity change (ideal perception, static obstacles).
+    """The numpy twin of ``gflock-brake``'s (and ``gflock-guard``'s) velocity change (ideal perception, static obstacles).
 
     Plain loops over robots and polygons (clear, slow): the tests hold the kernel to it.
 
     Args:
-        weights: ``(B, 20)``; extra: ``(B, len(BrakeModel.extra))``.
+        weights: ``(B, 20)``; extra: ``(B, len(BrakeModel.extra))`` (or ``GuardModel``'s).
         pos, vel: ``(B, N, 2)``; active: ``(B, N)``; context ``(B, N)``, features ``(B, N, 5, 2)``:
             the sensing of this state.
         seg_a, seg_b: ``(S, 2)`` the ends of every static edge of the (one) layout, ``normals``
@@ -302,6 +411,7 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
                     allowed = max(x[F_SLACK], curve(r - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
                     fric = fric + excess(v - vel[b, j], allowed)
             shill = np.zeros(2)
+            walls = []
             for poly in np.unique(seg_poly):
                 best, q_best, s_best = np.inf, None, -1
                 for s in np.flatnonzero(seg_poly == poly):
@@ -313,6 +423,7 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
                     d = math.sqrt(best)
                     u = (pos[b, i] - q_best) / d if d > 0 else normals[s_best]
                     shill = shill + excess(v - x[S_SPEED] * u, curve(d - x[S_OFFSET], x[S_ACCEL], x[S_SLOPE]))
+                    walls.append([*(pos[b, i] - q_best), *normals[s_best]])
             rule = weights[b].reshape(N_RULES, N_TERMS)[context[b, i]]
             base = rule[0] * features[b, i, 0]
             for k in range(1, N_TERMS):
@@ -322,6 +433,11 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
             sp = math.hypot(v[0], v[1])
             keep = -(sp - cap) / sp * v if share < 1.0 and sp > cap else np.zeros(2)
             out[b, i] = c.dt * c.gain * base + c.dt * (x[F_GAIN] * fric + x[S_GAIN] * shill) + keep
+            if len(x) > GUARD_FIRST:  # gflock-guard
+                others = [j for j in np.flatnonzero(active[b])
+                          if j != i and math.hypot(*(pos[b, j] - pos[b, i])) < c.r_attraction]
+                nb = np.array([[*(pos[b, i] - pos[b, j]), *vel[b, j]] for j in others]).reshape(-1, 4)
+                out[b, i] = guard_reference(out[b, i], v, nb, np.array(walls).reshape(-1, 4), x, c)
     return out
 
 
@@ -329,9 +445,10 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
 
 PAPER = PaperModel()
 BRAKE = BrakeModel()
+GUARD = GuardModel()
 
 #: The registered rule models, by name.
-RULE_MODELS: dict[str, RuleModel] = {m.name: m for m in (PAPER, BRAKE)}
+RULE_MODELS: dict[str, RuleModel] = {m.name: m for m in (PAPER, BRAKE, GUARD)}
 
 
 def register_rule_model(model: RuleModel) -> RuleModel:

@@ -31,7 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .dynamics import _dv_limited
+from .decision import dv_limited
 from .geometry import motion_offset
 from .params import N_RULES, N_TERMS, RULES, TERMS, SimConfig, as_real_array, validate_weights
 from .rulesets import RuleSet, ruleset
@@ -60,6 +60,8 @@ class RobotPercept:
         walls: ``(m, 4)`` per obstacle within R3: the robot minus its nearest point (in the
             obstacle's frame) and that edge's outward normal ``[ex, ey, nx, ny]`` (for models that
             brake before walls, such as ``gflock-brake``).
+        commanded: ``(2,)`` the velocity commanded last step, where the robot has inertia
+            (``relaxation_time > 0``: the velocity change goes to it); None: ``velocity``.
     """
 
     features: np.ndarray
@@ -69,6 +71,7 @@ class RobotPercept:
     neighbours: np.ndarray
     t: float
     walls: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    commanded: np.ndarray | None = None
 
     @property
     def context_name(self) -> str:
@@ -246,8 +249,8 @@ def speed_limited(v: np.ndarray, v_max: float) -> np.ndarray:
 
 def acceleration_limited(dv: np.ndarray, dv_max: float) -> np.ndarray:
     """``dv`` scaled down to length ``dv_max = a_max * dt`` if longer: the action layer's own limit
-    (``dynamics._dv_limited``), run as plain Python."""
-    return np.array(_dv_limited.py_func(float(dv[0]), float(dv[1]), dv_max))
+    (``decision.dv_limited``), run as plain Python."""
+    return np.array(dv_limited.py_func(float(dv[0]), float(dv[1]), dv_max))
 
 
 def robot_model_of(rules: RuleSet) -> RobotModel:
@@ -328,7 +331,7 @@ class RobotController:
 
     # ------------------------------------------------------------------ stateless
     def sense(self, position: Any, velocity: Any, neighbours: Any = None, t: float = 0.0, *,
-              neighbour_ids: Any = None) -> RobotPercept:
+              neighbour_ids: Any = None, commanded: Any = None) -> RobotPercept:
         """The rule vectors and context of a robot at ``position`` moving at ``velocity`` (time ``t``).
 
         Args:
@@ -338,6 +341,8 @@ class RobotController:
             t: the time (s): where the moving obstacles are.
             neighbour_ids: ``(k,)`` their ids, only to break the tie of a neighbour at
                 exactly this robot's position (see ``robot_id``).
+            commanded: ``(2,)`` the last command, with inertia (``relaxation_time > 0``); it
+                becomes :attr:`RobotPercept.commanded` (``gflock-guard`` guards it).
         """
         p = _vector(position, "position")
         v = _vector(velocity, "velocity")
@@ -452,7 +457,8 @@ class RobotController:
                 blocked = near_any
             context = OBSTACLE_SIDE if blocked else FREE_FLIGHT
         return RobotPercept(features=features, context=context, position=p, velocity=v,
-                            neighbours=nb[rsq < r2 * r2], t=t, walls=np.array(walls, dtype=np.float64).reshape(-1, 4))
+                            neighbours=nb[rsq < r2 * r2], t=t, walls=np.array(walls, dtype=np.float64).reshape(-1, 4),
+                            commanded=None if commanded is None else _vector(commanded, "commanded"))
 
     def _static_near(self, px: float, py: float) -> "_Edges | None":
         """The static edges the scenario's edge grid lists for the robot's cell (every edge
@@ -499,12 +505,12 @@ class RobotController:
         return dv
 
     def command(self, position: Any, velocity: Any, neighbours: Any = None, t: float = 0.0, *,
-                neighbour_ids: Any = None) -> np.ndarray:
+                neighbour_ids: Any = None, commanded: Any = None) -> np.ndarray:
         """``(2,)`` the velocity change (m/s) the simulator would apply: the rule's, limited to ``a_max * dt``.
 
         Args: as :meth:`sense`.
         """
-        percept = self.sense(position, velocity, neighbours, t, neighbour_ids=neighbour_ids)
+        percept = self.sense(position, velocity, neighbours, t, neighbour_ids=neighbour_ids, commanded=commanded)
         return acceleration_limited(self.rule_dv(percept), self._dv_max)
 
     def next_velocity(self, position: Any, velocity: Any, neighbours: Any = None, t: float = 0.0, *,
@@ -514,7 +520,8 @@ class RobotController:
         ``commanded``: the previous command, with inertia (``relaxation_time > 0``: the
         simulator adds dv to the command, which the velocity follows); default ``velocity``.
         """
-        dv = self.command(position, velocity, neighbours, t)
+        inertia = commanded is not None and self.config.relaxation_time > 0
+        dv = self.command(position, velocity, neighbours, t, commanded=commanded if inertia else None)
         base = _vector(velocity if commanded is None else commanded, "commanded")
         return speed_limited(base + dv, self.config.v_max)
 
@@ -593,7 +600,9 @@ class RobotController:
         v = _vector(velocity, "velocity")
         if self._held is None or t >= self._next_refresh - 1e-9:
             nb, ids = self.perceived(t)
-            self.last_percept = self.sense(position, v, nb, t, neighbour_ids=ids)
+            inertia = self.config.relaxation_time > 0 and self.commanded is not None
+            self.last_percept = self.sense(position, v, nb, t, neighbour_ids=ids,
+                                           commanded=self.commanded if inertia else None)
             self._held = self.rule_dv(self.last_percept)
             period = self.config.sense_period_steps * self.config.dt
             self._next_refresh = (t if self._next_refresh == -math.inf else self._next_refresh) + period

@@ -236,6 +236,8 @@ def brian(n_agents: int | None = None) -> np.ndarray:
 
 #: File name of ``brian-robust``: one rule set tuned across platforms, map families and sizes.
 ROBUST_FILE = "brian_robust.json"
+#: File name of ``brian-guard``: ``brian-robust`` with the hard guard of ``gflock-guard``.
+GUARD_FILE = "brian_guard.json"
 
 
 def _shipped(name: str) -> RuleSet:
@@ -256,12 +258,18 @@ def brian_robust() -> RuleSet:
     return _shipped(ROBUST_FILE)
 
 
+def brian_guard() -> RuleSet:
+    """``brian-guard``: ``brian-robust``'s values with ``gflock-guard``'s hard guard, its six
+    parameters chosen on validation (``scripts/guard_rules.py``; see ``docs/rule-models.md``)."""
+    return _shipped(GUARD_FILE)
+
+
 def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: str | RuleModel | None = None) -> RuleSet:
     """Any way of naming rules -> a :class:`RuleSet`.
 
     Args:
         spec: ``"bream"``, ``"brian"`` (for ``n_agents`` where a per-size file ships, else the
-            generalist), ``"brian-generalist"``, ``"brian-robust"``, a rules-file path, a
+            generalist), ``"brian-generalist"``, ``"brian-robust"``, ``"brian-guard"``, a rules-file path, a
             ``RuleSet``, or a vector of ``model``.
         n_agents: the swarm size ``"brian"`` is chosen for.
         model: the rule model of a plain vector (default the paper's).
@@ -284,6 +292,9 @@ def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: 
         if low == "brian-robust":
             rs = brian_robust()
             return RuleSet(rs.vector, rs.model, rs.config, "BRIAN-robust", rs.meta)
+        if low == "brian-guard":
+            rs = brian_guard()
+            return RuleSet(rs.vector, rs.model, rs.config, "BRIAN-guard", rs.meta)
         rs = load_ruleset(key)
         return rs if rs.name else RuleSet(rs.vector, rs.model, rs.config, Path(key).stem, rs.meta)
     m = get_rule_model(model)
@@ -292,6 +303,6 @@ def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: 
 
 def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np.ndarray, str]:
     """``"bream"``, ``"brian"`` (for ``n_agents``; the generalist for other sizes), ``"brian-generalist"``,
-    ``"brian-robust"``, a rules-file path, or a vector -> (vector, label); see :func:`ruleset`."""
+    ``"brian-robust"``, ``"brian-guard"``, a rules-file path, or a vector -> (vector, label); see :func:`ruleset`."""
     rs = ruleset(spec, n_agents)
     return rs.vector, rs.name

@@ -255,7 +255,8 @@ def realism_comparison(n: int, b: int, steps: int, repeats: int) -> None:
 
 
 def rule_models_comparison(n: int, b: int, repeats: int, time_limit: float = 40.0) -> None:
-    """Print the throughput of the paper's model (BRIAN(20)) and of ``gflock-brake`` (brian-robust), interleaved.
+    """Print the throughput of the paper's model (BRIAN(20)), of ``gflock-brake`` (brian-robust) and of
+    ``gflock-guard`` (brian-guard), interleaved.
 
     Both fly ``b`` episodes of ``n`` robots on the paper's map through ``evaluate`` (the compiled
     loop), on ``b`` different seeds: ``b`` copies of one episode (as until the seventh session)
@@ -264,7 +265,9 @@ def rule_models_comparison(n: int, b: int, repeats: int, time_limit: float = 40.
     swarms are compared per agent-step actually flown.
     """
     robust = flock_envs.brian_robust()
-    rows = {"gflock (BRIAN)": (flock_envs.brian(20), "gflock"), "gflock-brake (brian-robust)": (robust.vector, robust.model)}
+    guard = flock_envs.brian_guard()
+    rows = {"gflock (BRIAN)": (flock_envs.brian(20), "gflock"), "gflock-brake (brian-robust)": (robust.vector, robust.model),
+            "gflock-guard (brian-guard)": (guard.vector, guard.model)}
     for v, model in rows.values():  # compile / load both loops
         evaluate(v, model=model, n_agents=n, seeds=1, time_limit=2.0)
     rates: dict[str, list[float]] = {k: [] for k in rows}
@@ -274,9 +277,10 @@ def rule_models_comparison(n: int, b: int, repeats: int, time_limit: float = 40.
             ev = evaluate(v, model=model, n_agents=n, seeds=b, time_limit=time_limit,  # b different layouts:
                           return_series=True, **robust.config)  # b copies of one would train the branch predictor
             rates[name].append(float(ev.series.n_active.sum()) / (time.perf_counter() - start))
-    paper, brake = (float(np.median(r)) for r in rates.values())
+    paper, brake, guarded = (float(np.median(r)) for r in rates.values())
     print(f"rule models N={n} B={b} (run loop, {time_limit:g} s episodes): gflock {paper:,.0f} agent-steps/s, "
-          f"gflock-brake {brake:,.0f}: {paper / brake:.2f}x the time per agent-step")
+          f"gflock-brake {brake:,.0f}: {paper / brake:.2f}x the time per agent-step, "
+          f"gflock-guard {guarded:,.0f}: {paper / guarded:.2f}x")
 
 
 #: Layout seeds of the fresh-map comparison start here and move on each repeat: never seen

@@ -5,6 +5,7 @@ Usage::
     python scripts/ship_rules.py brian runs/reproduce        # n20, n60, n100 and mixed of gflock reproduce --optimize
     python scripts/ship_rules.py brian runs/reproduce --only n20
     python scripts/ship_rules.py brian-robust runs/robust    # python scripts/tune_robust.py --out runs/robust
+    python scripts/ship_rules.py brian-guard runs/guard      # python scripts/guard_rules.py --out runs/guard
 
 The shipped file is the run's file with two changes only: its ``name`` (``brian_n20``, ...,
 ``brian_n20+60+100`` for the generalist, ``brian-robust``) and ``meta.shipped_as`` saying where
@@ -45,13 +46,16 @@ def ship(source: Path, target: Path, name: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=["brian", "brian-robust"])
+    p.add_argument("what", choices=["brian", "brian-robust", "brian-guard"])
     p.add_argument("run", type=Path, help="the run folder")
     p.add_argument("--only", nargs="+", choices=sorted(BRIAN), help="ship only these (brian)")
     p.add_argument("--to", type=Path, default=RULES, help="target folder (default: flock_envs/rules)")
     args = p.parse_args(argv)
     if args.what == "brian-robust":
         ship(args.run / "best_rules.json", args.to / "brian_robust.json", "brian-robust")
+        return 0
+    if args.what == "brian-guard":
+        ship(args.run / "best_rules.json", args.to / "brian_guard.json", "brian-guard")
         return 0
     for key in args.only or BRIAN:
         file, name = BRIAN[key]

@@ -1,0 +1,119 @@
+"""Give tuned ``gflock-brake`` rules the hard guard of ``gflock-guard``, its parameters chosen on validation.
+
+Usage::
+
+    python scripts/guard_rules.py --rules brian-robust --out runs/guard      # flock_envs/rules/brian_guard.json
+    python scripts/guard_rules.py --rules brian-robust --out /tmp/g --grid guard.wall_offset=0.3,0.5
+
+The rules' 34 values stay as they are; the six guard parameters start at the model's defaults
+and ``--grid NAME=V1,V2,...`` (repeatable) names the ones tried, every combination. Each
+candidate flies the 16 target cells of issue 16 (the paper's map and ``random`` maps, 20 and
+100 robots, ideal and each platform but ``robotsim_like``) on the validation layouts
+2000..2009, never the sealed test layouts. The best meets the most targets (deaths <= 1 %,
+arrival >= 95 %), then has the lowest mean death rate (then the grid's order). Deterministic:
+the same command writes the same file bit for bit (``scripts/remake_rules.py``).
+
+Writes ``--out``/``best_rules.json`` (``meta``: the command, the grid, every candidate's
+validation score and the base rules' own record) and ``--out``/``grid.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import flock_envs  # noqa: E402
+from flock_envs.conditions import Condition, Conditions, evaluate_conditions  # noqa: E402
+from flock_envs.fileio import atomic_write_text  # noqa: E402
+from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
+from flock_envs.rulesets import save_rules  # noqa: E402
+
+VALIDATION_SEEDS = tuple(range(2000, 2010))
+#: The 16 target cells of issue 16 (carry_over.py's, without robotsim_like).
+CELLS = Conditions(tuple(Condition(scenario, n, platform) for scenario in ("tunnel", "random") for n in (20, 100)
+                         for platform in (None, "indoor_quadrotor", "ground_robot", "outdoor_drone")))
+#: The grid of the shipped brian-guard (chosen on validation, see docs/rule-models.md).
+DEFAULT_GRID = ("guard.wall_offset=0.25,0.3,0.4", "guard.wall_accel=0.7,1.0,1.5", "guard.neighbour_accel=1.0,1.5,2.0")
+
+
+def parse_grid(items: list[str]) -> dict[str, list[float]]:
+    """``NAME=V1,V2`` items -> {name: values}, each value inside the parameter's bounds."""
+    grid: dict[str, list[float]] = {}
+    guard_names = GUARD.names[N_WEIGHTS + len(GUARD.extra) - 6:]
+    for item in items:
+        name, _, values = item.partition("=")
+        if name not in guard_names:
+            raise SystemExit(f"--grid {item!r}: {name!r} is not a guard parameter; they are {list(guard_names)}")
+        try:
+            vals = [float(v) for v in values.split(",") if v]
+        except ValueError:
+            raise SystemExit(f"--grid {item!r}: values must be numbers") from None
+        k = GUARD.names.index(name)
+        bad = [v for v in vals if not GUARD.low[k] <= v <= GUARD.high[k]]
+        if not vals or bad:
+            raise SystemExit(f"--grid {item!r}: values must lie in [{GUARD.low[k]:g}, {GUARD.high[k]:g}], got {values!r}")
+        grid[name] = vals
+    return grid
+
+
+def score(vector: np.ndarray, config: dict) -> dict:
+    """The 16 cells' death and arrival rates on validation, and how many meet the targets."""
+    res = evaluate_conditions(vector[None], CELLS, seeds=VALIDATION_SEEDS, model=GUARD, reference=None, **config)
+    deaths = res.metric("death_rate")[0]
+    arrivals = res.metric("arrival_rate")[0]
+    return {"met": int(((deaths <= 0.01) & (arrivals >= 0.95)).sum()), "mean_death_rate": float(deaths.mean()),
+            "death_rate": [float(d) for d in deaths], "arrival_rate": [float(a) for a in arrivals]}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rules", default="brian-robust", help="gflock-brake rules (a shipped name or a file)")
+    p.add_argument("--grid", action="append", metavar="NAME=V1,V2", help="guard values tried (default: the shipped grid)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    args = p.parse_args(argv)
+    base = flock_envs.ruleset(args.rules)
+    if base.model.name != "gflock-brake":
+        raise SystemExit(f"--rules {args.rules}: its model is {base.model.name!r}, not 'gflock-brake'")
+    grid = parse_grid(args.grid or list(DEFAULT_GRID))
+    start = np.concatenate([base.vector, GUARD.defaults()[len(base.vector) - N_WEIGHTS:]])
+    names = list(grid)
+    rows = []
+    t0 = time.perf_counter()
+    combos = list(itertools.product(*grid.values()))
+    best = None
+    for n, values in enumerate(combos, 1):
+        v = start.copy()
+        for name, val in zip(names, values):
+            v[GUARD.names.index(name)] = val
+        s = {"values": dict(zip(names, values)), **score(v, base.config)}
+        rows.append(s)
+        if best is None or (s["met"], -s["mean_death_rate"]) > (best[0]["met"], -best[0]["mean_death_rate"]):
+            best = (s, v)
+        print(f"[{n}/{len(combos)}] {s['values']}: met {s['met']}/16, mean deaths {100 * s['mean_death_rate']:.2f} % "
+              f"(best so far: met {best[0]['met']}, {100 * best[0]['mean_death_rate']:.2f} %; "
+              f"{time.perf_counter() - t0:.0f} s)", flush=True)
+    chosen, vector = best
+    args.out.mkdir(parents=True, exist_ok=True)
+    command = "python scripts/guard_rules.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+    meta = {"command": command, "base_rules": args.rules, "base_meta": base.meta, "grid": grid,
+            "validation_seeds": list(VALIDATION_SEEDS), "cells": CELLS.labels,
+            "chosen": chosen, "flock_envs_version": flock_envs.__version__, "numpy": np.__version__}
+    atomic_write_text(args.out / "grid.json", json.dumps({"grid": grid, "candidates": rows}, indent=1) + "\n")
+    save_rules(args.out / "best_rules.json", vector, name="brian-guard", meta=meta, model=GUARD, config=base.config)
+    print(f"chosen {chosen['values']}: met {chosen['met']}/16 on validation, mean deaths "
+          f"{100 * chosen['mean_death_rate']:.2f} %; wrote {args.out / 'best_rules.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

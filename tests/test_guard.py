@@ -1,0 +1,195 @@
+"""gflock-guard: the hard braking-curve guard, by hand, against its numpy twin and the one-robot controller."""
+
+import math
+
+import numpy as np
+import pytest
+
+import flock_envs
+from flock_envs import evaluate
+from flock_envs.dynamics import Simulator
+from flock_envs.evaluate import spawn_batch
+from flock_envs.models import (BRAKE, G_NB_ACCEL, G_NB_OFFSET, G_NB_RANGE, G_SLOPE, G_WALL_ACCEL, G_WALL_OFFSET,
+                               GUARD, brake_reference, guard_reference)
+from flock_envs.params import N_WEIGHTS, SimConfig
+from flock_envs.realism import episode_keys
+from flock_envs.robot import RobotController, acceleration_limited
+from flock_envs.rulesets import load_ruleset, save_rules
+from flock_envs.scenarios import resolve_layouts, resolve_scenario
+from flock_envs.state import SwarmState
+
+from conftest import make_test_scenario, rect
+
+#: Index of each guard parameter in a gflock-guard vector.
+G = {"wall_offset": G_WALL_OFFSET, "wall_accel": G_WALL_ACCEL, "nb_offset": G_NB_OFFSET, "nb_accel": G_NB_ACCEL,
+     "nb_range": G_NB_RANGE, "slope": G_SLOPE}
+
+
+def guard_vector(weights=None, **guard):
+    """A gflock-guard vector: eq. (1) weights (default 0), no braking terms, the guard's values by name."""
+    v = GUARD.embed(np.zeros(N_WEIGHTS) if weights is None else weights)[0]
+    for k, value in guard.items():
+        v[N_WEIGHTS + G[k]] = value
+    return v
+
+
+def dv_at(scenario, pos, vel, vector, **config):
+    cfg = SimConfig.from_kwargs(**config)
+    state = SwarmState.initial(np.asarray(pos, float)[None], np.asarray(vel, float)[None],
+                               episode_keys([np.random.default_rng(0)]))
+    sim = Simulator(scenario, cfg, state)
+    w, x = GUARD.split(vector)
+    return GUARD.velocity_change(sim, sim.sensing(), w, x)[0]
+
+
+def test_wall_guard_by_hand():
+    # a wall y <= 0, the robot 2 m above it diving at 2 m/s; allowed D(2 - 0.5, a=1, p=2):
+    # r p = 3 >= a / p = 0.5, so sqrt(2 * 1 * 1.5 - 1 / 4) = sqrt(2.75); the cut is 2 - sqrt(2.75), upwards
+    sc = make_test_scenario([rect(-50.0, -10.0, 50.0, 0.0)])
+    v = guard_vector(wall_offset=0.5, wall_accel=1.0, slope=2.0, nb_range=0.0)
+    np.testing.assert_allclose(dv_at(sc, [[0.0, 2.0]], [[0.0, -2.0]], v), [[0.0, 2.0 - math.sqrt(2.75)]], atol=1e-15)
+    # slower than allowed, or moving away: no cut; beyond R3 (4 m): no cut
+    np.testing.assert_array_equal(dv_at(sc, [[0.0, 2.0]], [[0.0, -1.5]], v), 0.0)
+    np.testing.assert_array_equal(dv_at(sc, [[0.0, 2.0]], [[1.0, 1.0]], v), 0.0)
+    np.testing.assert_array_equal(dv_at(sc, [[0.0, 4.5]], [[0.0, -2.0]], v), 0.0)
+    # inside the offset nothing may approach: the whole approach speed is cut, within a_max dt = 0.8
+    np.testing.assert_allclose(dv_at(sc, [[0.0, 0.4]], [[0.0, -0.5]], v), [[0.0, 0.5]], atol=1e-15)
+    np.testing.assert_allclose(dv_at(sc, [[0.0, 0.4]], [[0.0, -2.0]], v), [[0.0, 0.8]], atol=1e-15)
+
+
+def test_wall_cut_keeps_its_share_of_the_acceleration_limit():
+    # eq. (1) asks for 1 m/s sideways (target term at weight 5: dt * gain * 5 * f5 with |f5| = 1 ->
+    # 0.2 * 5 * 1 = 1.0, limited to 0.8); the wall needs 0.5 upwards: that is kept, the rest shortened
+    # to sqrt(0.8^2 - 0.5^2) sideways
+    sc = make_test_scenario([rect(-50.0, -10.0, 50.0, 0.0)], target=(100.0, 0.4), target_radius=1.0)
+    w = np.zeros(N_WEIGHTS)
+    w[4::5] = 1.0  # the target term of every rule
+    v = guard_vector(w, wall_offset=0.5, wall_accel=1.0, slope=2.0, nb_range=0.0)
+    dv = dv_at(sc, [[0.0, 0.4]], [[0.0, -0.5]], v)
+    np.testing.assert_allclose(dv, [[math.sqrt(0.8 ** 2 - 0.5 ** 2), 0.5]], atol=1e-12)
+
+
+def test_neighbour_guard_of_two_robots_closing_head_on():
+    # 1.5 m apart, closing at 2 m/s; allowed D(1.5 - 0.4, a=2, p=2) = sqrt(4.4 - 1) = sqrt(3.4):
+    # each robot cuts its own closing speed to that (relative to the other's velocity)
+    sc = make_test_scenario([])
+    v = guard_vector(nb_offset=0.4, nb_accel=2.0, slope=2.0, nb_range=2.0)
+    cut = 2.0 - math.sqrt(3.4)
+    dv = dv_at(sc, [[0.0, 0.0], [1.5, 0.0]], [[1.0, 0.0], [-1.0, 0.0]], v)
+    np.testing.assert_allclose(dv, [[-cut, 0.0], [cut, 0.0]], atol=1e-15)
+    # beyond the guard's range, or a range of 0: nothing
+    np.testing.assert_array_equal(dv_at(sc, [[0.0, 0.0], [2.5, 0.0]], [[1.0, 0.0], [-1.0, 0.0]], v), 0.0)
+    v[N_WEIGHTS + G_NB_RANGE] = 0.0
+    np.testing.assert_array_equal(dv_at(sc, [[0.0, 0.0], [1.5, 0.0]], [[1.0, 0.0], [-1.0, 0.0]], v), 0.0)
+
+
+def test_guard_reference_by_hand():
+    # the numpy twin alone: the same wall case as above, with a neighbour out of range
+    cfg = SimConfig()
+    x = guard_vector(wall_offset=0.5, wall_accel=1.0, slope=2.0, nb_range=2.0)[N_WEIGHTS:]
+    got = guard_reference(np.zeros(2), np.array([0.0, -2.0]), np.array([[5.0, 0.0, 0.0, 0.0]]),
+                          np.array([[0.0, 2.0, 0.0, 1.0]]), x, cfg)
+    np.testing.assert_allclose(got, [0.0, 2.0 - math.sqrt(2.75)], atol=1e-15)
+
+
+@pytest.mark.parametrize("scenario", ["tunnel", "random"])
+def test_kernel_matches_its_numpy_twin(scenario):
+    rng = np.random.default_rng(4)
+    vectors = np.array([GUARD.low + rng.uniform(size=GUARD.dim) * (GUARD.high - GUARD.low) for _ in range(3)])
+    vectors[:, N_WEIGHTS + 10:N_WEIGHTS + 14] = rng.uniform(0.3, 1.0, (3, 4))  # the speed caps
+    cfg = SimConfig()
+    layout = resolve_scenario(scenario, 30, cfg, np.random.default_rng(5))
+    state = SwarmState.initial(np.stack([layout.spawn(30, cfg, np.random.default_rng(s))[0] for s in range(3)]),
+                               rng.uniform(-2, 2, (3, 30, 2)), episode_keys([np.random.default_rng(s) for s in range(3)]))
+    state.pos[:] += rng.normal(0, 3.0, state.pos.shape) + np.array([20.0, 0.0])  # into the tunnel's walls
+    state.alive[:, ::7] = False
+    sim = Simulator(layout, cfg, state)
+    sens = sim.sensing()
+    w, x = GUARD.split(vectors)
+    got = GUARD.velocity_change(sim, sens, w, x)
+    la = sim.layout_arrays()
+    want = brake_reference(w, x, state.pos, state.vel, state.active, sens.context, sens.features,
+                           la.seg_a, la.seg_b, la.normal, la.seg_poly, cfg)
+    np.testing.assert_allclose(got[state.active], want[state.active], rtol=0, atol=1e-12)
+    # the guard really cut: it differs from gflock-brake's change of the same 34 values
+    plain = BRAKE.velocity_change(sim, sens, w, x[:, :len(BRAKE.extra)])
+    assert np.abs(got - plain)[state.active].max() > 0.05
+
+
+@pytest.mark.parametrize("relaxation", [0.0, 0.3])
+def test_controller_equals_the_simulator_for_every_robot_at_every_step(relaxation):
+    # brian-guard one robot at a time against the kernel; with inertia the controller is told the command
+    rules = flock_envs.brian_guard()
+    cfg = SimConfig.from_kwargs(relaxation_time=relaxation, **rules.config)
+    layouts = resolve_layouts("random", 20, cfg, [3])
+    ctl = RobotController(rules, scenario=layouts[0], relaxation_time=relaxation)
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, 20, cfg, [3]))
+    w, x = GUARD.split(rules.vector[None])
+    worst, calls = 0.0, 0
+    while not sim.done:
+        k = sim.state.steps
+        kernel = GUARD.velocity_change(sim, sim.sensing(), w, x)[0]
+        pos, vel, active, _, _ = sim.perceived()
+        act = np.flatnonzero(active[0])
+        for i in act:
+            others = act[act != i]
+            neighbours = np.concatenate([pos[0, others], vel[0, others]], axis=1)
+            dv = ctl.command(pos[0, i], vel[0, i], neighbours, t=k * cfg.dt,
+                             commanded=sim.state.cmd[0, i] if relaxation else None)
+            worst = max(worst, float(np.abs(dv - acceleration_limited(kernel[i], cfg.a_max * cfg.dt)).max()))
+            calls += 1
+        sim.step(dv=kernel[None])
+    assert calls > 20 * 50
+    assert worst <= 1e-9, f"max |dv difference| {worst:.3g} m/s"
+
+
+def test_brian_guard_ships_with_its_model_settings_and_recipe(tmp_path):
+    rules = flock_envs.ruleset("brian-guard")
+    assert rules.model is GUARD and rules.name == "BRIAN-guard"
+    robust = flock_envs.brian_robust()
+    np.testing.assert_array_equal(rules.vector[:BRAKE.dim], robust.vector)  # brian-robust's 34 values
+    assert rules.config == robust.config
+    assert rules.meta["command"].startswith("python scripts/guard_rules.py")
+    path = save_rules(tmp_path / "g.json", rules.vector, name="g", model="gflock-guard", config=rules.config)
+    again = load_ruleset(path)
+    assert again.model is GUARD
+    np.testing.assert_array_equal(again.vector, rules.vector)
+
+
+def test_guard_cuts_deaths_and_is_deterministic():
+    # 100 robots on three random maps: the same 34 values lose more robots without the guard
+    robust = flock_envs.brian_robust()
+    guard = flock_envs.brian_guard()
+    kw = dict(scenario="random", n_agents=100, seeds=[2000, 2001, 2002], **robust.config)
+    plain = evaluate(robust.vector, model=robust.model, **kw)
+    runs = [evaluate(guard.vector, model=guard.model, **kw) for _ in range(2)]
+    np.testing.assert_array_equal(runs[0].per_seed["fitness"], runs[1].per_seed["fitness"])
+    assert runs[0].per_seed["death_rate"].sum() < plain.per_seed["death_rate"].sum()
+
+
+def test_guard_parameters_are_validated_by_name():
+    v = guard_vector()
+    v[N_WEIGHTS + G_WALL_ACCEL] = 0.0
+    with pytest.raises(ValueError, match=r"guard.wall_accel = 0.0 is outside \[0.05, 8\]"):
+        evaluate(v, model="gflock-guard", n_agents=3, time_limit=2)
+    with pytest.raises(ValueError, match=r"\(40,\) or \(P, 40\)"):
+        evaluate(v[:-1], model="gflock-guard", n_agents=3, time_limit=2)
+
+
+def test_guard_rules_script_end_to_end(tmp_path):
+    # one candidate on the validation layouts: the file it writes is a gflock-guard rule set with its recipe
+    import subprocess
+    import sys
+
+    out = tmp_path / "g"
+    cmd = [sys.executable, "scripts/guard_rules.py", "--rules", "brian-robust", "--out", str(out),
+           "--grid", "guard.wall_offset=0.3", "--grid", "guard.neighbour_accel=2.0"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=flock_envs.__file__.rsplit("/flock_envs/", 1)[0])
+    assert done.returncode == 0, done.stderr[-2000:]
+    rules = load_ruleset(out / "best_rules.json")
+    assert rules.model is GUARD
+    assert rules.vector[N_WEIGHTS + G_WALL_OFFSET] == 0.3 and rules.vector[N_WEIGHTS + G_NB_ACCEL] == 2.0
+    assert rules.meta["chosen"]["met"] >= 0 and "--grid guard.wall_offset=0.3" in rules.meta["command"]
+    bad = subprocess.run(cmd[:-2] + ["--grid", "guard.wall_accel=99"], capture_output=True, text=True,
+                         cwd=flock_envs.__file__.rsplit("/flock_envs/", 1)[0])
+    assert bad.returncode != 0 and "guard.wall_accel=99" in bad.stderr and "[0.05, 8]" in bad.stderr
