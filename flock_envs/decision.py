@@ -191,6 +191,46 @@ def _closer(px, py, seg_a, seg_b, s_, best, bqx, bqy, bs):
 
 
 @nb.njit(cache=True, inline="always")
+def _grid_cell(px, py, lay, L):
+    """The edge-grid cell of layout ``lay`` that holds ``(px, py)``, or -1 outside its grid (no edge
+    within R3 there)."""
+    fx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
+    fy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
+    if fx >= 0.0 and fy >= 0.0 and fx < L.grid_nx[lay] and fy < L.grid_ny[lay]:
+        return L.grid_first[lay] + int(fx) * L.grid_ny[lay] + int(fy)
+    return -1
+
+
+@nb.njit(cache=True, inline="always")
+def _nearest_of_polygon(px, py, q, q_end, L):
+    """The nearest point to ``(px, py)`` of one polygon: the run of listed edges from ``q`` (of a
+    cell's ``L.grid_edges[q:q_end]``, grouped by polygon). Returns ``(q where the run ended,
+    squared distance, x, y, edge)``."""
+    poly = L.seg_poly[L.grid_edges[q]]
+    best = np.inf
+    bqx = 0.0
+    bqy = 0.0
+    bs = 0
+    while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
+        best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
+        q += 1
+    return q, best, bqx, bqy, bs
+
+
+@nb.njit(cache=True, inline="always")
+def _nearest_of_mover(lx, ly, mp, L):
+    """The nearest point to ``(lx, ly)`` (in its own frame) of moving obstacle ``mp``, every edge:
+    ``(squared distance, x, y, edge)``."""
+    best = np.inf
+    bqx = 0.0
+    bqy = 0.0
+    bs = 0
+    for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
+        best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
+    return best, bqx, bqy, bs
+
+
+@nb.njit(cache=True, inline="always")
 def _shill(vx, vy, ex, ey, d, nx, ny, x):
     """The wall-braking excess against one obstacle whose nearest point is ``d`` away along ``(ex, ey) / d``.
 
@@ -215,21 +255,12 @@ def _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R):
     sx = 0.0
     sy = 0.0
     lay = L.member[b]
-    gx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
-    gy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
-    if gx >= 0.0 and gy >= 0.0 and gx < L.grid_nx[lay] and gy < L.grid_ny[lay]:
-        c = L.grid_first[lay] + int(gx) * L.grid_ny[lay] + int(gy)
+    c = _grid_cell(px, py, lay, L)
+    if c >= 0:
         q = L.grid_start[c]
         q_end = L.grid_start[c + 1]
         while q < q_end:  # one run of listed edges per polygon: its nearest point
-            poly = L.seg_poly[L.grid_edges[q]]
-            best = np.inf
-            bqx = 0.0
-            bqy = 0.0
-            bs = 0
-            while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
-                best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
-                q += 1
+            q, best, bqx, bqy, bs = _nearest_of_polygon(px, py, q, q_end, L)
             if best < r3sq:
                 ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
                 sx += ex
@@ -238,12 +269,7 @@ def _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R):
         ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
         lx = px - ox
         ly = py - oy
-        best = np.inf
-        bqx = 0.0
-        bqy = 0.0
-        bs = 0
-        for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
-            best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
+        best, bqx, bqy, bs = _nearest_of_mover(lx, ly, mp, L)
         if best < r3sq:
             ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
                             L.mv_normal[bs, 1], x)
@@ -333,21 +359,12 @@ def _wall_guard(b, px, py, gx, gy, x, t_sense, r3sq, L, S, R):
     wx = 0.0
     wy = 0.0
     lay = L.member[b]
-    fx = (px - L.grid_origin[lay, 0]) / L.grid_cell[lay]
-    fy = (py - L.grid_origin[lay, 1]) / L.grid_cell[lay]
-    if fx >= 0.0 and fy >= 0.0 and fx < L.grid_nx[lay] and fy < L.grid_ny[lay]:
-        c = L.grid_first[lay] + int(fx) * L.grid_ny[lay] + int(fy)
+    c = _grid_cell(px, py, lay, L)
+    if c >= 0:
         q = L.grid_start[c]
         q_end = L.grid_start[c + 1]
         while q < q_end:  # one run of listed edges per polygon: its nearest point
-            poly = L.seg_poly[L.grid_edges[q]]
-            best = np.inf
-            bqx = 0.0
-            bqy = 0.0
-            bs = 0
-            while q < q_end and L.seg_poly[L.grid_edges[q]] == poly:
-                best, bqx, bqy, bs = _closer(px, py, L.seg_a, L.seg_b, L.grid_edges[q], best, bqx, bqy, bs)
-                q += 1
+            q, best, bqx, bqy, bs = _nearest_of_polygon(px, py, q, q_end, L)
             if best < r3sq:
                 sx, sy, worst, wx, wy = _wall_cut(gx, gy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0],
                                                   L.normal[bs, 1], x, sx, sy, worst, wx, wy)
@@ -355,12 +372,7 @@ def _wall_guard(b, px, py, gx, gy, x, t_sense, r3sq, L, S, R):
         ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
         lx = px - ox
         ly = py - oy
-        best = np.inf
-        bqx = 0.0
-        bqy = 0.0
-        bs = 0
-        for s_ in range(L.mv_start[mp], L.mv_start[mp + 1]):
-            best, bqx, bqy, bs = _closer(lx, ly, L.mv_a, L.mv_b, s_, best, bqx, bqy, bs)
+        best, bqx, bqy, bs = _nearest_of_mover(lx, ly, mp, L)
         if best < r3sq:
             sx, sy, worst, wx, wy = _wall_cut(gx, gy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
                                               L.mv_normal[bs, 1], x, sx, sy, worst, wx, wy)
