@@ -26,7 +26,7 @@ sets) are used: the geometry below is small numpy twins of the kernels' scalar f
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -326,6 +326,9 @@ class RobotController:
         # the way around the obstacles, for f5 along it (route_lookahead > 0)
         self._route = self.scenario.route_of(c.route_key)
         self._dv_max = c.a_max * c.dt
+        # inertia as the simulator tells it (realism.RealParams.relax < 1): a response faster
+        # than about dt / 37 reaches its command within one step and counts as none
+        self._inertia = c.relaxation_time > 0 and -math.expm1(-c.dt / c.relaxation_time) < 1.0
         self.max_age = (c.comm_delay_steps * c.dt + 0.5 * c.dt) if max_age is None else _time(max_age, "max_age")
         self.reset()
 
@@ -416,6 +419,7 @@ class RobotController:
                 if dsq_ < r3sq:
                     n_near += 1
                     near_any = True
+                    walls.append((ex_, ey_, 1.0, 0.0))  # a point: the kernel's braking and guard use it too
                     if dsq_ > 0.0:
                         dd = math.sqrt(dsq_)
                         sums += (ex_ / dd, ey_ / dd)
@@ -510,7 +514,9 @@ class RobotController:
 
         Args: as :meth:`sense`.
         """
-        percept = self.sense(position, velocity, neighbours, t, neighbour_ids=neighbour_ids, commanded=commanded)
+        inertia = commanded is not None and self._inertia
+        percept = self.sense(position, velocity, neighbours, t, neighbour_ids=neighbour_ids,
+                             commanded=commanded if inertia else None)
         return acceleration_limited(self.rule_dv(percept), self._dv_max)
 
     def next_velocity(self, position: Any, velocity: Any, neighbours: Any = None, t: float = 0.0, *,
@@ -520,8 +526,7 @@ class RobotController:
         ``commanded``: the previous command, with inertia (``relaxation_time > 0``: the
         simulator adds dv to the command, which the velocity follows); default ``velocity``.
         """
-        inertia = commanded is not None and self.config.relaxation_time > 0
-        dv = self.command(position, velocity, neighbours, t, commanded=commanded if inertia else None)
+        dv = self.command(position, velocity, neighbours, t, commanded=commanded)
         base = _vector(velocity if commanded is None else commanded, "commanded")
         return speed_limited(base + dv, self.config.v_max)
 
@@ -592,7 +597,8 @@ class RobotController:
 
         At a refresh (every ``sense_period``, at least every call when it is 0) the robot
         senses from its messages (:meth:`perceived`) and its own fix; in between it holds
-        that decision, as the simulator holds its perception. The command it keeps
+        that percept, as the simulator holds its perception (and that decision, but for a model
+        that reads the moving command under inertia, such as ``gflock-guard``). The command it keeps
         (:attr:`commanded`, speed-limited ``commanded + dv`` with inertia, else ``velocity + dv``)
         is what a velocity loop should track.
         """
@@ -600,15 +606,17 @@ class RobotController:
         v = _vector(velocity, "velocity")
         if self._held is None or t >= self._next_refresh - 1e-9:
             nb, ids = self.perceived(t)
-            inertia = self.config.relaxation_time > 0 and self.commanded is not None
-            self.last_percept = self.sense(position, v, nb, t, neighbour_ids=ids,
-                                           commanded=self.commanded if inertia else None)
+            self.last_percept = self.sense(position, v, nb, t, neighbour_ids=ids)
             self._held = self.rule_dv(self.last_percept)
             period = self.config.sense_period_steps * self.config.dt
             self._next_refresh = (t if self._next_refresh == -math.inf else self._next_refresh) + period
             while self._next_refresh <= t + 1e-9:
                 self._next_refresh += period
-        dv = acceleration_limited(self._held, self._dv_max)
-        base = self.commanded if (self.config.relaxation_time > 0 and self.commanded is not None) else v
+        inertia = self._inertia and self.commanded is not None
+        # with inertia a model may read the command (gflock-guard does), which moves while the
+        # perception is held: the held percept with this step's command, as the simulator does
+        held = self.rule_dv(replace(self.last_percept, commanded=self.commanded)) if inertia else self._held
+        dv = acceleration_limited(held, self._dv_max)
+        base = self.commanded if inertia else v
         self.commanded = speed_limited(base + dv, self.config.v_max)
         return dv

@@ -13,8 +13,11 @@ candidate flies the 16 target cells of issue 16 (the paper's map and ``random`` 
 arrival >= 95 %), then has the lowest mean death rate (then the grid's order). Deterministic:
 the same command writes the same file bit for bit (``scripts/remake_rules.py``).
 
-Writes ``--out``/``best_rules.json`` (``meta``: the command, the grid, every candidate's
-validation score and the base rules' own record) and ``--out``/``grid.json``.
+Writes ``--out``/``best_rules.json`` (``meta``: the command with its grid, every candidate's
+targets met and mean death rate on validation, the chosen one's per-cell rates, the base rules'
+vector and own record) and ``--out``/``grid.json`` (every candidate's per-cell rates). ``--rules``
+is read when the script runs: a re-tuned ``brian-robust`` makes a different file, which
+``scripts/remake_rules.py`` then reports (the base vector is in ``meta``).
 """
 
 from __future__ import annotations
@@ -104,10 +107,16 @@ def main(argv: list[str] | None = None) -> int:
               f"{time.perf_counter() - t0:.0f} s)", flush=True)
     chosen, vector = best
     args.out.mkdir(parents=True, exist_ok=True)
-    command = "python scripts/guard_rules.py " + shlex.join(argv if argv is not None else sys.argv[1:])
-    meta = {"command": command, "base_rules": args.rules, "base_meta": base.meta, "grid": grid,
-            "validation_seeds": list(VALIDATION_SEEDS), "cells": CELLS.labels,
-            "chosen": chosen, "flock_envs_version": flock_envs.__version__, "numpy": np.__version__}
+    given = list(argv if argv is not None else sys.argv[1:])
+    if args.grid is None:  # the grid in the command itself: a re-make must not depend on DEFAULT_GRID
+        given += [w for item in DEFAULT_GRID for w in ("--grid", item)]
+    command = "python scripts/guard_rules.py " + shlex.join(given)
+    meta = {"command": command, "base_rules": args.rules, "base_vector": base.vector.tolist(),
+            "base_meta": base.meta, "grid": grid, "validation_seeds": list(VALIDATION_SEEDS),
+            "cells": CELLS.labels, "chosen": chosen,
+            "candidates": [{"values": r["values"], "met": r["met"], "mean_death_rate": r["mean_death_rate"]}
+                           for r in rows],
+            "flock_envs_version": flock_envs.__version__, "numpy": np.__version__}
     atomic_write_text(args.out / "grid.json", json.dumps({"grid": grid, "candidates": rows}, indent=1) + "\n")
     save_rules(args.out / "best_rules.json", vector, name="brian-guard", meta=meta, model=GUARD, config=base.config)
     print(f"chosen {chosen['values']}: met {chosen['met']}/16 on validation, mean deaths "

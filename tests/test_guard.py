@@ -193,3 +193,39 @@ def test_guard_rules_script_end_to_end(tmp_path):
     bad = subprocess.run(cmd[:-2] + ["--grid", "guard.wall_accel=99"], capture_output=True, text=True,
                          cwd=flock_envs.__file__.rsplit("/flock_envs/", 1)[0])
     assert bad.returncode != 0 and "guard.wall_accel=99" in bad.stderr and "[0.05, 8]" in bad.stderr
+
+
+def test_stateful_controller_with_held_perception_and_inertia_equals_the_simulator():
+    # perception held for 0.6 s (3 steps) while the command moves (inertia 0.3 s): the kernel's guard
+    # reads each step's command, and so must the controller's step between its refreshes
+    fields = dict(relaxation_time=0.3, sense_period=0.6, time_limit=10.0)
+    cfg = SimConfig.from_kwargs(**fields)
+    sc = make_test_scenario([rect(-50.0, -10.0, 50.0, 0.0)])
+    v = guard_vector(wall_offset=0.5, wall_accel=1.0, slope=2.0)
+    state = SwarmState.initial(np.array([[[0.0, 6.0]]]), np.array([[[0.0, -2.0]]]),
+                               episode_keys([np.random.default_rng(0)]))
+    sim = Simulator(sc, cfg, state)
+    ctl = RobotController(v, scenario=sc, model="gflock-guard", **fields)
+    w, x = GUARD.split(v[None])
+    cuts = 0
+    for k in range(40):
+        if sim.done:
+            break
+        kernel = GUARD.velocity_change(sim, sim.sensing(), w, x)[0, 0]
+        dv = ctl.step(sim.state.pos[0, 0], sim.state.vel[0, 0], t=k * cfg.dt)
+        np.testing.assert_allclose(dv, acceleration_limited(kernel, cfg.a_max * cfg.dt), rtol=0, atol=1e-9,
+                                   err_msg=f"step {k}")
+        cuts += bool(np.abs(kernel).max() > 0)
+        sim.step(dv=kernel[None, None])
+    assert cuts >= 3, cuts  # the guard cut at several steps (held positions: it may still reach the wall)
+
+
+def test_a_failed_robot_is_a_wall_to_the_controller():
+    # a wreck 1.5 m below: a wall row (robot minus wreck, normal (1, 0)), which the guard cuts against
+    ctl = RobotController(guard_vector(wall_offset=0.5, wall_accel=1.0, slope=2.0), scenario=make_test_scenario([]),
+                          model="gflock-guard")
+    ctl.set_wrecks([[0.0, -1.5]])
+    p = ctl.sense([0.0, 0.0], [0.0, -2.0])
+    np.testing.assert_allclose(p.walls, [[0.0, 1.5, 1.0, 0.0]])
+    # allowed D(1.5 - 0.5, 1, 2): r p = 2 >= a / p = 0.5, so sqrt(2 - 0.25); the cut is upwards
+    np.testing.assert_allclose(ctl.command([0.0, 0.0], [0.0, -2.0]), [0.0, 2.0 - math.sqrt(1.75)], atol=1e-12)

@@ -438,7 +438,8 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
                 others = act[act != i]
                 d2 = ((pos[others] - pos[i]) ** 2).sum(axis=1)
                 near = others[d2 < c.r_attraction ** 2]
-                dv = ctls[0].command(pos[i], vel[i], np.concatenate([pos[near], vel[near]], axis=1), t)
+                dv = ctls[0].command(pos[i], vel[i], np.concatenate([pos[near], vel[near]], axis=1), t,
+                                     commanded=cmd[i] if relax < 1.0 else None)  # the command, with inertia
             dv_now[i] = dv
         if latency:
             pending.append(dv_now)

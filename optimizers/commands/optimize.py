@@ -71,8 +71,9 @@ def register(subparsers) -> None:
     budget.add_argument("--population", type=int, help=f"candidates per generation (default {_defaults('population')})")
     budget.add_argument("--seed", type=int, help="random seed of the run (default 0)")
     budget.add_argument("--model", choices=sorted(RULE_MODELS),
-                        help="the rule model tuned: gflock (the paper's 20 weights, default) or gflock-brake (its 20 "
-                             "weights and 14 braking parameters; flock_envs.models)")
+                        help="the rule model tuned: gflock (the paper's 20 weights, default), gflock-brake (its 20 "
+                             "weights and 14 braking parameters) or gflock-guard (those and 6 guard parameters); "
+                             "flock_envs.models")
     budget.add_argument("--objective", choices=sorted(OBJECTIVES),
                         help="what is minimised, for every method (" + ", ".join(methods) + "): fitness (mean F), "
                              "log_fitness (mean log F) or dominance (beat BREAM on all six metrics at every size, "

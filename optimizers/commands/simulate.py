@@ -40,7 +40,7 @@ def register(subparsers) -> None:
                     "(mean, sd and per seed) and draw the first seed's episode as a GIF / PNG.")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--rules", default="bream",
-                      help="'bream', 'brian' (shipped rules for --n-agents), 'brian-robust', or a rules JSON file "
+                      help="'bream', 'brian' (shipped rules for --n-agents), 'brian-robust', 'brian-guard', or a rules JSON file "
                            "(default: %(default)s)")
     what.add_argument("--policy", default=None, metavar="ZIP",
                       help="a learned per-robot policy (.zip from gflock train-rl) instead of rules; "
@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
                              record_trajectory=record, **cfg)
         label = f"policy {Path(args.policy).name}"
     else:
-        if str(args.rules).lower() not in ("bream", "brian", "brian-generalist", "brian-robust"):
+        if str(args.rules).lower() not in ("bream", "brian", "brian-generalist", "brian-robust", "brian-guard"):
             check_input_file(args.rules, "--rules")
         rules = ruleset(args.rules, args.n_agents)  # its model and controller settings apply; flags override
         weights, label = rules.vector, printable(rules.name)
