@@ -248,12 +248,27 @@ def _shill(vx, vy, ex, ey, d, nx, ny, x):
 
 
 @nb.njit(cache=True, inline="always")
-def _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R):
-    """robotsim's wall braking of the robot at ``(px, py)``: a shill agent at the nearest point of
-    every obstacle within R3 (static polygons through the edge grid, moving ones in their frames,
-    failed robots with ``R.on``), summed in that order."""
-    sx = 0.0
-    sy = 0.0
+def _kept_wall(walls, n, ex, ey, d, nx, ny):
+    """Row ``n`` of the obstacle scratch ``walls`` (5, k): the robot minus the obstacle's nearest point,
+    its distance and the edge's outward normal; the scratch doubles when full. Returns ``(walls, n + 1)``."""
+    if n == walls.shape[1]:
+        bigger = np.empty((5, 2 * n))
+        bigger[:, :n] = walls[:, :n]
+        walls = bigger
+    walls[0, n] = ex
+    walls[1, n] = ey
+    walls[2, n] = d
+    walls[3, n] = nx
+    walls[4, n] = ny
+    return walls, n + 1
+
+
+@nb.njit(cache=True, inline="always")
+def _walls_near(b, px, py, t_sense, r3sq, L, S, R, walls):
+    """The nearest point of every obstacle within R3 of the robot at ``(px, py)``, into ``walls``
+    (:func:`_kept_wall`) in this order: the static polygons through the edge grid, the moving ones
+    in their frames, the failed robots with ``R.on`` (points, normal (1, 0)). Returns ``(walls, n)``."""
+    n = 0
     lay = L.member[b]
     c = _grid_cell(px, py, lay, L)
     if c >= 0:
@@ -262,19 +277,15 @@ def _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R):
         while q < q_end:  # one run of listed edges per polygon: its nearest point
             q, best, bqx, bqy, bs = _nearest_of_polygon(px, py, q, q_end, L)
             if best < r3sq:
-                ex, ey = _shill(vx, vy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1], x)
-                sx += ex
-                sy += ey
+                walls, n = _kept_wall(walls, n, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0], L.normal[bs, 1])
     for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, in their frames
         ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
         lx = px - ox
         ly = py - oy
         best, bqx, bqy, bs = _nearest_of_mover(lx, ly, mp, L)
         if best < r3sq:
-            ex, ey = _shill(vx, vy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
-                            L.mv_normal[bs, 1], x)
-            sx += ex
-            sy += ey
+            walls, n = _kept_wall(walls, n, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
+                                  L.mv_normal[bs, 1])
     if R.on:  # failed robots: point obstacles where they stopped
         for q in range(S.fail_count[b]):
             f = S.fail_index[b, q]
@@ -282,9 +293,20 @@ def _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R):
             ey = py - S.pos[b, f, 1]
             dsq = ex * ex + ey * ey
             if dsq < r3sq:
-                ex, ey = _shill(vx, vy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x)
-                sx += ex
-                sy += ey
+                walls, n = _kept_wall(walls, n, ex, ey, math.sqrt(dsq), 1.0, 0.0)
+    return walls, n
+
+
+@nb.njit(cache=True, inline="always")
+def _wall_braking(vx, vy, x, walls, n):
+    """robotsim's wall braking: a shill agent at each of the ``n`` nearest points of
+    :func:`_walls_near`, summed in their order."""
+    sx = 0.0
+    sy = 0.0
+    for k in range(n):
+        ex, ey = _shill(vx, vy, walls[0, k], walls[1, k], walls[2, k], walls[3, k], walls[4, k], x)
+        sx += ex
+        sy += ey
     return sx, sy
 
 
@@ -349,41 +371,18 @@ def _wall_cut(gx, gy, ex, ey, d, nx, ny, x, sx, sy, worst, wx, wy):
 
 
 @nb.njit(cache=True, inline="always")
-def _wall_guard(b, px, py, gx, gy, x, t_sense, r3sq, L, S, R):
+def _wall_guard(gx, gy, x, walls, n):
     """``gflock-guard``'s wall guard of the new velocity ``(gx, gy)``: the cut of its approach speed to
-    every obstacle within R3 (found as :func:`_wall_braking` finds them) down to the braking
-    curve. Returns the cuts' sum and the largest one's direction ``(wx, wy)`` (0 without a cut)."""
+    each of the ``n`` nearest points of :func:`_walls_near` down to the braking curve. Returns the
+    cuts' sum and the largest one's direction ``(wx, wy)`` (0 without a cut)."""
     sx = 0.0
     sy = 0.0
     worst = 0.0
     wx = 0.0
     wy = 0.0
-    lay = L.member[b]
-    c = _grid_cell(px, py, lay, L)
-    if c >= 0:
-        q = L.grid_start[c]
-        q_end = L.grid_start[c + 1]
-        while q < q_end:  # one run of listed edges per polygon: its nearest point
-            q, best, bqx, bqy, bs = _nearest_of_polygon(px, py, q, q_end, L)
-            if best < r3sq:
-                sx, sy, worst, wx, wy = _wall_cut(gx, gy, px - bqx, py - bqy, math.sqrt(best), L.normal[bs, 0],
-                                                  L.normal[bs, 1], x, sx, sy, worst, wx, wy)
-    for mp in range(L.layout_mv[lay], L.layout_mv[lay + 1]):  # moving obstacles, where they are now
-        ox, oy = motion_offset(L.mv_kind[mp], L.mv_par[mp], t_sense)
-        lx = px - ox
-        ly = py - oy
-        best, bqx, bqy, bs = _nearest_of_mover(lx, ly, mp, L)
-        if best < r3sq:
-            sx, sy, worst, wx, wy = _wall_cut(gx, gy, lx - bqx, ly - bqy, math.sqrt(best), L.mv_normal[bs, 0],
-                                              L.mv_normal[bs, 1], x, sx, sy, worst, wx, wy)
-    if R.on:  # failed robots: point obstacles where they stopped
-        for q in range(S.fail_count[b]):
-            f = S.fail_index[b, q]
-            ex = px - S.pos[b, f, 0]
-            ey = py - S.pos[b, f, 1]
-            dsq = ex * ex + ey * ey
-            if dsq < r3sq:
-                sx, sy, worst, wx, wy = _wall_cut(gx, gy, ex, ey, math.sqrt(dsq), 1.0, 0.0, x, sx, sy, worst, wx, wy)
+    for k in range(n):
+        sx, sy, worst, wx, wy = _wall_cut(gx, gy, walls[0, k], walls[1, k], walls[2, k], walls[3, k], walls[4, k],
+                                          x, sx, sy, worst, wx, wy)
     return sx, sy, wx, wy
 
 
@@ -472,6 +471,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     for task in nb.prange(n_tasks):  # tasks of robots, each with its own scratch for the neighbour factors
         work = np.empty((5, min(N, SCRATCH_NEIGHBOURS)))
         pick = np.empty(min(N, SCRATCH_NEIGHBOURS), dtype=np.int64)
+        walls = np.empty((5, 8))  # the obstacles within R3 of one robot (it grows when needed)
         # (inactive robots' entries are left as they are: nobody reads them)
         for flat in range(task * ROBOTS_PER_TASK, min(B * N, (task + 1) * ROBOTS_PER_TASK)):
             b = flat // N
@@ -496,7 +496,8 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                 pick = np.empty(hi - lo, dtype=np.int64)
             fx, fy = _friction(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py, vx, vy,  # friction
                                r2sq, x, S.key[b], sample, R, work, pick)
-            sx, sy = _wall_braking(b, px, py, vx, vy, x, t_sense, r3sq, L, S, R)
+            walls, n_walls = _walls_near(b, px, py, t_sense, r3sq, L, S, R, walls)  # one search, two uses
+            sx, sy = _wall_braking(vx, vy, x, walls, n_walls)
             kx, ky = _speed_cap(vx, vy, x[CAP_FIRST + context[b, i]], v_max)
             ddx = _rule_dv(weights, context, features, scale, b, i, 0) + dt * (x[F_GAIN] * fx + x[S_GAIN] * sx) + kx
             ddy = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
@@ -506,7 +507,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                 gy = (S.cmd[b, i, 1] if relaxed else vy) + ddy
                 nx, ny = _neighbour_guard(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py,
                                           gx, gy, x, r2, S.key[b], sample, R)
-                wsx, wsy, wx, wy = _wall_guard(b, px, py, gx + nx, gy + ny, x, t_sense, r3sq, L, S, R)
+                wsx, wsy, wx, wy = _wall_guard(gx + nx, gy + ny, x, walls, n_walls)
                 ddx, ddy = _guarded(ddx + (nx + wsx), ddy + (ny + wsy), wx, wy, dv_max)
             dv[b, i, 0] = ddx
             dv[b, i, 1] = ddy

@@ -312,6 +312,13 @@ class GuardRobotModel(BrakeRobotModel):
         return guard_reference(dv, base, rel, walls, self.x, config)
 
 
+def _curve(r: float, a: float, p: float) -> float:
+    """The braking curve ``D(r, a, p)`` in plain Python, for the numpy twins (the kernel has its own)."""
+    if r <= 0.0:
+        return 0.0
+    return r * p if r * p < a / p else math.sqrt(2.0 * a * r - a * a / (p * p))
+
+
 def guard_reference(dv: np.ndarray, base: np.ndarray, neighbours: np.ndarray, walls: np.ndarray, x: np.ndarray,
                     config: Any) -> np.ndarray:
     """``gflock-guard``'s guard of one robot's velocity change, in numpy (the kernel's twin).
@@ -326,13 +333,8 @@ def guard_reference(dv: np.ndarray, base: np.ndarray, neighbours: np.ndarray, wa
     Returns:
         ``(2,)`` the guarded change, within ``a_max * dt``.
     """
-    def curve(r, a, p):
-        if r <= 0.0:
-            return 0.0
-        return r * p if r * p < a / p else math.sqrt(2.0 * a * r - a * a / (p * p))
-
     def cut(g, u, d, offset, accel):  # the excess approach speed along -u
-        return max(0.0, -float(g @ u) - curve(d - offset, accel, x[G_SLOPE]))
+        return max(0.0, -float(g @ u) - _curve(d - offset, accel, x[G_SLOPE]))
 
     dv_max = config.a_max * config.dt
     m = math.hypot(dv[0], dv[1])
@@ -389,13 +391,6 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
     B, N = active.shape
     out = np.zeros((B, N, 2))
 
-    def curve(r, a, p):
-        if r <= 0.0:
-            return 0.0
-        if r * p < a / p:
-            return r * p
-        return math.sqrt(2.0 * a * r - a * a / (p * p))
-
     def excess(rel, allowed):
         s = math.hypot(rel[0], rel[1])
         return np.zeros(2) if s <= allowed else -(s - allowed) / s * rel
@@ -408,7 +403,7 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
             for j in np.flatnonzero(active[b]):
                 r = math.hypot(*(pos[b, j] - pos[b, i]))
                 if j != i and r < c.r_attraction:
-                    allowed = max(x[F_SLACK], curve(r - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
+                    allowed = max(x[F_SLACK], _curve(r - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
                     fric = fric + excess(v - vel[b, j], allowed)
             shill = np.zeros(2)
             walls = []
@@ -422,7 +417,7 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
                 if best < c.r_obstacle ** 2:
                     d = math.sqrt(best)
                     u = (pos[b, i] - q_best) / d if d > 0 else normals[s_best]
-                    shill = shill + excess(v - x[S_SPEED] * u, curve(d - x[S_OFFSET], x[S_ACCEL], x[S_SLOPE]))
+                    shill = shill + excess(v - x[S_SPEED] * u, _curve(d - x[S_OFFSET], x[S_ACCEL], x[S_SLOPE]))
                     walls.append([*(pos[b, i] - q_best), *normals[s_best]])
             rule = weights[b].reshape(N_RULES, N_TERMS)[context[b, i]]
             base = rule[0] * features[b, i, 0]

@@ -108,3 +108,33 @@ def run_pettingzoo_checkers(**kwargs) -> None:
         parallel_api_test(GFlockParallelEnv(**kwargs), num_cycles=200)
     parallel_seed_test(lambda: GFlockParallelEnv(**kwargs), num_cycles=30)
     render_test(lambda render_mode=None: parallel_to_aec(GFlockParallelEnv(render_mode=render_mode, **kwargs)))
+
+
+def brake_twin_case(model, scenario, seed):
+    """A braking model's kernel and its numpy twin (``models.brake_reference``) on one busy state:
+    three vectors drawn in the model's box (speed caps 0.3-1), 30 robots pushed into the walls,
+    every seventh inactive. Returns ``(kernel dv, twin dv, active, simulator, sensing, weights, extra)``."""
+    from flock_envs.dynamics import Simulator
+    from flock_envs.models import CAP_FIRST, brake_reference
+    from flock_envs.params import N_WEIGHTS
+    from flock_envs.realism import episode_keys
+    from flock_envs.scenarios import resolve_scenario
+    from flock_envs.state import SwarmState
+
+    rng = np.random.default_rng(seed)
+    vectors = np.array([model.low + rng.uniform(size=model.dim) * (model.high - model.low) for _ in range(3)])
+    vectors[:, N_WEIGHTS + CAP_FIRST:N_WEIGHTS + CAP_FIRST + 4] = rng.uniform(0.3, 1.0, (3, 4))
+    cfg = SimConfig()
+    layout = resolve_scenario(scenario, 30, cfg, np.random.default_rng(5))
+    state = SwarmState.initial(np.stack([layout.spawn(30, cfg, np.random.default_rng(s))[0] for s in range(3)]),
+                               rng.uniform(-2, 2, (3, 30, 2)), episode_keys([np.random.default_rng(s) for s in range(3)]))
+    state.pos[:] += rng.normal(0, 3.0, state.pos.shape) + np.array([20.0, 0.0])  # into the tunnel's walls
+    state.alive[:, ::7] = False
+    sim = Simulator(layout, cfg, state)
+    sens = sim.sensing()
+    w, x = model.split(vectors)
+    got = model.velocity_change(sim, sens, w, x)
+    la = sim.layout_arrays()
+    want = brake_reference(w, x, state.pos, state.vel, state.active, sens.context, sens.features,
+                           la.seg_a, la.seg_b, la.normal, la.seg_poly, cfg)
+    return got, want, state.active, sim, sens, w, x

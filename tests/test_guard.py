@@ -10,15 +10,15 @@ from flock_envs import evaluate
 from flock_envs.dynamics import Simulator
 from flock_envs.evaluate import spawn_batch
 from flock_envs.models import (BRAKE, G_NB_ACCEL, G_NB_OFFSET, G_NB_RANGE, G_SLOPE, G_WALL_ACCEL, G_WALL_OFFSET,
-                               GUARD, brake_reference, guard_reference)
+                               GUARD, guard_reference)
 from flock_envs.params import N_WEIGHTS, SimConfig
 from flock_envs.realism import episode_keys
 from flock_envs.robot import RobotController, acceleration_limited
 from flock_envs.rulesets import load_ruleset, save_rules
-from flock_envs.scenarios import resolve_layouts, resolve_scenario
+from flock_envs.scenarios import resolve_layouts
 from flock_envs.state import SwarmState
 
-from conftest import make_test_scenario, rect
+from conftest import brake_twin_case, make_test_scenario, rect
 
 #: Index of each guard parameter in a gflock-guard vector.
 G = {"wall_offset": G_WALL_OFFSET, "wall_accel": G_WALL_ACCEL, "nb_offset": G_NB_OFFSET, "nb_accel": G_NB_ACCEL,
@@ -94,26 +94,11 @@ def test_guard_reference_by_hand():
 
 @pytest.mark.parametrize("scenario", ["tunnel", "random"])
 def test_kernel_matches_its_numpy_twin(scenario):
-    rng = np.random.default_rng(4)
-    vectors = np.array([GUARD.low + rng.uniform(size=GUARD.dim) * (GUARD.high - GUARD.low) for _ in range(3)])
-    vectors[:, N_WEIGHTS + 10:N_WEIGHTS + 14] = rng.uniform(0.3, 1.0, (3, 4))  # the speed caps
-    cfg = SimConfig()
-    layout = resolve_scenario(scenario, 30, cfg, np.random.default_rng(5))
-    state = SwarmState.initial(np.stack([layout.spawn(30, cfg, np.random.default_rng(s))[0] for s in range(3)]),
-                               rng.uniform(-2, 2, (3, 30, 2)), episode_keys([np.random.default_rng(s) for s in range(3)]))
-    state.pos[:] += rng.normal(0, 3.0, state.pos.shape) + np.array([20.0, 0.0])  # into the tunnel's walls
-    state.alive[:, ::7] = False
-    sim = Simulator(layout, cfg, state)
-    sens = sim.sensing()
-    w, x = GUARD.split(vectors)
-    got = GUARD.velocity_change(sim, sens, w, x)
-    la = sim.layout_arrays()
-    want = brake_reference(w, x, state.pos, state.vel, state.active, sens.context, sens.features,
-                           la.seg_a, la.seg_b, la.normal, la.seg_poly, cfg)
-    np.testing.assert_allclose(got[state.active], want[state.active], rtol=0, atol=1e-12)
+    got, want, active, sim, sens, w, x = brake_twin_case(GUARD, scenario, seed=4)
+    np.testing.assert_allclose(got[active], want[active], rtol=0, atol=1e-12)
     # the guard really cut: it differs from gflock-brake's change of the same 34 values
     plain = BRAKE.velocity_change(sim, sens, w, x[:, :len(BRAKE.extra)])
-    assert np.abs(got - plain)[state.active].max() > 0.05
+    assert np.abs(got - plain)[active].max() > 0.05
 
 
 @pytest.mark.parametrize("relaxation", [0.0, 0.3])

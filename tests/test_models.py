@@ -11,15 +11,14 @@ from flock_envs import BREAM, evaluate
 from flock_envs.dynamics import Simulator
 from flock_envs.models import (BRAKE, CAP_FIRST, F_ACCEL, F_GAIN, F_OFFSET, F_SLACK, F_SLOPE, PAPER, RULE_MODELS,
                                S_ACCEL, S_GAIN, S_OFFSET, S_SLOPE, S_SPEED, RuleModel, braking_curve,
-                               brake_reference, get_rule_model, register_rule_model)
+                               get_rule_model, register_rule_model)
 from flock_envs.params import N_WEIGHTS, SimConfig
 from flock_envs.realism import episode_keys
 from flock_envs.rulesets import (CONTROLLER_FIELDS, RuleSet, RulesFileError, load_rules, load_ruleset,
                                  parse_ruleset, ruleset, save_rules)
-from flock_envs.scenarios import resolve_scenario
 from flock_envs.state import SwarmState
 
-from conftest import make_test_scenario, rect
+from conftest import brake_twin_case, make_test_scenario, rect
 
 
 def brake_vector(weights=None, **own):
@@ -88,24 +87,9 @@ def test_speed_cap_of_the_context():
 
 @pytest.mark.parametrize("scenario", ["tunnel", "random"])
 def test_kernel_matches_its_numpy_twin(scenario):
-    rng = np.random.default_rng(3)
-    vectors = np.array([BRAKE.low + rng.uniform(size=BRAKE.dim) * (BRAKE.high - BRAKE.low) for _ in range(3)])
-    vectors[:, N_WEIGHTS + CAP_FIRST:] = rng.uniform(0.3, 1.0, (3, 4))
-    cfg = SimConfig()
-    layout = resolve_scenario(scenario, 30, cfg, np.random.default_rng(5))
-    state = SwarmState.initial(np.stack([layout.spawn(30, cfg, np.random.default_rng(s))[0] for s in range(3)]),
-                               rng.uniform(-2, 2, (3, 30, 2)), episode_keys([np.random.default_rng(s) for s in range(3)]))
-    state.pos[:] += rng.normal(0, 3.0, state.pos.shape) + np.array([20.0, 0.0])  # into the tunnel's walls
-    state.alive[:, ::7] = False
-    sim = Simulator(layout, cfg, state)
-    sens = sim.sensing()
-    w, x = BRAKE.split(vectors)
-    got = BRAKE.velocity_change(sim, sens, w, x)
-    la = sim.layout_arrays()
-    want = brake_reference(w, x, state.pos, state.vel, state.active, sens.context, sens.features,
-                           la.seg_a, la.seg_b, la.normal, la.seg_poly, cfg)
-    np.testing.assert_allclose(got[state.active], want[state.active], rtol=0, atol=1e-12)
-    assert np.abs(want[state.active]).max() > 0.1  # the terms were really exercised
+    got, want, active, *_ = brake_twin_case(BRAKE, scenario, seed=3)
+    np.testing.assert_allclose(got[active], want[active], rtol=0, atol=1e-12)
+    assert np.abs(want[active]).max() > 0.1  # the terms were really exercised
 
 
 @pytest.mark.parametrize("platform", [None, "robotsim_like"])
