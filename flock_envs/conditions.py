@@ -213,19 +213,28 @@ QUALITY_METRICS = ("aggregation", "anisotropy", "average_time", "uniformity")
 
 
 def carry_over_score(result: ConditionsResult, *, death_weight: float = 10.0, arrival_weight: float = 5.0,
-                     quality_weight: float = 0.25) -> np.ndarray:
+                     quality_weight: float = 0.25, death_target: float = 0.0,
+                     excess_weight: float = 0.0) -> np.ndarray:
     """How well each candidate carries over (smaller is better): ``(P,)``, the mean over cells of
 
-    ``death_weight * death_rate + arrival_weight * (1 - arrival_rate)
-    + quality_weight * mean_m log(candidate_m / reference_m)`` over :data:`QUALITY_METRICS`,
+    ``death_weight * death_rate + excess_weight * max(0, death_rate - death_target)
+    + arrival_weight * (1 - arrival_rate) + quality_weight * mean_m log(candidate_m / reference_m)``
+    over :data:`QUALITY_METRICS`,
 
     the reference flown under the same conditions (so the last term is 0 for rules as good as
     BREAM, negative for better ones). Deaths and arrivals dominate: a rule set must first keep
-    its robots, then fly a better swarm than the expert model.
+    its robots, then fly a better swarm than the expert model. ``excess_weight`` (0: off) makes
+    each cell's deaths above ``death_target`` (a rate, e.g. 0.01 for issue 16's 1 %) cost that
+    much more, so that no cell's target is traded for a more compact swarm in the others.
     """
     if not result.has_reference:
         raise ValueError("carry_over_score needs the reference flown beside the candidates")
-    score = death_weight * result.metric("death_rate") + arrival_weight * (1.0 - result.metric("arrival_rate"))
+    if not (0.0 <= death_target <= 1.0) or not (excess_weight >= 0.0):
+        raise ValueError(f"carry_over_score: death_target must be in [0, 1] and excess_weight >= 0, "
+                         f"got {death_target!r} and {excess_weight!r}")
+    deaths = result.metric("death_rate")
+    score = (death_weight * deaths + excess_weight * np.maximum(0.0, deaths - death_target)
+             + arrival_weight * (1.0 - result.metric("arrival_rate")))
     eps = 1e-9
     quality = np.mean([np.log((result.metric(m) + eps) / (result.metric(m, reference=True) + eps))
                        for m in QUALITY_METRICS], axis=0)

@@ -9,8 +9,9 @@ The rules' 34 values stay as they are; the six guard parameters start at the mod
 and ``--grid NAME=V1,V2,...`` (repeatable) names the ones tried, every combination. Each
 candidate flies the 16 target cells of issue 16 (the paper's map and ``random`` maps, 20 and
 100 robots, ideal and each platform but ``robotsim_like``) on the validation layouts
-2000..2009, never the sealed test layouts. The best meets the most targets (deaths <= 1 %,
-arrival >= 95 %), then has the lowest mean death rate (then the grid's order). Deterministic:
+2000..2009 (``--validation-seeds K``: 2000..2000+K-1), never the sealed test layouts. The best
+meets the most targets (deaths <= 1 %, arrival >= 95 %), then has the lowest mean death rate
+(then the grid's order). Deterministic:
 the same command writes the same file bit for bit (``scripts/remake_rules.py``).
 
 Writes ``--out``/``best_rules.json`` (``meta``: the command with its grid, every candidate's
@@ -42,6 +43,8 @@ from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
 from flock_envs.rulesets import save_rules  # noqa: E402
 
 VALIDATION_SEEDS = tuple(range(2000, 2010))
+#: Validation layouts start here (the sealed test's 3000.. are never reached: --validation-seeds <= 1000).
+VALIDATION_FIRST = 2000
 #: The 16 target cells of issue 16 (carry_over.py's, without robotsim_like).
 CELLS = Conditions(tuple(Condition(scenario, n, platform) for scenario in ("tunnel", "random") for n in (20, 100)
                          for platform in (None, "indoor_quadrotor", "ground_robot", "outdoor_drone")))
@@ -69,9 +72,9 @@ def parse_grid(items: list[str]) -> dict[str, list[float]]:
     return grid
 
 
-def score(vector: np.ndarray, config: dict) -> dict:
-    """The 16 cells' death and arrival rates on validation, and how many meet the targets."""
-    res = evaluate_conditions(vector[None], CELLS, seeds=VALIDATION_SEEDS, model=GUARD, reference=None, **config)
+def score(vector: np.ndarray, config: dict, seeds: tuple[int, ...] = VALIDATION_SEEDS) -> dict:
+    """The 16 cells' death and arrival rates on the validation layouts ``seeds``, and how many meet the targets."""
+    res = evaluate_conditions(vector[None], CELLS, seeds=seeds, model=GUARD, reference=None, **config)
     deaths = res.metric("death_rate")[0]
     arrivals = res.metric("arrival_rate")[0]
     return {"met": int(((deaths <= 0.01) & (arrivals >= 0.95)).sum()), "mean_death_rate": float(deaths.mean()),
@@ -83,7 +86,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rules", default="brian-robust", help="gflock-brake rules (a shipped name or a file)")
     p.add_argument("--grid", action="append", metavar="NAME=V1,V2", help="guard values tried (default: the shipped grid)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--validation-seeds", type=int, default=len(VALIDATION_SEEDS), metavar="K",
+                   help=f"validation layouts {VALIDATION_FIRST}..{VALIDATION_FIRST}+K-1 (1..1000, so never the "
+                        f"sealed test's 3000..; default: {len(VALIDATION_SEEDS)})")
     args = p.parse_args(argv)
+    if not 1 <= args.validation_seeds <= 1000:
+        p.error(f"--validation-seeds must be in [1, 1000], got {args.validation_seeds}")
+    seeds = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + args.validation_seeds))
     base = flock_envs.ruleset(args.rules)
     if base.model.name != "gflock-brake":
         raise SystemExit(f"--rules {args.rules}: its model is {base.model.name!r}, not 'gflock-brake'")
@@ -98,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         v = start.copy()
         for name, val in zip(names, values):
             v[GUARD.names.index(name)] = val
-        s = {"values": dict(zip(names, values)), **score(v, base.config)}
+        s = {"values": dict(zip(names, values)), **score(v, base.config, seeds)}
         rows.append(s)
         if best is None or (s["met"], -s["mean_death_rate"]) > (best[0]["met"], -best[0]["mean_death_rate"]):
             best = (s, v)
@@ -112,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         given += [w for item in DEFAULT_GRID for w in ("--grid", item)]
     command = "python scripts/guard_rules.py " + shlex.join(given)
     meta = {"command": command, "base_rules": args.rules, "base_vector": base.vector.tolist(),
-            "base_meta": base.meta, "grid": grid, "validation_seeds": list(VALIDATION_SEEDS),
+            "base_meta": base.meta, "grid": grid, "validation_seeds": list(seeds),
             "cells": CELLS.labels, "chosen": chosen,
             "candidates": [{"values": r["values"], "met": r["met"], "mean_death_rate": r["mean_death_rate"]}
                            for r in rows],

@@ -6,6 +6,8 @@ Usage::
     python scripts/tune_robust.py --out runs/robust                  # one run (one CMA-ES seed)
     python scripts/tune_robust.py --out runs/robust --resume         # after a kill: replays history.jsonl
     python scripts/tune_robust.py --preset tiny --generations 2 --population 4 --out /tmp/r   # a tiny try
+    python scripts/tune_robust.py --out runs/g --model gflock-guard --preset robust100 \
+        --start flock_envs/rules/brian_guard.json --death-target 0.01 --excess-weight 200   # deaths above 1 % cost more
 
 Every generation flies each candidate, and BREAM beside it, in every cell of the preset's
 :class:`~flock_envs.conditions.Conditions` (scenario family x swarm size x platform, some with
@@ -103,6 +105,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "of passages; recorded in the rules file (default 0: the shortest way)")
     p.add_argument("--route-margin-cost", type=float, default=None,
                    help="route_margin_cost with --route-margin (default: SimConfig's)")
+    p.add_argument("--death-target", type=float, default=None, metavar="RATE",
+                   help="with --excess-weight: each cell's death rate above RATE (e.g. 0.01) costs that much more "
+                        "(carry_over_score's hinge; default: none)")
+    p.add_argument("--excess-weight", type=float, default=None,
+                   help="the hinge's weight per unit of death rate above --death-target (default: none)")
     p.add_argument("--seed", type=int, default=1, help="CMA-ES seed (>= 1; default: 1)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="one run per CMA-ES seed (into OUT/seed<SEED>, each resumable); the run with the best "
@@ -115,6 +122,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
     if not 0 <= args.route_lookahead <= 100:
         p.error(f"--route-lookahead must be in [0, 100] m, got {args.route_lookahead}")
+    if (args.death_target is None) != (args.excess_weight is None):
+        p.error("--death-target and --excess-weight go together")
+    if args.excess_weight is not None and not (0 <= args.death_target <= 1 and args.excess_weight >= 0):
+        p.error(f"--death-target must be in [0, 1] and --excess-weight >= 0, got {args.death_target} and "
+                f"{args.excess_weight}")
     if args.route_margin and not args.route_lookahead:
         p.error("--route-margin needs --route-lookahead (the margin is a property of the way)")
     if args.route_margin_cost is not None and not args.route_margin:
@@ -192,9 +204,18 @@ def controller(args: argparse.Namespace) -> dict[str, float]:
     return out
 
 
+def hinge_of(args: argparse.Namespace) -> dict[str, float]:
+    """carry_over_score's death hinge of ``--death-target`` / ``--excess-weight`` (none when not given)."""
+    if args.excess_weight is None:
+        return {}
+    return {"death_target": args.death_target, "excess_weight": args.excess_weight}
+
+
 def run_record(args: argparse.Namespace, conditions: Conditions, start: np.ndarray | None) -> dict:
     base = {} if args.base == "brian20" else {"base": args.base}  # runs before --base record none
-    return {"script": "scripts/tune_robust.py", **{k: getattr(args, k) for k in SETTINGS}, **base,
+    hinge = {} if args.excess_weight is None else {"death_target": args.death_target,  # (runs before it: none)
+                                                   "excess_weight": args.excess_weight}
+    return {"script": "scripts/tune_robust.py", **{k: getattr(args, k) for k in SETTINGS}, **base, **hinge,
             "start": None if start is None else start.tolist(), "controller": controller(args),
             "conditions": conditions.to_dict()}
 
@@ -250,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def score(vectors: np.ndarray, seeds) -> np.ndarray:
         res = evaluate_conditions(vectors, conditions, seeds=seeds, model=model, **controller(args), **extra_cfg)
-        return carry_over_score(res)
+        return carry_over_score(res, **hinge_of(args))
 
     lines = hist_file.read_text().splitlines() if hist_file.exists() else []
     history: list[dict] = []

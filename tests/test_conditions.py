@@ -68,6 +68,11 @@ def test_conditions_round_trip_and_the_score_by_hand():
 
     # cell 1: 10 * 0.1 + 5 * 0.1 - 0.25 = 1.25; cell 2: 0 + 0 - 0.25 = -0.25; mean 0.5
     np.testing.assert_allclose(carry_over_score(Fake()), [0.5])
+    # the death hinge: cell 1's 0.1 is 0.05 above a 5 % target, 20 * 0.05 = 1 more; cell 2 has no deaths
+    np.testing.assert_allclose(carry_over_score(Fake(), death_target=0.05, excess_weight=20.0), [1.0])
+    np.testing.assert_allclose(carry_over_score(Fake(), death_target=0.2, excess_weight=20.0), [0.5])
+    with pytest.raises(ValueError, match="death_target"):
+        carry_over_score(Fake(), death_target=1.5, excess_weight=1.0)
 
 
 def test_a_brake_model_flies_mixed_conditions():

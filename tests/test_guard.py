@@ -162,22 +162,26 @@ def test_guard_parameters_are_validated_by_name():
 
 
 def test_guard_rules_script_end_to_end(tmp_path):
-    # one candidate on the validation layouts: the file it writes is a gflock-guard rule set with its recipe
+    # one candidate on two validation layouts: the file it writes is a gflock-guard rule set with its recipe
     import subprocess
     import sys
 
     out = tmp_path / "g"
-    cmd = [sys.executable, "scripts/guard_rules.py", "--rules", "brian-robust", "--out", str(out),
-           "--grid", "guard.wall_offset=0.3", "--grid", "guard.neighbour_accel=2.0"]
+    cmd = [sys.executable, "scripts/guard_rules.py", "--rules", "brian-robust", "--out", str(out), "--validation-seeds",
+           "2", "--grid", "guard.wall_offset=0.3", "--grid", "guard.neighbour_accel=2.0"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=flock_envs.__file__.rsplit("/flock_envs/", 1)[0])
     assert done.returncode == 0, done.stderr[-2000:]
     rules = load_ruleset(out / "best_rules.json")
     assert rules.model is GUARD
     assert rules.vector[N_WEIGHTS + G_WALL_OFFSET] == 0.3 and rules.vector[N_WEIGHTS + G_NB_ACCEL] == 2.0
     assert rules.meta["chosen"]["met"] >= 0 and "--grid guard.wall_offset=0.3" in rules.meta["command"]
+    assert rules.meta["validation_seeds"] == [2000, 2001] and "--validation-seeds 2" in rules.meta["command"]
     bad = subprocess.run(cmd[:-2] + ["--grid", "guard.wall_accel=99"], capture_output=True, text=True,
                          cwd=flock_envs.__file__.rsplit("/flock_envs/", 1)[0])
     assert bad.returncode != 0 and "guard.wall_accel=99" in bad.stderr and "[0.05, 8]" in bad.stderr
+    far = subprocess.run(cmd[:6] + ["--validation-seeds", "1001"], capture_output=True, text=True,
+                         cwd=flock_envs.__file__.rsplit("/flock_envs/", 1)[0])  # would reach the sealed test's layouts
+    assert far.returncode != 0 and "--validation-seeds must be in [1, 1000], got 1001" in far.stderr
 
 
 def test_stateful_controller_with_held_perception_and_inertia_equals_the_simulator():

@@ -1,10 +1,14 @@
 """The benchmark and BREAM's grid script, end to end."""
 
+import csv
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
+import flock_envs
 from flock_envs.rulesets import BREAM_TERMS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -218,3 +222,42 @@ def test_route_probe_names_a_bad_lookahead(capsys):
     with pytest.raises(SystemExit):
         script("route_probe").main(["--lookahead", "0", "--out", "/tmp/x"])
     assert "--lookahead must be in (0, 100] m (got 0.0)" in capsys.readouterr().err
+
+
+def test_tune_robust_death_hinge_is_checked_and_recorded():
+    tr = script("tune_robust")
+    base = ["--out", "/tmp/unused", "--preset", "tiny"]
+    for bad in (["--death-target", "0.01"], ["--excess-weight", "5"], ["--death-target", "2", "--excess-weight", "5"]):
+        with pytest.raises(SystemExit):
+            tr.parse_args(base + bad)
+    args = tr.parse_args(base + ["--death-target", "0.01", "--excess-weight", "200"])
+    assert tr.hinge_of(args) == {"death_target": 0.01, "excess_weight": 200.0}
+    record = tr.run_record(args, tr.PRESETS["tiny"], None)
+    assert record["death_target"] == 0.01 and record["excess_weight"] == 200.0
+    plain = tr.parse_args(base)  # runs without the hinge record none (their run.json stays resumable)
+    assert tr.hinge_of(plain) == {} and "excess_weight" not in tr.run_record(plain, tr.PRESETS["tiny"], None)
+
+
+def test_knockout_script_switches_each_option_group_off(tmp_path, capsys):
+    ko = script("knockout")
+    groups = dict(ko.option_groups("outdoor_drone"))
+    assert list(groups) == ["fix noise", "comm_delay", "packet_loss", "relaxation_time", "accel_noise", "wind"]
+    assert groups["wind"] == {"wind_speed": 0.0, "wind_angle": 0.0, "wind_gust": 0.0}
+    assert "latency" not in dict(ko.option_groups("robotsim_like"))  # (its 0 is the default: nothing to switch off)
+    out = tmp_path / "ko"
+    assert ko.main(["--platform", "outdoor_drone", "--scenarios", "tunnel", "--sizes", "6", "--validation-seeds", "2",
+                    "--no-collisions", "--no-progress", "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "knockout.csv")))
+    assert len(rows) == 7 * 2 and {r["variant"] for r in rows} == {"as is", "no robot collisions"}
+    # the first row is the platform as it is: the same as flying it directly, on the same layouts
+    from flock_envs.conditions import Condition, evaluate_conditions
+    rs = flock_envs.ruleset("brian-guard")
+    direct = evaluate_conditions(rs.vector[None], [Condition("tunnel", 6, "outdoor_drone")], seeds=(2000, 2001),
+                                 model=rs.model, reference=None, **rs.config)
+    assert float(rows[0]["death_rate"]) == round(float(direct.metric("death_rate")[0, 0]), 6)
+    record = json.loads((out / "run.json").read_text())
+    assert record["command"].startswith("python scripts/knockout.py --platform outdoor_drone")
+    assert record["rows"]["comm_delay"] == {"comm_delay": 0.0} and (out / "knockout.png").stat().st_size > 0
+    with pytest.raises(SystemExit):
+        ko.main(["--platform", "moon_rover", "--out", str(out)])
+    assert "unknown platform 'moon_rover'" in capsys.readouterr().err
