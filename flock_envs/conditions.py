@@ -229,8 +229,8 @@ def carry_over_score(result: ConditionsResult, *, death_weight: float = 10.0, ar
     """
     if not result.has_reference:
         raise ValueError("carry_over_score needs the reference flown beside the candidates")
-    if not (0.0 <= death_target <= 1.0) or not (excess_weight >= 0.0):
-        raise ValueError(f"carry_over_score: death_target must be in [0, 1] and excess_weight >= 0, "
+    if not (0.0 <= death_target <= 1.0) or not (0.0 <= excess_weight < np.inf):
+        raise ValueError(f"carry_over_score: death_target must be in [0, 1] and excess_weight finite and >= 0, "
                          f"got {death_target!r} and {excess_weight!r}")
     deaths = result.metric("death_rate")
     score = (death_weight * deaths + excess_weight * np.maximum(0.0, deaths - death_target)

@@ -42,9 +42,9 @@ from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
 from flock_envs.rulesets import save_rules  # noqa: E402
 
-VALIDATION_SEEDS = tuple(range(2000, 2010))
 #: Validation layouts start here (the sealed test's 3000.. are never reached: --validation-seeds <= 1000).
 VALIDATION_FIRST = 2000
+VALIDATION_SEEDS = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + 10))
 #: The 16 target cells of issue 16 (carry_over.py's, without robotsim_like).
 CELLS = Conditions(tuple(Condition(scenario, n, platform) for scenario in ("tunnel", "random") for n in (20, 100)
                          for platform in (None, "indoor_quadrotor", "ground_robot", "outdoor_drone")))

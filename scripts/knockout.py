@@ -10,7 +10,9 @@ The rules fly every cell (``--scenarios`` x ``--sizes``) under the platform, onc
 options (the first row), then once per option group with that group back at ``SimConfig``'s
 default and the rest of the platform kept. The groups are the platform's overrides, one each,
 except the fix noise (``position_noise`` and ``velocity_noise``) and the wind (``wind_speed``,
-``wind_angle`` and ``wind_gust``), which go together. ``--no-collisions`` flies every row again
+``wind_angle``, ``wind_gust`` and ``wind_gust_time``), which go together; an override equal to
+the default gets no row. (An override that changes nothing in this model, such as a delay below
+half a step, gets a row equal to the first.) ``--no-collisions`` flies every row again
 with ``collision_distance = 0`` (robots pass through each other: what is left are wall contacts
 and hardware failures), so the table also splits the deaths by kind.
 
@@ -46,10 +48,12 @@ from flock_envs.conditions import Condition, Conditions, evaluate_conditions  # 
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.params import SimConfig  # noqa: E402
 from flock_envs.platforms import get_platform  # noqa: E402
+from flock_envs.scenarios.registry import SCENARIOS  # noqa: E402
 
 VALIDATION_FIRST = 2000
 #: Options switched off together (a platform's other overrides each make a group of their own).
-GROUPS = {"fix noise": ("position_noise", "velocity_noise"), "wind": ("wind_speed", "wind_angle", "wind_gust")}
+GROUPS = {"fix noise": ("position_noise", "velocity_noise"),
+          "wind": ("wind_speed", "wind_angle", "wind_gust", "wind_gust_time")}
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(SimConfig)}
 
 
@@ -91,6 +95,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     bad = [n for n in args.sizes if n < 1]
     if bad:
         p.error(f"--sizes must be >= 1, got {bad}")
+    unknown = [sc for sc in args.scenarios if sc not in SCENARIOS]
+    if unknown:
+        p.error(f"unknown scenario(s) {unknown}; available: {sorted(SCENARIOS)}")
+    try:  # before anything flies: a bad rules name or file fails here, naming itself
+        flock_envs.ruleset(args.rules)
+    except (KeyError, ValueError, OSError) as e:
+        p.error(f"--rules {args.rules}: {e}")
     return args
 
 
@@ -140,9 +151,9 @@ def main(argv: list[str] | None = None) -> int:
             lines.append(f"| {label} | " + " | ".join(f"{100 * x:.1f}" for x in d)
                          + f" | {100 * d.mean():.1f} | {100 * a.mean():.1f} |")
         lines.append("")
-    atomic_write_text(args.out / "knockout.md", "\n".join(lines) + "\n")
+    atomic_write_text(args.out / "knockout.md", "\n".join(lines))
     with open(args.out / "knockout.csv.tmp", "w", newline="") as fh:
-        w = csv.writer(fh)
+        w = csv.writer(fh, lineterminator="\n")
         w.writerow(["switched_off", "variant", "cell", "death_rate", "arrival_rate"])
         for (label, vlabel), (d, a) in results.items():
             for cell, dd, aa in zip(record["cells"], d, a):

@@ -6,8 +6,9 @@ Usage::
     python scripts/tune_robust.py --out runs/robust                  # one run (one CMA-ES seed)
     python scripts/tune_robust.py --out runs/robust --resume         # after a kill: replays history.jsonl
     python scripts/tune_robust.py --preset tiny --generations 2 --population 4 --out /tmp/r   # a tiny try
-    python scripts/tune_robust.py --out runs/g --model gflock-guard --preset robust100 \
-        --start flock_envs/rules/brian_guard.json --death-target 0.01 --excess-weight 200   # deaths above 1 % cost more
+    python scripts/tune_robust.py --out runs/g --model gflock-guard --preset robust100 \\
+        --start flock_envs/rules/brian_guard.json --route-lookahead 4 --route-margin 5 \\
+        --death-target 0.01 --excess-weight 200   # each cell's deaths above 1 % cost 200 more per unit
 
 Every generation flies each candidate, and BREAM beside it, in every cell of the preset's
 :class:`~flock_envs.conditions.Conditions` (scenario family x swarm size x platform, some with
@@ -18,7 +19,7 @@ quality against BREAM under the same conditions). CMA-ES searches the model's bo
 model's own parameters mid-range.
 
 Seed sets (disjoint): training layouts ``--train-seeds`` (default 0..3, fixed for the run),
-validation ``VALIDATION_SEEDS`` (2000..2009: the final choice among the best candidates),
+validation 2000..2009 (``--validation-seeds K``: 2000..2000+K-1; the final choice among the best candidates),
 and the sealed test set 3000..3029 that no choice here looks at (``scripts/robustness.py``
 and ``scripts/generalization.py`` report on it).
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform as _platform
 import sys
@@ -47,7 +49,9 @@ from flock_envs.models import get_rule_model
 from flock_envs.params import N_WEIGHTS
 from flock_envs.rulesets import controller_settings, save_rules
 
-VALIDATION_SEEDS = tuple(range(2000, 2010))
+#: Validation layouts start here; the default set is the first 10 (``--validation-seeds K``: the first K).
+VALIDATION_FIRST = 2000
+VALIDATION_SEEDS = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + 10))
 TEST_SEEDS = tuple(range(3000, 3030))
 #: Controller settings every candidate flies with (recorded in the rules file).
 CONTROLLER = {"delay_compensation": 1.0}
@@ -94,7 +98,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "its vector is recorded in run.json")
     p.add_argument("--train-seeds", type=int, default=4, help="training layouts 0..K-1 (default: 4)")
     p.add_argument("--validation-seeds", type=int, default=len(VALIDATION_SEEDS),
-                   help=f"validation layouts from {VALIDATION_SEEDS[0]} (default: {len(VALIDATION_SEEDS)})")
+                   help=f"validation layouts {VALIDATION_FIRST}..{VALIDATION_FIRST}+K-1 (at most 1000, so never the "
+                        f"sealed test's; default: {len(VALIDATION_SEEDS)})")
     p.add_argument("--finalists", type=int, default=5, help="best candidates re-flown on validation (default: 5)")
     p.add_argument("--time-limit", type=float, default=None, help="episode time limit (default: SimConfig's)")
     p.add_argument("--route-lookahead", type=float, default=0.0,
@@ -106,10 +111,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--route-margin-cost", type=float, default=None,
                    help="route_margin_cost with --route-margin (default: SimConfig's)")
     p.add_argument("--death-target", type=float, default=None, metavar="RATE",
-                   help="with --excess-weight: each cell's death rate above RATE (e.g. 0.01) costs that much more "
-                        "(carry_over_score's hinge; default: none)")
-    p.add_argument("--excess-weight", type=float, default=None,
-                   help="the hinge's weight per unit of death rate above --death-target (default: none)")
+                   help="with --excess-weight: each cell's death rate above RATE (e.g. 0.01) costs EXCESS_WEIGHT "
+                        "more per unit (carry_over_score's hinge; default: none)")
+    p.add_argument("--excess-weight", type=float, default=None, metavar="EXCESS_WEIGHT",
+                   help="the hinge's weight per unit of death rate above --death-target, finite and >= 0 "
+                        "(default: none)")
     p.add_argument("--seed", type=int, default=1, help="CMA-ES seed (>= 1; default: 1)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
                    help="one run per CMA-ES seed (into OUT/seed<SEED>, each resumable); the run with the best "
@@ -124,9 +130,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error(f"--route-lookahead must be in [0, 100] m, got {args.route_lookahead}")
     if (args.death_target is None) != (args.excess_weight is None):
         p.error("--death-target and --excess-weight go together")
-    if args.excess_weight is not None and not (0 <= args.death_target <= 1 and args.excess_weight >= 0):
-        p.error(f"--death-target must be in [0, 1] and --excess-weight >= 0, got {args.death_target} and "
+    if args.excess_weight is not None and not (0 <= args.death_target <= 1 and 0 <= args.excess_weight < math.inf):
+        p.error(f"--death-target must be in [0, 1] and --excess-weight finite and >= 0, got {args.death_target} and "
                 f"{args.excess_weight}")
+    if args.validation_seeds > 1000:
+        p.error(f"--validation-seeds must be <= 1000 (layouts from {VALIDATION_FIRST}, never the sealed test's), "
+                f"got {args.validation_seeds}")
     if args.route_margin and not args.route_lookahead:
         p.error("--route-margin needs --route-lookahead (the margin is a property of the way)")
     if args.route_margin_cost is not None and not args.route_margin:
@@ -213,8 +222,7 @@ def hinge_of(args: argparse.Namespace) -> dict[str, float]:
 
 def run_record(args: argparse.Namespace, conditions: Conditions, start: np.ndarray | None) -> dict:
     base = {} if args.base == "brian20" else {"base": args.base}  # runs before --base record none
-    hinge = {} if args.excess_weight is None else {"death_target": args.death_target,  # (runs before it: none)
-                                                   "excess_weight": args.excess_weight}
+    hinge = hinge_of(args)  # (runs before it record none)
     return {"script": "scripts/tune_robust.py", **{k: getattr(args, k) for k in SETTINGS}, **base, **hinge,
             "start": None if start is None else start.tolist(), "controller": controller(args),
             "conditions": conditions.to_dict()}
@@ -249,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         recorded = json.loads(run_file.read_text())
         if recorded != json.loads(json.dumps(record)):
-            diff = sorted(k for k in record if recorded.get(k) != json.loads(json.dumps(record)).get(k))
+            now = json.loads(json.dumps(record))
+            diff = sorted(k for k in set(now) | set(recorded) if recorded.get(k) != now.get(k))
             print(f"--resume: the settings differ from {run_file}: {diff}", file=sys.stderr)
             return 2
         conditions = conditions_from_dicts(recorded["conditions"])
@@ -343,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
     flat = [(s, g, i) for g, r in enumerate(history) for i, s in enumerate(r["scores"])]
     flat.sort()
     finalists = [low + np.array(history[g]["unit"][i]) * (high - low) for _, g, i in flat[:args.finalists]]
-    val_seeds = VALIDATION_SEEDS[:args.validation_seeds]
+    val_seeds = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + args.validation_seeds))
     print(f"validating {len(finalists)} finalists on {len(val_seeds)} layouts ...", file=sys.stderr)
     val = score(np.array(finalists), val_seeds)
     best = int(np.argmin(val))

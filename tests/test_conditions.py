@@ -71,8 +71,10 @@ def test_conditions_round_trip_and_the_score_by_hand():
     # the death hinge: cell 1's 0.1 is 0.05 above a 5 % target, 20 * 0.05 = 1 more; cell 2 has no deaths
     np.testing.assert_allclose(carry_over_score(Fake(), death_target=0.05, excess_weight=20.0), [1.0])
     np.testing.assert_allclose(carry_over_score(Fake(), death_target=0.2, excess_weight=20.0), [0.5])
-    with pytest.raises(ValueError, match="death_target"):
+    with pytest.raises(ValueError, match="death_target.*got 1.5 and 1.0"):
         carry_over_score(Fake(), death_target=1.5, excess_weight=1.0)
+    with pytest.raises(ValueError, match="got 0.01 and inf"):  # inf * 0 would make every cell at its target NaN
+        carry_over_score(Fake(), death_target=0.01, excess_weight=float("inf"))
 
 
 def test_a_brake_model_flies_mixed_conditions():

@@ -224,12 +224,16 @@ def test_route_probe_names_a_bad_lookahead(capsys):
     assert "--lookahead must be in (0, 100] m (got 0.0)" in capsys.readouterr().err
 
 
-def test_tune_robust_death_hinge_is_checked_and_recorded():
+def test_tune_robust_death_hinge_is_checked_and_recorded(capsys):
     tr = script("tune_robust")
     base = ["--out", "/tmp/unused", "--preset", "tiny"]
-    for bad in (["--death-target", "0.01"], ["--excess-weight", "5"], ["--death-target", "2", "--excess-weight", "5"]):
+    for bad, says in ((["--death-target", "0.01"], "go together"), (["--excess-weight", "5"], "go together"),
+                      (["--death-target", "2", "--excess-weight", "5"], "got 2.0 and 5.0"),
+                      (["--death-target", "0.01", "--excess-weight", "-1"], "got 0.01 and -1.0"),
+                      (["--death-target", "0.01", "--excess-weight", "inf"], "got 0.01 and inf")):
         with pytest.raises(SystemExit):
             tr.parse_args(base + bad)
+        assert says in capsys.readouterr().err
     args = tr.parse_args(base + ["--death-target", "0.01", "--excess-weight", "200"])
     assert tr.hinge_of(args) == {"death_target": 0.01, "excess_weight": 200.0}
     record = tr.run_record(args, tr.PRESETS["tiny"], None)
@@ -245,19 +249,27 @@ def test_knockout_script_switches_each_option_group_off(tmp_path, capsys):
     assert groups["wind"] == {"wind_speed": 0.0, "wind_angle": 0.0, "wind_gust": 0.0}
     assert "latency" not in dict(ko.option_groups("robotsim_like"))  # (its 0 is the default: nothing to switch off)
     out = tmp_path / "ko"
-    assert ko.main(["--platform", "outdoor_drone", "--scenarios", "tunnel", "--sizes", "6", "--validation-seeds", "2",
+    assert ko.main(["--platform", "robotsim_like", "--scenarios", "tunnel", "--sizes", "10", "--validation-seeds", "2",
                     "--no-collisions", "--no-progress", "--out", str(out)]) == 0
-    rows = list(csv.DictReader(open(out / "knockout.csv")))
-    assert len(rows) == 7 * 2 and {r["variant"] for r in rows} == {"as is", "no robot collisions"}
-    # the first row is the platform as it is: the same as flying it directly, on the same layouts
+    with open(out / "knockout.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    n_rows = 1 + len(ko.option_groups("robotsim_like"))
+    assert len(rows) == n_rows * 2 and {r["variant"] for r in rows} == {"as is", "no robot collisions"}
+    deaths = {(r["switched_off"], r["variant"]): float(r["death_rate"]) for r in rows}
+    assert len({v for (_, variant), v in deaths.items() if variant == "as is"}) > 1  # the rows really differ
+    # a row is the platform with that group at its defaults: the same as flying it so, on the same layouts
     from flock_envs.conditions import Condition, evaluate_conditions
     rs = flock_envs.ruleset("brian-guard")
-    direct = evaluate_conditions(rs.vector[None], [Condition("tunnel", 6, "outdoor_drone")], seeds=(2000, 2001),
-                                 model=rs.model, reference=None, **rs.config)
-    assert float(rows[0]["death_rate"]) == round(float(direct.metric("death_rate")[0, 0]), 6)
+    for label, extra in (("nothing", {}), ("wind", {"wind_speed": 0.0, "wind_angle": 0.0, "wind_gust": 0.0})):
+        direct = evaluate_conditions(rs.vector[None], [Condition("tunnel", 10, "robotsim_like", extra)],
+                                     seeds=(2000, 2001), model=rs.model, reference=None, **rs.config)
+        assert deaths[label, "as is"] == round(float(direct.metric("death_rate")[0, 0]), 6)
     record = json.loads((out / "run.json").read_text())
-    assert record["command"].startswith("python scripts/knockout.py --platform outdoor_drone")
+    assert record["command"].startswith("python scripts/knockout.py --platform robotsim_like")
     assert record["rows"]["comm_delay"] == {"comm_delay": 0.0} and (out / "knockout.png").stat().st_size > 0
-    with pytest.raises(SystemExit):
-        ko.main(["--platform", "moon_rover", "--out", str(out)])
-    assert "unknown platform 'moon_rover'" in capsys.readouterr().err
+    for bad, says in ((["--platform", "moon_rover"], "unknown platform 'moon_rover'"),
+                      (["--scenarios", "nomap"], "unknown scenario(s) ['nomap']"),
+                      (["--validation-seeds", "1001"], "got 1001")):
+        with pytest.raises(SystemExit):
+            ko.main([*bad, "--out", str(out)])
+        assert says in capsys.readouterr().err
