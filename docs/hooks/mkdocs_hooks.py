@@ -1,7 +1,7 @@
 """mkdocs hooks: the figures of ``scripts/results/`` on the site, and Sphinx roles in docstrings.
 
 The result scripts write their figures into ``scripts/results/`` (the README shows them from
-there); the pages link ``img/NAME``. Adding them as generated files keeps one copy in the
+there); the pages link ``img/NAME`` (``img/FOLDER/NAME`` for a figure in a folder of results). Adding them as generated files keeps one copy in the
 repository and lets ``mkdocs build --strict`` check every image link.
 
 The docstrings cross-reference in Sphinx style (``:class:`~flock_envs.Scenario```), which
@@ -22,9 +22,9 @@ _ROLE = re.compile(r":(?:class|func|meth|attr|data|mod|exc|obj):<code>(~?)([\w.]
 
 
 def on_files(files: Files, config) -> Files:
-    for path in sorted(RESULTS.iterdir()):
+    for path in sorted(RESULTS.rglob("*")):  # a result folder's figures keep their folder: img/FOLDER/NAME
         if path.suffix.lower() in SUFFIXES:
-            files.append(File.generated(config, f"img/{path.name}", abs_src_path=str(path)))
+            files.append(File.generated(config, f"img/{path.relative_to(RESULTS).as_posix()}", abs_src_path=str(path)))
     return files
 
 
