@@ -208,6 +208,22 @@ def conditions_from_dicts(items: Iterable[Mapping[str, Any]]) -> Conditions:
     return Conditions(tuple(cells))
 
 
+#: The layout seed sets of the evidence (disjoint from each other and from training's 0..K-1):
+#: validation from VALIDATION_FIRST (every design choice), the sealed test TEST_SEEDS (the reports).
+VALIDATION_FIRST = 2000
+MAX_VALIDATION = 1000  # so that validation never reaches the sealed test's layouts
+VALIDATION_SEEDS = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + 10))  # the scripts' default
+TEST_SEEDS = tuple(range(3000, 3030))
+
+
+def validation_seeds(k: int) -> tuple[int, ...]:
+    """The first ``k`` validation layouts, ``2000..2000+k-1``; ``k`` outside ``[1, 1000]`` is refused
+    (``ValueError``: "must be in [1, 1000], got k")."""
+    if not 1 <= k <= MAX_VALIDATION:
+        raise ValueError(f"must be in [1, {MAX_VALIDATION}], got {k}")
+    return tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + k))
+
+
 #: The metrics :func:`carry_over_score` compares with the reference, besides deaths and arrivals.
 QUALITY_METRICS = ("aggregation", "anisotropy", "average_time", "uniformity")
 

@@ -271,7 +271,6 @@ class BrakeRobotModel:
         return (config.dt * config.gain) * base + config.dt * (x[F_GAIN] * fric + x[S_GAIN] * shill) + keep
 
 
-
 # --- the guarded braking model ---------------------------------------------------------------
 
 class GuardModel(BrakeModel):
@@ -372,7 +371,8 @@ def guard_reference(dv: np.ndarray, base: np.ndarray, neighbours: np.ndarray, wa
 def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel: np.ndarray,
                     active: np.ndarray, context: np.ndarray, features: np.ndarray, seg_a: np.ndarray,
                     seg_b: np.ndarray, normals: np.ndarray, seg_poly: np.ndarray, config: Any) -> np.ndarray:
-    """The numpy twin of ``gflock-brake``'s (and ``gflock-guard``'s) velocity change (ideal perception, static obstacles).
+    """The numpy twin of ``gflock-brake``'s (and ``gflock-guard``'s) velocity change (ideal perception,
+    static obstacles).
 
     Plain loops over robots and polygons (clear, slow): the tests hold the kernel to it.
 
@@ -400,11 +400,13 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
         for i in np.flatnonzero(active[b]):
             v = vel[b, i]
             fric = np.zeros(2)
+            near = []  # the neighbours within R2: the robot minus their position, their velocity (the guard's)
             for j in np.flatnonzero(active[b]):
                 r = math.hypot(*(pos[b, j] - pos[b, i]))
                 if j != i and r < c.r_attraction:
                     allowed = max(x[F_SLACK], _curve(r - x[F_OFFSET], x[F_ACCEL], x[F_SLOPE]))
                     fric = fric + excess(v - vel[b, j], allowed)
+                    near.append([*(pos[b, i] - pos[b, j]), *vel[b, j]])
             shill = np.zeros(2)
             walls = []
             for poly in np.unique(seg_poly):
@@ -429,10 +431,8 @@ def brake_reference(weights: np.ndarray, extra: np.ndarray, pos: np.ndarray, vel
             keep = -(sp - cap) / sp * v if share < 1.0 and sp > cap else np.zeros(2)
             out[b, i] = c.dt * c.gain * base + c.dt * (x[F_GAIN] * fric + x[S_GAIN] * shill) + keep
             if len(x) > GUARD_FIRST:  # gflock-guard
-                others = [j for j in np.flatnonzero(active[b])
-                          if j != i and math.hypot(*(pos[b, j] - pos[b, i])) < c.r_attraction]
-                nb = np.array([[*(pos[b, i] - pos[b, j]), *vel[b, j]] for j in others]).reshape(-1, 4)
-                out[b, i] = guard_reference(out[b, i], v, nb, np.array(walls).reshape(-1, 4), x, c)
+                out[b, i] = guard_reference(out[b, i], v, np.array(near).reshape(-1, 4), np.array(walls).reshape(-1, 4),
+                                            x, c)
     return out
 
 

@@ -34,11 +34,11 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import numpy as np
 
 from flock_envs import BREAM, METRIC_NAMES, ruleset
+from flock_envs.conditions import TEST_SEEDS
 from flock_envs.evaluate import evaluate_rule_sets
 from flock_envs.fileio import atomic_savefig, atomic_write_text
 from optimizers.stats import mean_ci, paired_comparison
 
-TEST_SEEDS = tuple(range(3000, 3030))
 PLATFORM_NAMES = (None, "indoor_quadrotor", "ground_robot", "outdoor_drone", "robotsim_like")
 #: The targets of issue 16, as (death rate at most, arrival rate at least) per platform.
 TARGETS = {None: (0.01, 0.95), "indoor_quadrotor": (0.01, 0.95), "ground_robot": (0.01, 0.95),

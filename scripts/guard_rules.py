@@ -37,14 +37,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import flock_envs  # noqa: E402
-from flock_envs.conditions import Condition, Conditions, evaluate_conditions  # noqa: E402
+from flock_envs.conditions import (VALIDATION_FIRST, VALIDATION_SEEDS, Condition, Conditions,  # noqa: E402
+                                   evaluate_conditions, validation_seeds)
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
 from flock_envs.rulesets import save_rules  # noqa: E402
 
-#: Validation layouts start here (the sealed test's 3000.. are never reached: --validation-seeds <= 1000).
-VALIDATION_FIRST = 2000
-VALIDATION_SEEDS = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + 10))
 #: The 16 target cells of issue 16 (carry_over.py's, without robotsim_like).
 CELLS = Conditions(tuple(Condition(scenario, n, platform) for scenario in ("tunnel", "random") for n in (20, 100)
                          for platform in (None, "indoor_quadrotor", "ground_robot", "outdoor_drone")))
@@ -90,9 +88,10 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"validation layouts {VALIDATION_FIRST}..{VALIDATION_FIRST}+K-1 (1..1000, so never the "
                         f"sealed test's 3000..; default: {len(VALIDATION_SEEDS)})")
     args = p.parse_args(argv)
-    if not 1 <= args.validation_seeds <= 1000:
-        p.error(f"--validation-seeds must be in [1, 1000], got {args.validation_seeds}")
-    seeds = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + args.validation_seeds))
+    try:
+        seeds = validation_seeds(args.validation_seeds)
+    except ValueError as e:
+        p.error(f"--validation-seeds {e}")
     base = flock_envs.ruleset(args.rules)
     if base.model.name != "gflock-brake":
         raise SystemExit(f"--rules {args.rules}: its model is {base.model.name!r}, not 'gflock-brake'")

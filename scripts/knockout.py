@@ -44,13 +44,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import flock_envs  # noqa: E402
-from flock_envs.conditions import Condition, Conditions, evaluate_conditions  # noqa: E402
+from flock_envs.conditions import (VALIDATION_FIRST, VALIDATION_SEEDS, Condition, Conditions,  # noqa: E402
+                                   evaluate_conditions, validation_seeds)
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.params import SimConfig  # noqa: E402
 from flock_envs.platforms import get_platform  # noqa: E402
 from flock_envs.scenarios.registry import SCENARIOS  # noqa: E402
 
-VALIDATION_FIRST = 2000
 #: Options switched off together (a platform's other overrides each make a group of their own).
 GROUPS = {"fix noise": ("position_noise", "velocity_noise"),
           "wind": ("wind_speed", "wind_angle", "wind_gust", "wind_gust_time")}
@@ -80,14 +80,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="the platform whose options are switched off (default: robotsim_like)")
     p.add_argument("--scenarios", nargs="+", default=["tunnel", "random"], help="map families (default: tunnel random)")
     p.add_argument("--sizes", nargs="+", type=int, default=[20, 100], help="swarm sizes (default: 20 100)")
-    p.add_argument("--validation-seeds", type=int, default=10, metavar="K",
-                   help=f"validation layouts {VALIDATION_FIRST}..{VALIDATION_FIRST}+K-1 (1..1000; default: 10)")
+    p.add_argument("--validation-seeds", type=int, default=len(VALIDATION_SEEDS), metavar="K",
+                   help=f"validation layouts {VALIDATION_FIRST}..{VALIDATION_FIRST}+K-1 (1..1000; "
+                        f"default: {len(VALIDATION_SEEDS)})")
     p.add_argument("--no-collisions", action="store_true", help="every row again with collision_distance = 0")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
-    if not 1 <= args.validation_seeds <= 1000:
-        p.error(f"--validation-seeds must be in [1, 1000], got {args.validation_seeds}")
+    try:
+        validation_seeds(args.validation_seeds)
+    except ValueError as e:
+        p.error(f"--validation-seeds {e}")
     try:
         get_platform(args.platform)
     except (KeyError, ValueError) as e:
@@ -109,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     given = list(argv if argv is not None else sys.argv[1:])
     rules = flock_envs.ruleset(args.rules)
-    seeds = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + args.validation_seeds))
+    seeds = validation_seeds(args.validation_seeds)
     cells = [(sc, n) for sc in args.scenarios for n in args.sizes]
     rows = [("nothing", {})] + option_groups(args.platform)
     variants = [("as is", {})] + ([("no robot collisions", {"collision_distance": 0.0})] if args.no_collisions else [])

@@ -43,16 +43,13 @@ from pathlib import Path
 import numpy as np
 
 import flock_envs
-from flock_envs.conditions import Condition, Conditions, carry_over_score, conditions_from_dicts, evaluate_conditions
+from flock_envs.conditions import (TEST_SEEDS, VALIDATION_FIRST, VALIDATION_SEEDS, Condition, Conditions,
+                                   carry_over_score, conditions_from_dicts, evaluate_conditions, validation_seeds)
 from flock_envs.fileio import atomic_write_text
 from flock_envs.models import get_rule_model
 from flock_envs.params import N_WEIGHTS
 from flock_envs.rulesets import controller_settings, save_rules
 
-#: Validation layouts start here; the default set is the first 10 (``--validation-seeds K``: the first K).
-VALIDATION_FIRST = 2000
-VALIDATION_SEEDS = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + 10))
-TEST_SEEDS = tuple(range(3000, 3030))
 #: Controller settings every candidate flies with (recorded in the rules file).
 CONTROLLER = {"delay_compensation": 1.0}
 
@@ -133,9 +130,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.excess_weight is not None and not (0 <= args.death_target <= 1 and 0 <= args.excess_weight < math.inf):
         p.error(f"--death-target must be in [0, 1] and --excess-weight finite and >= 0, got {args.death_target} and "
                 f"{args.excess_weight}")
-    if args.validation_seeds > 1000:
-        p.error(f"--validation-seeds must be <= 1000 (layouts from {VALIDATION_FIRST}, never the sealed test's), "
-                f"got {args.validation_seeds}")
+    try:
+        validation_seeds(args.validation_seeds)
+    except ValueError as e:
+        p.error(f"--validation-seeds {e}")
     if args.route_margin and not args.route_lookahead:
         p.error("--route-margin needs --route-lookahead (the margin is a property of the way)")
     if args.route_margin_cost is not None and not args.route_margin:
@@ -352,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     flat = [(s, g, i) for g, r in enumerate(history) for i, s in enumerate(r["scores"])]
     flat.sort()
     finalists = [low + np.array(history[g]["unit"][i]) * (high - low) for _, g, i in flat[:args.finalists]]
-    val_seeds = tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + args.validation_seeds))
+    val_seeds = validation_seeds(args.validation_seeds)
     print(f"validating {len(finalists)} finalists on {len(val_seeds)} layouts ...", file=sys.stderr)
     val = score(np.array(finalists), val_seeds)
     best = int(np.argmin(val))

@@ -137,3 +137,13 @@ def test_several_seeds_in_one_recipe_ship_the_best_validation_score(tmp_path):
     single = tmp_path / "single"
     subprocess.run(_tune(single, "--seed", str(best)), check=True, env=env, capture_output=True, timeout=300)
     assert json.loads((single / "best_rules.json").read_text())["weights"] == doc["weights"]  # the same run
+
+
+def test_the_seed_sets_are_disjoint_and_checked():
+    from flock_envs.conditions import TEST_SEEDS, VALIDATION_SEEDS, validation_seeds
+
+    assert validation_seeds(2) == (2000, 2001) and validation_seeds(10) == VALIDATION_SEEDS
+    assert not set(validation_seeds(1000)) & set(TEST_SEEDS)
+    for k in (0, 1001):
+        with pytest.raises(ValueError, match=rf"must be in \[1, 1000\], got {k}"):
+            validation_seeds(k)
