@@ -224,6 +224,30 @@ def validation_seeds(k: int) -> tuple[int, ...]:
     return tuple(range(VALIDATION_FIRST, VALIDATION_FIRST + k))
 
 
+#: Issue 16's targets per platform (None: ideal robots): (largest death rate, smallest arrival rate).
+TARGETS: dict[str | None, tuple[float, float]] = {
+    None: (0.01, 0.95), "indoor_quadrotor": (0.01, 0.95), "ground_robot": (0.01, 0.95),
+    "outdoor_drone": (0.01, 0.95), "robotsim_like": (0.10, 0.0)}
+#: The 16 cells those targets are met in: the paper's map and ``random`` maps, 20 and 100 robots,
+#: ideal robots and each platform but ``robotsim_like`` (whose own target is reported apart).
+TARGET_CELLS = Conditions(tuple(Condition(scenario, n, platform) for scenario in ("tunnel", "random")
+                                for n in (20, 100) for platform in (None, "indoor_quadrotor", "ground_robot",
+                                                                     "outdoor_drone")))
+
+
+def targets_met(result: ConditionsResult) -> tuple[np.ndarray, np.ndarray]:
+    """Per candidate, how many cells meet their platform's :data:`TARGETS` (``(P,)`` ints) and the
+    mean death rate over the cells (``(P,)``): the order in which the evidence compares rule sets."""
+    unknown = sorted({str(c.platform) for c in result.conditions.cells if c.platform not in TARGETS})
+    if unknown:
+        raise ValueError(f"targets_met: no target for platform(s) {unknown}; targets exist for "
+                         f"{[p or 'ideal' for p in TARGETS]}")
+    deaths, arrivals = result.metric("death_rate"), result.metric("arrival_rate")
+    limits = np.array([TARGETS[cell.platform] for cell in result.conditions.cells])  # (cells, 2)
+    met = (deaths <= limits[:, 0]) & (arrivals >= limits[:, 1])
+    return met.sum(axis=1), deaths.mean(axis=1)
+
+
 #: The metrics :func:`carry_over_score` compares with the reference, besides deaths and arrivals.
 QUALITY_METRICS = ("aggregation", "anisotropy", "average_time", "uniformity")
 

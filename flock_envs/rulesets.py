@@ -238,6 +238,13 @@ def brian(n_agents: int | None = None) -> np.ndarray:
 ROBUST_FILE = "brian_robust.json"
 #: File name of ``brian-guard``: ``brian-robust`` with the hard guard of ``gflock-guard``.
 GUARD_FILE = "brian_guard.json"
+#: File name of ``brian-guard2``: ``brian-guard``'s 40 values re-tuned with a death hinge.
+GUARD2_FILE = "brian_guard2.json"
+#: The carry-over rule sets by name: (file, label). Each carries its own model and settings.
+CARRY_OVER = {"brian-robust": (ROBUST_FILE, "BRIAN-robust"), "brian-guard": (GUARD_FILE, "BRIAN-guard"),
+              "brian-guard2": (GUARD2_FILE, "BRIAN-guard2")}
+#: Every name :func:`ruleset` knows besides a file path.
+SHIPPED_NAMES = ("bream", "brian", "brian-generalist", *CARRY_OVER)
 
 
 def _shipped(name: str) -> RuleSet:
@@ -264,13 +271,20 @@ def brian_guard() -> RuleSet:
     return _shipped(GUARD_FILE)
 
 
+def brian_guard2() -> RuleSet:
+    """``brian-guard2``: ``brian-guard``'s 40 values re-tuned over mixed maps, sizes and platforms
+    with deaths above 1 % in any cell weighed 21x (``scripts/tune_robust.py --death-target 0.01``;
+    two CMA-ES seeds, the one meeting more targets on validation; see ``docs/rule-models.md``)."""
+    return _shipped(GUARD2_FILE)
+
+
 def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: str | RuleModel | None = None) -> RuleSet:
     """Any way of naming rules -> a :class:`RuleSet`.
 
     Args:
         spec: ``"bream"``, ``"brian"`` (for ``n_agents`` where a per-size file ships, else the
-            generalist), ``"brian-generalist"``, ``"brian-robust"``, ``"brian-guard"``, a rules-file path, a
-            ``RuleSet``, or a vector of ``model``.
+            generalist), ``"brian-generalist"``, ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``, a
+            rules-file path, a ``RuleSet``, or a vector of ``model``.
         n_agents: the swarm size ``"brian"`` is chosen for.
         model: the rule model of a plain vector (default the paper's).
     """
@@ -289,12 +303,10 @@ def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: 
         if low == "brian-generalist":
             rs = _shipped(GENERALIST_FILE)
             return RuleSet(rs.vector, rs.model, rs.config, "BRIAN (generalist)", rs.meta)
-        if low == "brian-robust":
-            rs = brian_robust()
-            return RuleSet(rs.vector, rs.model, rs.config, "BRIAN-robust", rs.meta)
-        if low == "brian-guard":
-            rs = brian_guard()
-            return RuleSet(rs.vector, rs.model, rs.config, "BRIAN-guard", rs.meta)
+        if low in CARRY_OVER:
+            file, label = CARRY_OVER[low]
+            rs = _shipped(file)
+            return RuleSet(rs.vector, rs.model, rs.config, label, rs.meta)
         rs = load_ruleset(key)
         return rs if rs.name else RuleSet(rs.vector, rs.model, rs.config, Path(key).stem, rs.meta)
     m = get_rule_model(model)
@@ -303,6 +315,7 @@ def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: 
 
 def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np.ndarray, str]:
     """``"bream"``, ``"brian"`` (for ``n_agents``; the generalist for other sizes), ``"brian-generalist"``,
-    ``"brian-robust"``, ``"brian-guard"``, a rules-file path, or a vector -> (vector, label); see :func:`ruleset`."""
+    ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``, a rules-file path, or a vector -> (vector, label);
+    see :func:`ruleset`."""
     rs = ruleset(spec, n_agents)
     return rs.vector, rs.name

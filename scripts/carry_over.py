@@ -4,11 +4,13 @@ Usage::
 
     python scripts/carry_over.py --out runs/carry_over                       # the docs' table (sealed test set)
     python scripts/carry_over.py --quick --out /tmp/co                       # a tiny try
+    python scripts/carry_over.py --robust brian-guard2 --versus brian-guard --out runs/co2   # two of them, paired
 
 Flies BREAM, BRIAN (the shipped per-size rules) and ``brian-robust`` (``--robust``: a shipped name
 or a rules file, with its own model and controller settings) on the sealed test layouts
 3000..3029 (``--seeds``), which no tuning or design choice looked at, paired: every rule set
-meets the same start layouts and the same noise. Cells: the paper's map and the ``random``
+meets the same start layouts and the same noise (``--versus``: a second robust rule set beside
+it, and the paired difference of the two's death rates per cell). Cells: the paper's map and the ``random``
 family, 20 and 100 robots, ideal robots and each platform. Then the paper's claim under ideal
 conditions on the paper's map at 20, 60 and 100 robots: every one of the six metrics of
 ``brian-robust`` against BREAM, paired (``optimizers.stats.paired_comparison``).
@@ -34,20 +36,20 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import numpy as np
 
 from flock_envs import BREAM, METRIC_NAMES, ruleset
-from flock_envs.conditions import TEST_SEEDS
+from flock_envs.conditions import TARGETS, TEST_SEEDS
 from flock_envs.evaluate import evaluate_rule_sets
 from flock_envs.fileio import atomic_savefig, atomic_write_text
 from optimizers.stats import mean_ci, paired_comparison
 
-PLATFORM_NAMES = (None, "indoor_quadrotor", "ground_robot", "outdoor_drone", "robotsim_like")
-#: The targets of issue 16, as (death rate at most, arrival rate at least) per platform.
-TARGETS = {None: (0.01, 0.95), "indoor_quadrotor": (0.01, 0.95), "ground_robot": (0.01, 0.95),
-           "outdoor_drone": (0.01, 0.95), "robotsim_like": (0.10, 0.0)}
+PLATFORM_NAMES = tuple(TARGETS)  # ideal robots, the three platforms and robotsim_like
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--robust", default="brian-robust", help="the robust rules (default: %(default)s)")
+    p.add_argument("--versus", default=None, metavar="RULES",
+                   help="a second robust rule set flown beside it (a shipped name or a file): the paired "
+                        "difference of their death rates per cell, with a 95 %% interval (default: none)")
     p.add_argument("--seeds", type=int, default=len(TEST_SEEDS), help="sealed test layouts from 3000 (default 30)")
     p.add_argument("--sizes", type=int, nargs="+", default=[20, 100], help="swarm sizes (default: 20 100)")
     p.add_argument("--claim-sizes", type=int, nargs="+", default=[20, 60, 100],
@@ -64,11 +66,16 @@ def main(argv: list[str] | None = None) -> int:
     rows, doc, lines = [], {"seeds": seeds, "cells": []}, []
     lines += ["| map | robots | platform | rules | death rate [95 % CI] | arrival rate [95 % CI] | target |",
               "|---|---|---|---|---|---|---|"]
-    missed = []
+    missed, versus_lines = [], []
     for scenario in ("tunnel", "random"):
         for n in sizes:
             robust = ruleset(args.robust, n)
             models = {"BREAM": BREAM, ruleset("brian", n).name: ruleset("brian", n), robust.name: robust}
+            if args.versus is not None:
+                versus = ruleset(args.versus, n)
+                if versus.name in models:
+                    p.error(f"--versus {args.versus!r}: its name {versus.name!r} is taken by another row")
+                models[versus.name] = versus
             for plat in PLATFORM_NAMES:
                 ev = evaluate_rule_sets(list(models.values()), scenario=scenario, n_agents=n, seeds=seeds,
                                         platform=plat, **extra)
@@ -92,6 +99,11 @@ def main(argv: list[str] | None = None) -> int:
                                  "death_rate": dm, "death_low": dlo, "death_high": dhi, "arrival_rate": am,
                                  "arrival_low": alo, "arrival_high": ahi})
                     cell["rules"][name] = {m: ev.per_seed[m][i].tolist() for m in (*METRIC_NAMES, "arrival_rate")}
+                if args.versus is not None:  # paired: the same layouts and noise for both
+                    d_rob, d_vs = ev.per_seed["death_rate"][2], ev.per_seed["death_rate"][3]
+                    dm, dlo, dhi = mean_ci(d_rob - d_vs, rng)
+                    versus_lines.append(f"| {scenario} | {n} | {plat or 'ideal'} | {d_rob.mean():.1%} | "
+                                        f"{d_vs.mean():.1%} | {dm:+.1%} [{dlo:+.1%}, {dhi:+.1%}] |")
                 doc["cells"].append(cell)
                 print(f"{scenario} n={n} {plat or 'ideal'}: {time.perf_counter() - start:.0f} s", file=sys.stderr)
     claim = ["", "| robots | metric | BREAM | robust | change [95 % CI] | verdict |", "|---|---|---|---|---|---|"]
@@ -110,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
             "Targets met in every cell." if not missed else "Targets missed: " + "; ".join(missed) + ".", "",
             f"Ideal, paper's map: {'better than BREAM on all six metrics at every size' if claim_ok else 'NOT better than BREAM on every metric at every size (see below)'}.",
             ""]
+    if versus_lines:
+        names = list(models)[2:]
+        claim += ["", f"Paired death rates, `{names[0]}` minus `{names[1]}` (the same layouts; 95 % bootstrap interval):",
+                  "", f"| map | robots | platform | {names[0]} | {names[1]} | difference [95 % CI] |",
+                  "|---|---|---|---|---|---|", *versus_lines]
     text = "\n".join(head + lines + claim) + "\n"
     atomic_write_text(args.out / "carry_over.md", text)
     buf = io.StringIO()

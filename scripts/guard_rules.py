@@ -37,15 +37,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import flock_envs  # noqa: E402
-from flock_envs.conditions import (VALIDATION_FIRST, VALIDATION_SEEDS, Condition, Conditions,  # noqa: E402
-                                   evaluate_conditions, validation_seeds)
+from flock_envs.conditions import (TARGET_CELLS, VALIDATION_FIRST, VALIDATION_SEEDS,  # noqa: E402
+                                   evaluate_conditions, targets_met, validation_seeds)
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
 from flock_envs.rulesets import save_rules  # noqa: E402
 
 #: The 16 target cells of issue 16 (carry_over.py's, without robotsim_like).
-CELLS = Conditions(tuple(Condition(scenario, n, platform) for scenario in ("tunnel", "random") for n in (20, 100)
-                         for platform in (None, "indoor_quadrotor", "ground_robot", "outdoor_drone")))
+CELLS = TARGET_CELLS
 #: The grid of the shipped brian-guard (chosen on validation, see docs/rule-models.md).
 DEFAULT_GRID = ("guard.wall_offset=0.25,0.3,0.4", "guard.wall_accel=0.7,1.0,1.5", "guard.neighbour_accel=1.0,1.5,2.0")
 
@@ -75,7 +74,8 @@ def score(vector: np.ndarray, config: dict, seeds: tuple[int, ...] = VALIDATION_
     res = evaluate_conditions(vector[None], CELLS, seeds=seeds, model=GUARD, reference=None, **config)
     deaths = res.metric("death_rate")[0]
     arrivals = res.metric("arrival_rate")[0]
-    return {"met": int(((deaths <= 0.01) & (arrivals >= 0.95)).sum()), "mean_death_rate": float(deaths.mean()),
+    met, mean_deaths = targets_met(res)
+    return {"met": int(met[0]), "mean_death_rate": float(mean_deaths[0]),
             "death_rate": [float(d) for d in deaths], "arrival_rate": [float(a) for a in arrivals]}
 
 

@@ -6,9 +6,10 @@ Usage::
     python scripts/ship_rules.py brian runs/reproduce --only n20
     python scripts/ship_rules.py brian-robust runs/robust    # python scripts/tune_robust.py --out runs/robust
     python scripts/ship_rules.py brian-guard runs/guard      # python scripts/guard_rules.py --out runs/guard
+    python scripts/ship_rules.py brian-guard2 runs/guard100t8  # tune_robust.py --seeds 1 2 --select targets (its docs)
 
 The shipped file is the run's file with two changes only: its ``name`` (``brian_n20``, ...,
-``brian_n20+60+100`` for the generalist, ``brian-robust``) and ``meta.shipped_as`` saying where
+``brian_n20+60+100`` for the generalist, ``brian-robust``, ``brian-guard``, ``brian-guard2``) and ``meta.shipped_as`` saying where
 it came from. The weights, the model, the controller settings and ``meta.command`` stay as the
 run wrote them, so ``python scripts/remake_rules.py flock_envs/rules/<file>`` re-makes the file
 from its recipe and checks it bit for bit.
@@ -26,7 +27,7 @@ RULES = ROOT / "flock_envs" / "rules"
 sys.path.insert(0, str(ROOT))
 
 from flock_envs.fileio import atomic_write_text  # noqa: E402
-from flock_envs.rulesets import load_ruleset  # noqa: E402
+from flock_envs.rulesets import CARRY_OVER, load_ruleset  # noqa: E402
 
 #: What ships from a ``gflock reproduce --optimize`` folder: run subfolder -> (file, name).
 BRIAN = {"n20": ("brian_n20.json", "brian_n20"), "n60": ("brian_n60.json", "brian_n60"),
@@ -46,16 +47,13 @@ def ship(source: Path, target: Path, name: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("what", choices=["brian", "brian-robust", "brian-guard"])
+    p.add_argument("what", choices=["brian", *CARRY_OVER])
     p.add_argument("run", type=Path, help="the run folder")
     p.add_argument("--only", nargs="+", choices=sorted(BRIAN), help="ship only these (brian)")
     p.add_argument("--to", type=Path, default=RULES, help="target folder (default: flock_envs/rules)")
     args = p.parse_args(argv)
-    if args.what == "brian-robust":
-        ship(args.run / "best_rules.json", args.to / "brian_robust.json", "brian-robust")
-        return 0
-    if args.what == "brian-guard":
-        ship(args.run / "best_rules.json", args.to / "brian_guard.json", "brian-guard")
+    if args.what in CARRY_OVER:
+        ship(args.run / "best_rules.json", args.to / CARRY_OVER[args.what][0], args.what)
         return 0
     for key in args.only or BRIAN:
         file, name = BRIAN[key]

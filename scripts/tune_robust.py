@@ -43,13 +43,16 @@ from pathlib import Path
 import numpy as np
 
 import flock_envs
-from flock_envs.conditions import (TEST_SEEDS, VALIDATION_FIRST, VALIDATION_SEEDS, Condition, Conditions,
-                                   carry_over_score, conditions_from_dicts, evaluate_conditions, validation_seeds)
+from flock_envs.conditions import (TARGET_CELLS, TEST_SEEDS, VALIDATION_FIRST, VALIDATION_SEEDS, Condition,
+                                   Conditions, carry_over_score, conditions_from_dicts, evaluate_conditions,
+                                   targets_met, validation_seeds)
 from flock_envs.fileio import atomic_write_text
 from flock_envs.models import get_rule_model
 from flock_envs.params import N_WEIGHTS
 from flock_envs.rulesets import controller_settings, save_rules
 
+#: The most training layouts (0..K-1): below the held-out layouts 1000.. and every evidence set.
+MAX_TRAIN = 1000
 #: Controller settings every candidate flies with (recorded in the rules file).
 CONTROLLER = {"delay_compensation": 1.0}
 
@@ -93,7 +96,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--start", default=None, metavar="RULES",
                    help="a rules file of the same model to start CMA-ES at (a second stage; no warm start); "
                         "its vector is recorded in run.json")
-    p.add_argument("--train-seeds", type=int, default=4, help="training layouts 0..K-1 (default: 4)")
+    p.add_argument("--train-seeds", type=int, default=4,
+                   help=f"training layouts 0..K-1, K <= {MAX_TRAIN} (below every evidence set; default: 4)")
     p.add_argument("--validation-seeds", type=int, default=len(VALIDATION_SEEDS),
                    help=f"validation layouts {VALIDATION_FIRST}..{VALIDATION_FIRST}+K-1 (at most 1000, so never the "
                         f"sealed test's; default: {len(VALIDATION_SEEDS)})")
@@ -115,14 +119,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "(default: none)")
     p.add_argument("--seed", type=int, default=1, help="CMA-ES seed (>= 1; default: 1)")
     p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
-                   help="one run per CMA-ES seed (into OUT/seed<SEED>, each resumable); the run with the best "
-                        "validation score is OUT/best_rules.json (the seed is a design choice made on validation)")
+                   help="one run per CMA-ES seed (into OUT/seed<SEED>, each resumable); the run chosen on "
+                        "validation (--select) is OUT/best_rules.json (the seed is a design choice)")
+    p.add_argument("--select", default="score", choices=("score", "targets"),
+                   help="with --seeds, how the run is chosen: 'score', the lowest validation score; 'targets', "
+                        "the most of issue 16's 16 target cells met on the validation layouts, then the lowest "
+                        "mean death rate there, then the score (default: score)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     for name, low in (("generations", 1), ("population", 2), ("train_seeds", 1), ("validation_seeds", 1),
                       ("finalists", 1), ("seed", 1)):
         if getattr(args, name) < low:
             p.error(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(args, name)}")
+    if args.train_seeds > MAX_TRAIN:
+        p.error(f"--train-seeds must be <= {MAX_TRAIN} (the held-out layouts start at 1000), got {args.train_seeds}")
+    if args.select != "score" and args.seeds is None:
+        p.error("--select chooses among --seeds runs; give --seeds")
     if not 0 <= args.route_lookahead <= 100:
         p.error(f"--route-lookahead must be in [0, 100] m, got {args.route_lookahead}")
     if (args.death_target is None) != (args.excess_weight is None):
@@ -158,17 +170,17 @@ def run_seeds(args: argparse.Namespace, argv: list[str]) -> int:
     """
     out = Path(args.out)
     rest, k = [], 0
-    while k < len(argv):  # the shared settings: everything but --seeds, --seed, --out and --resume
+    while k < len(argv):  # the shared settings: everything but --seeds, --seed, --out, --select and --resume
         a = argv[k]
         k += 1
         if a == "--seeds":
             while k < len(argv) and argv[k].lstrip("-").isdigit():
                 k += 1
-        elif a in ("--seed", "--out"):
+        elif a in ("--seed", "--out", "--select"):
             k += 1
-        elif not (a == "--resume" or a.startswith(("--seeds=", "--seed=", "--out="))):
+        elif not (a == "--resume" or a.startswith(("--seeds=", "--seed=", "--out=", "--select="))):
             rest.append(a)
-    scores = {}
+    scores, targets = {}, {}
     for seed in args.seeds:
         run = out / f"seed{seed}"
         if not (run / "best_rules.json").is_file():
@@ -177,19 +189,46 @@ def run_seeds(args: argparse.Namespace, argv: list[str]) -> int:
             if code:
                 return code
         scores[seed] = float(json.loads((run / "best_rules.json").read_text())["meta"]["validation_score"])
-    chosen = min(scores, key=lambda k: (scores[k], args.seeds.index(k)))
+        if args.select == "targets":
+            targets[seed] = seed_targets(run / "best_rules.json", validation_seeds(args.validation_seeds),
+                                         {} if args.time_limit is None else {"time_limit": args.time_limit})
+    if args.select == "targets":
+        chosen = min(scores, key=lambda k: (-targets[k]["met"], targets[k]["mean_death_rate"], scores[k],
+                                            args.seeds.index(k)))
+    else:
+        chosen = min(scores, key=lambda k: (scores[k], args.seeds.index(k)))
     doc = json.loads((out / f"seed{chosen}" / "best_rules.json").read_text())
     doc["meta"]["seed_run"] = doc["meta"]["command"]
     doc["meta"]["command"] = "python scripts/tune_robust.py " + " ".join(a for a in argv if a != "--resume")
     doc["meta"]["seed_scores"] = {str(k): v for k, v in scores.items()}
+    if targets:  # (runs chosen by the score record none)
+        doc["meta"]["select"] = args.select
+        doc["meta"]["seed_targets"] = {str(k): v for k, v in targets.items()}
     doc["meta"]["chosen_seed"] = chosen
     atomic_write_text(out / "best_rules.json", json.dumps(doc, indent=2) + "\n")
-    lines = [f"# tune_robust: {len(scores)} seeds", "", "| seed | validation score |", "|---|---|"]
-    lines += [f"| {k} | {v:.4f}{' (chosen)' if k == chosen else ''} |" for k, v in scores.items()]
+    n_cells = len(TARGET_CELLS.cells)
+    head = "| seed | validation score |" + (f" targets met (of {n_cells}) | mean death rate |" if targets else "")
+    lines = [f"# tune_robust: {len(scores)} seeds, chosen by {args.select}", "", head,
+             "|---|---|" + ("---|---|" if targets else "")]
+    for k, v in scores.items():
+        extra = f" {targets[k]['met']} | {100 * targets[k]['mean_death_rate']:.2f} % |" if targets else ""
+        lines.append(f"| {k}{' (chosen)' if k == chosen else ''} | {v:.4f} |{extra}")
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     print(f"best_rules.json: seed {chosen}, validation score {scores[chosen]:.4f} "
           f"(seeds: {', '.join(f'{k} {v:.4f}' for k, v in scores.items())})", file=sys.stderr)
     return 0
+
+
+def seed_targets(rules: Path, seeds: tuple[int, ...], extra: dict) -> dict:
+    """A run's rules on issue 16's target cells (:data:`~flock_envs.conditions.TARGET_CELLS`) and
+    the validation layouts ``seeds`` (``extra``: the run's ``--time-limit``): targets met, the mean
+    death rate and each cell's rates."""
+    rs = flock_envs.load_ruleset(rules)
+    res = evaluate_conditions(rs.vector[None], TARGET_CELLS, seeds=seeds, model=rs.model, reference=None,
+                              **rs.config, **extra)
+    met, mean_deaths = targets_met(res)
+    return {"met": int(met[0]), "mean_death_rate": float(mean_deaths[0]),
+            "death_rate": res.metric("death_rate")[0].tolist(), "arrival_rate": res.metric("arrival_rate")[0].tolist()}
 
 
 SETTINGS = ("preset", "model", "generations", "population", "sigma", "warm_start", "train_seeds", "validation_seeds",

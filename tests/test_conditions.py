@@ -12,8 +12,9 @@ import pytest
 
 import flock_envs
 from flock_envs import BREAM, evaluate
-from flock_envs.conditions import (Condition, Conditions, carry_over_score, conditions_from_dicts,
-                                   evaluate_conditions)
+from flock_envs.conditions import (TARGET_CELLS, TARGETS, Condition, Conditions, ConditionsResult,
+                                   carry_over_score, conditions_from_dicts, evaluate_conditions, targets_met)
+from flock_envs.platforms import PLATFORMS, Platform, register_platform
 from flock_envs.models import BRAKE
 
 from conftest import ROOT
@@ -137,6 +138,62 @@ def test_several_seeds_in_one_recipe_ship_the_best_validation_score(tmp_path):
     single = tmp_path / "single"
     subprocess.run(_tune(single, "--seed", str(best)), check=True, env=env, capture_output=True, timeout=300)
     assert json.loads((single / "best_rules.json").read_text())["weights"] == doc["weights"]  # the same run
+
+
+def test_several_seeds_chosen_by_targets_met(tmp_path):
+    # --select targets: the seed whose rules meet the most target cells on validation, then the
+    # lower mean death rate, then the score; each seed's per-cell rates are recorded
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = tmp_path / "multi"
+    subprocess.run(_tune(out, "--seeds", "1", "2", "--select", "targets"), check=True, env=env, capture_output=True,
+                   timeout=300)
+    doc = json.loads((out / "best_rules.json").read_text())
+    meta = doc["meta"]
+    assert meta["select"] == "targets" and meta["command"].endswith("--seeds 1 2 --select targets")
+    assert "--select" not in meta["seed_run"]  # a seed's own run knows nothing of the choice
+    for seed, t in meta["seed_targets"].items():
+        d, a = np.array(t["death_rate"]), np.array(t["arrival_rate"])
+        assert len(d) == 16 and t["met"] == int(((d <= 0.01) & (a >= 0.95)).sum())
+        assert t["mean_death_rate"] == pytest.approx(d.mean(), abs=1e-15)
+    key = {int(s): (-t["met"], t["mean_death_rate"], meta["seed_scores"][s]) for s, t in meta["seed_targets"].items()}
+    assert meta["chosen_seed"] == min(key, key=key.get)
+    sub = json.loads((out / f"seed{meta['chosen_seed']}" / "best_rules.json").read_text())
+    assert doc["params"] == sub["params"] and doc["weights"] == sub["weights"]
+    # the recorded rates are the rules' own flight: one cell flown directly
+    rs = flock_envs.load_ruleset(out / "best_rules.json")
+    cell = TARGET_CELLS.cells[7]  # tunnel, 100 outdoor drones
+    direct = evaluate_conditions(rs.vector[None], [cell], seeds=(2000,), model=rs.model, reference=None,
+                                 time_limit=15, **rs.config)
+    assert meta["seed_targets"][str(meta["chosen_seed"])]["death_rate"][7] == float(direct.metric("death_rate")[0, 0])
+    refused = subprocess.run(_tune(tmp_path / "one", "--select", "targets"), env=env, capture_output=True, text=True)
+    assert refused.returncode == 2 and "--select chooses among --seeds runs" in refused.stderr
+    refused = subprocess.run(_tune(tmp_path / "one", "--train-seeds", "1001"), env=env, capture_output=True, text=True)
+    assert refused.returncode == 2 and "--train-seeds must be <= 1000" in refused.stderr and "got 1001" in refused.stderr
+
+
+def test_targets_met_by_hand():
+    cells = Conditions((Condition("tunnel", 20), Condition("tunnel", 20, "outdoor_drone"),
+                        Condition("tunnel", 20, "robotsim_like")))
+    # two candidates, two layouts each: per cell metric -> (rows, seeds)
+    death = [np.array([[0.0, 0.02], [0.0, 0.0]]), np.array([[0.01, 0.01], [0.05, 0.0]]),
+             np.array([[0.2, 0.0], [0.3, 0.1]])]
+    arrival = [np.array([[1.0, 1.0], [0.9, 0.9]]), np.array([[0.95, 0.95], [1.0, 1.0]]),
+               np.array([[0.0, 0.0], [0.0, 0.0]])]
+    res = ConditionsResult(cells, (0, 1), [{"death_rate": d, "arrival_rate": a} for d, a in zip(death, arrival)], False)
+    met, mean_deaths = targets_met(res)
+    # candidate 0: deaths 1 %, 1 %, 10 % -> all three met (<= 1 %, <= 1 %, <= 10 %), arrivals 100 %, 95 %
+    # candidate 1: arrival 90 % misses the first; 2.5 % deaths the second; 20 % the third
+    assert met.tolist() == [3, 0]
+    np.testing.assert_allclose(mean_deaths, [(0.01 + 0.01 + 0.1) / 3, (0.0 + 0.025 + 0.2) / 3])
+    assert len(TARGET_CELLS.cells) == 16 and {c.platform for c in TARGET_CELLS.cells} == set(TARGETS) - {"robotsim_like"}
+    register_platform(Platform("test_rover", "a rover", {"wind_speed": 0.5}, {"wind_speed": "a guess"}))
+    try:  # a user's platform has no target: named, not guessed
+        odd = Conditions((Condition("tunnel", 20, "test_rover"),))
+        res = ConditionsResult(odd, (0,), [{"death_rate": np.zeros((1, 1)), "arrival_rate": np.ones((1, 1))}], False)
+        with pytest.raises(ValueError, match=r"no target for platform\(s\) \['test_rover'\]"):
+            targets_met(res)
+    finally:
+        PLATFORMS.pop("test_rover")
 
 
 def test_the_seed_sets_are_disjoint_and_checked():

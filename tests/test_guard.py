@@ -141,6 +141,22 @@ def test_brian_guard_ships_with_its_model_settings_and_recipe(tmp_path):
     np.testing.assert_array_equal(again.vector, rules.vector)
 
 
+def test_brian_guard2_ships_with_its_recipe_and_choice():
+    # brian-guard's 40 values re-tuned (tune_robust.py from brian_guard.json), the seed chosen by targets met
+    rules = flock_envs.ruleset("brian-guard2")
+    assert rules.model is GUARD and rules.name == "BRIAN-guard2" and flock_envs.brian_guard2().name == "brian-guard2"
+    guard = flock_envs.brian_guard()
+    assert rules.config == guard.config and not np.array_equal(rules.vector, guard.vector)
+    meta = rules.meta
+    assert meta["command"].startswith("python scripts/tune_robust.py --model gflock-guard")
+    assert "--start flock_envs/rules/brian_guard.json" in meta["command"] and "--select targets" in meta["command"]
+    np.testing.assert_array_equal(meta["run"]["start"], guard.vector)  # started from the shipped brian-guard
+    assert meta["select"] == "targets" and meta["chosen_seed"] == 1
+    met = {s: t["met"] for s, t in meta["seed_targets"].items()}
+    assert met["1"] > met["2"] and meta["seed_scores"]["1"] > meta["seed_scores"]["2"]  # the score would take 2
+    assert not set(meta["train_seeds"]) & set(meta["validation_seeds"]) and min(meta["validation_seeds"]) == 2000
+
+
 def test_guard_cuts_deaths_and_is_deterministic():
     # 100 robots on three random maps: the same 34 values lose more robots without the guard
     robust = flock_envs.brian_robust()

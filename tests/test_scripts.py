@@ -273,3 +273,26 @@ def test_knockout_script_switches_each_option_group_off(tmp_path, capsys):
         with pytest.raises(SystemExit):
             ko.main([*bad, "--out", str(out)])
         assert says in capsys.readouterr().err
+
+
+def test_carry_over_script_flies_two_robust_rule_sets_paired(tmp_path):
+    co = script("carry_over")
+    out = tmp_path / "co"
+    assert co.main(["--robust", "brian-guard2", "--versus", "brian-guard", "--quick", "--out", str(out)]) == 0
+    doc = json.loads((out / "carry_over.json").read_text())
+    assert len(doc["cells"]) == 2 * 5 and doc["seeds"] == [3000, 3001, 3002, 3003]  # sealed test layouts
+    text = (out / "carry_over.md").read_text()
+    assert "`BRIAN-guard2` minus `BRIAN-guard`" in text and (out / "carry_over.png").stat().st_size > 0
+    cell = doc["cells"][3]  # tunnel, 6 outdoor drones
+    assert (cell["scenario"], cell["platform"]) == ("tunnel", "outdoor_drone")
+    mine, theirs = (np.array(cell["rules"][k]["death_rate"]) for k in ("BRIAN-guard2", "BRIAN-guard"))
+    row = next(line for line in text.splitlines() if line.startswith("| tunnel | 6 | outdoor_drone |")
+               and line.count("|") == 7)
+    assert f"| {mine.mean():.1%} | {theirs.mean():.1%} | {(mine - theirs).mean():+.1%} [" in row
+    # each rule set flew with its own model and settings: the row equals flying it alone
+    rs = flock_envs.ruleset("brian-guard")
+    alone = flock_envs.evaluate(rs, scenario="tunnel", n_agents=6, seeds=doc["seeds"], platform="outdoor_drone",
+                                time_limit=40.0)
+    np.testing.assert_array_equal(alone.per_seed["death_rate"][0], theirs)
+    with pytest.raises(SystemExit):
+        co.main(["--robust", "brian-guard", "--versus", "brian-guard", "--quick", "--out", str(tmp_path / "x")])

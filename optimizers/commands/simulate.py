@@ -17,7 +17,7 @@ from flock_envs import METRIC_NAMES, evaluate
 from flock_envs.envs.render import MAX_TRAIL, MAX_WIDTH
 from flock_envs.fileio import atomic_savefig
 from flock_envs.params import SimConfig, weights_to_dict
-from flock_envs.rulesets import ruleset
+from flock_envs.rulesets import SHIPPED_NAMES, ruleset
 from flock_envs.text import printable
 
 from ..reproduce import draw_traces, markdown_table, sample_sd
@@ -40,7 +40,7 @@ def register(subparsers) -> None:
                     "(mean, sd and per seed) and draw the first seed's episode as a GIF / PNG.")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--rules", default="bream",
-                      help="'bream', 'brian' (shipped rules for --n-agents), 'brian-robust', 'brian-guard', or a rules JSON file "
+                      help="'bream', 'brian' (shipped rules for --n-agents), 'brian-robust', 'brian-guard', 'brian-guard2', or a rules JSON file "
                            "(default: %(default)s)")
     what.add_argument("--policy", default=None, metavar="ZIP",
                       help="a learned per-robot policy (.zip from gflock train-rl) instead of rules; "
@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
                              record_trajectory=record, **cfg)
         label = f"policy {Path(args.policy).name}"
     else:
-        if str(args.rules).lower() not in ("bream", "brian", "brian-generalist", "brian-robust", "brian-guard"):
+        if str(args.rules).lower() not in SHIPPED_NAMES:
             check_input_file(args.rules, "--rules")
         rules = ruleset(args.rules, args.n_agents)  # its model and controller settings apply; flags override
         weights, label = rules.vector, printable(rules.name)
