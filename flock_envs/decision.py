@@ -337,11 +337,12 @@ def _neighbour_guard(cx_, cy_, id_, nn, vel, b, i, px, py, gx, gy, x, r2, key, s
     within the guard's range (at most R2; with ``R.links``, whose message arrived), the cut that brings its
     approach speed relative to the neighbour's velocity down to the braking curve, along the
     neighbour-to-robot direction. Every cut is taken against the same ``(gx, gy)``; returns their
-    sum (so no order of the neighbours matters but the sum's rounding)."""
+    sum (so no order of the neighbours matters but the sum's rounding) and the sum of their sizes."""
     rng = min(x[G_NB_RANGE], r2)
     rng2 = rng * rng
     sx = 0.0
     sy = 0.0
+    total = 0.0
     for m in range(nn):
         j = id_[m]
         ex = px - cx_[m]
@@ -355,7 +356,8 @@ def _neighbour_guard(cx_, cy_, id_, nn, vel, b, i, px, py, gx, gy, x, r2, key, s
         c = _cut(gx - vel[b, j, 0], gy - vel[b, j, 1], ex / d, ey / d, d, x[G_NB_OFFSET], x[G_NB_ACCEL], x[G_SLOPE])
         sx += c * ex / d
         sy += c * ey / d
-    return sx, sy
+        total += c
+    return sx, sy, total
 
 
 @nb.njit(cache=True, inline="always")
@@ -384,6 +386,29 @@ def _wall_guard(gx, gy, x, walls, n):
         sx, sy, worst, wx, wy = _wall_cut(gx, gy, walls[0, k], walls[1, k], walls[2, k], walls[3, k], walls[4, k],
                                           x, sx, sy, worst, wx, wy)
     return sx, sy, wx, wy
+
+
+#: Cancelled cut speed (m/s) below which the crowd cap does not act: the rounding of one cut.
+CROWD_TOLERANCE = 1e-9
+
+
+@nb.njit(cache=True, inline="always")
+def _crowd_cap(ddx, ddy, bx, by, nx, ny, total, k, floor, v_max):
+    """The velocity change ``(ddx, ddy)`` to ``(bx, by) + (ddx, ddy)`` with that speed capped
+    at ``v_max * max(floor, 1 - k * cancelled)``: ``cancelled``, the part of the neighbour guard's
+    cuts ``total`` that their sum ``(nx, ny)`` lost (neighbours closing in from opposite sides)."""
+    if k <= 0.0:
+        return ddx, ddy
+    cancelled = total - math.sqrt(nx * nx + ny * ny)
+    if cancelled <= CROWD_TOLERANCE:  # (one cut alone "cancels" by its rounding: not a crowd)
+        return ddx, ddy
+    cap = v_max * max(floor, 1.0 - k * cancelled)
+    hx = bx + ddx
+    hy = by + ddy
+    hs = math.sqrt(hx * hx + hy * hy)
+    if hs <= cap:
+        return ddx, ddy
+    return ddx - (hs - cap) / hs * hx, ddy - (hs - cap) / hs * hy
 
 
 @nb.njit(cache=True, inline="always")
@@ -428,12 +453,14 @@ class BrakeParams(NamedTuple):
     r2: float  # R2: neighbours within it brake against each other (m)
     r3: float  # R3: obstacles within it brake the robot (m)
     a_max: float  # acceleration limit (m/s^2): the guard's change stays within a_max * dt
+    crowd_k: float  # crowd_brake (s/m): the guard's speed cap where its neighbour cuts cancel; 0 = off
+    crowd_floor: float  # crowd_floor: the lowest such cap, a share of v_max
 
     @classmethod
     def of(cls, config: SimConfig) -> "BrakeParams":
         c = config
         return cls(float(c.dt * c.gain), float(c.dt), float(c.v_max), float(c.r_attraction), float(c.r_obstacle),
-                   float(c.a_max))
+                   float(c.a_max), float(c.crowd_brake), float(c.crowd_floor))
 
 
 @nb.njit(parallel=True, cache=True)
@@ -503,11 +530,15 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
             ddy = _rule_dv(weights, context, features, scale, b, i, 1) + dt * (x[F_GAIN] * fy + x[S_GAIN] * sy) + ky
             if guard:  # gflock-guard: the hard guard on the new velocity (the command, with inertia)
                 ddx, ddy = dv_limited(ddx, ddy, dv_max)
-                gx = (S.cmd[b, i, 0] if relaxed else vx) + ddx
-                gy = (S.cmd[b, i, 1] if relaxed else vy) + ddy
-                nx, ny = _neighbour_guard(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py,
-                                          gx, gy, x, r2, S.key[b], sample, R)
+                bx = S.cmd[b, i, 0] if relaxed else vx  # the velocity the change is added to
+                by = S.cmd[b, i, 1] if relaxed else vy
+                gx = bx + ddx
+                gy = by + ddy
+                nx, ny, total = _neighbour_guard(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i,
+                                                 px, py, gx, gy, x, r2, S.key[b], sample, R)
                 wsx, wsy, wx, wy = _wall_guard(gx + nx, gy + ny, x, walls, n_walls)
-                ddx, ddy = _guarded(ddx + (nx + wsx), ddy + (ny + wsy), wx, wy, dv_max)
+                ddx, ddy = _crowd_cap(ddx + (nx + wsx), ddy + (ny + wsy), bx, by, nx, ny, total, P.crowd_k,
+                                      P.crowd_floor, v_max)
+                ddx, ddy = _guarded(ddx, ddy, wx, wy, dv_max)
             dv[b, i, 0] = ddx
             dv[b, i, 1] = ddy

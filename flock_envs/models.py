@@ -29,7 +29,10 @@ default) and says how a robot turns its perception into a velocity change. Three
   the approach speed relative to its velocity is cut to ``D(r - guard.neighbour_offset, a_n, p)``;
   then against every obstacle within R3 (static, moving, failed robots) the approach speed to
   its nearest point is cut to ``D(d - guard.wall_offset, a_w, p)``. The cuts are summed, and the
-  change kept within ``a_max * dt`` with the largest wall cut's component first. The soft
+  change kept within ``a_max * dt`` with the largest wall cut's component first. With the
+  controller setting ``crowd_brake`` > 0, a robot whose neighbour cuts cancel (neighbours closing
+  in from opposite sides, where two streams merge) first caps its new speed at
+  ``v_max * max(crowd_floor, 1 - crowd_brake * c)``, c = the cuts' sizes minus their sum's. The soft
   braking terms can be outweighed by the rest of eq. (1) (attraction, the target, a crowd's
   repulsion pushing a robot at a wall); the guard cannot: with exact perception a robot never
   closes on a wall faster than it can brake.
@@ -48,9 +51,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .decision import (CAP_FIRST, F_ACCEL, F_GAIN, F_OFFSET, F_SLACK, F_SLOPE, G_NB_ACCEL, G_NB_OFFSET,  # noqa: F401
-                       G_NB_RANGE, G_SLOPE, G_WALL_ACCEL, G_WALL_OFFSET, GUARD_FIRST, S_ACCEL, S_GAIN, S_OFFSET,
-                       S_SLOPE, S_SPEED, _excess, _shill, braking_curve)
+from .decision import (CAP_FIRST, CROWD_TOLERANCE, F_ACCEL, F_GAIN, F_OFFSET, F_SLACK, F_SLOPE,  # noqa: F401
+                       G_NB_ACCEL, G_NB_OFFSET, G_NB_RANGE, G_SLOPE, G_WALL_ACCEL, G_WALL_OFFSET, GUARD_FIRST,
+                       S_ACCEL, S_GAIN, S_OFFSET, S_SLOPE, S_SPEED, _excess, _shill, braking_curve)
 from .geometry import seg_nearest
 from .params import (N_RULES, N_TERMS, N_WEIGHTS, RULES, WEIGHT_HIGH, WEIGHT_LOW, WEIGHT_NAMES, _short, as_real_array,
                      validate_weights)
@@ -341,11 +344,15 @@ def guard_reference(dv: np.ndarray, base: np.ndarray, neighbours: np.ndarray, wa
     g = base + dd
     reach = min(x[G_NB_RANGE], config.r_attraction)
     total = np.zeros(2)
+    sizes = 0.0  # the neighbour cuts' sizes: where they cancel, the crowd cap (crowd_brake)
     for ex, ey, nvx, nvy in neighbours:
         d = math.hypot(ex, ey)
         if 0.0 < d < reach:
             u = np.array([ex, ey]) / d
-            total = total + cut(g - np.array([nvx, nvy]), u, d, x[G_NB_OFFSET], x[G_NB_ACCEL]) * u
+            c = cut(g - np.array([nvx, nvy]), u, d, x[G_NB_OFFSET], x[G_NB_ACCEL])
+            total = total + c * u
+            sizes += c
+    cancelled = sizes - math.hypot(total[0], total[1])
     g_n = g + total
     worst, w = 0.0, np.zeros(2)
     for ex, ey, nx_, ny_ in walls:
@@ -356,6 +363,12 @@ def guard_reference(dv: np.ndarray, base: np.ndarray, neighbours: np.ndarray, wa
         if c > worst:
             worst, w = c, u
     dd = dd + total
+    if config.crowd_brake > 0.0 and cancelled > CROWD_TOLERANCE:
+        cap = config.v_max * max(config.crowd_floor, 1.0 - config.crowd_brake * cancelled)
+        h = base + dd
+        speed = math.hypot(h[0], h[1])
+        if speed > cap:
+            dd = dd - (speed - cap) / speed * h
     if math.hypot(dd[0], dd[1]) <= dv_max:
         return dd
     dn = float(dd @ w)

@@ -55,7 +55,7 @@ BREAM.setflags(write=False)
 CONTROLLER_FIELDS: tuple[str, ...] = (
     "dt", "gain", "v_max", "a_max", "r_repulsion", "r_alignment", "r_attraction", "r_obstacle",
     "r_near_target", "confined_angle", "heading_min_speed", "blocked_lookahead", "route_lookahead",
-    "route_margin", "route_margin_cost", "delay_compensation")
+    "route_margin", "route_margin_cost", "delay_compensation", "crowd_brake", "crowd_floor")
 
 
 class RulesFileError(ValueError):
@@ -240,9 +240,11 @@ ROBUST_FILE = "brian_robust.json"
 GUARD_FILE = "brian_guard.json"
 #: File name of ``brian-guard2``: ``brian-guard``'s 40 values re-tuned with a death hinge.
 GUARD2_FILE = "brian_guard2.json"
+#: File name of ``brian-guard3``: ``brian-guard2`` with the guard's crowd brake (a controller setting).
+GUARD3_FILE = "brian_guard3.json"
 #: The carry-over rule sets by name: (file, label). Each carries its own model and settings.
 CARRY_OVER = {"brian-robust": (ROBUST_FILE, "BRIAN-robust"), "brian-guard": (GUARD_FILE, "BRIAN-guard"),
-              "brian-guard2": (GUARD2_FILE, "BRIAN-guard2")}
+              "brian-guard2": (GUARD2_FILE, "BRIAN-guard2"), "brian-guard3": (GUARD3_FILE, "BRIAN-guard3")}
 #: Every name :func:`ruleset` knows besides a file path.
 SHIPPED_NAMES = ("bream", "brian", "brian-generalist", *CARRY_OVER)
 
@@ -278,13 +280,20 @@ def brian_guard2() -> RuleSet:
     return _shipped(GUARD2_FILE)
 
 
+def brian_guard3() -> RuleSet:
+    """``brian-guard3``: ``brian-guard2``'s 40 values with the guard's crowd brake (``crowd_brake``,
+    chosen on validation by ``scripts/guard_rules.py``): where neighbours close in from opposite
+    sides, the robot slows down (see ``docs/rule-models.md``)."""
+    return _shipped(GUARD3_FILE)
+
+
 def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: str | RuleModel | None = None) -> RuleSet:
     """Any way of naming rules -> a :class:`RuleSet`.
 
     Args:
         spec: ``"bream"``, ``"brian"`` (for ``n_agents`` where a per-size file ships, else the
-            generalist), ``"brian-generalist"``, ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``, a
-            rules-file path, a ``RuleSet``, or a vector of ``model``.
+            generalist), ``"brian-generalist"``, ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``,
+            ``"brian-guard3"``, a rules-file path, a ``RuleSet``, or a vector of ``model``.
         n_agents: the swarm size ``"brian"`` is chosen for.
         model: the rule model of a plain vector (default the paper's).
     """
@@ -315,7 +324,8 @@ def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: 
 
 def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np.ndarray, str]:
     """``"bream"``, ``"brian"`` (for ``n_agents``; the generalist for other sizes), ``"brian-generalist"``,
-    ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``, a rules-file path, or a vector -> (vector, label);
+    ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``, ``"brian-guard3"``, a rules-file path, or a vector
+    -> (vector, label);
     see :func:`ruleset`."""
     rs = ruleset(spec, n_agents)
     return rs.vector, rs.name

@@ -4,9 +4,12 @@ Usage::
 
     python scripts/guard_rules.py --rules brian-robust --out runs/guard      # flock_envs/rules/brian_guard.json
     python scripts/guard_rules.py --rules brian-robust --out /tmp/g --grid guard.wall_offset=0.3,0.5
+    python scripts/guard_rules.py --rules brian-guard2 --out runs/crowd --grid crowd_brake=0.5,1,2
 
 The rules' 34 values stay as they are; the six guard parameters start at the model's defaults
-and ``--grid NAME=V1,V2,...`` (repeatable) names the ones tried, every combination. Each
+(``gflock-guard`` rules: at their own values) and ``--grid NAME=V1,V2,...`` (repeatable) names the
+ones tried, every combination; a grid may also name the guard's controller settings
+``crowd_brake`` and ``crowd_floor`` (recorded in the rules file's settings). Each
 candidate flies the 16 target cells of issue 16 (the paper's map and ``random`` maps, 20 and
 100 robots, ideal and each platform but ``robotsim_like``) on the validation layouts
 2000..2009 (``--validation-seeds K``: 2000..2000+K-1), never the sealed test layouts. The best
@@ -24,6 +27,7 @@ is read when the script runs: a re-tuned ``brian-robust`` makes a different file
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import shlex
@@ -41,6 +45,7 @@ from flock_envs.conditions import (TARGET_CELLS, VALIDATION_FIRST, VALIDATION_SE
                                    evaluate_conditions, targets_met, validation_seeds)
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
+from flock_envs.params import SimConfig  # noqa: E402
 from flock_envs.rulesets import save_rules  # noqa: E402
 
 #: The 16 target cells of issue 16 (carry_over.py's, without robotsim_like).
@@ -49,22 +54,35 @@ CELLS = TARGET_CELLS
 DEFAULT_GRID = ("guard.wall_offset=0.25,0.3,0.4", "guard.wall_accel=0.7,1.0,1.5", "guard.neighbour_accel=1.0,1.5,2.0")
 
 
+#: Controller settings a grid may name besides the guard's parameters (recorded in the rules file).
+SETTINGS = ("crowd_brake", "crowd_floor")
+
+
+def _bounds(name: str) -> tuple[float, float]:
+    if name in SETTINGS:
+        f = {f.name: f for f in dataclasses.fields(SimConfig)}[name]
+        return f.metadata["low"], f.metadata["high"]
+    k = GUARD.names.index(name)
+    return GUARD.low[k], GUARD.high[k]
+
+
 def parse_grid(items: list[str]) -> dict[str, list[float]]:
-    """``NAME=V1,V2`` items -> {name: values}, each value inside the parameter's bounds."""
+    """``NAME=V1,V2`` items -> {name: values}, each value inside the parameter's (or setting's) bounds."""
     grid: dict[str, list[float]] = {}
     guard_names = GUARD.names[N_WEIGHTS + len(GUARD.extra) - 6:]
     for item in items:
         name, _, values = item.partition("=")
-        if name not in guard_names:
-            raise SystemExit(f"--grid {item!r}: {name!r} is not a guard parameter; they are {list(guard_names)}")
+        if name not in guard_names and name not in SETTINGS:
+            raise SystemExit(f"--grid {item!r}: {name!r} is neither a guard parameter nor a setting; they are "
+                             f"{list(guard_names) + list(SETTINGS)}")
         try:
             vals = [float(v) for v in values.split(",") if v]
         except ValueError:
             raise SystemExit(f"--grid {item!r}: values must be numbers") from None
-        k = GUARD.names.index(name)
-        bad = [v for v in vals if not GUARD.low[k] <= v <= GUARD.high[k]]
+        low, high = _bounds(name)
+        bad = [v for v in vals if not low <= v <= high]
         if not vals or bad:
-            raise SystemExit(f"--grid {item!r}: values must lie in [{GUARD.low[k]:g}, {GUARD.high[k]:g}], got {values!r}")
+            raise SystemExit(f"--grid {item!r}: values must lie in [{low:g}, {high:g}], got {values!r}")
         grid[name] = vals
     return grid
 
@@ -93,10 +111,13 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         p.error(f"--validation-seeds {e}")
     base = flock_envs.ruleset(args.rules)
-    if base.model.name != "gflock-brake":
-        raise SystemExit(f"--rules {args.rules}: its model is {base.model.name!r}, not 'gflock-brake'")
+    if base.model.name not in ("gflock-brake", "gflock-guard"):
+        raise SystemExit(f"--rules {args.rules}: its model is {base.model.name!r}, not 'gflock-brake' or "
+                         "'gflock-guard'")
     grid = parse_grid(args.grid or list(DEFAULT_GRID))
-    start = np.concatenate([base.vector, GUARD.defaults()[len(base.vector) - N_WEIGHTS:]])
+    # gflock-brake rules get the guard at its defaults; gflock-guard rules keep their own values
+    start = (base.vector.copy() if base.model is GUARD
+             else np.concatenate([base.vector, GUARD.defaults()[len(base.vector) - N_WEIGHTS:]]))
     names = list(grid)
     rows = []
     t0 = time.perf_counter()
@@ -104,16 +125,20 @@ def main(argv: list[str] | None = None) -> int:
     best = None
     for n, values in enumerate(combos, 1):
         v = start.copy()
+        config = dict(base.config)
         for name, val in zip(names, values):
-            v[GUARD.names.index(name)] = val
-        s = {"values": dict(zip(names, values)), **score(v, base.config, seeds)}
+            if name in SETTINGS:
+                config[name] = val
+            else:
+                v[GUARD.names.index(name)] = val
+        s = {"values": dict(zip(names, values)), **score(v, config, seeds)}
         rows.append(s)
         if best is None or (s["met"], -s["mean_death_rate"]) > (best[0]["met"], -best[0]["mean_death_rate"]):
-            best = (s, v)
+            best = (s, v, config)
         print(f"[{n}/{len(combos)}] {s['values']}: met {s['met']}/16, mean deaths {100 * s['mean_death_rate']:.2f} % "
               f"(best so far: met {best[0]['met']}, {100 * best[0]['mean_death_rate']:.2f} %; "
               f"{time.perf_counter() - t0:.0f} s)", flush=True)
-    chosen, vector = best
+    chosen, vector, config = best
     args.out.mkdir(parents=True, exist_ok=True)
     given = list(argv if argv is not None else sys.argv[1:])
     if args.grid is None:  # the grid in the command itself: a re-make must not depend on DEFAULT_GRID
@@ -126,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                            for r in rows],
             "flock_envs_version": flock_envs.__version__, "numpy": np.__version__}
     atomic_write_text(args.out / "grid.json", json.dumps({"grid": grid, "candidates": rows}, indent=1) + "\n")
-    save_rules(args.out / "best_rules.json", vector, name="brian-guard", meta=meta, model=GUARD, config=base.config)
+    save_rules(args.out / "best_rules.json", vector, name="brian-guard", meta=meta, model=GUARD, config=config)
     print(f"chosen {chosen['values']}: met {chosen['met']}/16 on validation, mean deaths "
           f"{100 * chosen['mean_death_rate']:.2f} %; wrote {args.out / 'best_rules.json'}")
     return 0

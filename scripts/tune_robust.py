@@ -9,6 +9,7 @@ Usage::
     python scripts/tune_robust.py --out runs/g --model gflock-guard --preset robust100 \\
         --start flock_envs/rules/brian_guard.json --route-lookahead 4 --route-margin 5 \\
         --death-target 0.01 --excess-weight 200   # each cell's deaths above 1 % cost 200 more per unit
+    python scripts/tune_robust.py ... --seeds 1 2 --select targets     # the seed meeting the most targets ships
 
 Every generation flies each candidate, and BREAM beside it, in every cell of the preset's
 :class:`~flock_envs.conditions.Conditions` (scenario family x swarm size x platform, some with
@@ -162,7 +163,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def run_seeds(args: argparse.Namespace, argv: list[str]) -> int:
-    """``--seeds``: the recipe once per seed, then the best validation score of the runs ships.
+    """``--seeds``: the recipe once per seed, then the run chosen on validation ships (``--select``:
+    the lowest validation score, or the most targets met, then the lowest mean death rate).
 
     Each run is this script with ``--seed S --out OUT/seedS`` (resumed if its folder holds an
     unfinished run, reused if finished: runs are deterministic); ``OUT/best_rules.json`` is the

@@ -110,10 +110,11 @@ def run_pettingzoo_checkers(**kwargs) -> None:
     render_test(lambda render_mode=None: parallel_to_aec(GFlockParallelEnv(render_mode=render_mode, **kwargs)))
 
 
-def brake_twin_case(model, scenario, seed):
+def brake_twin_case(model, scenario, seed, **config):
     """A braking model's kernel and its numpy twin (``models.brake_reference``) on one busy state:
     three vectors drawn in the model's box (speed caps 0.3-1), 30 robots pushed into the walls,
-    every seventh inactive. Returns ``(kernel dv, twin dv, active, simulator, sensing, weights, extra)``."""
+    every seventh inactive; ``config``: SimConfig fields. Returns ``(kernel dv, twin dv, active,
+    simulator, sensing, weights, extra)``."""
     from flock_envs.dynamics import Simulator
     from flock_envs.models import CAP_FIRST, brake_reference
     from flock_envs.params import N_WEIGHTS
@@ -124,7 +125,7 @@ def brake_twin_case(model, scenario, seed):
     rng = np.random.default_rng(seed)
     vectors = np.array([model.low + rng.uniform(size=model.dim) * (model.high - model.low) for _ in range(3)])
     vectors[:, N_WEIGHTS + CAP_FIRST:N_WEIGHTS + CAP_FIRST + 4] = rng.uniform(0.3, 1.0, (3, 4))
-    cfg = SimConfig()
+    cfg = SimConfig.from_kwargs(**config)
     layout = resolve_scenario(scenario, 30, cfg, np.random.default_rng(5))
     state = SwarmState.initial(np.stack([layout.spawn(30, cfg, np.random.default_rng(s))[0] for s in range(3)]),
                                rng.uniform(-2, 2, (3, 30, 2)), episode_keys([np.random.default_rng(s) for s in range(3)]))

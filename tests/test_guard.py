@@ -14,7 +14,7 @@ from flock_envs.models import (BRAKE, G_NB_ACCEL, G_NB_OFFSET, G_NB_RANGE, G_SLO
 from flock_envs.params import N_WEIGHTS, SimConfig
 from flock_envs.realism import episode_keys
 from flock_envs.robot import RobotController, acceleration_limited
-from flock_envs.rulesets import load_ruleset, save_rules
+from flock_envs.rulesets import RuleSet, load_ruleset, save_rules
 from flock_envs.scenarios import resolve_layouts
 from flock_envs.state import SwarmState
 
@@ -92,6 +92,42 @@ def test_guard_reference_by_hand():
     np.testing.assert_allclose(got, [0.0, 2.0 - math.sqrt(2.75)], atol=1e-15)
 
 
+def test_crowd_brake_by_hand():
+    # robot 0 at the origin flying +x at 1 m/s; robots 1 and 2 1 m above and below, closing in at
+    # 1.8 m/s. Each cut: 1.8 - D(1 - 0.4, a=2, p=2) = 1.8 - sqrt(2 * 2 * 0.6 - 1) = 1.8 - sqrt(1.4), and
+    # the two cancel: without crowd_brake robot 0 changes nothing. With crowd_brake 0.5 the cancelled
+    # 2 cut caps its speed at 2 * max(0.3, 1 - 0.5 * 2 cut) = 2 - 2 cut (0.766): 2 - 2 cut - 1 along x.
+    # Robots 1 and 2 see one cut each (2 m apart from each other: out of the guard's 2 m range).
+    sc = make_test_scenario([])
+    v = guard_vector(nb_offset=0.4, nb_accel=2.0, slope=2.0, nb_range=2.0)
+    pos = [[0.0, 0.0], [0.0, 1.0], [0.0, -1.0]]
+    vel = [[1.0, 0.0], [1.0, -1.8], [1.0, 1.8]]
+    cut = 1.8 - math.sqrt(1.4)
+    alone = [[0.0, cut], [0.0, -cut]]
+    np.testing.assert_allclose(dv_at(sc, pos, vel, v), [[0.0, 0.0], *alone], atol=1e-15)
+    np.testing.assert_allclose(dv_at(sc, pos, vel, v, crowd_brake=0.5), [[1.0 - 2.0 * cut, 0.0], *alone], atol=1e-15)
+    # a milder brake: cap 2 * (1 - 0.2 * 2 cut) = 1.51 > 1 m/s: nothing; a floor of 0.8: cap 1.6, nothing;
+    # a floor of 0.4: cap 2 * max(0.4, 1 - 2 cut = 0.383) = 0.8: -0.2
+    np.testing.assert_allclose(dv_at(sc, pos, vel, v, crowd_brake=0.2)[0], [0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(dv_at(sc, pos, vel, v, crowd_brake=0.5, crowd_floor=0.8)[0], [0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(dv_at(sc, pos, vel, v, crowd_brake=0.5, crowd_floor=0.4)[0], [-0.2, 0.0], atol=1e-15)
+    # the numpy twin alone, the same robot 0
+    cfg = SimConfig.from_kwargs(crowd_brake=0.5)
+    got = guard_reference(np.zeros(2), np.array([1.0, 0.0]), np.array([[0.0, -1.0, 1.0, -1.8], [0.0, 1.0, 1.0, 1.8]]),
+                          np.zeros((0, 4)), v[N_WEIGHTS:], cfg)
+    np.testing.assert_allclose(got, [1.0 - 2.0 * cut, 0.0], atol=1e-15)
+    with pytest.raises(ValueError, match="crowd_brake"):
+        SimConfig.from_kwargs(crowd_brake=-1.0)
+
+
+@pytest.mark.parametrize("scenario", ["tunnel", "random"])
+def test_kernel_matches_its_numpy_twin_with_the_crowd_brake(scenario):
+    got, want, active, *_ = brake_twin_case(GUARD, scenario, seed=4, crowd_brake=1.0)
+    np.testing.assert_allclose(got[active], want[active], rtol=0, atol=1e-12)
+    plain, *_ = brake_twin_case(GUARD, scenario, seed=4)
+    assert np.abs(got - plain)[active].max() > 0.05  # it capped someone in this crowd
+
+
 @pytest.mark.parametrize("scenario", ["tunnel", "random"])
 def test_kernel_matches_its_numpy_twin(scenario):
     got, want, active, sim, sens, w, x = brake_twin_case(GUARD, scenario, seed=4)
@@ -101,10 +137,12 @@ def test_kernel_matches_its_numpy_twin(scenario):
     assert np.abs(got - plain)[active].max() > 0.05
 
 
-@pytest.mark.parametrize("relaxation", [0.0, 0.3])
-def test_controller_equals_the_simulator_for_every_robot_at_every_step(relaxation):
+@pytest.mark.parametrize("relaxation, crowd", [(0.0, 0.0), (0.3, 0.0), (0.3, 1.0)])
+def test_controller_equals_the_simulator_for_every_robot_at_every_step(relaxation, crowd):
     # brian-guard one robot at a time against the kernel; with inertia the controller is told the command
     rules = flock_envs.brian_guard()
+    if crowd:  # the crowd brake is a controller setting: it comes with the rules to both
+        rules = RuleSet(rules.vector, rules.model, {**rules.config, "crowd_brake": crowd}, rules.name, rules.meta)
     cfg = SimConfig.from_kwargs(relaxation_time=relaxation, **rules.config)
     layouts = resolve_layouts("random", 20, cfg, [3])
     ctl = RobotController(rules, scenario=layouts[0], relaxation_time=relaxation)
@@ -234,3 +272,41 @@ def test_a_failed_robot_is_a_wall_to_the_controller():
     np.testing.assert_allclose(p.walls, [[0.0, 1.5, 1.0, 0.0]])
     # allowed D(1.5 - 0.5, 1, 2): r p = 2 >= a / p = 0.5, so sqrt(2 - 0.25); the cut is upwards
     np.testing.assert_allclose(ctl.command([0.0, 0.0], [0.0, -2.0]), [0.0, 2.0 - math.sqrt(1.75)], atol=1e-12)
+
+
+def test_guard_rules_grid_of_the_crowd_brake_keeps_a_guard_base(tmp_path):
+    # a gflock-guard base keeps its own 40 values; the crowd brake is a setting, recorded in the file
+    import subprocess
+    import sys
+
+    root = flock_envs.__file__.rsplit("/flock_envs/", 1)[0]
+    out = tmp_path / "c"
+    cmd = [sys.executable, "scripts/guard_rules.py", "--rules", "brian-guard2", "--out", str(out), "--validation-seeds",
+           "1", "--grid", "crowd_brake=0.7"]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rules = load_ruleset(out / "best_rules.json")
+    base = flock_envs.brian_guard2()
+    np.testing.assert_array_equal(rules.vector, base.vector)
+    assert rules.config["crowd_brake"] == 0.7 and rules.config["crowd_floor"] == 0.3
+    assert rules.meta["chosen"]["values"] == {"crowd_brake": 0.7}
+    # the file flies with its crowd brake: the same as the base with the setting given
+    kw = dict(scenario="random", n_agents=30, seeds=[2000], platform="indoor_quadrotor", time_limit=60)
+    mine = evaluate(rules, **kw)
+    np.testing.assert_array_equal(mine.per_seed["fitness"], evaluate(base, crowd_brake=0.7, **kw).per_seed["fitness"])
+    bad = subprocess.run(cmd[:-1] + ["crowd_brake=11"], capture_output=True, text=True, cwd=root)
+    assert bad.returncode != 0 and "crowd_brake=11" in bad.stderr and "[0, 10]" in bad.stderr
+
+
+def test_brian_guard3_is_brian_guard2_with_the_crowd_brake():
+    rules = flock_envs.ruleset("brian-guard3")
+    base = flock_envs.brian_guard2()
+    assert rules.model is GUARD and rules.name == "BRIAN-guard3" and flock_envs.brian_guard3().name == "brian-guard3"
+    np.testing.assert_array_equal(rules.vector, base.vector)
+    assert rules.config == {**base.config, "crowd_brake": rules.meta["chosen"]["values"]["crowd_brake"],
+                            "crowd_floor": 0.3}
+    assert rules.config["crowd_brake"] > 0
+    assert rules.meta["command"].startswith("python scripts/guard_rules.py --rules brian-guard2")
+    # it slows robots squeezed between neighbours: on three validation maps it loses fewer than brian-guard2
+    kw = dict(scenario="random", n_agents=100, seeds=[2053, 2147, 2166], platform="indoor_quadrotor")
+    assert (evaluate(rules, **kw).per_seed["death_rate"].sum() < evaluate(base, **kw).per_seed["death_rate"].sum())

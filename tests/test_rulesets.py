@@ -115,8 +115,10 @@ def test_shipped_brian_files_record_the_controller_settings_they_were_tuned_with
     from flock_envs.rulesets import CONTROLLER_FIELDS, ruleset
 
     _, meta = brian_rules(n)
-    # (files made before the route settings existed lack them: their defaults, straight f5, is what they flew)
-    assert set(meta["controller"]) | {"route_lookahead", "route_margin", "route_margin_cost"} == set(CONTROLLER_FIELDS)
+    # (files made before the route settings and the crowd brake existed lack them: their defaults,
+    # straight f5 and no crowd brake, is what they flew)
+    later = {"route_lookahead", "route_margin", "route_margin_cost", "crowd_brake", "crowd_floor"}
+    assert set(meta["controller"]) | later == set(CONTROLLER_FIELDS)
     assert meta["controller"]["blocked_lookahead"] == 10.0
     assert meta["model"] == "gflock"
     rs = ruleset("brian" if n else "brian-generalist", n or 20)
