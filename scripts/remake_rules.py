@@ -9,7 +9,7 @@ Every rules file a tuner writes records, in ``meta.command``, the command that m
 (``gflock optimize ...``, ``gflock reproduce --optimize ...`` or ``python scripts/tune_robust.py
 ...``). This script runs that command again into a fresh folder (``--work``, default a
 temporary one; its ``--out`` replaced), finds the rules file it wrote and compares the
-weights and the model's parameters with the given file's, bit for bit. For a
+weights, the model's parameters and the controller settings with the given file's, bit for bit. For a
 ``gflock reproduce --optimize`` recipe of one swarm size it adds ``--sizes N`` (that size's
 run is the same run with or without the other sizes; the generalist needs them all).
 
@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from flock_envs.rulesets import load_rules, load_ruleset  # noqa: E402
+from flock_envs.rulesets import controller_settings, load_rules, load_ruleset  # noqa: E402
 
 
 def remake_command(command: str, meta: dict, out: Path) -> tuple[list[str], Path]:
@@ -70,15 +70,18 @@ def remake_command(command: str, meta: dict, out: Path) -> tuple[list[str], Path
     return [*argv, *kept, "--out", str(out)], where
 
 
-def compare(given: Path, made: Path) -> tuple[bool, float]:
-    """Whether two rules files hold the same model, weights and parameters bit for bit, and
-    the largest absolute difference of their vectors."""
+def compare(given: Path, made: Path) -> tuple[bool, float, list[str]]:
+    """Whether two rules files hold the same model, weights, parameters and controller settings
+    bit for bit (a setting a file lacks is its default), the largest absolute difference of
+    their vectors, and the names of the settings that differ."""
     a = load_ruleset(given)
     b = load_ruleset(made)
+    sa, sb = controller_settings(a.config), controller_settings(b.config)
+    settings = [k for k in sa if sa[k] != sb[k]]
     if a.model.name != b.model.name or a.vector.shape != b.vector.shape:
-        return False, float("inf")
+        return False, float("inf"), settings
     diff = float(np.max(np.abs(a.vector - b.vector))) if a.vector.size else 0.0
-    return bool(np.array_equal(a.vector, b.vector)), diff
+    return bool(np.array_equal(a.vector, b.vector)) and not settings, diff, settings
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,11 +103,12 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             subprocess.run(run, cwd=ROOT, check=True)
             seconds = time.perf_counter() - t0
-            same, diff = compare(args.rules, made)
+            same, diff, settings = compare(args.rules, made)
     except (ValueError, OSError, subprocess.CalledProcessError) as exc:
         print(f"remake_rules: {exc}", file=sys.stderr)
         return 2
-    verdict = "re-made bit for bit" if same else f"NOT re-made: largest weight difference {diff:.3g}"
+    verdict = ("re-made bit for bit" if same else f"NOT re-made: largest weight difference {diff:.3g}"
+               + (f", settings {settings} differ" if settings else ""))
     print(f"{args.rules}: {verdict} ({seconds:.0f} s)")
     return 0 if same else 1
 

@@ -153,6 +153,11 @@ def test_remake_rules_re_makes_a_tuned_file_bit_for_bit_and_catches_a_changed_on
     changed.write_text(json.dumps(doc))
     assert remake.main([str(changed), "--work", str(tmp_path / "third")]) == 1  # one ulp off: caught
     assert "NOT re-made: largest weight difference" in capsys.readouterr().out
+    doc["weights"]["confined"]["target"] = w  # the weights as made, a controller setting changed
+    doc["config"] = {**doc.get("config", {}), "crowd_brake": 0.5}
+    changed.write_text(json.dumps(doc))
+    assert remake.main([str(changed), "--work", str(tmp_path / "fourth")]) == 1
+    assert "settings ['crowd_brake'] differ" in capsys.readouterr().out
     del doc["meta"]["command"]
     changed.write_text(json.dumps(doc))
     assert remake.main([str(changed)]) == 2
