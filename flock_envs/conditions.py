@@ -248,6 +248,18 @@ def targets_met(result: ConditionsResult) -> tuple[np.ndarray, np.ndarray]:
     return met.sum(axis=1), deaths.mean(axis=1)
 
 
+def target_rates(vector: Any, seeds: Iterable[int], *, model: str | RuleModel | None = None,
+                 **config: Any) -> dict[str, Any]:
+    """One vector of ``model`` flown in the :data:`TARGET_CELLS` on the layouts ``seeds``: the targets
+    met, the mean death rate and each cell's death and arrival rates (plain numbers, for a record)."""
+    res = evaluate_conditions(np.asarray(vector)[None], TARGET_CELLS, seeds=seeds, model=model, reference=None,
+                              **config)
+    met, mean_deaths = targets_met(res)
+    return {"met": int(met[0]), "mean_death_rate": float(mean_deaths[0]),
+            "death_rate": [float(d) for d in res.metric("death_rate")[0]],
+            "arrival_rate": [float(a) for a in res.metric("arrival_rate")[0]]}
+
+
 #: The metrics :func:`carry_over_score` compares with the reference, besides deaths and arrivals.
 QUALITY_METRICS = ("aggregation", "anisotropy", "average_time", "uniformity")
 

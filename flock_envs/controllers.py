@@ -6,6 +6,7 @@ A controller is a callable ``controller(env) -> {agent: dv}`` over the live agen
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -26,7 +27,8 @@ class RuleController:
 
     Args:
         weights: one vector of ``model`` (e.g. ``flock_envs.BREAM`` for the paper's), or a
-            :class:`~flock_envs.rulesets.RuleSet` (its model).
+            :class:`~flock_envs.rulesets.RuleSet` (its model; its controller settings are the env's
+            to fly: build the env with ``**rule_set.config``, or the first call warns).
         model: the rule model of ``weights`` (default the paper's).
 
     Example:
@@ -38,9 +40,11 @@ class RuleController:
     """
 
     def __init__(self, weights: Any, model: Any = None):
-        from .rulesets import RuleSet
+        from .rulesets import RuleSet, controller_settings
 
+        self.settings = None  # a rule set's controller settings: the env must fly with them
         if isinstance(weights, RuleSet):
+            self.settings = controller_settings(weights.config)
             weights, model = weights.vector, weights.model
         self.model = get_rule_model(model)
         w = self.model.validate(weights)
@@ -58,5 +62,15 @@ class RuleController:
         return self.model.velocity_change(sim, env.sensing, w, extra)[0]
 
     def __call__(self, env) -> dict[str, np.ndarray]:
+        if self.settings is not None:  # checked once: the env decides how the robots sense and brake
+            from .rulesets import controller_settings
+
+            have = controller_settings(env.config)
+            differ = {k: (have[k], v) for k, v in self.settings.items() if have[k] != v}
+            if differ:
+                warnings.warn(f"RuleController: the env's controller settings differ from its rule set's "
+                              f"(name: (env, rules)) {differ}; build the env with **rule_set.config",
+                              stacklevel=2)
+            self.settings = None
         dv = self.velocity_changes(env)
         return {a: dv[env.robot_index(a)] for a in env.agents}

@@ -396,7 +396,7 @@ CROWD_TOLERANCE = 1e-9
 def _crowd_cap(ddx, ddy, bx, by, nx, ny, total, k, floor, v_max):
     """The velocity change ``(ddx, ddy)`` to ``(bx, by) + (ddx, ddy)`` with that speed capped
     at ``v_max * max(floor, 1 - k * cancelled)``: ``cancelled``, the part of the neighbour guard's
-    cuts ``total`` that their sum ``(nx, ny)`` lost (neighbours closing in from opposite sides)."""
+    cuts ``total`` that their sum ``(nx, ny)`` lost (neighbours closing in from different sides)."""
     if k <= 0.0:
         return ddx, ddy
     cancelled = total - math.sqrt(nx * nx + ny * ny)

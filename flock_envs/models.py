@@ -31,7 +31,7 @@ default) and says how a robot turns its perception into a velocity change. Three
   its nearest point is cut to ``D(d - guard.wall_offset, a_w, p)``. The cuts are summed, and the
   change kept within ``a_max * dt`` with the largest wall cut's component first. With the
   controller setting ``crowd_brake`` > 0, a robot whose neighbour cuts cancel (neighbours closing
-  in from opposite sides, where two streams merge) first caps its new speed at
+  in from different sides, where two streams merge) first caps its new speed at
   ``v_max * max(crowd_floor, 1 - crowd_brake * c)``, c = the cuts' sizes minus their sum's. The soft
   braking terms can be outweighed by the rest of eq. (1) (attraction, the target, a crowd's
   repulsion pushing a robot at a wall); the guard cannot: with exact perception a robot never

@@ -337,7 +337,7 @@ class SimConfig:
                                    "share of its fixed velocity times the message's age (comm_delay); 0 = none")
     crowd_brake: float = _p(0.0, "s/m", 0.0, 10.0,
                             "gflock-guard only: a robot whose neighbour guard's cuts cancel (neighbours closing "
-                            "in from opposite sides) caps its speed at v_max * max(crowd_floor, 1 - crowd_brake "
+                            "in from different sides) caps its speed at v_max * max(crowd_floor, 1 - crowd_brake "
                             "* the cancelled cut speed); 0 = no cap")
     crowd_floor: float = _p(0.3, "1", 0.0, 1.0,
                             "the lowest speed cap of crowd_brake, as a share of v_max")

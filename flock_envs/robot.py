@@ -272,8 +272,8 @@ class RobotController:
     """The rule model for one robot: sensing, decision and the acceleration limit of :mod:`flock_envs.dynamics`.
 
     Args:
-        rules: ``"bream"``, ``"brian"`` (the shipped rules for ``n_agents``), ``"brian-robust"``, a
-            rules-file path, a :class:`~flock_envs.rulesets.RuleSet` or a vector of ``model`` (see
+        rules: ``"bream"``, ``"brian"`` (the shipped rules for ``n_agents``), a shipped name
+            (``"brian-robust"``, ``"brian-guard3"``, ...: ``rulesets.SHIPPED_NAMES``), a rules-file path, a :class:`~flock_envs.rulesets.RuleSet` or a vector of ``model`` (see
             :func:`flock_envs.rulesets.ruleset`); a rules file's controller settings apply, the
             ``sim_fields`` override them.
         scenario: the map the robot flies: a registered name, a :class:`~flock_envs.Scenario`,

@@ -72,8 +72,11 @@ def controller_settings(config: SimConfig | dict[str, Any] | None) -> dict[str, 
 class RuleSet:
     """A parameter vector with its rule model and the controller settings it was tuned with.
 
-    Every face flies a ``RuleSet`` with its own model and settings: ``evaluate(rule_set)``,
-    ``gym.make(..., model=rule_set.model)``, ``gflock simulate --rules FILE``.
+    ``evaluate(rule_set)``, ``gflock simulate --rules FILE``, the tuners' workers and the one-robot
+    controller fly a ``RuleSet`` with its own model and settings; an env built for one takes them
+    as keywords: ``gym.make(..., model=rule_set.model, **rule_set.config)``, and
+    ``parallel_env(**rule_set.config)`` for a :class:`~flock_envs.controllers.RuleController`,
+    which warns when the env's settings differ from its rule set's.
 
     Attributes:
         vector: ``(model.dim,)`` the 20 weights, then the model's own parameters.

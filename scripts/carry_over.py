@@ -70,12 +70,14 @@ def main(argv: list[str] | None = None) -> int:
     for scenario in ("tunnel", "random"):
         for n in sizes:
             robust = ruleset(args.robust, n)
-            models = {"BREAM": BREAM, ruleset("brian", n).name: ruleset("brian", n), robust.name: robust}
-            if args.versus is not None:
-                versus = ruleset(args.versus, n)
-                if versus.name in models:
-                    p.error(f"--versus {args.versus!r}: its name {versus.name!r} is taken by another row")
-                models[versus.name] = versus
+            models = {"BREAM": BREAM, ruleset("brian", n).name: ruleset("brian", n)}
+            for flag, spec, rules in (("--robust", args.robust, robust),
+                                      ("--versus", args.versus, None if args.versus is None else ruleset(args.versus, n))):
+                if rules is None:
+                    continue
+                if rules.name in models:
+                    p.error(f"{flag} {spec!r}: its name {rules.name!r} is taken by another row")
+                models[rules.name] = rules
             for plat in PLATFORM_NAMES:
                 ev = evaluate_rule_sets(list(models.values()), scenario=scenario, n_agents=n, seeds=seeds,
                                         platform=plat, **extra)
@@ -100,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                                  "arrival_low": alo, "arrival_high": ahi})
                     cell["rules"][name] = {m: ev.per_seed[m][i].tolist() for m in (*METRIC_NAMES, "arrival_rate")}
                 if args.versus is not None:  # paired: the same layouts and noise for both
-                    d_rob, d_vs = ev.per_seed["death_rate"][2], ev.per_seed["death_rate"][3]
+                    d_rob, d_vs = ev.per_seed["death_rate"][2], ev.per_seed["death_rate"][3]  # (models' order)
                     dm, dlo, dhi = mean_ci(d_rob - d_vs, rng)
                     versus_lines.append(f"| {scenario} | {n} | {plat or 'ideal'} | {d_rob.mean():.1%} | "
                                         f"{d_vs.mean():.1%} | {dm:+.1%} [{dlo:+.1%}, {dhi:+.1%}] |")

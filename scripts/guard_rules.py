@@ -6,8 +6,8 @@ Usage::
     python scripts/guard_rules.py --rules brian-robust --out /tmp/g --grid guard.wall_offset=0.3,0.5
     python scripts/guard_rules.py --rules brian-guard2 --out runs/crowd --grid crowd_brake=0.5,1,2
 
-The rules' 34 values stay as they are; the six guard parameters start at the model's defaults
-(``gflock-guard`` rules: at their own values) and ``--grid NAME=V1,V2,...`` (repeatable) names the
+The rules' values stay as they are: a ``gflock-brake`` rule set's 34 get the six guard
+parameters at the model's defaults (a ``gflock-guard`` rule set keeps its own 40) and ``--grid NAME=V1,V2,...`` (repeatable) names the
 ones tried, every combination; a grid may also name the guard's controller settings
 ``crowd_brake`` and ``crowd_floor`` (recorded in the rules file's settings). Each
 candidate flies the 16 target cells of issue 16 (the paper's map and ``random`` maps, 20 and
@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 
 import flock_envs  # noqa: E402
 from flock_envs.conditions import (TARGET_CELLS, VALIDATION_FIRST, VALIDATION_SEEDS,  # noqa: E402
-                                   evaluate_conditions, targets_met, validation_seeds)
+                                   target_rates, validation_seeds)
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
 from flock_envs.params import SimConfig  # noqa: E402
@@ -89,17 +89,13 @@ def parse_grid(items: list[str]) -> dict[str, list[float]]:
 
 def score(vector: np.ndarray, config: dict, seeds: tuple[int, ...] = VALIDATION_SEEDS) -> dict:
     """The 16 cells' death and arrival rates on the validation layouts ``seeds``, and how many meet the targets."""
-    res = evaluate_conditions(vector[None], CELLS, seeds=seeds, model=GUARD, reference=None, **config)
-    deaths = res.metric("death_rate")[0]
-    arrivals = res.metric("arrival_rate")[0]
-    met, mean_deaths = targets_met(res)
-    return {"met": int(met[0]), "mean_death_rate": float(mean_deaths[0]),
-            "death_rate": [float(d) for d in deaths], "arrival_rate": [float(a) for a in arrivals]}
+    return target_rates(vector, seeds, model=GUARD, **config)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--rules", default="brian-robust", help="gflock-brake rules (a shipped name or a file)")
+    p.add_argument("--rules", default="brian-robust",
+                   help="gflock-brake or gflock-guard rules (a shipped name or a file)")
     p.add_argument("--grid", action="append", metavar="NAME=V1,V2", help="guard values tried (default: the shipped grid)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--validation-seeds", type=int, default=len(VALIDATION_SEEDS), metavar="K",
@@ -151,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
                            for r in rows],
             "flock_envs_version": flock_envs.__version__, "numpy": np.__version__}
     atomic_write_text(args.out / "grid.json", json.dumps({"grid": grid, "candidates": rows}, indent=1) + "\n")
-    save_rules(args.out / "best_rules.json", vector, name="brian-guard", meta=meta, model=GUARD, config=config)
+    save_rules(args.out / "best_rules.json", vector, name=f"{base.name} guarded", meta=meta, model=GUARD,
+               config=config)
     print(f"chosen {chosen['values']}: met {chosen['met']}/16 on validation, mean deaths "
           f"{100 * chosen['mean_death_rate']:.2f} %; wrote {args.out / 'best_rules.json'}")
     return 0

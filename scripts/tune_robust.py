@@ -46,7 +46,7 @@ import numpy as np
 import flock_envs
 from flock_envs.conditions import (TARGET_CELLS, TEST_SEEDS, VALIDATION_FIRST, VALIDATION_SEEDS, Condition,
                                    Conditions, carry_over_score, conditions_from_dicts, evaluate_conditions,
-                                   targets_met, validation_seeds)
+                                   target_rates, validation_seeds)
 from flock_envs.fileio import atomic_write_text
 from flock_envs.models import get_rule_model
 from flock_envs.params import N_WEIGHTS
@@ -226,11 +226,7 @@ def seed_targets(rules: Path, seeds: tuple[int, ...], extra: dict) -> dict:
     the validation layouts ``seeds`` (``extra``: the run's ``--time-limit``): targets met, the mean
     death rate and each cell's rates."""
     rs = flock_envs.load_ruleset(rules)
-    res = evaluate_conditions(rs.vector[None], TARGET_CELLS, seeds=seeds, model=rs.model, reference=None,
-                              **rs.config, **extra)
-    met, mean_deaths = targets_met(res)
-    return {"met": int(met[0]), "mean_death_rate": float(mean_deaths[0]),
-            "death_rate": res.metric("death_rate")[0].tolist(), "arrival_rate": res.metric("arrival_rate")[0].tolist()}
+    return target_rates(rs.vector, seeds, model=rs.model, **{**rs.config, **extra})
 
 
 SETTINGS = ("preset", "model", "generations", "population", "sigma", "warm_start", "train_seeds", "validation_seeds",

@@ -118,6 +118,14 @@ def test_crowd_brake_by_hand():
     np.testing.assert_allclose(got, [1.0 - 2.0 * cut, 0.0], atol=1e-15)
     with pytest.raises(ValueError, match="crowd_brake"):
         SimConfig.from_kwargs(crowd_brake=-1.0)
+    # the one-robot controller (and so MuJoCo) brakes the same: the setting comes with its rule set
+    rules = RuleSet(v, GUARD, {"crowd_brake": 0.5})
+    ctl = RobotController(rules, scenario=sc)
+    neighbours = np.array([[0.0, 1.0, 1.0, -1.8], [0.0, -1.0, 1.0, 1.8]])
+    np.testing.assert_allclose(ctl.command(np.zeros(2), np.array([1.0, 0.0]), neighbours, t=0.0),
+                               [1.0 - 2.0 * cut, 0.0], atol=1e-15)
+    plain = RobotController(RuleSet(v, GUARD), scenario=sc)
+    np.testing.assert_allclose(plain.command(np.zeros(2), np.array([1.0, 0.0]), neighbours, t=0.0), 0.0, atol=1e-15)
 
 
 @pytest.mark.parametrize("scenario", ["tunnel", "random"])
@@ -137,12 +145,10 @@ def test_kernel_matches_its_numpy_twin(scenario):
     assert np.abs(got - plain)[active].max() > 0.05
 
 
-@pytest.mark.parametrize("relaxation, crowd", [(0.0, 0.0), (0.3, 0.0), (0.3, 1.0)])
-def test_controller_equals_the_simulator_for_every_robot_at_every_step(relaxation, crowd):
+@pytest.mark.parametrize("relaxation", [0.0, 0.3])
+def test_controller_equals_the_simulator_for_every_robot_at_every_step(relaxation):
     # brian-guard one robot at a time against the kernel; with inertia the controller is told the command
     rules = flock_envs.brian_guard()
-    if crowd:  # the crowd brake is a controller setting: it comes with the rules to both
-        rules = RuleSet(rules.vector, rules.model, {**rules.config, "crowd_brake": crowd}, rules.name, rules.meta)
     cfg = SimConfig.from_kwargs(relaxation_time=relaxation, **rules.config)
     layouts = resolve_layouts("random", 20, cfg, [3])
     ctl = RobotController(rules, scenario=layouts[0], relaxation_time=relaxation)
@@ -290,12 +296,23 @@ def test_guard_rules_grid_of_the_crowd_brake_keeps_a_guard_base(tmp_path):
     np.testing.assert_array_equal(rules.vector, base.vector)
     assert rules.config["crowd_brake"] == 0.7 and rules.config["crowd_floor"] == 0.3
     assert rules.meta["chosen"]["values"] == {"crowd_brake": 0.7}
-    # the file flies with its crowd brake: the same as the base with the setting given
-    kw = dict(scenario="random", n_agents=30, seeds=[2000], platform="indoor_quadrotor", time_limit=60)
+    # the file flies with its crowd brake: the same as the base with the setting given, not as the base
+    # (a layout where two streams merge: the brake acts)
+    kw = dict(scenario="random", n_agents=100, seeds=[2166], platform="indoor_quadrotor")
     mine = evaluate(rules, **kw)
-    np.testing.assert_array_equal(mine.per_seed["fitness"], evaluate(base, crowd_brake=0.7, **kw).per_seed["fitness"])
+    np.testing.assert_array_equal(mine.final_state.pos, evaluate(base, crowd_brake=0.7, **kw).final_state.pos)
+    assert not np.array_equal(mine.final_state.pos, evaluate(base, **kw).final_state.pos)
     bad = subprocess.run(cmd[:-1] + ["crowd_brake=11"], capture_output=True, text=True, cwd=root)
     assert bad.returncode != 0 and "crowd_brake=11" in bad.stderr and "[0, 10]" in bad.stderr
+
+
+def test_the_crowd_brake_leaves_the_other_models_alone():
+    # a gflock-guard setting: gflock-brake and the paper's model fly bit for bit as without it
+    kw = dict(scenario="random", n_agents=30, seeds=[2166], platform="indoor_quadrotor", time_limit=60)
+    for rules in (flock_envs.brian_robust(), flock_envs.ruleset("bream")):
+        a = evaluate(rules, **kw)
+        b = evaluate(rules, crowd_brake=5.0, crowd_floor=0.0, **kw)
+        np.testing.assert_array_equal(a.final_state.pos, b.final_state.pos)
 
 
 def test_brian_guard3_is_brian_guard2_with_the_crowd_brake():

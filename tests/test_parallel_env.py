@@ -269,3 +269,16 @@ def test_custom_reward():
     env.reset(seed=0)
     _, rew, *_ = env.step({a: np.zeros(2) for a in env.agents})
     assert set(rew.values()) == {0.0}
+
+
+def test_rule_controller_warns_when_the_env_lacks_its_rule_sets_settings():
+    rules = flock_envs.ruleset("brian-guard3")
+    env = flock_envs.parallel_env(n_agents=4, time_limit=2)
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match=r"crowd_brake.*\*\*rule_set.config"):
+        env.step(RuleController(rules)(env))
+    env = flock_envs.parallel_env(n_agents=4, time_limit=2, **rules.config)
+    env.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.step(RuleController(rules)(env))

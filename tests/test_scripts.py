@@ -299,5 +299,6 @@ def test_carry_over_script_flies_two_robust_rule_sets_paired(tmp_path):
     alone = flock_envs.evaluate(rs, scenario="tunnel", n_agents=6, seeds=doc["seeds"], platform="outdoor_drone",
                                 time_limit=40.0)
     np.testing.assert_array_equal(alone.per_seed["death_rate"][0], theirs)
-    with pytest.raises(SystemExit):
-        co.main(["--robust", "brian-guard", "--versus", "brian-guard", "--quick", "--out", str(tmp_path / "x")])
+    for clash in (["--robust", "brian-guard", "--versus", "brian-guard"], ["--robust", "brian"]):  # a row's name twice
+        with pytest.raises(SystemExit):
+            co.main([*clash, "--quick", "--out", str(tmp_path / "x")])

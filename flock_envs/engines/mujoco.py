@@ -547,8 +547,8 @@ def transfer(rules: Any, *, model: Any = None, scenario: ScenarioSpec = "tunnel"
     """Fly one rule set in MuJoCo on every seed: an :class:`~flock_envs.Evaluation` of one row, like ``evaluate``'s.
 
     Args:
-        rules: anything :func:`flock_envs.rulesets.ruleset` takes: ``"bream"``, ``"brian"``,
-            ``"brian-robust"``, a rules file, a ``RuleSet`` or a vector of ``model``.
+        rules: anything :func:`flock_envs.rulesets.ruleset` takes: ``"bream"``, ``"brian"``, a shipped
+            name (``"brian-robust"``, ``"brian-guard3"``, ...), a rules file, a ``RuleSet`` or a vector of ``model``.
         model, scenario, n_agents, seeds, fitness, **config: as :func:`flock_envs.evaluate`
             (``platform=`` included; episode ``s`` flies the layout and start positions of seed ``s``).
         params: the robots' physical model in MuJoCo.

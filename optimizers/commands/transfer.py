@@ -33,7 +33,7 @@ def register(subparsers) -> None:
                     "force-limited velocity loop. Prints the same metrics as gflock simulate.")
     p.add_argument("--engine", default="mujoco", choices=ENGINES, help="physics engine (default: %(default)s)")
     p.add_argument("--rules", default="bream",
-                   help="'bream', 'brian' (shipped rules for --n-agents), 'brian-robust', 'brian-guard', 'brian-guard2', 'brian-guard3' or a rules JSON file "
+                   help="'bream', 'brian' (shipped rules for --n-agents), 'brian-generalist', 'brian-robust', 'brian-guard', 'brian-guard2', 'brian-guard3' or a rules JSON file "
                         "(default: %(default)s)")
     add_sim_arguments(p)
     p.add_argument("--seeds", type=int_in(0), nargs="+", default=[0], help="start-layout seeds (default: 0)")
