@@ -112,6 +112,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         "of passages; recorded in the rules file (default 0: the shortest way)")
     p.add_argument("--route-margin-cost", type=float, default=None,
                    help="route_margin_cost with --route-margin (default: SimConfig's)")
+    p.add_argument("--crowd-brake", type=float, default=0.0, metavar="S_PER_M",
+                   help="crowd_brake of every candidate (gflock-guard's speed cap where its neighbour cuts "
+                        "cancel; recorded in the rules file's settings; default 0: off)")
     p.add_argument("--death-target", type=float, default=None, metavar="RATE",
                    help="with --excess-weight: each cell's death rate above RATE (e.g. 0.01) costs EXCESS_WEIGHT "
                         "more per unit (carry_over_score's hinge; default: none)")
@@ -153,6 +156,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--route-margin-cost needs --route-margin")
     if not 0 <= args.route_margin <= 50:
         p.error(f"--route-margin must be in [0, 50] m, got {args.route_margin}")
+    if not 0 <= args.crowd_brake <= 10:
+        p.error(f"--crowd-brake must be in [0, 10] s/m, got {args.crowd_brake}")
+    if args.crowd_brake and args.model != "gflock-guard":
+        p.error(f"--crowd-brake acts on gflock-guard's neighbour guard only, not on --model {args.model}")
     if args.route_margin_cost is not None and not 0 <= args.route_margin_cost <= 1000:
         p.error(f"--route-margin-cost must be in [0, 1000], got {args.route_margin_cost}")
     if not 0 < args.sigma <= 1:
@@ -238,9 +245,9 @@ BASES = {"brian20": lambda: flock_envs.brian(20), "brian-generalist": lambda: fl
 
 def controller(args: argparse.Namespace) -> dict[str, float]:
     """The controller settings every candidate flies with: :data:`CONTROLLER`, and ``--route-lookahead``,
-    ``--route-margin`` and ``--route-margin-cost`` when given (runs without them record none)."""
+    ``--route-margin``, ``--route-margin-cost`` and ``--crowd-brake`` when given (runs without them record none)."""
     out = dict(CONTROLLER)
-    for name in ("route_lookahead", "route_margin"):  # (0: off, recorded as absent)
+    for name in ("route_lookahead", "route_margin", "crowd_brake"):  # (0: off, recorded as absent)
         if getattr(args, name):
             out[name] = getattr(args, name)
     if args.route_margin_cost is not None:  # (0 is a cost: recorded)

@@ -247,6 +247,20 @@ def test_tune_robust_death_hinge_is_checked_and_recorded(capsys):
     assert tr.hinge_of(plain) == {} and "excess_weight" not in tr.run_record(plain, tr.PRESETS["tiny"], None)
 
 
+def test_tune_robust_crowd_brake_is_checked_and_recorded(capsys):
+    tr = script("tune_robust")
+    base = ["--out", "/tmp/unused", "--preset", "tiny"]
+    for bad, says in ((["--model", "gflock-guard", "--crowd-brake", "11"], "--crowd-brake must be in [0, 10] s/m, got 11.0"),
+                      (["--crowd-brake", "1"], "gflock-guard's neighbour guard only, not on --model gflock-brake")):
+        with pytest.raises(SystemExit):
+            tr.parse_args(base + bad)
+        assert says in capsys.readouterr().err
+    args = tr.parse_args(base + ["--model", "gflock-guard", "--crowd-brake", "1"])
+    assert tr.controller(args)["crowd_brake"] == 1.0
+    assert tr.run_record(args, tr.PRESETS["tiny"], None)["controller"]["crowd_brake"] == 1.0
+    assert "crowd_brake" not in tr.controller(tr.parse_args(base))  # runs without it record none
+
+
 def test_knockout_script_switches_each_option_group_off(tmp_path, capsys):
     ko = script("knockout")
     groups = dict(ko.option_groups("outdoor_drone"))
