@@ -273,7 +273,8 @@ class RobotController:
 
     Args:
         rules: ``"bream"``, ``"brian"`` (the shipped rules for ``n_agents``), a shipped name
-            (``"brian-robust"``, ``"brian-guard3"``, ...: ``rulesets.SHIPPED_NAMES``), a rules-file path, a :class:`~flock_envs.rulesets.RuleSet` or a vector of ``model`` (see
+            (``"brian-robust"``, ``"brian-guard3"``, ...: ``rulesets.SHIPPED_NAMES``), a rules-file path,
+            a :class:`~flock_envs.rulesets.RuleSet` or a vector of ``model`` (see
             :func:`flock_envs.rulesets.ruleset`); a rules file's controller settings apply, the
             ``sim_fields`` override them.
         scenario: the map the robot flies: a registered name, a :class:`~flock_envs.Scenario`,

@@ -285,7 +285,7 @@ def brian_guard2() -> RuleSet:
 
 def brian_guard3() -> RuleSet:
     """``brian-guard3``: ``brian-guard2``'s 40 values with the guard's crowd brake (``crowd_brake``,
-    chosen on validation by ``scripts/guard_rules.py``): where neighbours close in from opposite
+    chosen on validation by ``scripts/guard_rules.py``): where neighbours close in from different
     sides, the robot slows down (see ``docs/rule-models.md``)."""
     return _shipped(GUARD3_FILE)
 
@@ -327,8 +327,7 @@ def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: 
 
 def resolve_rules(spec: str | os.PathLike | Any, n_agents: int = 20) -> tuple[np.ndarray, str]:
     """``"bream"``, ``"brian"`` (for ``n_agents``; the generalist for other sizes), ``"brian-generalist"``,
-    ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``, ``"brian-guard3"``, a rules-file path, or a vector
-    -> (vector, label);
-    see :func:`ruleset`."""
+    a carry-over name (``"brian-robust"``, ``"brian-guard"``, ...: :data:`CARRY_OVER`), a rules-file path,
+    or a vector -> (vector, label); see :func:`ruleset`."""
     rs = ruleset(spec, n_agents)
     return rs.vector, rs.name

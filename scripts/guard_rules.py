@@ -7,8 +7,8 @@ Usage::
     python scripts/guard_rules.py --rules brian-guard2 --out runs/crowd --grid crowd_brake=0.5,1,2
 
 The rules' values stay as they are: a ``gflock-brake`` rule set's 34 get the six guard
-parameters at the model's defaults (a ``gflock-guard`` rule set keeps its own 40) and ``--grid NAME=V1,V2,...`` (repeatable) names the
-ones tried, every combination; a grid may also name the guard's controller settings
+parameters at the model's defaults (a ``gflock-guard`` rule set keeps its own 40) and
+``--grid NAME=V1,V2,...`` (repeatable) names the ones tried, every combination; a grid may also name the guard's controller settings
 ``crowd_brake`` and ``crowd_floor`` (recorded in the rules file's settings). Each
 candidate flies the 16 target cells of issue 16 (the paper's map and ``random`` maps, 20 and
 100 robots, ideal and each platform but ``robotsim_like``) on the validation layouts
@@ -27,7 +27,6 @@ is read when the script runs: a re-tuned ``brian-robust`` makes a different file
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import json
 import shlex
@@ -45,11 +44,9 @@ from flock_envs.conditions import (TARGET_CELLS, VALIDATION_FIRST, VALIDATION_SE
                                    target_rates, validation_seeds)
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
-from flock_envs.params import SimConfig  # noqa: E402
+from flock_envs.params import config_table  # noqa: E402
 from flock_envs.rulesets import save_rules  # noqa: E402
 
-#: The 16 target cells of issue 16 (carry_over.py's, without robotsim_like).
-CELLS = TARGET_CELLS
 #: The grid of the shipped brian-guard (chosen on validation, see docs/rule-models.md).
 DEFAULT_GRID = ("guard.wall_offset=0.25,0.3,0.4", "guard.wall_accel=0.7,1.0,1.5", "guard.neighbour_accel=1.0,1.5,2.0")
 
@@ -60,8 +57,8 @@ SETTINGS = ("crowd_brake", "crowd_floor")
 
 def _bounds(name: str) -> tuple[float, float]:
     if name in SETTINGS:
-        f = {f.name: f for f in dataclasses.fields(SimConfig)}[name]
-        return f.metadata["low"], f.metadata["high"]
+        row = next(r for r in config_table() if r["name"] == name)
+        return row["low"], row["high"]
     k = GUARD.names.index(name)
     return GUARD.low[k], GUARD.high[k]
 
@@ -85,11 +82,6 @@ def parse_grid(items: list[str]) -> dict[str, list[float]]:
             raise SystemExit(f"--grid {item!r}: values must lie in [{low:g}, {high:g}], got {values!r}")
         grid[name] = vals
     return grid
-
-
-def score(vector: np.ndarray, config: dict, seeds: tuple[int, ...] = VALIDATION_SEEDS) -> dict:
-    """The 16 cells' death and arrival rates on the validation layouts ``seeds``, and how many meet the targets."""
-    return target_rates(vector, seeds, model=GUARD, **config)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
                 config[name] = val
             else:
                 v[GUARD.names.index(name)] = val
-        s = {"values": dict(zip(names, values)), **score(v, config, seeds)}
+        s = {"values": dict(zip(names, values)), **target_rates(v, seeds, model=GUARD, **config)}
         rows.append(s)
         if best is None or (s["met"], -s["mean_death_rate"]) > (best[0]["met"], -best[0]["mean_death_rate"]):
             best = (s, v, config)
@@ -142,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     command = "python scripts/guard_rules.py " + shlex.join(given)
     meta = {"command": command, "base_rules": args.rules, "base_vector": base.vector.tolist(),
             "base_meta": base.meta, "grid": grid, "validation_seeds": list(seeds),
-            "cells": CELLS.labels, "chosen": chosen,
+            "cells": TARGET_CELLS.labels, "chosen": chosen,
             "candidates": [{"values": r["values"], "met": r["met"], "mean_death_rate": r["mean_death_rate"]}
                            for r in rows],
             "flock_envs_version": flock_envs.__version__, "numpy": np.__version__}

@@ -40,8 +40,8 @@ def register(subparsers) -> None:
                     "(mean, sd and per seed) and draw the first seed's episode as a GIF / PNG.")
     what = p.add_mutually_exclusive_group()
     what.add_argument("--rules", default="bream",
-                      help="'bream', 'brian' (shipped rules for --n-agents), 'brian-generalist', 'brian-robust', 'brian-guard', 'brian-guard2', 'brian-guard3', or a rules JSON file "
-                           "(default: %(default)s)")
+                      help=f"a shipped name ({', '.join(SHIPPED_NAMES)}; 'brian': the rules for --n-agents) "
+                           "or a rules JSON file (default: %(default)s)")
     what.add_argument("--policy", default=None, metavar="ZIP",
                       help="a learned per-robot policy (.zip from gflock train-rl) instead of rules; "
                            "it holds pickled Python objects: load only files from a trusted source")

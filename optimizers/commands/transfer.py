@@ -14,7 +14,7 @@ import numpy as np
 
 from flock_envs import evaluate
 from flock_envs.params import SimConfig, weights_to_dict
-from flock_envs.rulesets import ruleset
+from flock_envs.rulesets import SHIPPED_NAMES, ruleset
 
 from ..reproduce import markdown_table, sample_sd
 from ..results import atomic_write_text, to_jsonable
@@ -33,8 +33,8 @@ def register(subparsers) -> None:
                     "force-limited velocity loop. Prints the same metrics as gflock simulate.")
     p.add_argument("--engine", default="mujoco", choices=ENGINES, help="physics engine (default: %(default)s)")
     p.add_argument("--rules", default="bream",
-                   help="'bream', 'brian' (shipped rules for --n-agents), 'brian-generalist', 'brian-robust', 'brian-guard', 'brian-guard2', 'brian-guard3' or a rules JSON file "
-                        "(default: %(default)s)")
+                   help=f"a shipped name ({', '.join(SHIPPED_NAMES)}; 'brian': the rules for --n-agents) "
+                        "or a rules JSON file (default: %(default)s)")
     add_sim_arguments(p)
     p.add_argument("--seeds", type=int_in(0), nargs="+", default=[0], help="start-layout seeds (default: 0)")
     p.add_argument("--compare", action="store_true", help="also fly our simulator on the same seeds and print both")
