@@ -118,7 +118,7 @@ def _excess(rvx, rvy, allowed):
 
 
 @nb.njit(cache=True, inline="always")
-def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, work, pick):
+def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample, R, work, pick, guard2, near):
     """robotsim's braking-curve alignment ("friction") of robot i with its ``nn`` window neighbours.
 
     The cheap tests of every neighbour first (within R2, faster than the slack relative to
@@ -129,22 +129,25 @@ def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample
     at +0.0 (such a sum is never -0.0), so the result is the same bit for bit as summing every
     one. ``work`` (5, >= nn) and ``pick`` (>= nn,) are scratch. (On the paper's map 5 of a
     robot's 58 window neighbours were candidates.)
+
+    The same pass lists, in ``near`` (>= nn,), the window slots of the other robots closer than
+    ``sqrt(guard2)`` (and not on top of robot i) for ``gflock-guard``'s neighbour guard, which
+    then visits only those (``guard2 < 0``: none). Returns the friction and that count.
     """
     slack = x[F_SLACK]
     slack2 = slack * slack
     n = 0
-    for m in range(nn):  # branch-free: every slot is written, the count moves on a candidate
-        j = id_[m]
-        dx = cx_[m] - px
-        dy = cy_[m] - py
-        rsq = dx * dx + dy * dy
-        rvx = vx - vel[b, j, 0]
-        rvy = vy - vel[b, j, 1]
-        pick[n] = j
-        work[0, n] = rsq
-        work[1, n] = rvx
-        work[2, n] = rvy
-        n += (j != i) & (rsq < r2sq) & (rvx * rvx + rvy * rvy > slack2)
+    n_near = 0
+    if guard2 < 0.0:  # (gflock-brake: no list for the guard, whose stores would cost it 5 %)
+        for m in range(nn):  # branch-free: every slot is written, the count moves on a candidate
+            j, rsq, rv2 = _candidate(cx_, cy_, id_, m, vel, b, px, py, vx, vy, work, pick, n)
+            n += (j != i) & (rsq < r2sq) & (rv2 > slack2)
+    else:
+        for m in range(nn):
+            j, rsq, rv2 = _candidate(cx_, cy_, id_, m, vel, b, px, py, vx, vy, work, pick, n)
+            n += (j != i) & (rsq < r2sq) & (rv2 > slack2)
+            near[n_near] = m
+            n_near += (j != i) & (rsq < guard2) & (rsq != 0.0)
     if R.links:  # the messages lost: out of the list
         kept = 0
         for q in range(n):
@@ -160,7 +163,24 @@ def _friction(cx_, cy_, id_, nn, vel, b, i, px, py, vx, vy, r2sq, x, key, sample
     for q in range(n):
         fx += work[3, q]
         fy += work[4, q]
-    return fx, fy
+    return fx, fy, n_near
+
+
+@nb.njit(cache=True, inline="always")
+def _candidate(cx_, cy_, id_, m, vel, b, px, py, vx, vy, work, pick, n):
+    """Window slot ``m`` written to the friction's list at place ``n`` (robot index, squared distance,
+    relative velocity); returns the robot index, the squared distance and the squared relative speed."""
+    j = id_[m]
+    dx = cx_[m] - px
+    dy = cy_[m] - py
+    rsq = dx * dx + dy * dy
+    rvx = vx - vel[b, j, 0]
+    rvy = vy - vel[b, j, 1]
+    pick[n] = j
+    work[0, n] = rsq
+    work[1, n] = rvx
+    work[2, n] = rvy
+    return j, rsq, rvx * rvx + rvy * rvy
 
 
 @nb.njit(cache=True, inline="always")
@@ -325,39 +345,62 @@ def dv_limited(ddx, ddy, dv_max):
 
 
 @nb.njit(cache=True, inline="always")
-def _cut(gx, gy, ux, uy, d, offset, accel, slope):
-    """How much faster than ``braking_curve(d - offset)`` the velocity ``(gx, gy)`` approaches along
-    ``-(ux, uy)`` (0 when it does not): the guard's correction along ``(ux, uy)``."""
-    return max(0.0, -(gx * ux + gy * uy) - braking_curve(d - offset, accel, slope))
+def _cut(gx, gy, ux, uy, d, offset, accel, slope, margin):
+    """How much faster than ``braking_curve(d - offset)`` the velocity ``(gx, gy)`` plus ``margin``
+    approaches along ``-(ux, uy)`` (0 when it does not): the guard's correction along ``(ux, uy)``.
+    (A margin of 0 changes no result: it only turns a -0.0 into +0.0, which ``max`` maps to 0.0.)"""
+    return max(0.0, -(gx * ux + gy * uy) - braking_curve(d - offset, accel, slope) + margin)
 
 
 @nb.njit(cache=True, inline="always")
-def _neighbour_guard(cx_, cy_, id_, nn, vel, b, i, px, py, gx, gy, x, r2, key, sample, R):
+def _neighbour_guard(cx_, cy_, id_, near, n_near, vel, b, i, px, py, gx, gy, x, margin, key, sample, R, work):
     """``gflock-guard``'s neighbour guard of the new velocity ``(gx, gy)``: for every window neighbour
-    within the guard's range (at most R2; with ``R.links``, whose message arrived), the cut that brings its
-    approach speed relative to the neighbour's velocity down to the braking curve, along the
-    neighbour-to-robot direction. Every cut is taken against the same ``(gx, gy)``; returns their
-    sum (so no order of the neighbours matters but the sum's rounding) and the sum of their sizes."""
-    rng = min(x[G_NB_RANGE], r2)
-    rng2 = rng * rng
-    sx = 0.0
-    sy = 0.0
-    total = 0.0
-    for m in range(nn):
+    within the guard's range (the ``n_near`` slots ``near`` that :func:`_friction` listed; with
+    ``R.links``, whose message arrived), the cut that brings its approach speed relative to the
+    neighbour's velocity down to the braking curve, along the neighbour-to-robot direction. Every
+    cut is taken against the same ``(gx, gy)``; returns their sum (so no order of the neighbours
+    matters but the sum's rounding) and the sum of their sizes.
+
+    As the friction: the neighbours' offsets and relative velocities are gathered into ``work``
+    (scratch, (5, >= n_near)) first, then :func:`_cut_row` evaluates them in a loop that vectorises,
+    and the sums run in neighbour order (the same values as cutting one neighbour after another)."""
+    n = 0
+    for q in range(n_near):
+        m = near[q]
         j = id_[m]
         ex = px - cx_[m]
         ey = py - cy_[m]
-        dsq = ex * ex + ey * ey
-        if j == i or dsq >= rng2 or dsq == 0.0:
+        if R.links and not link_kept(key, sample, i, j, ex * ex + ey * ey, R):
             continue
-        if R.links and not link_kept(key, sample, i, j, dsq, R):
-            continue
-        d = math.sqrt(dsq)
-        c = _cut(gx - vel[b, j, 0], gy - vel[b, j, 1], ex / d, ey / d, d, x[G_NB_OFFSET], x[G_NB_ACCEL], x[G_SLOPE])
-        sx += c * ex / d
-        sy += c * ey / d
-        total += c
+        work[0, n] = ex
+        work[1, n] = ey
+        work[2, n] = gx - vel[b, j, 0]
+        work[3, n] = gy - vel[b, j, 1]
+        n += 1
+    _cut_row(work, n, x[G_NB_OFFSET], x[G_NB_ACCEL], x[G_SLOPE], margin)
+    sx = 0.0
+    sy = 0.0
+    total = 0.0
+    for q in range(n):
+        sx += work[0, q]
+        sy += work[1, q]
+        total += work[2, q]
     return sx, sy, total
+
+
+@nb.njit(cache=True, inline="always")
+def _cut_row(work, n, offset, accel, slope, margin):
+    """:func:`_cut` of neighbours ``0:n``, ``work[0:4]`` (offset from the neighbour, relative
+    velocity) -> ``work[0:3]`` (the cut along the offset's direction, its x and y, and its size):
+    a branch-free elementwise loop, as :func:`_excess_row`."""
+    for q in range(n):
+        ex = work[0, q]
+        ey = work[1, q]
+        d = math.sqrt(ex * ex + ey * ey)
+        c = _cut(work[2, q], work[3, q], ex / d, ey / d, d, offset, accel, slope, margin)
+        work[0, q] = c * ex / d
+        work[1, q] = c * ey / d
+        work[2, q] = c
 
 
 @nb.njit(cache=True, inline="always")
@@ -366,7 +409,7 @@ def _wall_cut(gx, gy, ex, ey, d, nx, ny, x, sx, sy, worst, wx, wy):
     ``(worst, wx, wy)`` (its direction: from the obstacle's nearest point to the robot)."""
     ux = ex / d if d > 0.0 else nx
     uy = ey / d if d > 0.0 else ny
-    c = _cut(gx, gy, ux, uy, d, x[G_WALL_OFFSET], x[G_WALL_ACCEL], x[G_SLOPE])
+    c = _cut(gx, gy, ux, uy, d, x[G_WALL_OFFSET], x[G_WALL_ACCEL], x[G_SLOPE], 0.0)
     if c > worst:
         return sx + c * ux, sy + c * uy, c, ux, uy
     return sx + c * ux, sy + c * uy, worst, wx, wy
@@ -455,12 +498,14 @@ class BrakeParams(NamedTuple):
     a_max: float  # acceleration limit (m/s^2): the guard's change stays within a_max * dt
     crowd_k: float  # crowd_brake (s/m): the guard's speed cap where its neighbour cuts cancel; 0 = off
     crowd_floor: float  # crowd_floor: the lowest such cap, a share of v_max
+    nb_margin: float  # guard_delay_margin * a_max * guard_delay_age: added to every neighbour's approach speed (m/s)
 
     @classmethod
     def of(cls, config: SimConfig) -> "BrakeParams":
         c = config
         return cls(float(c.dt * c.gain), float(c.dt), float(c.v_max), float(c.r_attraction), float(c.r_obstacle),
-                   float(c.a_max), float(c.crowd_brake), float(c.crowd_floor))
+                   float(c.a_max), float(c.crowd_brake), float(c.crowd_floor),
+                   float(c.guard_delay_margin * c.a_max * c.guard_delay_age))
 
 
 @nb.njit(parallel=True, cache=True)
@@ -498,6 +543,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     for task in nb.prange(n_tasks):  # tasks of robots, each with its own scratch for the neighbour factors
         work = np.empty((5, min(N, SCRATCH_NEIGHBOURS)))
         pick = np.empty(min(N, SCRATCH_NEIGHBOURS), dtype=np.int64)
+        near = np.empty(min(N, SCRATCH_NEIGHBOURS), dtype=np.int64)
         walls = np.empty((5, 8))  # the obstacles within R3 of one robot (it grows when needed)
         # (inactive robots' entries are left as they are: nobody reads them)
         for flat in range(task * ROBOTS_PER_TASK, min(B * N, (task + 1) * ROBOTS_PER_TASK)):
@@ -521,8 +567,13 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
             if hi - lo > pick.shape[0]:
                 work = np.empty((5, hi - lo))
                 pick = np.empty(hi - lo, dtype=np.int64)
-            fx, fy = _friction(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py, vx, vy,  # friction
-                               r2sq, x, S.key[b], sample, R, work, pick)
+                near = np.empty(hi - lo, dtype=np.int64)
+            guard2 = -1.0  # the neighbour guard's squared range (at most R2); gflock-brake: none
+            if guard:
+                reach = min(x[G_NB_RANGE], r2)
+                guard2 = reach * reach
+            fx, fy, n_near = _friction(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i, px, py,  # friction
+                                       vx, vy, r2sq, x, S.key[b], sample, R, work, pick, guard2, near)
             walls, n_walls = _walls_near(b, px, py, t_sense, r3sq, L, S, R, walls)  # one search, two uses
             sx, sy = _wall_braking(vx, vy, x, walls, n_walls)
             kx, ky = _speed_cap(vx, vy, x[CAP_FIRST + context[b, i]], v_max)
@@ -534,8 +585,8 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                 by = S.cmd[b, i, 1] if relaxed else vy
                 gx = bx + ddx
                 gy = by + ddy
-                nx, ny, total = _neighbour_guard(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], hi - lo, vel, b, i,
-                                                 px, py, gx, gy, x, r2, S.key[b], sample, R)
+                nx, ny, total = _neighbour_guard(cx[b, lo:hi], cy[b, lo:hi], index[b, lo:hi], near, n_near, vel, b, i,
+                                                 px, py, gx, gy, x, P.nb_margin, S.key[b], sample, R, work)
                 wsx, wsy, wx, wy = _wall_guard(gx + nx, gy + ny, x, walls, n_walls)
                 ddx, ddy = _crowd_cap(ddx + (nx + wsx), ddy + (ny + wsy), bx, by, nx, ny, total, P.crowd_k,
                                       P.crowd_floor, v_max)

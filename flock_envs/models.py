@@ -32,7 +32,10 @@ default) and says how a robot turns its perception into a velocity change. Three
   change kept within ``a_max * dt`` with the largest wall cut's component first. With the
   controller setting ``crowd_brake`` > 0, a robot whose neighbour cuts cancel (neighbours closing
   in from different sides, where two streams merge) first caps its new speed at
-  ``v_max * max(crowd_floor, 1 - crowd_brake * c)``, c = the cuts' sizes minus their sum's. The soft
+  ``v_max * max(crowd_floor, 1 - crowd_brake * c)``, c = the cuts' sizes minus their sum's. With
+  ``guard_delay_margin`` = k > 0, each neighbour's approach speed counts ``k * a_max * age`` more,
+  age = latency + comm_delay (whole steps) up to ``guard_delay_horizon``: what the neighbour may
+  have changed since the message the robot perceives it by. The soft
   braking terms can be outweighed by the rest of eq. (1) (attraction, the target, a crowd's
   repulsion pushing a robot at a wall); the guard cannot: with exact perception a robot never
   closes on a wall faster than it can brake.
@@ -335,21 +338,23 @@ def guard_reference(dv: np.ndarray, base: np.ndarray, neighbours: np.ndarray, wa
     Returns:
         ``(2,)`` the guarded change, within ``a_max * dt``.
     """
-    def cut(g, u, d, offset, accel):  # the excess approach speed along -u
-        return max(0.0, -float(g @ u) - _curve(d - offset, accel, x[G_SLOPE]))
+    def cut(g, u, d, offset, accel, margin=0.0):  # the excess approach speed (plus margin) along -u
+        return max(0.0, -float(g @ u) - _curve(d - offset, accel, x[G_SLOPE]) + margin)
 
     dv_max = config.a_max * config.dt
     m = math.hypot(dv[0], dv[1])
     dd = dv * (dv_max / m) if m > dv_max else np.array(dv, dtype=np.float64)
     g = base + dd
     reach = min(x[G_NB_RANGE], config.r_attraction)
+    # guard_delay_margin: room for what a neighbour may have changed since its message (a_max over its age)
+    margin = config.guard_delay_margin * config.a_max * config.guard_delay_age
     total = np.zeros(2)
     sizes = 0.0  # the neighbour cuts' sizes: where they cancel, the crowd cap (crowd_brake)
     for ex, ey, nvx, nvy in neighbours:
         d = math.hypot(ex, ey)
         if 0.0 < d < reach:
             u = np.array([ex, ey]) / d
-            c = cut(g - np.array([nvx, nvy]), u, d, x[G_NB_OFFSET], x[G_NB_ACCEL])
+            c = cut(g - np.array([nvx, nvy]), u, d, x[G_NB_OFFSET], x[G_NB_ACCEL], margin)
             total = total + c * u
             sizes += c
     cancelled = sizes - math.hypot(total[0], total[1])

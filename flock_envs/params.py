@@ -341,6 +341,14 @@ class SimConfig:
                             "* the cancelled cut speed); 0 = no cap")
     crowd_floor: float = _p(0.3, "1", 0.0, 1.0,
                             "the lowest speed cap of crowd_brake, as a share of v_max")
+    guard_delay_margin: float = _p(0.0, "1", 0.0, 4.0,
+                                   "gflock-guard only: the neighbour guard adds this times a_max times the age of "
+                                   "a neighbour's message (latency + comm_delay, whole steps; at most "
+                                   "guard_delay_horizon) to its approach speed, room for a velocity change the "
+                                   "robot cannot have seen yet; 0 = none")
+    guard_delay_horizon: float = _p(0.2, "s", 0.0, 100.0,
+                                    "the longest message age guard_delay_margin counts: beyond it a larger margin "
+                                    "only pushes the swarm apart (measured on validation: docs/rule-models.md)")
     sense_period: float = _p(0.0, "s", 0.0, 100.0,
                              "perception is refreshed every this many seconds (rounded to whole steps, at least "
                              "one) and held in between; 0 = every step")
@@ -435,6 +443,12 @@ class SimConfig:
     def comm_delay_steps(self) -> int:
         """``comm_delay`` in whole steps: neighbours are perceived as of this many steps before the own fix."""
         return int(round(self.comm_delay / self.dt))
+
+    @property
+    def guard_delay_age(self) -> float:
+        """The message age (s) ``guard_delay_margin`` counts: latency plus comm_delay in whole steps,
+        at most ``guard_delay_horizon``."""
+        return min((self.latency_steps + self.comm_delay_steps) * self.dt, self.guard_delay_horizon)
 
     @property
     def sense_period_steps(self) -> int:

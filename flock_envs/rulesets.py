@@ -55,7 +55,8 @@ BREAM.setflags(write=False)
 CONTROLLER_FIELDS: tuple[str, ...] = (
     "dt", "gain", "v_max", "a_max", "r_repulsion", "r_alignment", "r_attraction", "r_obstacle",
     "r_near_target", "confined_angle", "heading_min_speed", "blocked_lookahead", "route_lookahead",
-    "route_margin", "route_margin_cost", "delay_compensation", "crowd_brake", "crowd_floor")
+    "route_margin", "route_margin_cost", "delay_compensation", "crowd_brake", "crowd_floor",
+    "guard_delay_margin", "guard_delay_horizon")
 
 
 class RulesFileError(ValueError):
@@ -245,9 +246,12 @@ GUARD_FILE = "brian_guard.json"
 GUARD2_FILE = "brian_guard2.json"
 #: File name of ``brian-guard3``: ``brian-guard2`` with the guard's crowd brake (a controller setting).
 GUARD3_FILE = "brian_guard3.json"
+#: File name of ``brian-guard4``: ``brian-guard3`` with the guard's delay margin (a controller setting).
+GUARD4_FILE = "brian_guard4.json"
 #: The carry-over rule sets by name: (file, label). Each carries its own model and settings.
 CARRY_OVER = {"brian-robust": (ROBUST_FILE, "BRIAN-robust"), "brian-guard": (GUARD_FILE, "BRIAN-guard"),
-              "brian-guard2": (GUARD2_FILE, "BRIAN-guard2"), "brian-guard3": (GUARD3_FILE, "BRIAN-guard3")}
+              "brian-guard2": (GUARD2_FILE, "BRIAN-guard2"), "brian-guard3": (GUARD3_FILE, "BRIAN-guard3"),
+              "brian-guard4": (GUARD4_FILE, "BRIAN-guard4")}
 #: Every name :func:`ruleset` knows besides a file path.
 SHIPPED_NAMES = ("bream", "brian", "brian-generalist", *CARRY_OVER)
 
@@ -290,13 +294,20 @@ def brian_guard3() -> RuleSet:
     return _shipped(GUARD3_FILE)
 
 
+def brian_guard4() -> RuleSet:
+    """``brian-guard4``: ``brian-guard3`` with the guard's delay margin (``guard_delay_margin``,
+    chosen on validation by ``scripts/guard_rules.py``): a neighbour perceived through a late
+    message may have changed its velocity since, so it is kept further off (see ``docs/rule-models.md``)."""
+    return _shipped(GUARD4_FILE)
+
+
 def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: str | RuleModel | None = None) -> RuleSet:
     """Any way of naming rules -> a :class:`RuleSet`.
 
     Args:
         spec: ``"bream"``, ``"brian"`` (for ``n_agents`` where a per-size file ships, else the
             generalist), ``"brian-generalist"``, ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``,
-            ``"brian-guard3"``, a rules-file path, a ``RuleSet``, or a vector of ``model``.
+            ``"brian-guard3"``, ``"brian-guard4"``, a rules-file path, a ``RuleSet``, or a vector of ``model``.
         n_agents: the swarm size ``"brian"`` is chosen for.
         model: the rule model of a plain vector (default the paper's).
     """

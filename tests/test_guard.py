@@ -83,6 +83,45 @@ def test_neighbour_guard_of_two_robots_closing_head_on():
     np.testing.assert_array_equal(dv_at(sc, [[0.0, 0.0], [1.5, 0.0]], [[1.0, 0.0], [-1.0, 0.0]], v), 0.0)
 
 
+def test_neighbour_guard_lists_only_neighbours_strictly_within_its_range():
+    # robot 0 as above (robot 2 1.5 m ahead, closing at 2 m/s: cut 2 - sqrt(3.4)); robot 1 sits exactly
+    # on robot 0 (no direction to cut along: left out, not a NaN) and robot 3 closes in from behind
+    # exactly at the 2 m range at 3 m/s, faster than D(1.6) = sqrt(5.4) (left out: the range is strict)
+    sc = make_test_scenario([])
+    v = guard_vector(nb_offset=0.4, nb_accel=2.0, slope=2.0, nb_range=2.0)
+    cut = 2.0 - math.sqrt(3.4)
+    dv = dv_at(sc, [[0.0, 0.0], [0.0, 0.0], [1.5, 0.0], [-2.0, 0.0]],
+               [[1.0, 0.0], [-1.0, 0.5], [-1.0, 0.0], [4.0, 0.0]], v)
+    assert np.isfinite(dv).all()
+    np.testing.assert_allclose(dv[0], [-cut, 0.0], atol=1e-15)
+
+
+def test_guard_delay_margin_by_hand():
+    # the head-on pair with one step (0.2 s) of message delay: margin 0.25 * a_max 4 * 0.2 s = 0.2 m/s
+    # more approach speed, so each cut is 2 + 0.2 - sqrt(3.4); without a delay the margin is 0
+    sc = make_test_scenario([])
+    v = guard_vector(nb_offset=0.4, nb_accel=2.0, slope=2.0, nb_range=2.0)
+    pos, vel = [[0.0, 0.0], [1.5, 0.0]], [[1.0, 0.0], [-1.0, 0.0]]
+    cut = 2.2 - math.sqrt(3.4)
+    np.testing.assert_allclose(dv_at(sc, pos, vel, v, comm_delay=0.2, guard_delay_margin=0.25),
+                               [[-cut, 0.0], [cut, 0.0]], atol=1e-15)
+    np.testing.assert_array_equal(dv_at(sc, pos, vel, v, guard_delay_margin=0.25), dv_at(sc, pos, vel, v))
+    # a neighbour that keeps its distance is pushed off only where D(d - 0.4) < the margin: at
+    # 0.45 m, D = 0.05 * 2 = 0.1, so the cut is 0.2 - 0.1 = 0.1 m/s; at 1.5 m none
+    still = [[0.0, 0.0], [0.0, 0.0]]
+    np.testing.assert_allclose(dv_at(sc, [[0.0, 0.0], [0.45, 0.0]], still, v, comm_delay=0.2, guard_delay_margin=0.25),
+                               [[-0.1, 0.0], [0.1, 0.0]], atol=1e-15)
+    np.testing.assert_array_equal(dv_at(sc, pos, still, v, comm_delay=0.2, guard_delay_margin=0.25), 0.0)
+    # the age counted stops at guard_delay_horizon (default 0.2 s): two steps of delay count as one
+    np.testing.assert_allclose(dv_at(sc, pos, vel, v, comm_delay=0.4, guard_delay_margin=0.25),
+                               [[-cut, 0.0], [cut, 0.0]], atol=1e-15)
+    cut2 = 2.4 - math.sqrt(3.4)  # a horizon of 0.4 s counts both: 0.25 * 4 * 0.4 = 0.4 m/s
+    np.testing.assert_allclose(dv_at(sc, pos, vel, v, comm_delay=0.4, guard_delay_margin=0.25, guard_delay_horizon=0.4),
+                               [[-cut2, 0.0], [cut2, 0.0]], atol=1e-15)
+    with pytest.raises(ValueError, match="guard_delay_margin"):
+        SimConfig.from_kwargs(guard_delay_margin=-0.1)
+
+
 def test_guard_reference_by_hand():
     # the numpy twin alone: the same wall case as above, with a neighbour out of range
     cfg = SimConfig()
@@ -134,6 +173,16 @@ def test_kernel_matches_its_numpy_twin_with_the_crowd_brake(scenario):
     np.testing.assert_allclose(got[active], want[active], rtol=0, atol=1e-12)
     plain, *_ = brake_twin_case(GUARD, scenario, seed=4)
     assert np.abs(got - plain)[active].max() > 0.05  # it capped someone in this crowd
+
+
+@pytest.mark.parametrize("scenario", ["tunnel", "random"])
+def test_kernel_matches_its_numpy_twin_with_the_delay_margin(scenario):
+    # two steps of message delay, margin 0.5, both counted: 0.5 * 4 * 0.4 = 0.8 m/s more approach speed
+    got, want, active, *_ = brake_twin_case(GUARD, scenario, seed=4, comm_delay=0.4, guard_delay_margin=0.5,
+                                            guard_delay_horizon=0.4)
+    np.testing.assert_allclose(got[active], want[active], rtol=0, atol=1e-12)
+    plain, *_ = brake_twin_case(GUARD, scenario, seed=4, comm_delay=0.4)
+    assert np.abs(got - plain)[active].max() > 0.05  # it cut someone more
 
 
 @pytest.mark.parametrize("scenario", ["tunnel", "random"])
@@ -327,3 +376,21 @@ def test_brian_guard3_is_brian_guard2_with_the_crowd_brake():
     # it slows robots squeezed between neighbours: on three validation maps it loses fewer than brian-guard2
     kw = dict(scenario="random", n_agents=100, seeds=[2053, 2147, 2166], platform="indoor_quadrotor")
     assert (evaluate(rules, **kw).per_seed["death_rate"].sum() < evaluate(base, **kw).per_seed["death_rate"].sum())
+
+
+def test_brian_guard4_is_brian_guard3_with_the_delay_margin():
+    rules = flock_envs.ruleset("brian-guard4")
+    base = flock_envs.brian_guard3()
+    assert rules.model is GUARD and rules.name == "BRIAN-guard4" and flock_envs.brian_guard4().name == "brian-guard4"
+    np.testing.assert_array_equal(rules.vector, base.vector)
+    chosen = rules.meta["chosen"]["values"]["guard_delay_margin"]
+    assert chosen > 0
+    assert rules.config == {**base.config, "guard_delay_margin": chosen, "guard_delay_horizon": 0.2}
+    assert rules.meta["command"].startswith("python scripts/guard_rules.py --rules brian-guard3")
+    # without a message delay the margin is 0: the same flight as brian-guard3, bit for bit
+    kw = dict(scenario="random", n_agents=30, seeds=[2166], platform="indoor_quadrotor", time_limit=60)
+    np.testing.assert_array_equal(evaluate(rules, **kw).per_seed["fitness"], evaluate(base, **kw).per_seed["fitness"])
+    # with the outdoor drones' 0.2 s it keeps late neighbours further off: on validation layout 2004
+    # of the paper's map brian-guard3 loses 4 of 100 drones, brian-guard4 none
+    kw = dict(scenario="tunnel", n_agents=100, seeds=[2004], platform="outdoor_drone")
+    assert evaluate(rules, **kw).per_seed["death_rate"].sum() < evaluate(base, **kw).per_seed["death_rate"].sum()

@@ -117,7 +117,8 @@ def test_shipped_brian_files_record_the_controller_settings_they_were_tuned_with
     _, meta = brian_rules(n)
     # (files made before the route settings and the crowd brake existed lack them: their defaults,
     # straight f5 and no crowd brake, is what they flew)
-    later = {"route_lookahead", "route_margin", "route_margin_cost", "crowd_brake", "crowd_floor"}
+    later = {"route_lookahead", "route_margin", "route_margin_cost", "crowd_brake", "crowd_floor", "guard_delay_margin",
+             "guard_delay_horizon"}
     assert set(meta["controller"]) | later == set(CONTROLLER_FIELDS)
     assert meta["controller"]["blocked_lookahead"] == 10.0
     assert meta["model"] == "gflock"
