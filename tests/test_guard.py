@@ -318,6 +318,42 @@ def test_stateful_controller_with_held_perception_and_inertia_equals_the_simulat
     assert cuts >= 3, cuts  # the guard cut at several steps (held positions: it may still reach the wall)
 
 
+@pytest.mark.xfail(strict=True, reason="known: with comm_delay the braking kernel (gflock-brake and gflock-guard) "
+                   "reads the robot's own velocity from the late messages, the one-robot controller its own fresh "
+                   "one; with the kernel reading the fresh velocity this passes (to 1e-14). Fixing it changes "
+                   "every braking-model flight under a message delay: a versioned change with re-made rules "
+                   "(docs/rule-models.md, brian-guard4)")
+def test_controllers_with_late_messages_and_the_delay_margin_equal_the_simulator():
+    # brian-guard4 with one step (0.2 s) of message delay, so its margin acts: every robot's controller
+    # receives the stamped broadcasts of the step before and flies as the kernel, robot by robot
+    rules = flock_envs.brian_guard4()
+    fields = dict(comm_delay=0.2, time_limit=30.0)
+    cfg = SimConfig.from_kwargs(**{**rules.config, **fields})
+    assert cfg.guard_delay_age == 0.2 and cfg.guard_delay_margin > 0
+    n = 12
+    layouts = resolve_layouts("tunnel", n, cfg, [5])
+    sim = Simulator(layouts, cfg, spawn_batch(layouts, n, cfg, [5]))
+    ctls = [RobotController(rules, scenario=layouts[0], robot_id=i, **fields) for i in range(n)]
+    w, x = GUARD.split(rules.vector[None])
+    history = []  # (pos, vel, active) of every step: the broadcasts
+    lag = cfg.comm_delay_steps
+    worst, compared = 0.0, 0
+    while not sim.done:
+        s, k = sim.state, sim.state.steps
+        history.append((s.pos[0].copy(), s.vel[0].copy(), s.active[0].copy()))
+        kernel = GUARD.velocity_change(sim, sim.sensing(), w, x)[0]
+        pos_j, vel_j, act_j = history[max(0, k - lag)]
+        for i in np.flatnonzero(s.active[0]):
+            for m in np.flatnonzero(act_j):
+                ctls[i].receive(int(m), np.r_[pos_j[m], vel_j[m]], stamp=max(0, k - lag) * cfg.dt)
+            dv = ctls[i].step(s.pos[0, i], s.vel[0, i], t=k * cfg.dt)
+            if k >= lag:  # (before, the simulator reckons step 0's messages as one step old)
+                worst = max(worst, float(np.abs(dv - acceleration_limited(kernel[i], cfg.a_max * cfg.dt)).max()))
+                compared += 1
+        sim.step(dv=kernel[None])
+    assert compared > n * 100 and worst <= 1e-9, worst
+
+
 def test_a_failed_robot_is_a_wall_to_the_controller():
     # a wreck 1.5 m below: a wall row (robot minus wreck, normal (1, 0)), which the guard cuts against
     ctl = RobotController(guard_vector(wall_offset=0.5, wall_accel=1.0, slope=2.0), scenario=make_test_scenario([]),
@@ -355,12 +391,13 @@ def test_guard_rules_grid_of_the_crowd_brake_keeps_a_guard_base(tmp_path):
     assert bad.returncode != 0 and "crowd_brake=11" in bad.stderr and "[0, 10]" in bad.stderr
 
 
-def test_the_crowd_brake_leaves_the_other_models_alone():
-    # a gflock-guard setting: gflock-brake and the paper's model fly bit for bit as without it
-    kw = dict(scenario="random", n_agents=30, seeds=[2166], platform="indoor_quadrotor", time_limit=60)
+def test_the_crowd_brake_and_the_delay_margin_leave_the_other_models_alone():
+    # gflock-guard settings: gflock-brake and the paper's model fly bit for bit as without them (the
+    # outdoor drones' 0.2 s message delay, so a margin would act)
+    kw = dict(scenario="random", n_agents=30, seeds=[2166], platform="outdoor_drone", time_limit=60)
     for rules in (flock_envs.brian_robust(), flock_envs.ruleset("bream")):
         a = evaluate(rules, **kw)
-        b = evaluate(rules, crowd_brake=5.0, crowd_floor=0.0, **kw)
+        b = evaluate(rules, crowd_brake=5.0, crowd_floor=0.0, guard_delay_margin=1.0, guard_delay_horizon=1.0, **kw)
         np.testing.assert_array_equal(a.final_state.pos, b.final_state.pos)
 
 
@@ -389,8 +426,9 @@ def test_brian_guard4_is_brian_guard3_with_the_delay_margin():
     assert rules.meta["command"].startswith("python scripts/guard_rules.py --rules brian-guard3")
     # without a message delay the margin is 0: the same flight as brian-guard3, bit for bit
     kw = dict(scenario="random", n_agents=30, seeds=[2166], platform="indoor_quadrotor", time_limit=60)
-    np.testing.assert_array_equal(evaluate(rules, **kw).per_seed["fitness"], evaluate(base, **kw).per_seed["fitness"])
+    np.testing.assert_array_equal(evaluate(rules, **kw).final_state.pos, evaluate(base, **kw).final_state.pos)
     # with the outdoor drones' 0.2 s it keeps late neighbours further off: on validation layout 2004
     # of the paper's map brian-guard3 loses 4 of 100 drones, brian-guard4 none
     kw = dict(scenario="tunnel", n_agents=100, seeds=[2004], platform="outdoor_drone")
-    assert evaluate(rules, **kw).per_seed["death_rate"].sum() < evaluate(base, **kw).per_seed["death_rate"].sum()
+    assert evaluate(rules, **kw).per_seed["death_rate"].sum() == 0.0
+    assert evaluate(base, **kw).per_seed["death_rate"].sum() == pytest.approx(0.04)

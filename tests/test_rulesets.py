@@ -115,8 +115,8 @@ def test_shipped_brian_files_record_the_controller_settings_they_were_tuned_with
     from flock_envs.rulesets import CONTROLLER_FIELDS, ruleset
 
     _, meta = brian_rules(n)
-    # (files made before the route settings and the crowd brake existed lack them: their defaults,
-    # straight f5 and no crowd brake, is what they flew)
+    # (files made before the route settings, the crowd brake and the delay margin existed lack them:
+    # their defaults, straight f5, no crowd brake and no margin, is what they flew)
     later = {"route_lookahead", "route_margin", "route_margin_cost", "crowd_brake", "crowd_floor", "guard_delay_margin",
              "guard_delay_horizon"}
     assert set(meta["controller"]) | later == set(CONTROLLER_FIELDS)
