@@ -50,7 +50,7 @@ from flock_envs.conditions import (TARGET_CELLS, TEST_SEEDS, VALIDATION_FIRST, V
 from flock_envs.fileio import atomic_write_text
 from flock_envs.models import get_rule_model
 from flock_envs.params import N_WEIGHTS
-from flock_envs.rulesets import controller_settings, save_rules
+from flock_envs.rulesets import RuleSet, controller_settings, save_rules
 
 #: The most training layouts (0..K-1): below the held-out layouts 1000.. and every evidence set.
 MAX_TRAIN = 1000
@@ -115,6 +115,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--crowd-brake", type=float, default=0.0, metavar="S_PER_M",
                    help="crowd_brake of every candidate (gflock-guard's speed cap where its neighbour cuts "
                         "cancel; recorded in the rules file's settings; default 0: off)")
+    p.add_argument("--guard-delay-margin", type=float, default=0.0, metavar="K",
+                   help="guard_delay_margin of every candidate (gflock-guard's neighbour guard counts a neighbour "
+                        "heard late as K * a_max * its message's age faster; recorded in the rules file's settings; "
+                        "default 0: off)")
     p.add_argument("--death-target", type=float, default=None, metavar="RATE",
                    help="with --excess-weight: each cell's death rate above RATE (e.g. 0.01) costs EXCESS_WEIGHT "
                         "more per unit (carry_over_score's hinge; default: none)")
@@ -160,6 +164,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error(f"--crowd-brake must be in [0, 10] s/m, got {args.crowd_brake}")
     if args.crowd_brake and args.model != "gflock-guard":
         p.error(f"--crowd-brake acts on gflock-guard's neighbour guard only, not on --model {args.model}")
+    if not 0 <= args.guard_delay_margin <= 4:
+        p.error(f"--guard-delay-margin must be in [0, 4], got {args.guard_delay_margin}")
+    if args.guard_delay_margin and args.model != "gflock-guard":
+        p.error(f"--guard-delay-margin acts on gflock-guard's neighbour guard only, not on --model {args.model}")
     if args.route_margin_cost is not None and not 0 <= args.route_margin_cost <= 1000:
         p.error(f"--route-margin-cost must be in [0, 1000], got {args.route_margin_cost}")
     if not 0 < args.sigma <= 1:
@@ -245,14 +253,26 @@ BASES = {"brian20": lambda: flock_envs.brian(20), "brian-generalist": lambda: fl
 
 def controller(args: argparse.Namespace) -> dict[str, float]:
     """The controller settings every candidate flies with: :data:`CONTROLLER`, and ``--route-lookahead``,
-    ``--route-margin``, ``--route-margin-cost`` and ``--crowd-brake`` when given (runs without them record none)."""
+    ``--route-margin``, ``--route-margin-cost``, ``--crowd-brake`` and ``--guard-delay-margin`` when given
+    (runs without them record none)."""
     out = dict(CONTROLLER)
-    for name in ("route_lookahead", "route_margin", "crowd_brake"):  # (0: off, recorded as absent)
+    for name in ("route_lookahead", "route_margin", "crowd_brake", "guard_delay_margin"):  # (0: off, recorded as absent)
         if getattr(args, name):
             out[name] = getattr(args, name)
     if args.route_margin_cost is not None:  # (0 is a cost: recorded)
         out["route_margin_cost"] = args.route_margin_cost
     return out
+
+
+def start_settings_warning(args: argparse.Namespace, rules: RuleSet) -> str | None:
+    """A warning naming the controller settings in which the ``--start`` rule set differs from what this
+    run flies (e.g. brian-guard4 started without ``--crowd-brake`` and ``--guard-delay-margin``), or None."""
+    mine, theirs = controller_settings(controller(args)), controller_settings(rules.config)
+    differ = sorted(k for k in mine if mine[k] != theirs[k])
+    if not differ:
+        return None
+    return (f"warning: --start {args.start} was made with other controller settings than this run flies: "
+            + ", ".join(f"{k} {theirs[k]:g} (here {mine[k]:g})" for k in differ))
 
 
 def hinge_of(args: argparse.Namespace) -> dict[str, float]:
@@ -291,6 +311,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         start = rs.vector
         args.warm_start = 0
+        warning = start_settings_warning(args, rs)
+        if warning:
+            print(warning, file=sys.stderr)
     record = run_record(args, conditions, start)
     run_file, hist_file = out / "run.json", out / "history.jsonl"
     if args.resume:

@@ -261,6 +261,28 @@ def test_tune_robust_crowd_brake_is_checked_and_recorded(capsys):
     assert "crowd_brake" not in tr.controller(tr.parse_args(base))  # runs without it record none
 
 
+def test_tune_robust_guard_delay_margin_is_checked_and_recorded_and_a_start_names_its_settings(capsys):
+    tr = script("tune_robust")
+    base = ["--out", "/tmp/unused", "--preset", "tiny"]
+    for bad, says in ((["--model", "gflock-guard", "--guard-delay-margin", "5"], "--guard-delay-margin must be in [0, 4], got 5.0"),
+                      (["--guard-delay-margin", "0.3"], "gflock-guard's neighbour guard only, not on --model gflock-brake")):
+        with pytest.raises(SystemExit):
+            tr.parse_args(base + bad)
+        assert says in capsys.readouterr().err
+    guard = base + ["--model", "gflock-guard", "--route-lookahead", "4", "--route-margin", "5"]
+    args = tr.parse_args(guard + ["--crowd-brake", "1", "--guard-delay-margin", "0.35",
+                                  "--start", "flock_envs/rules/brian_guard4.json"])
+    assert tr.controller(args)["guard_delay_margin"] == 0.35
+    assert tr.run_record(args, tr.PRESETS["tiny"], None)["controller"]["guard_delay_margin"] == 0.35
+    assert "guard_delay_margin" not in tr.controller(tr.parse_args(base))
+    # brian-guard4 started with its own settings: no warning; without the two guard settings: both named
+    rules = flock_envs.brian_guard4()
+    assert tr.start_settings_warning(args, rules) is None
+    bare = tr.parse_args(guard + ["--start", "flock_envs/rules/brian_guard4.json"])
+    said = tr.start_settings_warning(bare, rules)
+    assert "crowd_brake 1 (here 0)" in said and "guard_delay_margin 0.35 (here 0)" in said
+
+
 def test_knockout_script_switches_each_option_group_off(tmp_path, capsys):
     ko = script("knockout")
     groups = dict(ko.option_groups("outdoor_drone"))
