@@ -40,11 +40,11 @@ class RuleController:
     """
 
     def __init__(self, weights: Any, model: Any = None):
-        from .rulesets import RuleSet, controller_settings
+        from .rulesets import RuleSet
 
         self.settings = None  # a rule set's controller settings: the env must fly with them
         if isinstance(weights, RuleSet):
-            self.settings = controller_settings(weights.config)
+            self.settings = weights.config
             weights, model = weights.vector, weights.model
         self.model = get_rule_model(model)
         w = self.model.validate(weights)
@@ -63,10 +63,9 @@ class RuleController:
 
     def __call__(self, env) -> dict[str, np.ndarray]:
         if self.settings is not None:  # checked once: the env decides how the robots sense and brake
-            from .rulesets import controller_settings
+            from .rulesets import settings_differ
 
-            have = controller_settings(env.config)
-            differ = {k: (have[k], v) for k, v in self.settings.items() if have[k] != v}
+            differ = settings_differ(env.config, self.settings)
             if differ:
                 warnings.warn(f"RuleController: the env's controller settings differ from its rule set's "
                               f"(name: (env, rules)) {differ}; build the env with **rule_set.config",

@@ -498,14 +498,14 @@ class BrakeParams(NamedTuple):
     a_max: float  # acceleration limit (m/s^2): the guard's change stays within a_max * dt
     crowd_k: float  # crowd_brake (s/m): the guard's speed cap where its neighbour cuts cancel; 0 = off
     crowd_floor: float  # crowd_floor: the lowest such cap, a share of v_max
-    nb_margin: float  # guard_delay_margin * a_max * guard_delay_age: added to every neighbour's approach speed (m/s)
+    nb_margin: float  # SimConfig.guard_delay_speed: added to every neighbour's approach speed (m/s)
 
     @classmethod
     def of(cls, config: SimConfig) -> "BrakeParams":
         c = config
         return cls(float(c.dt * c.gain), float(c.dt), float(c.v_max), float(c.r_attraction), float(c.r_obstacle),
                    float(c.a_max), float(c.crowd_brake), float(c.crowd_floor),
-                   float(c.guard_delay_margin * c.a_max * c.guard_delay_age))
+                   float(c.guard_delay_speed))
 
 
 @nb.njit(parallel=True, cache=True)

@@ -347,7 +347,7 @@ def guard_reference(dv: np.ndarray, base: np.ndarray, neighbours: np.ndarray, wa
     g = base + dd
     reach = min(x[G_NB_RANGE], config.r_attraction)
     # guard_delay_margin: room for what a neighbour may have changed since its message (a_max over its age)
-    margin = config.guard_delay_margin * config.a_max * config.guard_delay_age
+    margin = config.guard_delay_speed
     total = np.zeros(2)
     sizes = 0.0  # the neighbour cuts' sizes: where they cancel, the crowd cap (crowd_brake)
     for ex, ey, nvx, nvy in neighbours:

@@ -451,6 +451,12 @@ class SimConfig:
         return min((self.latency_steps + self.comm_delay_steps) * self.dt, self.guard_delay_horizon)
 
     @property
+    def guard_delay_speed(self) -> float:
+        """The speed (m/s) ``guard_delay_margin`` adds to each neighbour's approach speed:
+        ``guard_delay_margin * a_max * guard_delay_age``."""
+        return self.guard_delay_margin * self.a_max * self.guard_delay_age
+
+    @property
     def sense_period_steps(self) -> int:
         """``sense_period`` in whole steps (at least 1): perception is refreshed at multiples of it."""
         return max(1, int(round(self.sense_period / self.dt)))
@@ -510,6 +516,14 @@ ROBOTSIM_LIKE: dict[str, float] = {
     "relaxation_time": 1.0,  # velocity response time (s)
     "failure_rate": 2e-4,  # per robot and second: about one failure in 12 episodes of 20 robots
 }
+
+
+def field_bounds(name: str) -> tuple[float, float]:
+    """The declared ``(low, high)`` of the SimConfig field ``name`` (ValueError naming it if unknown)."""
+    for f in dataclasses.fields(SimConfig):
+        if f.name == name:
+            return f.metadata["low"], f.metadata["high"]
+    raise ValueError(f"no SimConfig field {name!r}")
 
 
 def config_table() -> list[dict[str, Any]]:

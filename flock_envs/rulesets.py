@@ -69,6 +69,14 @@ def controller_settings(config: SimConfig | dict[str, Any] | None) -> dict[str, 
     return {name: float(getattr(cfg, name)) for name in CONTROLLER_FIELDS}
 
 
+def settings_differ(a: SimConfig | dict[str, Any] | None, b: SimConfig | dict[str, Any] | None
+                    ) -> dict[str, tuple[float, float]]:
+    """The :data:`CONTROLLER_FIELDS` in which ``a`` and ``b`` differ (a setting one lacks is its
+    default), in that order: name -> (a's value, b's value)."""
+    sa, sb = controller_settings(a), controller_settings(b)
+    return {k: (sa[k], sb[k]) for k in sa if sa[k] != sb[k]}
+
+
 @dataclass(frozen=True)
 class RuleSet:
     """A parameter vector with its rule model and the controller settings it was tuned with.

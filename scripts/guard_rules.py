@@ -44,7 +44,7 @@ from flock_envs.conditions import (TARGET_CELLS, VALIDATION_FIRST, VALIDATION_SE
                                    target_rates, validation_seeds)
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
-from flock_envs.params import config_table  # noqa: E402
+from flock_envs.params import field_bounds  # noqa: E402
 from flock_envs.rulesets import save_rules  # noqa: E402
 
 #: The grid of the shipped brian-guard (chosen on validation, see docs/rule-models.md).
@@ -57,8 +57,7 @@ SETTINGS = ("crowd_brake", "crowd_floor", "guard_delay_margin", "guard_delay_hor
 
 def _bounds(name: str) -> tuple[float, float]:
     if name in SETTINGS:
-        row = next(r for r in config_table() if r["name"] == name)
-        return row["low"], row["high"]
+        return field_bounds(name)
     k = GUARD.names.index(name)
     return GUARD.low[k], GUARD.high[k]
 

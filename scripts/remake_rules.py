@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from flock_envs.rulesets import controller_settings, load_rules, load_ruleset  # noqa: E402
+from flock_envs.rulesets import load_rules, load_ruleset, settings_differ  # noqa: E402
 
 
 def remake_command(command: str, meta: dict, out: Path) -> tuple[list[str], Path]:
@@ -76,8 +76,7 @@ def compare(given: Path, made: Path) -> tuple[bool, float, list[str]]:
     their vectors, and the names of the settings that differ."""
     a = load_ruleset(given)
     b = load_ruleset(made)
-    sa, sb = controller_settings(a.config), controller_settings(b.config)
-    settings = [k for k in sa if sa[k] != sb[k]]
+    settings = list(settings_differ(a.config, b.config))
     if a.model.name != b.model.name or a.vector.shape != b.vector.shape:
         return False, float("inf"), settings
     diff = float(np.max(np.abs(a.vector - b.vector))) if a.vector.size else 0.0

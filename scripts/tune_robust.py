@@ -49,8 +49,8 @@ from flock_envs.conditions import (TARGET_CELLS, TEST_SEEDS, VALIDATION_FIRST, V
                                    target_rates, validation_seeds)
 from flock_envs.fileio import atomic_write_text
 from flock_envs.models import get_rule_model
-from flock_envs.params import N_WEIGHTS
-from flock_envs.rulesets import RuleSet, controller_settings, save_rules
+from flock_envs.params import N_WEIGHTS, field_bounds
+from flock_envs.rulesets import RuleSet, controller_settings, save_rules, settings_differ
 
 #: The most training layouts (0..K-1): below the held-out layouts 1000.. and every evidence set.
 MAX_TRAIN = 1000
@@ -160,14 +160,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--route-margin-cost needs --route-margin")
     if not 0 <= args.route_margin <= 50:
         p.error(f"--route-margin must be in [0, 50] m, got {args.route_margin}")
-    if not 0 <= args.crowd_brake <= 10:
-        p.error(f"--crowd-brake must be in [0, 10] s/m, got {args.crowd_brake}")
-    if args.crowd_brake and args.model != "gflock-guard":
-        p.error(f"--crowd-brake acts on gflock-guard's neighbour guard only, not on --model {args.model}")
-    if not 0 <= args.guard_delay_margin <= 4:
-        p.error(f"--guard-delay-margin must be in [0, 4], got {args.guard_delay_margin}")
-    if args.guard_delay_margin and args.model != "gflock-guard":
-        p.error(f"--guard-delay-margin acts on gflock-guard's neighbour guard only, not on --model {args.model}")
+    for name, unit in (("crowd_brake", " s/m"), ("guard_delay_margin", "")):  # gflock-guard's settings
+        flag, value = "--" + name.replace("_", "-"), getattr(args, name)
+        low, high = field_bounds(name)
+        if not low <= value <= high:
+            p.error(f"{flag} must be in [{low:g}, {high:g}]{unit}, got {value}")
+        if value and args.model != "gflock-guard":
+            p.error(f"{flag} acts on gflock-guard's neighbour guard only, not on --model {args.model}")
     if args.route_margin_cost is not None and not 0 <= args.route_margin_cost <= 1000:
         p.error(f"--route-margin-cost must be in [0, 1000], got {args.route_margin_cost}")
     if not 0 < args.sigma <= 1:
@@ -267,12 +266,11 @@ def controller(args: argparse.Namespace) -> dict[str, float]:
 def start_settings_warning(args: argparse.Namespace, rules: RuleSet) -> str | None:
     """A warning naming the controller settings in which the ``--start`` rule set differs from what this
     run flies (e.g. brian-guard4 started without ``--crowd-brake`` and ``--guard-delay-margin``), or None."""
-    mine, theirs = controller_settings(controller(args)), controller_settings(rules.config)
-    differ = sorted(k for k in mine if mine[k] != theirs[k])
+    differ = settings_differ(rules.config, controller(args))
     if not differ:
         return None
     return (f"warning: --start {args.start} was made with other controller settings than this run flies: "
-            + ", ".join(f"{k} {theirs[k]:g} (here {mine[k]:g})" for k in differ))
+            + ", ".join(f"{k} {theirs:g} (here {mine:g})" for k, (theirs, mine) in sorted(differ.items())))
 
 
 def hinge_of(args: argparse.Namespace) -> dict[str, float]:
