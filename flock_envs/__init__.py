@@ -21,17 +21,17 @@ from .conditions import Condition, Conditions, evaluate_conditions
 from .models import RULE_MODELS, RuleModel, get_rule_model, register_rule_model
 from .platforms import PLATFORMS, Platform, register_platform
 from .robot import RobotController
-from .rulesets import BREAM, RuleSet, brian, brian_guard, brian_guard2, brian_guard3, brian_guard4, brian_robust, load_rules, load_ruleset, ruleset, save_rules
+from .rulesets import BREAM, RuleSet, brian, brian_guard, brian_guard2, brian_guard3, brian_guard4, brian_guard5, brian_robust, load_rules, load_ruleset, ruleset, save_rules
 from .scenarios import (SCENARIOS, FlowChannel, Scenario, make_scenario, register_env, register_scenario,
                         resolve_layouts, resolve_scenario, scenario_label)
 from .scenarios import ENV_IDS as _ENV_IDS
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "BREAM", "ENV_IDS", "METRIC_NAMES", "PLATFORMS", "RULES", "RULE_MODELS", "SCENARIOS", "TERMS", "WEIGHTS",
     "WEIGHT_NAMES", "Condition", "Conditions", "Evaluation", "FlowChannel", "Platform", "ProductFitness",
-    "RobotController", "RuleModel", "RuleSet", "Scenario", "SimConfig", "brian", "brian_guard", "brian_guard2", "brian_guard3", "brian_guard4", "brian_robust", "evaluate", "evaluate_conditions",
+    "RobotController", "RuleModel", "RuleSet", "Scenario", "SimConfig", "brian", "brian_guard", "brian_guard2", "brian_guard3", "brian_guard4", "brian_guard5", "brian_robust", "evaluate", "evaluate_conditions",
     "get_rule_model", "load_rules", "load_ruleset", "make_scenario", "parallel_env", "register_platform",
     "register_rule_model", "register_scenario", "resolve_layouts", "resolve_scenario", "ruleset", "save_rules",
     "scenario_label", "weight_bounds",

@@ -499,13 +499,14 @@ class BrakeParams(NamedTuple):
     crowd_k: float  # crowd_brake (s/m): the guard's speed cap where its neighbour cuts cancel; 0 = off
     crowd_floor: float  # crowd_floor: the lowest such cap, a share of v_max
     nb_margin: float  # SimConfig.guard_delay_speed: added to every neighbour's approach speed (m/s)
+    late_own: bool  # SimConfig.late_own_velocity: the own velocity from the late messages (flock_envs 0.1)
 
     @classmethod
     def of(cls, config: SimConfig) -> "BrakeParams":
         c = config
         return cls(float(c.dt * c.gain), float(c.dt), float(c.v_max), float(c.r_attraction), float(c.r_obstacle),
                    float(c.a_max), float(c.crowd_brake), float(c.crowd_floor),
-                   float(c.guard_delay_speed))
+                   float(c.guard_delay_speed), bool(c.late_own_velocity))
 
 
 @nb.njit(parallel=True, cache=True)
@@ -515,8 +516,9 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     The entries of inactive robots are not written (the action layer never reads them).
 
     Reads what the last sensing read: the true state ``S`` (``StateArrays``), or with
-    ``R.perceive`` the perceived one ``Q`` (``Percept``; the own fix ``Q.own`` is newer than the
-    neighbours' with ``comm_delay``), and the sorted rows and neighbour windows it left in
+    ``R.perceive`` the perceived one ``Q`` (``Percept``; the own fix ``Q.own``, ``Q.own_vel`` is newer
+    than the neighbours' with ``comm_delay``, unless ``P.late_own`` takes the own velocity from the
+    late messages as flock_envs 0.1 did), and the sorted rows and neighbour windows it left in
     ``order``. ``P`` is the :class:`BrakeParams`; ``sample`` / ``t_sense`` the sensed step and its
     time (packet-loss counter, moving obstacles). Not fastmath: the numpy twin
     (:func:`flock_envs.models.brake_reference`) matches it to rounding.
@@ -527,6 +529,7 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
     cy = order.y
     vel = Q.vel if R.perceive else S.vel
     own = Q.own if R.perceive else S.pos
+    own_vel = (Q.vel if P.late_own else Q.own_vel) if R.perceive else S.vel
     use_own = R.perceive and R.comm_lag > 0
     scale = P.scale
     dt = P.dt
@@ -553,8 +556,8 @@ def _brake_kernel(weights, extra, S, Q, order, L, P, R, sample, t_sense, context
                 continue
             i = index[b, m]
             x = extra[b]
-            vx = vel[b, i, 0]
-            vy = vel[b, i, 1]
+            vx = own_vel[b, i, 0]  # its own velocity: the friction's, the walls', the cap's and the guard's
+            vy = own_vel[b, i, 1]
             if use_own:  # its own fix is newer than the messages: the window around it
                 px = own[b, i, 0]
                 py = own[b, i, 1]

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any, Mapping
 
 import numpy as np
@@ -81,11 +82,14 @@ class RuleModel:
         name: the registry key, recorded in rules files.
         extra: the model's own parameters, after the 20 weights in every vector.
         doc: one line on what it adds.
+        unnamed_settings: the controller settings a rules file of this model that does not name
+            them was tuned with: settings added later whose default flies the model differently.
     """
 
     name: str = ""
     extra: tuple[ModelParam, ...] = ()
     doc: str = ""
+    unnamed_settings: Mapping[str, float] = MappingProxyType({})
 
     @property
     def dim(self) -> int:
@@ -209,6 +213,8 @@ class BrakeModel(RuleModel):
     finite_by_construction = True  # every term is bounded: the simulator need not check it
     compiled = True  # the simulator's compiled loop flies its terms (Simulator.run(weights, extra))
     doc = "eq. (1) + braking-curve alignment, shill-agent wall braking, a speed cap per context"
+    # flock_envs 0.1's kernel read the robot's own velocity from the late messages (comm_delay)
+    unnamed_settings = MappingProxyType({"late_own_velocity": 1.0})
     extra = (
         ModelParam("friction.gain", "1/s", 0.0, 5.0, 0.0,
                    "c_f: share of the excess relative speed damped per second"),

@@ -349,6 +349,11 @@ class SimConfig:
     guard_delay_horizon: float = _p(0.2, "s", 0.0, 100.0,
                                     "the longest message age guard_delay_margin counts: beyond it a larger margin "
                                     "only pushes the swarm apart (measured on validation: docs/rule-models.md)")
+    late_own_velocity: float = _p(0.0, "1", 0.0, 1.0,
+                                  "gflock-brake and gflock-guard only, with comm_delay: 1 = the robot reads its own "
+                                  "velocity from its own broadcast, as late as its neighbours' messages (flock_envs "
+                                  "0.1, whose braking rule sets were tuned so); 0 = from its own fix, as fresh as its "
+                                  "position; 0 or 1")
     sense_period: float = _p(0.0, "s", 0.0, 100.0,
                              "perception is refreshed every this many seconds (rounded to whole steps, at least "
                              "one) and held in between; 0 = every step")
@@ -392,6 +397,8 @@ class SimConfig:
             if not low <= number <= high:
                 raise ValueError(f"config {f.name} = {value!r} {f.metadata['unit']} is outside [{low}, {high}]")
             object.__setattr__(self, f.name, number)
+        if self.late_own_velocity not in (0.0, 1.0):
+            raise ValueError(f"config late_own_velocity = {self.late_own_velocity!r} must be 0 or 1 (a switch)")
         if not self.r_repulsion <= self.r_alignment <= self.r_attraction:
             raise ValueError(
                 "zone radii must satisfy r_repulsion <= r_alignment <= r_attraction, got "

@@ -107,7 +107,8 @@ class Percept(NamedTuple):
     pos: np.ndarray  # (B, N, 2) float64: the perceived positions ...
     vel: np.ndarray  # (B, N, 2) float64: ... velocities ...
     active: np.ndarray  # (B, N) bool: ... and who is in the flock, as the neighbours see it
-    own: np.ndarray  # (B, N, 2) float64: each robot's own position fix (later than pos with comm_delay)
+    own: np.ndarray  # (B, N, 2) float64: each robot's own position fix (later than pos with comm_delay) ...
+    own_vel: np.ndarray  # (B, N, 2) float64: ... and its own velocity fix (later than vel with comm_delay)
 
     @classmethod
     def empty(cls, batch_size: int, n_agents: int, params: RealParams) -> "Percept":
@@ -115,7 +116,8 @@ class Percept(NamedTuple):
         H = params.lag + params.comm_lag + 1 if params.perceive else 0
         B, N = (batch_size, n_agents) if params.perceive else (0, 0)
         return cls(np.zeros((B, H, N, 2)), np.zeros((B, H, N, 2)), np.zeros((B, H, N), dtype=np.bool_),
-                   np.zeros((B, N, 2)), np.zeros((B, N, 2)), np.zeros((B, N), dtype=np.bool_), np.zeros((B, N, 2)))
+                   np.zeros((B, N, 2)), np.zeros((B, N, 2)), np.zeros((B, N), dtype=np.bool_), np.zeros((B, N, 2)),
+                   np.zeros((B, N, 2)))
 
     def rows(self, lo: int, hi: int) -> "Percept":
         """The buffers of episodes ``lo:hi`` (views; the whole batch when perception is ideal)."""
@@ -206,6 +208,7 @@ def perceive(k, pos, vel, active, keys, R, Q):
     q_vel = Q.vel
     q_active = Q.active
     q_own = Q.own
+    q_own_vel = Q.own_vel
     B, N = active.shape
     H = hist_pos.shape[1]
     slot = k % H
@@ -236,6 +239,8 @@ def perceive(k, pos, vel, active, keys, R, Q):
                 px, py, vx, vy = _fix(hist_pos, hist_vel, b, s % H, s, i, key, R)
             q_own[b, i, 0] = px
             q_own[b, i, 1] = py
+            q_own_vel[b, i, 0] = vx
+            q_own_vel[b, i, 1] = vy
     return s
 
 

@@ -331,6 +331,9 @@ class RobotController:
         # than about dt / 37 reaches its command within one step and counts as none
         self._inertia = c.relaxation_time > 0 and -math.expm1(-c.dt / c.relaxation_time) < 1.0
         self.max_age = (c.comm_delay_steps * c.dt + 0.5 * c.dt) if max_age is None else _time(max_age, "max_age")
+        # late_own_velocity (flock_envs 0.1's braking rule sets): the model reads the robot's own
+        # velocity from its own broadcast, received back as late as its neighbours' (receive)
+        self._late_own = c.late_own_velocity == 1.0 and c.comm_delay_steps > 0
         self.reset()
 
     # ------------------------------------------------------------------ stateless
@@ -551,23 +554,32 @@ class RobotController:
         """Forget every message, the held perception and the known wrecks (a new episode)."""
         self.wrecks = np.zeros((0, 2))
         self._inbox: dict[Any, tuple[np.ndarray, float]] = {}
+        self._own_echo: tuple[np.ndarray, float] | None = None  # its own broadcast, received back
         self._held: np.ndarray | None = None
         self._next_refresh = -math.inf
         self.commanded: np.ndarray | None = None
         self.last_percept: RobotPercept | None = None
 
     def receive(self, robot_id: Any, message: Any, stamp: float) -> None:
-        """Take in a neighbour's message ``[x, y, vx, vy]`` fixed at time ``stamp`` (s); the newest per robot is kept."""
-        if robot_id == self.robot_id and robot_id is not None:
-            return  # its own broadcast
+        """Take in a neighbour's message ``[x, y, vx, vy]`` fixed at time ``stamp`` (s); the newest per robot is kept.
+
+        The robot's own broadcast (``robot_id`` its own) is dropped, but with ``late_own_velocity``
+        = 1 and a ``comm_delay``, where its velocity is what the model reads as the robot's own.
+        """
+        own = robot_id == self.robot_id and robot_id is not None
+        if own and not self._late_own:
+            return
         msg = as_real_array(message, name=f"message from robot {robot_id!r}")
         if msg.shape not in ((4,), (1, 4)):
             raise ValueError(f"message from robot {robot_id!r} must be [x, y, vx, vy], got shape {msg.shape}")
         msg = _neighbours(msg.reshape(1, 4))
         stamp = _time(stamp, f"stamp of the message from robot {robot_id!r}")
-        old = self._inbox.get(robot_id)
+        old = self._own_echo if own else self._inbox.get(robot_id)
         if old is None or stamp >= old[1]:
-            self._inbox[robot_id] = (msg[0], stamp)
+            if own:
+                self._own_echo = (msg[0], stamp)
+            else:
+                self._inbox[robot_id] = (msg[0], stamp)
 
     def forget(self, robot_id: Any) -> None:
         """Drop robot ``robot_id``'s message (e.g. it said it arrived)."""
@@ -607,7 +619,9 @@ class RobotController:
         v = _vector(velocity, "velocity")
         if self._held is None or t >= self._next_refresh - 1e-9:
             nb, ids = self.perceived(t)
-            self.last_percept = self.sense(position, v, nb, t, neighbour_ids=ids)
+            # the velocity the model reads as its own: its fix, or (late_own_velocity) its broadcast's
+            v_own = self._own_echo[0][2:4] if self._late_own and self._own_echo is not None else v
+            self.last_percept = self.sense(position, v_own, nb, t, neighbour_ids=ids)
             self._held = self.rule_dv(self.last_percept)
             period = self.config.sense_period_steps * self.config.dt
             self._next_refresh = (t if self._next_refresh == -math.inf else self._next_refresh) + period

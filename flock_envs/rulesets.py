@@ -15,7 +15,9 @@ Every rule and every term must be present, every weight a number in [0, 1], ever
 parameter of the model within its bounds. ``config`` holds the :data:`CONTROLLER_FIELDS` of
 the ``SimConfig`` the rules were tuned under (the context model, radii, gains, dead
 reckoning): they are applied whenever the rules are flown (:class:`RuleSet`), unless the
-caller overrides them. The world (collision distance, noise, delays, wind) is not part of a
+caller overrides them. A setting the file does not name is its default, except where its model
+says otherwise (``RuleModel.unnamed_settings``: a braking-model file made before
+``late_own_velocity`` existed flies with 1, as it was tuned). The world (collision distance, noise, delays, wind) is not part of a
 rule set; what it was tuned under is in ``meta``.
 """
 
@@ -56,7 +58,7 @@ CONTROLLER_FIELDS: tuple[str, ...] = (
     "dt", "gain", "v_max", "a_max", "r_repulsion", "r_alignment", "r_attraction", "r_obstacle",
     "r_near_target", "confined_angle", "heading_min_speed", "blocked_lookahead", "route_lookahead",
     "route_margin", "route_margin_cost", "delay_compensation", "crowd_brake", "crowd_floor",
-    "guard_delay_margin", "guard_delay_horizon")
+    "guard_delay_margin", "guard_delay_horizon", "late_own_velocity")
 
 
 class RulesFileError(ValueError):
@@ -170,7 +172,9 @@ def parse_ruleset(doc: Any, *, source: str = "<rules>") -> RuleSet:
             vec = np.concatenate([vec, model.params_from_dict(doc.get("params", {}))])
         elif "params" in doc:
             raise ValueError(f"rule model {model.name!r} takes no 'params'")
-        return RuleSet(vec, model, {str(k): v for k, v in config.items()}, name, meta)
+        # a setting the file does not name: the value its model was tuned with before the setting existed
+        config = {**model.unnamed_settings, **{str(k): v for k, v in config.items()}}
+        return RuleSet(vec, model, config, name, meta)
     except (TypeError, ValueError) as exc:
         raise RulesFileError(f"{source}: {exc}") from None
 
@@ -256,10 +260,12 @@ GUARD2_FILE = "brian_guard2.json"
 GUARD3_FILE = "brian_guard3.json"
 #: File name of ``brian-guard4``: ``brian-guard3`` with the guard's delay margin (a controller setting).
 GUARD4_FILE = "brian_guard4.json"
+#: File name of ``brian-guard5``: ``brian-guard4`` reading its own velocity fresh (``late_own_velocity = 0``).
+GUARD5_FILE = "brian_guard5.json"
 #: The carry-over rule sets by name: (file, label). Each carries its own model and settings.
 CARRY_OVER = {"brian-robust": (ROBUST_FILE, "BRIAN-robust"), "brian-guard": (GUARD_FILE, "BRIAN-guard"),
               "brian-guard2": (GUARD2_FILE, "BRIAN-guard2"), "brian-guard3": (GUARD3_FILE, "BRIAN-guard3"),
-              "brian-guard4": (GUARD4_FILE, "BRIAN-guard4")}
+              "brian-guard4": (GUARD4_FILE, "BRIAN-guard4"), "brian-guard5": (GUARD5_FILE, "BRIAN-guard5")}
 #: Every name :func:`ruleset` knows besides a file path.
 SHIPPED_NAMES = ("bream", "brian", "brian-generalist", *CARRY_OVER)
 
@@ -309,13 +315,20 @@ def brian_guard4() -> RuleSet:
     return _shipped(GUARD4_FILE)
 
 
+def brian_guard5() -> RuleSet:
+    """``brian-guard5``: ``brian-guard4``'s values and settings, but under a message delay each robot
+    reads its own velocity from its own fix, not from its late broadcast (``late_own_velocity = 0``,
+    flock_envs 0.2's default; chosen on validation by ``scripts/guard_rules.py``; see ``docs/rule-models.md``)."""
+    return _shipped(GUARD5_FILE)
+
+
 def ruleset(spec: str | os.PathLike | RuleSet | Any, n_agents: int = 20, model: str | RuleModel | None = None) -> RuleSet:
     """Any way of naming rules -> a :class:`RuleSet`.
 
     Args:
         spec: ``"bream"``, ``"brian"`` (for ``n_agents`` where a per-size file ships, else the
             generalist), ``"brian-generalist"``, ``"brian-robust"``, ``"brian-guard"``, ``"brian-guard2"``,
-            ``"brian-guard3"``, ``"brian-guard4"``, a rules-file path, a ``RuleSet``, or a vector of ``model``.
+            ``"brian-guard3"``, ``"brian-guard4"``, ``"brian-guard5"``, a rules-file path, a ``RuleSet``, or a vector of ``model``.
         n_agents: the swarm size ``"brian"`` is chosen for.
         model: the rule model of a plain vector (default the paper's).
     """

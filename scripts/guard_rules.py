@@ -9,7 +9,8 @@ Usage::
 The rules' values stay as they are: a ``gflock-brake`` rule set's 34 get the six guard
 parameters at the model's defaults (a ``gflock-guard`` rule set keeps its own 40) and
 ``--grid NAME=V1,V2,...`` (repeatable) names the ones tried, every combination; a grid may also name the guard's controller settings
-``crowd_brake``, ``crowd_floor``, ``guard_delay_margin`` and ``guard_delay_horizon`` (recorded in the rules file's settings). Each
+``crowd_brake``, ``crowd_floor``, ``guard_delay_margin``, ``guard_delay_horizon`` and ``late_own_velocity`` (0 or 1)
+(recorded in the rules file's settings). Each
 candidate flies the 16 target cells of issue 16 (the paper's map and ``random`` maps, 20 and
 100 robots, ideal and each platform but ``robotsim_like``) on the validation layouts
 2000..2009 (``--validation-seeds K``: 2000..2000+K-1), never the sealed test layouts. The best
@@ -52,7 +53,7 @@ DEFAULT_GRID = ("guard.wall_offset=0.25,0.3,0.4", "guard.wall_accel=0.7,1.0,1.5"
 
 
 #: Controller settings a grid may name besides the guard's parameters (recorded in the rules file).
-SETTINGS = ("crowd_brake", "crowd_floor", "guard_delay_margin", "guard_delay_horizon")
+SETTINGS = ("crowd_brake", "crowd_floor", "guard_delay_margin", "guard_delay_horizon", "late_own_velocity")
 
 
 def _bounds(name: str) -> tuple[float, float]:
@@ -79,6 +80,8 @@ def parse_grid(items: list[str]) -> dict[str, list[float]]:
         bad = [v for v in vals if not low <= v <= high]
         if not vals or bad:
             raise SystemExit(f"--grid {item!r}: values must lie in [{low:g}, {high:g}], got {values!r}")
+        if name == "late_own_velocity" and set(vals) - {0.0, 1.0}:
+            raise SystemExit(f"--grid {item!r}: late_own_velocity is a switch: 0 or 1, got {values!r}")
         grid[name] = vals
     return grid
 

@@ -9,9 +9,10 @@ Usage::
     python scripts/ship_rules.py brian-guard2 runs/guard100t8  # tune_robust.py --seeds 1 2 --select targets (its docs)
     python scripts/ship_rules.py brian-guard3 runs/crowd     # guard_rules.py --rules brian-guard2 --out runs/crowd ...
     python scripts/ship_rules.py brian-guard4 runs/margin    # guard_rules.py --rules brian-guard3 --out runs/margin ...
+    python scripts/ship_rules.py brian-guard5 runs/lov4      # guard_rules.py --rules brian-guard4 --out runs/lov4 ...
 
 The shipped file is the run's file with two changes only: its ``name`` (``brian_n20``, ...,
-``brian_n20+60+100`` for the generalist, ``brian-robust``, ``brian-guard``, ``brian-guard2``, ``brian-guard3``, ``brian-guard4``) and ``meta.shipped_as`` saying where
+``brian_n20+60+100`` for the generalist, ``brian-robust``, ``brian-guard``, ``brian-guard2``, ``brian-guard3``, ``brian-guard4``, ``brian-guard5``) and ``meta.shipped_as`` saying where
 it came from. The weights, the model, the controller settings and ``meta.command`` stay as the
 run wrote them, so ``python scripts/remake_rules.py flock_envs/rules/<file>`` re-makes the file
 from its recipe and checks it bit for bit.

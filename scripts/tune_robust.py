@@ -2,7 +2,7 @@
 
 Usage::
 
-    python scripts/tune_robust.py --out runs/robust_seeds --generations 30 --seeds 1 2 3   # brian-robust's recipe
+    python scripts/tune_robust.py --out runs/robust_seeds --generations 30 --seeds 1 2 3 --late-own-velocity 1   # brian-robust's recipe
     python scripts/tune_robust.py --out runs/robust                  # one run (one CMA-ES seed)
     python scripts/tune_robust.py --out runs/robust --resume         # after a kill: replays history.jsonl
     python scripts/tune_robust.py --preset tiny --generations 2 --population 4 --out /tmp/r   # a tiny try
@@ -119,6 +119,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="guard_delay_margin of every candidate (gflock-guard's neighbour guard counts a neighbour "
                         "heard late as K * a_max * its message's age faster; recorded in the rules file's settings; "
                         "default 0: off)")
+    p.add_argument("--late-own-velocity", type=int, default=None, choices=(0, 1),
+                   help="late_own_velocity of every candidate (gflock-brake and gflock-guard, with comm_delay): 1 = "
+                        "the robot reads its own velocity from its own late broadcast, as flock_envs 0.1 did (how "
+                        "brian-robust and brian-guard2 were tuned); 0 = from its own fix (default: 0; recorded in "
+                        "the run's settings when given; every rules file records it)")
     p.add_argument("--death-target", type=float, default=None, metavar="RATE",
                    help="with --excess-weight: each cell's death rate above RATE (e.g. 0.01) costs EXCESS_WEIGHT "
                         "more per unit (carry_over_score's hinge; default: none)")
@@ -167,6 +172,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
             p.error(f"{flag} must be in [{low:g}, {high:g}]{unit}, got {value}")
         if value and args.model != "gflock-guard":
             p.error(f"{flag} acts on gflock-guard's neighbour guard only, not on --model {args.model}")
+    try:
+        model = get_rule_model(args.model)
+    except (KeyError, ValueError) as e:
+        p.error(f"--model: {e}")
+    if args.late_own_velocity is not None and "late_own_velocity" not in model.unnamed_settings:
+        p.error(f"--late-own-velocity acts on the braking models' own velocity only, not on --model {args.model}")
     if args.route_margin_cost is not None and not 0 <= args.route_margin_cost <= 1000:
         p.error(f"--route-margin-cost must be in [0, 1000], got {args.route_margin_cost}")
     if not 0 < args.sigma <= 1:
@@ -253,13 +264,15 @@ BASES = {"brian20": lambda: flock_envs.brian(20), "brian-generalist": lambda: fl
 def controller(args: argparse.Namespace) -> dict[str, float]:
     """The controller settings every candidate flies with: :data:`CONTROLLER`, and ``--route-lookahead``,
     ``--route-margin``, ``--route-margin-cost``, ``--crowd-brake`` and ``--guard-delay-margin`` when given
-    (runs without them record none)."""
+    (runs without them record none), and ``--late-own-velocity`` when given."""
     out = dict(CONTROLLER)
     for name in ("route_lookahead", "route_margin", "crowd_brake", "guard_delay_margin"):  # (0: off, recorded as absent)
         if getattr(args, name):
             out[name] = getattr(args, name)
     if args.route_margin_cost is not None:  # (0 is a cost: recorded)
         out["route_margin_cost"] = args.route_margin_cost
+    if args.late_own_velocity is not None:  # (runs before it record none: 0, or flock_envs 0.1's 1 in its files)
+        out["late_own_velocity"] = float(args.late_own_velocity)
     return out
 
 

@@ -318,16 +318,14 @@ def test_stateful_controller_with_held_perception_and_inertia_equals_the_simulat
     assert cuts >= 3, cuts  # the guard cut at several steps (held positions: it may still reach the wall)
 
 
-@pytest.mark.xfail(strict=True, reason="known: with comm_delay the braking kernel (gflock-brake and gflock-guard) "
-                   "reads the robot's own velocity from the late messages, the one-robot controller its own fresh "
-                   "one; with the kernel reading the fresh velocity this passes (to 1e-14). Fixing it changes "
-                   "every braking-model flight under a message delay: a versioned change with re-made rules "
-                   "(docs/rule-models.md, brian-guard4)")
-def test_controllers_with_late_messages_and_the_delay_margin_equal_the_simulator():
+@pytest.mark.parametrize("late_own", [0.0, 1.0])
+def test_controllers_with_late_messages_and_the_delay_margin_equal_the_simulator(late_own):
     # brian-guard4 with one step (0.2 s) of message delay, so its margin acts: every robot's controller
-    # receives the stamped broadcasts of the step before and flies as the kernel, robot by robot
+    # receives the stamped broadcasts of the step before (its own too: with late_own_velocity it reads
+    # its own velocity from it, as the kernel reads the late buffer) and flies as the kernel, robot by robot
     rules = flock_envs.brian_guard4()
-    fields = dict(comm_delay=0.2, time_limit=30.0)
+    assert rules.config["late_own_velocity"] == 1.0  # as it was tuned (flock_envs 0.1)
+    fields = dict(comm_delay=0.2, time_limit=30.0, late_own_velocity=late_own)
     cfg = SimConfig.from_kwargs(**{**rules.config, **fields})
     assert cfg.guard_delay_age == 0.2 and cfg.guard_delay_margin > 0
     n = 12
@@ -432,3 +430,68 @@ def test_brian_guard4_is_brian_guard3_with_the_delay_margin():
     kw = dict(scenario="tunnel", n_agents=100, seeds=[2004], platform="outdoor_drone")
     assert evaluate(rules, **kw).per_seed["death_rate"].sum() == 0.0
     assert evaluate(base, **kw).per_seed["death_rate"].sum() == pytest.approx(0.04)
+
+
+def test_late_own_velocity_is_a_switch_that_acts_only_under_a_message_delay():
+    # flock_envs 0.1's braking kernel read each robot's own velocity from the late messages (1);
+    # 0.2 reads it from the robot's own fix (0). The shipped braking rule sets were tuned with 1
+    with pytest.raises(ValueError, match=r"late_own_velocity = 0.5 must be 0 or 1"):
+        SimConfig(late_own_velocity=0.5)
+    rules = flock_envs.brian_guard4()
+    assert rules.config["late_own_velocity"] == 1.0
+    kw = dict(scenario="random", n_agents=30, seeds=[2166], time_limit=60)
+
+    def pos(**fields):
+        return evaluate(rules, **kw, **fields).final_state.pos
+
+    # no message delay: the own fix is the message's (noise and a sensing lag too), the same flight bit for bit
+    lagged = dict(position_noise=0.1, velocity_noise=0.1, latency=0.2)
+    np.testing.assert_array_equal(pos(late_own_velocity=0.0, **lagged), pos(late_own_velocity=1.0, **lagged))
+    np.testing.assert_array_equal(pos(late_own_velocity=0.0), pos(late_own_velocity=1.0))
+    # 0.2 s of message delay: its own velocity is a step older with 1, another flight
+    late = dict(comm_delay=0.2)
+    assert np.abs(pos(late_own_velocity=0.0, **late) - pos(late_own_velocity=1.0, **late)).max() > 0.1
+    np.testing.assert_array_equal(pos(**late), pos(late_own_velocity=1.0, **late))  # the file's setting
+    # the paper's model reads no own velocity: the switch leaves it alone
+    bream = flock_envs.ruleset("bream")
+    a, b = (evaluate(bream, **kw, comm_delay=0.2, late_own_velocity=x).final_state.pos for x in (0.0, 1.0))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_a_braking_rules_file_that_names_no_late_own_velocity_flies_as_flock_envs_0_1(tmp_path):
+    from flock_envs.rulesets import parse_ruleset
+
+    doc = json_of(flock_envs.brian_robust())
+    del doc["config"]["late_own_velocity"]  # a file written before 0.2
+    assert parse_ruleset(doc).config["late_own_velocity"] == 1.0
+    doc["config"]["late_own_velocity"] = 0.0  # named: as named
+    assert parse_ruleset(doc).config["late_own_velocity"] == 0.0
+    paper = json_of(flock_envs.ruleset("bream"))  # the paper's model reads no own velocity: its default
+    del paper["config"]["late_own_velocity"]
+    assert "late_own_velocity" not in parse_ruleset(paper).config
+
+
+def json_of(rules):
+    import json
+
+    from flock_envs.rulesets import rules_document
+    return json.loads(json.dumps(rules_document(rules.vector, name=rules.name, model=rules.model.name,
+                                                config=rules.config)))
+
+
+def test_brian_guard5_is_brian_guard4_reading_its_own_velocity_fresh():
+    rules = flock_envs.ruleset("brian-guard5")
+    base = flock_envs.brian_guard4()
+    assert rules.model is GUARD and rules.name == "BRIAN-guard5" and flock_envs.brian_guard5().name == "brian-guard5"
+    np.testing.assert_array_equal(rules.vector, base.vector)
+    assert rules.meta["chosen"]["values"] == {"late_own_velocity": 0.0}
+    assert rules.config == {**base.config, "late_own_velocity": 0.0}
+    assert rules.meta["command"].startswith("python scripts/guard_rules.py --rules brian-guard4")
+    # without a message delay: brian-guard4's flight bit for bit
+    kw = dict(scenario="random", n_agents=30, seeds=[2166], platform="indoor_quadrotor", time_limit=60)
+    np.testing.assert_array_equal(evaluate(rules, **kw).final_state.pos, evaluate(base, **kw).final_state.pos)
+    # 1 s of message delay, 20 robots on validation layout 2000 of the paper's map: brian-guard4, braking
+    # against the velocity it had a second ago, loses 6 of them; brian-guard5 none
+    kw = dict(scenario="tunnel", n_agents=20, seeds=[2000], comm_delay=1.0)
+    assert evaluate(base, **kw).per_seed["death_rate"].sum() == pytest.approx(0.3)
+    assert evaluate(rules, **kw).per_seed["death_rate"].sum() == 0.0

@@ -26,7 +26,7 @@ def test_shipped_brian_sizes_and_provenance():
         assert meta["n_agents"] == ([n] if n else [20, 60, 100])
         assert meta["seed"] == 0 and meta["method"] == "cma" and meta["objective"] == "dominance"
         assert meta["command"].startswith("gflock reproduce --optimize")
-        assert meta["flock_envs_version"] == flock_envs.__version__
+        assert meta["flock_envs_version"] == "0.1.0"  # made before the braking models' late_own_velocity (0.2)
         assert meta["episode"]["config"] == {}  # tuned under the default SimConfig it is flown with
         assert not np.array_equal(vec, BREAM)
     with pytest.raises(ValueError, match=r"n_agents=30; shipped sizes: \[20, 60, 100\]"):
@@ -115,10 +115,11 @@ def test_shipped_brian_files_record_the_controller_settings_they_were_tuned_with
     from flock_envs.rulesets import CONTROLLER_FIELDS, ruleset
 
     _, meta = brian_rules(n)
-    # (files made before the route settings, the crowd brake and the delay margin existed lack them:
-    # their defaults, straight f5, no crowd brake and no margin, is what they flew)
+    # (files made before the route settings, the crowd brake, the delay margin and late_own_velocity
+    # existed lack them: their defaults, straight f5, no crowd brake and no margin, is what they flew;
+    # the paper's model reads no own velocity)
     later = {"route_lookahead", "route_margin", "route_margin_cost", "crowd_brake", "crowd_floor", "guard_delay_margin",
-             "guard_delay_horizon"}
+             "guard_delay_horizon", "late_own_velocity"}
     assert set(meta["controller"]) | later == set(CONTROLLER_FIELDS)
     assert meta["controller"]["blocked_lookahead"] == 10.0
     assert meta["model"] == "gflock"

@@ -3,6 +3,7 @@
 import csv
 import importlib.util
 import json
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -270,7 +271,7 @@ def test_tune_robust_guard_delay_margin_is_checked_and_recorded_and_a_start_name
             tr.parse_args(base + bad)
         assert says in capsys.readouterr().err
     guard = base + ["--model", "gflock-guard", "--route-lookahead", "4", "--route-margin", "5"]
-    args = tr.parse_args(guard + ["--crowd-brake", "1", "--guard-delay-margin", "0.35",
+    args = tr.parse_args(guard + ["--crowd-brake", "1", "--guard-delay-margin", "0.35", "--late-own-velocity", "1",
                                   "--start", "flock_envs/rules/brian_guard4.json"])
     assert tr.controller(args)["guard_delay_margin"] == 0.35
     assert tr.run_record(args, tr.PRESETS["tiny"], None)["controller"]["guard_delay_margin"] == 0.35
@@ -281,6 +282,30 @@ def test_tune_robust_guard_delay_margin_is_checked_and_recorded_and_a_start_name
     bare = tr.parse_args(guard + ["--start", "flock_envs/rules/brian_guard4.json"])
     said = tr.start_settings_warning(bare, rules)
     assert "crowd_brake 1 (here 0)" in said and "guard_delay_margin 0.35 (here 0)" in said
+    assert "late_own_velocity 1 (here 0)" in said  # (it was tuned with flock_envs 0.1's own velocity)
+
+
+def test_tune_robust_late_own_velocity_is_checked_and_recorded_and_the_shipped_recipes_name_it(capsys):
+    tr = script("tune_robust")
+    base = ["--out", "/tmp/unused", "--preset", "tiny"]
+    for bad, says in ((["--late-own-velocity", "2"], "invalid choice: 2"),
+                      (["--model", "gflock", "--late-own-velocity", "1"], "own velocity only, not on --model gflock"),
+                      (["--model", "nope"], "--model: unknown rule model 'nope'")):
+        with pytest.raises(SystemExit):
+            tr.parse_args(base + bad)
+        assert says in capsys.readouterr().err
+    for value in (0, 1):
+        args = tr.parse_args(base + ["--late-own-velocity", str(value)])
+        assert tr.controller(args)["late_own_velocity"] == value
+        assert tr.run_record(args, tr.PRESETS["tiny"], None)["controller"]["late_own_velocity"] == value
+    assert "late_own_velocity" not in tr.controller(tr.parse_args(base))  # runs without it record none
+    # the two shipped tune_robust rule sets were made by flock_envs 0.1: their command re-makes them with 1
+    for name in ("brian-robust", "brian-guard2"):
+        rules = flock_envs.ruleset(name)
+        words = shlex.split(rules.meta["command"])
+        assert words[:2] == ["python", "scripts/tune_robust.py"] and rules.config["late_own_velocity"] == 1.0
+        assert tr.controller(tr.parse_args(words[2:]))["late_own_velocity"] == 1.0
+        assert rules.meta["command"].replace(" --late-own-velocity 1", "") == rules.meta["command_as_run"]
 
 
 def test_knockout_script_switches_each_option_group_off(tmp_path, capsys):
@@ -338,3 +363,10 @@ def test_carry_over_script_flies_two_robust_rule_sets_paired(tmp_path):
     for clash in (["--robust", "brian-guard", "--versus", "brian-guard"], ["--robust", "brian"]):  # a row's name twice
         with pytest.raises(SystemExit):
             co.main([*clash, "--quick", "--out", str(tmp_path / "x")])
+
+
+def test_guard_rules_grid_takes_late_own_velocity_as_a_switch():
+    gr = script("guard_rules")
+    assert gr.parse_grid(["late_own_velocity=0,1"]) == {"late_own_velocity": [0.0, 1.0]}
+    with pytest.raises(SystemExit, match=r"late_own_velocity is a switch: 0 or 1, got '0,0.5'"):
+        gr.parse_grid(["late_own_velocity=0,0.5"])

@@ -422,6 +422,8 @@ def fly_episode(rules: Any, scenario: Scenario, n_agents: int, seed: int, config
         for i in act:
             if stateful:
                 ctl = ctls[i]
+                if b_act[i]:  # its own broadcast (kept only with late_own_velocity: no loss draw, no range)
+                    ctl.receive(int(i), np.r_[b_pos[i], b_vel[i]], b_step * dt)
                 for j in np.flatnonzero(b_act):
                     if j == i:
                         continue
