@@ -864,11 +864,6 @@ class Simulator:
         q = self._percept
         return q.pos, q.vel, q.active, q.own, self._real_params.comm_lag > 0
 
-    def own_velocity(self) -> np.ndarray:
-        """``(B, N, 2)`` each robot's own velocity fix at the last sensing (newer than :meth:`perceived`'s
-        ``vel`` when ``comm_delay`` is on; the true velocity with ideal perception)."""
-        return self._percept.own_vel if self._real_params.perceive else self.state.vel
-
     def brake(self, weights: np.ndarray, extra: np.ndarray, sensing: Sensing, dv: np.ndarray) -> None:
         """``gflock-brake``'s velocity change of this step into ``dv`` ``(B, N, 2)`` (from ``sensing``, this step's)."""
         _ensure_cached("gflock-brake")

@@ -45,7 +45,7 @@ from flock_envs.conditions import (TARGET_CELLS, VALIDATION_FIRST, VALIDATION_SE
                                    target_rates, validation_seeds)
 from flock_envs.fileio import atomic_write_text  # noqa: E402
 from flock_envs.models import GUARD, N_WEIGHTS  # noqa: E402
-from flock_envs.params import field_bounds  # noqa: E402
+from flock_envs.params import SimConfig, field_bounds  # noqa: E402
 from flock_envs.rulesets import save_rules  # noqa: E402
 
 #: The grid of the shipped brian-guard (chosen on validation, see docs/rule-models.md).
@@ -80,8 +80,11 @@ def parse_grid(items: list[str]) -> dict[str, list[float]]:
         bad = [v for v in vals if not low <= v <= high]
         if not vals or bad:
             raise SystemExit(f"--grid {item!r}: values must lie in [{low:g}, {high:g}], got {values!r}")
-        if name == "late_own_velocity" and set(vals) - {0.0, 1.0}:
-            raise SystemExit(f"--grid {item!r}: late_own_velocity is a switch: 0 or 1, got {values!r}")
+        for v in vals if name in SETTINGS else ():  # a setting's own rules beyond its bounds (a switch: 0 or 1)
+            try:
+                SimConfig.from_kwargs(**{name: v})
+            except ValueError as e:
+                raise SystemExit(f"--grid {item!r}: {e}") from None
         grid[name] = vals
     return grid
 

@@ -48,7 +48,7 @@ from flock_envs.conditions import (TARGET_CELLS, TEST_SEEDS, VALIDATION_FIRST, V
                                    Conditions, carry_over_score, conditions_from_dicts, evaluate_conditions,
                                    target_rates, validation_seeds)
 from flock_envs.fileio import atomic_write_text
-from flock_envs.models import get_rule_model
+from flock_envs.models import BrakeModel, get_rule_model
 from flock_envs.params import N_WEIGHTS, field_bounds
 from flock_envs.rulesets import RuleSet, controller_settings, save_rules, settings_differ
 
@@ -176,7 +176,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         model = get_rule_model(args.model)
     except (KeyError, ValueError) as e:
         p.error(f"--model: {e}")
-    if args.late_own_velocity is not None and "late_own_velocity" not in model.unnamed_settings:
+    if args.late_own_velocity is not None and not isinstance(model, BrakeModel):  # (gflock-guard is one)
         p.error(f"--late-own-velocity acts on the braking models' own velocity only, not on --model {args.model}")
     if args.route_margin_cost is not None and not 0 <= args.route_margin_cost <= 1000:
         p.error(f"--route-margin-cost must be in [0, 1000], got {args.route_margin_cost}")

@@ -368,5 +368,5 @@ def test_carry_over_script_flies_two_robust_rule_sets_paired(tmp_path):
 def test_guard_rules_grid_takes_late_own_velocity_as_a_switch():
     gr = script("guard_rules")
     assert gr.parse_grid(["late_own_velocity=0,1"]) == {"late_own_velocity": [0.0, 1.0]}
-    with pytest.raises(SystemExit, match=r"late_own_velocity is a switch: 0 or 1, got '0,0.5'"):
+    with pytest.raises(SystemExit, match=r"'late_own_velocity=0,0.5': config late_own_velocity = 0.5 must be 0 or 1"):
         gr.parse_grid(["late_own_velocity=0,0.5"])
